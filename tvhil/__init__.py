@@ -1,0 +1,13 @@
+"""tvhil: a CAN-bus hardware-in-the-loop torque-vectoring controller for a rear-wheel-drive EV.
+
+Layers (imports point inwards only):
+
+* pure model and control code (numpy only): :mod:`tvhil.params`, :mod:`tvhil.linear`, :mod:`tvhil.control`;
+* adapters, one per outside library: :mod:`tvhil.transport` (python-can), :mod:`tvhil.codec` (cantools),
+  :mod:`tvhil.control.solver` (osqp), :mod:`tvhil.telemetry` (rerun);
+* nodes and the command line.
+
+The controller side never imports :mod:`sim`; only CLI entry points that start the simulated car do, lazily.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""One module per ``tvhil`` subcommand, each with ``register(parser)`` setting ``func``."""
