@@ -1,0 +1,5 @@
+"""The simulated vehicle: 3-DOF nonlinear rear-drive plant, motors, drivers and maneuvers (see ``sim/MODEL.md``).
+
+May import the shared pieces of :mod:`tvhil` (parameters, signals, codec); :mod:`tvhil`'s controller side never
+imports this package.
+"""

@@ -1,0 +1,224 @@
+"""Driver steering inputs for the standard maneuvers: pure functions of time and plant state.
+
+Each maneuver gives the steering-WHEEL angle (rad, positive left) at time t; the plant's road-wheel angle is
+that divided by the steering ratio. Amplitudes that a standard defines by a lateral acceleration are computed from
+the linear model's steady state (r/delta = vx / (L + K vx^2), a_y = vx r), which is accurate below 0.4 g.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+from sim.drivers import pure_pursuit_delta
+from sim.plant import PlantState
+from tvhil.errors import UsageError
+from tvhil.params import VehicleParams
+
+DEG = math.pi / 180.0
+
+
+def steer_wheel_for_ay(p: VehicleParams, vx_mps: float, ay_mps2: float) -> float:
+    """Steering-wheel angle (rad) whose linear steady state gives lateral acceleration ``ay_mps2`` at ``vx_mps``."""
+    delta = ay_mps2 * (p.wheelbase_m + p.understeer_gradient * vx_mps * vx_mps) / (vx_mps * vx_mps)
+    return delta * p.steering_ratio
+
+
+@dataclass
+class Maneuver:
+    """A maneuver: steering law, duration and the times the KPIs refer to.
+
+    Attributes:
+        name: CLI name.
+        duration_s: simulated time, s.
+        steer: (t_s, state) -> steering-wheel angle, rad.
+        steer_start_s / steer_end_s: beginning and completion of steer (FMVSS 126 time references), s.
+        coast_from_s: the driver releases the pedal from this time (None: speed is held).
+        cones: (x, y) cone positions, m, for the top-down view (double lane change).
+        info: parameters worth printing (amplitudes in deg, rates in deg/s).
+    """
+
+    name: str
+    duration_s: float
+    steer: Callable[[float, PlantState], float]
+    steer_start_s: float = 1.0
+    steer_end_s: float = 1.0
+    coast_from_s: float | None = None
+    cones: list[tuple[float, float]] = field(default_factory=list)
+    info: dict[str, float] = field(default_factory=dict)
+
+
+def constant(p: VehicleParams, vx_mps: float, amplitude_deg: float | None = None, duration_s: float = 8.0) -> Maneuver:
+    """Constant steer: ramp in 0.5 s from t = 1 s to a steering-wheel angle (default: 0.3 g steady state)."""
+    amp = amplitude_deg * DEG if amplitude_deg is not None else steer_wheel_for_ay(p, vx_mps, 0.3 * p.gravity_mps2)
+
+    def steer(t: float, _st: PlantState) -> float:
+        return amp * min(max((t - 1.0) / 0.5, 0.0), 1.0)
+
+    return Maneuver("constant", duration_s, steer, 1.0, 1.5, info={"amplitude_deg": amp / DEG})
+
+
+def step_steer(
+    p: VehicleParams, vx_mps: float, amplitude_deg: float | None = None, rate_degps: float = 400.0, duration_s: float = 6.0
+) -> Maneuver:
+    """ISO 7401 step steer: at t = 1 s the steering wheel goes at ``rate_degps`` (200-500 deg/s) to the angle that
+    gives 4 m/s^2 steady state (the standard's reference level), then holds."""
+    amp = amplitude_deg * DEG if amplitude_deg is not None else steer_wheel_for_ay(p, vx_mps, 4.0)
+    rise = abs(amp) / (rate_degps * DEG)
+    t0 = 1.0
+
+    def steer(t: float, _st: PlantState) -> float:
+        return amp * min(max((t - t0) / rise, 0.0), 1.0)
+
+    return Maneuver("step-steer", duration_s, steer, t0, t0 + rise, info={"amplitude_deg": amp / DEG, "rate_degps": rate_degps})
+
+
+def sine_with_dwell(
+    p: VehicleParams,
+    vx_mps: float,
+    amplitude_factor: float = 6.5,
+    frequency_hz: float = 0.7,
+    dwell_s: float = 0.5,
+    duration_s: float = 5.0,
+    direction: int = 1,
+) -> Maneuver:
+    """FMVSS 126 / ISO 19365 sine with dwell: 0.7 Hz sine, 500 ms dwell at the second peak.
+
+    Amplitude = ``amplitude_factor`` x A, A the steering-wheel angle for 0.3 g steady state (FMVSS uses 1.5 A up to
+    6.5 A). Steer starts at t = 1 s; the pedal is released at the start of steer (FMVSS 126 S7.9: coasting).
+    """
+    a03 = steer_wheel_for_ay(p, vx_mps, 0.3 * p.gravity_mps2)
+    amp = direction * amplitude_factor * a03
+    w = 2.0 * math.pi * frequency_hz
+    t0 = 1.0
+    t_peak2 = 0.75 / frequency_hz
+    t_end = t0 + 1.0 / frequency_hz + dwell_s
+
+    def steer(t: float, _st: PlantState) -> float:
+        tau = t - t0
+        if tau <= 0.0:
+            return 0.0
+        if tau < t_peak2:
+            return amp * math.sin(w * tau)
+        if tau < t_peak2 + dwell_s:
+            return -amp
+        tau -= dwell_s
+        if tau < 1.0 / frequency_hz:
+            return amp * math.sin(w * tau)
+        return 0.0
+
+    return Maneuver(
+        "sine-with-dwell", duration_s, steer, t0, t_end, coast_from_s=t0,
+        info={"amplitude_deg": amp / DEG, "A_0.3g_deg": a03 / DEG, "factor": amplitude_factor},
+    )
+
+
+def ramp_steer(p: VehicleParams, vx_mps: float, rate_degps: float = 13.5, duration_s: float = 15.0) -> Maneuver:
+    """ISO 4138 / SAE J266 slowly increasing steer at constant speed: ``rate_degps`` from t = 1 s (13.5 deg/s as the
+    FMVSS 126 slowly-increasing-steer test)."""
+    rate = rate_degps * DEG
+    t0 = 1.0
+
+    def steer(t: float, _st: PlantState) -> float:
+        return rate * max(t - t0, 0.0)
+
+    return Maneuver("ramp-steer", duration_s, steer, t0, duration_s, info={"rate_degps": rate_degps})
+
+
+@dataclass(frozen=True)
+class LaneChangeCourse:
+    """ISO 3888-2 (obstacle avoidance) double-lane-change cone layout, for a car of width W.
+
+    Sections along x from ``x0``: 1 entry lane (12 m, width 1.1 W + 0.25), 2 gap (13.5 m), 3 side lane (11 m,
+    width W + 1), 4 gap (12.5 m), 5 exit lane (12 m, width 1.3 W + 0.25, at most 3 m). Lane 3's right boundary lies
+    1 m left of lane 1's left boundary; lanes 1 and 5 share their right boundary (y < 0 is right).
+    """
+
+    width_m: float
+    x0_m: float = 30.0
+
+    @property
+    def sections(self) -> list[tuple[float, float, float, float]]:
+        """(x_start, x_end, y_right, y_left) of lanes 1, 3 and 5, m."""
+        w = self.width_m
+        w1 = 1.1 * w + 0.25
+        w3 = w + 1.0
+        w5 = min(1.3 * w + 0.25, 3.0)
+        x = self.x0_m
+        y1r = -0.5 * w1
+        y3r = 0.5 * w1 + 1.0
+        return [
+            (x, x + 12.0, y1r, y1r + w1),
+            (x + 25.5, x + 36.5, y3r, y3r + w3),
+            (x + 49.0, x + 61.0, y1r, y1r + w5),
+        ]
+
+    def centre_y(self, x: float) -> float:
+        """Reference path: lane centres joined by half-cosine transitions across the gaps, m."""
+        (a0, a1, ar, al), (b0, b1, br, bl), (c0, c1, cr, cl) = self.sections
+        ya, yb, yc = 0.5 * (ar + al), 0.5 * (br + bl), 0.5 * (cr + cl)
+        if x <= a1:
+            return ya
+        if x < b0:
+            return ya + (yb - ya) * 0.5 * (1.0 - math.cos(math.pi * (x - a1) / (b0 - a1)))
+        if x <= b1:
+            return yb
+        if x < c0:
+            return yb + (yc - yb) * 0.5 * (1.0 - math.cos(math.pi * (x - b1) / (c0 - b1)))
+        return yc
+
+    def cones(self, spacing_m: float = 3.0) -> list[tuple[float, float]]:
+        """Cone positions along both boundaries of lanes 1, 3 and 5, m."""
+        out: list[tuple[float, float]] = []
+        for xs, xe, yr, yl in self.sections:
+            n = max(2, int(round((xe - xs) / spacing_m)) + 1)
+            for i in range(n):
+                x = xs + (xe - xs) * i / (n - 1)
+                out.append((x, yr))
+                out.append((x, yl))
+        return out
+
+
+def double_lane_change(p: VehicleParams, vx_mps: float, duration_s: float | None = None) -> Maneuver:
+    """ISO 3888-2 double lane change driven by a pure-pursuit preview driver on the lane-centre path.
+
+    Preview distance 0.9 s of travel (at least 6 m) ahead of the rear axle; the steering-wheel rate is not limited.
+    """
+    course = LaneChangeCourse(p.width_m)
+    end_x = course.sections[-1][1] + 20.0
+    dur = duration_s if duration_s is not None else end_x / max(vx_mps, 1.0) + 1.0
+    preview_s = 0.9
+    L = p.wheelbase_m
+    lr = p.lr_m
+    ratio = p.steering_ratio
+
+    def steer(_t: float, st: PlantState) -> float:
+        xr = st.x - lr * math.cos(st.psi)
+        yr = st.y - lr * math.sin(st.psi)
+        ld = max(6.0, preview_s * max(st.vx, 1.0))
+        tx = xr + ld
+        return ratio * pure_pursuit_delta(L, xr, yr, st.psi, tx, course.centre_y(tx))
+
+    t_entry = course.x0_m / max(vx_mps, 1.0)
+    t_exit = course.sections[-1][1] / max(vx_mps, 1.0)
+    return Maneuver("double-lane-change", dur, steer, t_entry, t_exit, cones=course.cones(), info={"entry_x_m": course.x0_m})
+
+
+#: CLI name -> builder(params, vx_mps)
+MANEUVERS: dict[str, Callable[[VehicleParams, float], Maneuver]] = {
+    "constant": constant,
+    "step-steer": step_steer,
+    "sine-with-dwell": sine_with_dwell,
+    "ramp-steer": ramp_steer,
+    "double-lane-change": double_lane_change,
+}
+
+
+def build_maneuver(name: str, p: VehicleParams, vx_mps: float) -> Maneuver:
+    """The maneuver ``name`` at speed ``vx_mps``; an unknown name lists the known ones."""
+    try:
+        builder = MANEUVERS[name]
+    except KeyError:
+        raise UsageError(f"unknown maneuver {name!r}; known: {', '.join(MANEUVERS)}") from None
+    return builder(p, vx_mps)

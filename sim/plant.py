@@ -1,0 +1,295 @@
+"""The 3-DOF nonlinear rear-wheel-drive plant (NOTES.md items 1-9 with the errata corrected), fixed-step RK4.
+
+State: vx, vy (body frame, m/s), r (rad/s), planar pose X, Y (m), psi (rad), and the two applied rear motor
+torques (N m). Inputs per step: road-wheel steer angle delta (rad), rear torque commands (N m), and the environment
+(mu, grade, head wind). See ``sim/MODEL.md`` for the equations and every deviation from the design document.
+
+Performance: plain floats and ``math`` (no numpy per step); about 4 force evaluations per 1 ms step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim.motor import MotorModel
+from tvhil.params import VehicleParams
+
+#: floor of |v_x'| in the slip-angle denominator (low-speed treatment, NOTES.md erratum 7), m/s
+V_SLIP_MIN_MPS = 1.0
+#: speed scale of the rolling-resistance fade-in at standstill (F_roll = f Fz tanh(vx / V_ROLL)), m/s
+V_ROLL_FADE_MPS = 0.1
+
+
+@dataclass
+class Environment:
+    """Road and air at one instant: friction coefficient, grade (rad, positive uphill), head wind (m/s)."""
+
+    mu: float = 1.0
+    grade_rad: float = 0.0
+    wind_mps: float = 0.0
+
+
+class PlantState:
+    """Mutable plant state plus the last step's forces (for logging). SI units; wheel order FL, FR, RL, RR."""
+
+    __slots__ = (
+        "t_s", "vx", "vy", "r", "x", "y", "psi", "t_rl_nm", "t_rr_nm", "ax", "ay", "delta",
+        "fz", "fx", "fy", "alpha", "mz_rear_nm",
+    )
+
+    def __init__(self, vx: float = 0.0) -> None:
+        self.t_s = 0.0
+        self.vx = vx
+        self.vy = 0.0
+        self.r = 0.0
+        self.x = 0.0
+        self.y = 0.0
+        self.psi = 0.0
+        self.t_rl_nm = 0.0
+        self.t_rr_nm = 0.0
+        #: CG accelerations used for the load transfer of the next step: a_x = dvx/dt - vy r, a_y = dvy/dt + vx r
+        self.ax = 0.0
+        self.ay = 0.0
+        self.delta = 0.0
+        self.fz: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        #: wheel-frame longitudinal and lateral tyre forces after the friction ellipse, N
+        self.fx: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self.fy: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        #: slip angles, rad
+        self.alpha: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        #: yaw moment of the rear longitudinal forces, (t_r/2)(F_xRR - F_xRL), N m
+        self.mz_rear_nm = 0.0
+
+    def copy(self) -> "PlantState":
+        """An independent copy."""
+        new = PlantState()
+        for name in PlantState.__slots__:
+            setattr(new, name, getattr(self, name))
+        return new
+
+    @property
+    def beta_rad(self) -> float:
+        """Sideslip angle at the CG, atan(vy / vx), rad."""
+        return math.atan2(self.vy, max(abs(self.vx), V_SLIP_MIN_MPS))
+
+
+class Plant:
+    """The nonlinear plant for one vehicle at a fixed integration step ``dt_s`` (default 1 ms)."""
+
+    def __init__(self, params: VehicleParams, dt_s: float = 0.001) -> None:
+        if not dt_s > 0:
+            raise ValueError("dt_s must be > 0")
+        self.params = params
+        self.dt_s = dt_s
+        self.motor = MotorModel(params.motor, dt_s)
+        p = params
+        self._m = p.mass_kg
+        self._iz = p.yaw_inertia_kgm2
+        self._lf = p.lf_m
+        self._lr = p.lr_m
+        self._L = p.wheelbase_m
+        self._hw_f = 0.5 * p.track_front_m
+        self._hw_r = 0.5 * p.track_rear_m
+        self._cw_f = 0.5 * p.c_alpha_front_npr  # per wheel
+        self._cw_r = 0.5 * p.c_alpha_rear_npr
+        self._re = p.rolling_radius_m
+        self._g = p.gravity_mps2
+        self._aero_k = 0.5 * p.air_density_kgpm3 * p.drag_coefficient * p.frontal_area_m2
+        self._f = p.rolling_resistance_coeff
+        self._h = p.cg_height_m
+        self._ha = p.aero_height_m
+
+    # ----------------------------------------------------------------------------------------- loads (item 6)
+    def aero_drag_n(self, vx: float, wind_mps: float) -> float:
+        """F_aero = 0.5 rho C_d A_f (vx + V_wind)^2, signed with the air speed, N."""
+        va = vx + wind_mps
+        return self._aero_k * va * abs(va)
+
+    def normal_loads(
+        self, ax: float, ay: float, vx: float, grade_rad: float, wind_mps: float
+    ) -> tuple[float, float, float, float]:
+        """Wheel loads F_z (FL, FR, RL, RR), N, from CG accelerations a_x, a_y (m/s^2).
+
+        Axle loads per NOTES.md item 6 (a_x = dvx/dt - vy r, deviation D4); lateral transfer per erratum 3: each
+        wheel changes by M_x,axle / t (left-right difference 2 M_x/t); rear loads start from F_zr/2 (erratum 2).
+        A wheel's load never goes below zero (wheel lift).
+        """
+        m, g, h, L = self._m, self._g, self._h, self._L
+        cos_t = math.cos(grade_rad)
+        sin_t = math.sin(grade_rad)
+        f_aero = self.aero_drag_n(vx, wind_mps)
+        fzf = (self._lr * m * g * cos_t - h * m * g * sin_t - h * m * ax - self._ha * f_aero) / L
+        fzr = m * g * cos_t - fzf
+        mx = h * m * ay
+        d_f = mx * (self._lr / L) / (2.0 * self._hw_f)  # M_xf / t_f
+        d_r = mx * (self._lf / L) / (2.0 * self._hw_r)  # M_xr / t_r
+        return (
+            max(0.5 * fzf - d_f, 0.0),
+            max(0.5 * fzf + d_f, 0.0),
+            max(0.5 * fzr - d_r, 0.0),
+            max(0.5 * fzr + d_r, 0.0),
+        )
+
+    # ------------------------------------------------------------------------------------ forces (items 1-5)
+    def tyre_forces(
+        self,
+        vx: float,
+        vy: float,
+        r: float,
+        delta: float,
+        t_rl: float,
+        t_rr: float,
+        fz: tuple[float, float, float, float],
+        mu: float,
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Wheel-frame forces (Fx', Fy') and slip angles per wheel (FL, FR, RL, RR) after the friction ellipse."""
+        lf, lr, hf, hr = self._lf, -self._lr, self._hw_f, self._hw_r
+        cd = math.cos(delta)
+        sd = math.sin(delta)
+        fxs: list[float] = []
+        fys: list[float] = []
+        als: list[float] = []
+        # (x_i, y_i, steered, C_alpha per wheel, drive torque)
+        for xi, yi, steered, c, torque, fzi in (
+            (lf, hf, True, self._cw_f, 0.0, fz[0]),
+            (lf, -hf, True, self._cw_f, 0.0, fz[1]),
+            (lr, hr, False, self._cw_r, t_rl, fz[2]),
+            (lr, -hr, False, self._cw_r, t_rr, fz[3]),
+        ):
+            vxi = vx - r * yi
+            vyi = vy + r * xi
+            if steered:
+                vxw = vxi * cd + vyi * sd
+                vyw = -vxi * sd + vyi * cd
+            else:
+                vxw, vyw = vxi, vyi
+            den = abs(vxw)
+            if den < V_SLIP_MIN_MPS:
+                den = V_SLIP_MIN_MPS
+            alpha = math.atan(vyw / den)
+            fyw = -c * alpha
+            fxw = torque / self._re
+            cap = mu * fzi
+            n2 = fxw * fxw + fyw * fyw
+            if n2 > cap * cap:
+                s = cap / math.sqrt(n2) if n2 > 0.0 else 0.0
+                fxw *= s
+                fyw *= s
+            fxs.append(fxw)
+            fys.append(fyw)
+            als.append(alpha)
+        return tuple(fxs), tuple(fys), tuple(als)
+
+    def derivatives(
+        self,
+        vx: float,
+        vy: float,
+        r: float,
+        psi: float,
+        delta: float,
+        t_rl: float,
+        t_rr: float,
+        fz: tuple[float, float, float, float],
+        env: Environment,
+    ) -> tuple[float, float, float, float, float, float]:
+        """(dvx, dvy, dr, dX, dY, dpsi) of NOTES.md item 8 (full body-frame sums, errata 5 and 6)."""
+        fx, fy, _ = self.tyre_forces(vx, vy, r, delta, t_rl, t_rr, fz, env.mu)
+        cd = math.cos(delta)
+        sd = math.sin(delta)
+        # front wheels rotated into the body frame
+        fx_fl = fx[0] * cd - fy[0] * sd
+        fy_fl = fx[0] * sd + fy[0] * cd
+        fx_fr = fx[1] * cd - fy[1] * sd
+        fy_fr = fx[1] * sd + fy[1] * cd
+        sum_fx = fx_fl + fx_fr + fx[2] + fx[3]
+        sum_fy = fy_fl + fy_fr + fy[2] + fy[3]
+        mz = (
+            self._lf * (fy_fl + fy_fr)
+            - self._lr * (fy[2] + fy[3])
+            - self._hw_f * (fx_fl - fx_fr)
+            - self._hw_r * (fx[2] - fx[3])
+        )
+        m = self._m
+        g = self._g
+        sum_fz = fz[0] + fz[1] + fz[2] + fz[3]
+        resist = (
+            self.aero_drag_n(vx, env.wind_mps)
+            + self._f * sum_fz * math.tanh(vx / V_ROLL_FADE_MPS)
+            + m * g * math.sin(env.grade_rad)
+        )
+        dvx = (sum_fx - resist) / m + vy * r
+        dvy = sum_fy / m - vx * r
+        dr = mz / self._iz
+        cp = math.cos(psi)
+        sp = math.sin(psi)
+        return dvx, dvy, dr, vx * cp - vy * sp, vx * sp + vy * cp, r
+
+    # ------------------------------------------------------------------------------------------- stepping
+    def initial_state(self, vx_mps: float, env: Environment | None = None) -> PlantState:
+        """Straight-line state at ``vx_mps`` with consistent loads."""
+        st = PlantState(vx_mps)
+        e = env or Environment(mu=self.params.mu)
+        st.fz = self.normal_loads(0.0, 0.0, vx_mps, e.grade_rad, e.wind_mps)
+        return st
+
+    def step(self, st: PlantState, delta: float, t_rl_cmd: float, t_rr_cmd: float, env: Environment) -> None:
+        """Advance ``st`` by one step ``dt_s``: motors first, then RK4 on the body with the loads held.
+
+        The loads over the step come from the CG accelerations of the previous step (the algebraic loop of item 8
+        resolved by a one-step lag, see MODEL.md); the motor torques and delta are held over the step (ZOH).
+        """
+        dt = self.dt_s
+        re = self._re
+        hr = self._hw_r
+        # wheel rotational speeds of the rear wheels (free-rolling: no wheel-spin degree of freedom)
+        om_rl = (st.vx - st.r * hr) / re
+        om_rr = (st.vx + st.r * hr) / re
+        t_rl = self.motor.update(st.t_rl_nm, t_rl_cmd, om_rl)
+        t_rr = self.motor.update(st.t_rr_nm, t_rr_cmd, om_rr)
+        fz = self.normal_loads(st.ax, st.ay, st.vx, env.grade_rad, env.wind_mps)
+        vx, vy, r, x, y, psi = st.vx, st.vy, st.r, st.x, st.y, st.psi
+        d = self.derivatives
+        k1 = d(vx, vy, r, psi, delta, t_rl, t_rr, fz, env)
+        h2 = 0.5 * dt
+        k2 = d(vx + h2 * k1[0], vy + h2 * k1[1], r + h2 * k1[2], psi + h2 * k1[5], delta, t_rl, t_rr, fz, env)
+        k3 = d(vx + h2 * k2[0], vy + h2 * k2[1], r + h2 * k2[2], psi + h2 * k2[5], delta, t_rl, t_rr, fz, env)
+        k4 = d(vx + dt * k3[0], vy + dt * k3[1], r + dt * k3[2], psi + dt * k3[5], delta, t_rl, t_rr, fz, env)
+        s6 = dt / 6.0
+        dvx = (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]) / 6.0
+        dvy = (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]) / 6.0
+        st.vx = vx + dt * dvx
+        st.vy = vy + dt * dvy
+        st.r = r + s6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        st.x = x + s6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        st.y = y + s6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+        st.psi = psi + s6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+        st.t_rl_nm = t_rl
+        st.t_rr_nm = t_rr
+        st.ax = dvx - st.vy * st.r
+        st.ay = dvy + st.vx * st.r
+        st.delta = delta
+        st.fz = fz
+        st.t_s += dt
+
+    def record_forces(self, st: PlantState, env: Environment) -> None:
+        """Fill ``st.fx, fy, alpha, mz_rear_nm`` at the current state (for logging; not needed to step)."""
+        fx, fy, al = self.tyre_forces(st.vx, st.vy, st.r, st.delta, st.t_rl_nm, st.t_rr_nm, st.fz, env.mu)
+        st.fx = (fx[0], fx[1], fx[2], fx[3])
+        st.fy = (fy[0], fy[1], fy[2], fy[3])
+        st.alpha = (al[0], al[1], al[2], al[3])
+        st.mz_rear_nm = self._hw_r * (fx[3] - fx[2])
+
+    def wheel_speeds_mps(self, st: PlantState) -> tuple[float, float, float, float]:
+        """Wheel circumferential speeds (free rolling = wheel-frame longitudinal velocity), m/s."""
+        cd = math.cos(st.delta)
+        sd = math.sin(st.delta)
+        out = []
+        for xi, yi, steered in (
+            (self._lf, self._hw_f, True), (self._lf, -self._hw_f, True),
+            (-self._lr, self._hw_r, False), (-self._lr, -self._hw_r, False),
+        ):
+            vxi = st.vx - st.r * yi
+            vyi = st.vy + st.r * xi
+            out.append(vxi * cd + vyi * sd if steered else vxi)
+        return out[0], out[1], out[2], out[3]

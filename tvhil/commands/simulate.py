@@ -1,0 +1,62 @@
+"""``tvhil simulate MANEUVER``: batch simulation without CAN, with a CSV/Parquet trace and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from tvhil.commands.common import add_controller_options, add_vehicle_option, make_controller, non_negative, vehicle_from
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Options of ``tvhil simulate``."""
+    parser.add_argument("maneuver", metavar="MANEUVER", help="constant | step-steer | sine-with-dwell | ramp-steer | double-lane-change")
+    parser.add_argument("--speed", type=non_negative, default=80.0, metavar="KPH", help="initial and held speed, km/h (default 80)")
+    parser.add_argument("--mu", default="1.0", metavar="MU", help="friction: a number, or a schedule 't:mu,t:mu' (s:-)")
+    parser.add_argument("--grade", default="0", metavar="PCT", help="road grade in percent (uphill > 0), or a schedule 't:pct,...'")
+    parser.add_argument("--wind", default="0", metavar="MPS", help="head wind, m/s, or a schedule 't:mps,...'")
+    parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="override the maneuver's duration, s")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write every time series (.csv, or .parquet with pyarrow)")
+    parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step (default 1 = 1 kHz)")
+    add_vehicle_option(parser)
+    add_controller_options(parser, default="off")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate and print the summary."""
+    from sim.batch import simulate
+    from sim.maneuvers import build_maneuver
+    from sim.schedule import Schedule
+    from tvhil.errors import UsageError
+
+    params = vehicle_from(args)
+    speed = args.speed / 3.6
+    if speed <= 0:
+        raise UsageError("--speed must be > 0 km/h for a maneuver")
+    mu = Schedule.parse(args.mu, "--mu")
+    if not (0 < mu.min() and mu.max() <= 2):
+        raise UsageError(f"--mu must lie in (0, 2], got {args.mu}")
+    grade_pct = Schedule.parse(args.grade, "--grade")
+    grade = Schedule(list(zip(grade_pct.times, [math.atan(v / 100.0) for v in grade_pct.values])))
+    wind = Schedule.parse(args.wind, "--wind")
+    man = build_maneuver(args.maneuver, params, speed)
+    if args.duration is not None:
+        man.duration_s = args.duration
+    ctrl = make_controller(args.controller, params, args.controller_config)
+    res = simulate(params, man, speed, ctrl, mu=mu, grade=grade, wind=wind, record_every=max(1, args.record_every))
+    tr = res.trace
+    if args.out is not None:
+        tr.write(args.out)
+    r = tr["r_rps"]
+    beta = tr["beta_rad"]
+    ay = tr["ay_mps2"]
+    info = ", ".join(f"{k} {v:.3g}" for k, v in man.info.items())
+    print(f"{man.name} at {args.speed:g} km/h, mu {args.mu}, controller {res.controller}, {params.name}" + (f" ({info})" if info else ""))
+    print(f"  simulated {man.duration_s:.2f} s at 1 kHz ({len(tr)} rows)" + (f" -> {args.out}" if args.out else ""))
+    print(f"  peak yaw rate        {math.degrees(float(abs(r).max())):8.2f} deg/s")
+    print(f"  peak sideslip        {math.degrees(float(abs(beta).max())):8.2f} deg")
+    print(f"  peak lateral accel   {float(abs(ay).max()):8.2f} m/s^2 ({float(abs(ay).max()) / params.gravity_mps2:.2f} g)")
+    print(f"  final speed          {float(tr['vx_mps'][-1]) * 3.6:8.2f} km/h")
+    return 0
