@@ -21,6 +21,22 @@ V_SLIP_MIN_MPS = 1.0
 V_ROLL_FADE_MPS = 0.1
 
 
+def _tyre(vxw: float, vyw: float, c: float, fxw: float, cap: float) -> tuple[float, float, float]:
+    """One tyre in its wheel frame: slip angle atan(v_y'/max(|v_x'|, V_SLIP_MIN)), linear lateral force
+    -C alpha, longitudinal force ``fxw``, and the friction ellipse |(F_x, F_y)| <= cap = mu F_z (vector scaled,
+    direction kept). Returns (F_x', F_y', alpha)."""
+    den = vxw if vxw > 0.0 else -vxw
+    if den < V_SLIP_MIN_MPS:
+        den = V_SLIP_MIN_MPS
+    alpha = math.atan(vyw / den)
+    fyw = -c * alpha
+    n2 = fxw * fxw + fyw * fyw
+    if n2 > cap * cap:
+        s = cap / math.sqrt(n2)
+        return fxw * s, fyw * s, alpha
+    return fxw, fyw, alpha
+
+
 @dataclass
 class Environment:
     """Road and air at one instant: friction coefficient, grade (rad, positive uphill), head wind (m/s)."""
@@ -99,6 +115,9 @@ class Plant:
         self._f = p.rolling_resistance_coeff
         self._h = p.cg_height_m
         self._ha = p.aero_height_m
+        self._const = (
+            self._lf, self._lr, self._hw_f, self._hw_r, self._cw_f, self._cw_r, self._m, self._iz, self._aero_k,
+        )
 
     # ----------------------------------------------------------------------------------------- loads (item 6)
     def aero_drag_n(self, vx: float, wind_mps: float) -> float:
@@ -143,43 +162,20 @@ class Plant:
         fz: tuple[float, float, float, float],
         mu: float,
     ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """Wheel-frame forces (Fx', Fy') and slip angles per wheel (FL, FR, RL, RR) after the friction ellipse."""
-        lf, lr, hf, hr = self._lf, -self._lr, self._hw_f, self._hw_r
+        """Wheel-frame forces (Fx', Fy'), N, and slip angles, rad, per wheel (FL, FR, RL, RR) after the ellipse."""
         cd = math.cos(delta)
         sd = math.sin(delta)
-        fxs: list[float] = []
-        fys: list[float] = []
-        als: list[float] = []
-        # (x_i, y_i, steered, C_alpha per wheel, drive torque)
-        for xi, yi, steered, c, torque, fzi in (
-            (lf, hf, True, self._cw_f, 0.0, fz[0]),
-            (lf, -hf, True, self._cw_f, 0.0, fz[1]),
-            (lr, hr, False, self._cw_r, t_rl, fz[2]),
-            (lr, -hr, False, self._cw_r, t_rr, fz[3]),
-        ):
-            vxi = vx - r * yi
-            vyi = vy + r * xi
-            if steered:
-                vxw = vxi * cd + vyi * sd
-                vyw = -vxi * sd + vyi * cd
-            else:
-                vxw, vyw = vxi, vyi
-            den = abs(vxw)
-            if den < V_SLIP_MIN_MPS:
-                den = V_SLIP_MIN_MPS
-            alpha = math.atan(vyw / den)
-            fyw = -c * alpha
-            fxw = torque / self._re
-            cap = mu * fzi
-            n2 = fxw * fxw + fyw * fyw
-            if n2 > cap * cap:
-                s = cap / math.sqrt(n2) if n2 > 0.0 else 0.0
-                fxw *= s
-                fyw *= s
-            fxs.append(fxw)
-            fys.append(fyw)
-            als.append(alpha)
-        return tuple(fxs), tuple(fys), tuple(als)
+        hf, hr = self._hw_f, self._hw_r
+        vy_f = vy + r * self._lf
+        vy_r = vy - r * self._lr
+        vx_l = vx - r * hf
+        vx_r = vx + r * hf
+        tyre = _tyre
+        fl = tyre(vx_l * cd + vy_f * sd, -vx_l * sd + vy_f * cd, self._cw_f, 0.0, mu * fz[0])
+        fr = tyre(vx_r * cd + vy_f * sd, -vx_r * sd + vy_f * cd, self._cw_f, 0.0, mu * fz[1])
+        rl = tyre(vx - r * hr, vy_r, self._cw_r, t_rl / self._re, mu * fz[2])
+        rr = tyre(vx + r * hr, vy_r, self._cw_r, t_rr / self._re, mu * fz[3])
+        return (fl[0], fr[0], rl[0], rr[0]), (fl[1], fr[1], rl[1], rr[1]), (fl[2], fr[2], rl[2], rr[2])
 
     def derivatives(
         self,
@@ -194,36 +190,49 @@ class Plant:
         env: Environment,
     ) -> tuple[float, float, float, float, float, float]:
         """(dvx, dvy, dr, dX, dY, dpsi) of NOTES.md item 8 (full body-frame sums, errata 5 and 6)."""
-        fx, fy, _ = self.tyre_forces(vx, vy, r, delta, t_rl, t_rr, fz, env.mu)
-        cd = math.cos(delta)
-        sd = math.sin(delta)
+        mu = env.mu
+        return self._rhs(
+            vx, vy, r, psi, math.cos(delta), math.sin(delta), t_rl / self._re, t_rr / self._re,
+            mu * fz[0], mu * fz[1], mu * fz[2], mu * fz[3], env.wind_mps,
+            self._f * (fz[0] + fz[1] + fz[2] + fz[3]), self._m * self._g * math.sin(env.grade_rad),
+        )
+
+    def _rhs(
+        self,
+        vx: float, vy: float, r: float, psi: float, cd: float, sd: float, fx_rl: float, fx_rr: float,
+        cap_fl: float, cap_fr: float, cap_rl: float, cap_rr: float, wind: float, roll_n: float, grade_n: float,
+    ) -> tuple[float, float, float, float, float, float]:
+        """The right-hand side with everything that is constant over a step precomputed (cos/sin of delta,
+        rear drive forces, friction caps mu F_z, rolling-resistance force at full speed, grade force)."""
+        lf, lr, hf, hr, cwf, cwr, m, iz, aero_k = self._const
+        tyre = _tyre
+        vy_f = vy + r * lf
+        vy_r = vy - r * lr
+        vx_l = vx - r * hf
+        vx_r = vx + r * hf
+        fxa, fya, _ = tyre(vx_l * cd + vy_f * sd, -vx_l * sd + vy_f * cd, cwf, 0.0, cap_fl)
+        fxb, fyb, _ = tyre(vx_r * cd + vy_f * sd, -vx_r * sd + vy_f * cd, cwf, 0.0, cap_fr)
+        fxc, fyc, _ = tyre(vx - r * hr, vy_r, cwr, fx_rl, cap_rl)
+        fxd, fyd, _ = tyre(vx + r * hr, vy_r, cwr, fx_rr, cap_rr)
         # front wheels rotated into the body frame
-        fx_fl = fx[0] * cd - fy[0] * sd
-        fy_fl = fx[0] * sd + fy[0] * cd
-        fx_fr = fx[1] * cd - fy[1] * sd
-        fy_fr = fx[1] * sd + fy[1] * cd
-        sum_fx = fx_fl + fx_fr + fx[2] + fx[3]
-        sum_fy = fy_fl + fy_fr + fy[2] + fy[3]
-        mz = (
-            self._lf * (fy_fl + fy_fr)
-            - self._lr * (fy[2] + fy[3])
-            - self._hw_f * (fx_fl - fx_fr)
-            - self._hw_r * (fx[2] - fx[3])
-        )
-        m = self._m
-        g = self._g
-        sum_fz = fz[0] + fz[1] + fz[2] + fz[3]
-        resist = (
-            self.aero_drag_n(vx, env.wind_mps)
-            + self._f * sum_fz * math.tanh(vx / V_ROLL_FADE_MPS)
-            + m * g * math.sin(env.grade_rad)
-        )
-        dvx = (sum_fx - resist) / m + vy * r
-        dvy = sum_fy / m - vx * r
-        dr = mz / self._iz
+        fx_fl = fxa * cd - fya * sd
+        fy_fl = fxa * sd + fya * cd
+        fx_fr = fxb * cd - fyb * sd
+        fy_fr = fxb * sd + fyb * cd
+        mz = lf * (fy_fl + fy_fr) - lr * (fyc + fyd) - hf * (fx_fl - fx_fr) - hr * (fxc - fxd)
+        va = vx + wind
+        roll = roll_n if vx > 2.0 else roll_n * math.tanh(vx / V_ROLL_FADE_MPS)  # tanh(20) == 1.0 in float
+        resist = aero_k * va * abs(va) + roll + grade_n
         cp = math.cos(psi)
         sp = math.sin(psi)
-        return dvx, dvy, dr, vx * cp - vy * sp, vx * sp + vy * cp, r
+        return (
+            (fx_fl + fx_fr + fxc + fxd - resist) / m + vy * r,
+            (fy_fl + fy_fr + fyc + fyd) / m - vx * r,
+            mz / iz,
+            vx * cp - vy * sp,
+            vx * sp + vy * cp,
+            r,
+        )
 
     # ------------------------------------------------------------------------------------------- stepping
     def initial_state(self, vx_mps: float, env: Environment | None = None) -> PlantState:
@@ -249,12 +258,17 @@ class Plant:
         t_rr = self.motor.update(st.t_rr_nm, t_rr_cmd, om_rr)
         fz = self.normal_loads(st.ax, st.ay, st.vx, env.grade_rad, env.wind_mps)
         vx, vy, r, x, y, psi = st.vx, st.vy, st.r, st.x, st.y, st.psi
-        d = self.derivatives
-        k1 = d(vx, vy, r, psi, delta, t_rl, t_rr, fz, env)
+        mu = env.mu
+        held = (
+            math.cos(delta), math.sin(delta), t_rl / re, t_rr / re, mu * fz[0], mu * fz[1], mu * fz[2], mu * fz[3],
+            env.wind_mps, self._f * (fz[0] + fz[1] + fz[2] + fz[3]), self._m * self._g * math.sin(env.grade_rad),
+        )
+        d = self._rhs
+        k1 = d(vx, vy, r, psi, *held)
         h2 = 0.5 * dt
-        k2 = d(vx + h2 * k1[0], vy + h2 * k1[1], r + h2 * k1[2], psi + h2 * k1[5], delta, t_rl, t_rr, fz, env)
-        k3 = d(vx + h2 * k2[0], vy + h2 * k2[1], r + h2 * k2[2], psi + h2 * k2[5], delta, t_rl, t_rr, fz, env)
-        k4 = d(vx + dt * k3[0], vy + dt * k3[1], r + dt * k3[2], psi + dt * k3[5], delta, t_rl, t_rr, fz, env)
+        k2 = d(vx + h2 * k1[0], vy + h2 * k1[1], r + h2 * k1[2], psi + h2 * k1[5], *held)
+        k3 = d(vx + h2 * k2[0], vy + h2 * k2[1], r + h2 * k2[2], psi + h2 * k2[5], *held)
+        k4 = d(vx + dt * k3[0], vy + dt * k3[1], r + dt * k3[2], psi + dt * k3[5], *held)
         s6 = dt / 6.0
         dvx = (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]) / 6.0
         dvy = (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]) / 6.0

@@ -62,3 +62,58 @@ def make_controller(
         cfg = load_controller_config(config_path)
         return TorqueVectoringController(params, cfg, dt_s=dt_s)
     raise UsageError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+
+
+def add_bus_options(parser: argparse.ArgumentParser, default_interface: str | None = None) -> None:
+    """``--interface``, ``--channel``, ``--bitrate`` (python-can's names; unset ones come from python-can's config)."""
+    d = f" (default {default_interface})" if default_interface else " (default: python-can config, else socketcan)"
+    parser.add_argument("--interface", default=default_interface, metavar="NAME", help="python-can interface" + d)
+    parser.add_argument("--channel", default=None, metavar="CH", help="channel, e.g. vcan0, can0, a virtual bus name")
+    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
+
+
+def bus_config_from(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The :class:`~tvhil.transport.BusConfig` named by the bus options."""
+    from tvhil.transport import BusConfig
+
+    return BusConfig(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
+
+
+def add_link_options(parser: argparse.ArgumentParser) -> None:
+    """Timing, logging and summary options shared by ``tvhil sim`` and ``tvhil run``."""
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="advance only on the controller's answer (deterministic; default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="pace by the wall clock")
+    parser.add_argument("--period", type=positive, default=0.01, metavar="S", help="control period, s (default 0.01)")
+    parser.add_argument("--log", type=Path, default=None, metavar="FILE",
+                        help="write every frame sent and received (.log candump, .asc, .blf, ...)")
+    parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the run's counters as JSON")
+
+
+def stop_on_signals():  # type: ignore[no-untyped-def]
+    """A ``threading.Event`` set by SIGINT or SIGTERM (so loops stop cleanly and flush their logs)."""
+    import signal
+    import threading
+
+    ev = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        ev.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+    return ev
+
+
+def write_json(path: Path | None, data: object) -> None:
+    """Write ``data`` as JSON to ``path`` (if given)."""
+    if path is None:
+        return
+    import json
+
+    try:
+        path.write_text(json.dumps(data, indent=2, default=str))
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot write: {exc.strerror}") from None

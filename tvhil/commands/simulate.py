@@ -27,25 +27,13 @@ def register(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Simulate and print the summary."""
     from sim.batch import simulate
-    from sim.maneuvers import build_maneuver
-    from sim.schedule import Schedule
-    from tvhil.errors import UsageError
+    from sim.scenario import Scenario
 
     params = vehicle_from(args)
-    speed = args.speed / 3.6
-    if speed <= 0:
-        raise UsageError("--speed must be > 0 km/h for a maneuver")
-    mu = Schedule.parse(args.mu, "--mu")
-    if not (0 < mu.min() and mu.max() <= 2):
-        raise UsageError(f"--mu must lie in (0, 2], got {args.mu}")
-    grade_pct = Schedule.parse(args.grade, "--grade")
-    grade = Schedule(list(zip(grade_pct.times, [math.atan(v / 100.0) for v in grade_pct.values])))
-    wind = Schedule.parse(args.wind, "--wind")
-    man = build_maneuver(args.maneuver, params, speed)
-    if args.duration is not None:
-        man.duration_s = args.duration
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    man = sc.maneuver
     ctrl = make_controller(args.controller, params, args.controller_config)
-    res = simulate(params, man, speed, ctrl, mu=mu, grade=grade, wind=wind, record_every=max(1, args.record_every))
+    res = simulate(params, man, sc.speed_mps, ctrl, mu=sc.mu, grade=sc.grade, wind=sc.wind, record_every=max(1, args.record_every))
     tr = res.trace
     if args.out is not None:
         tr.write(args.out)

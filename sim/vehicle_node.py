@@ -1,0 +1,256 @@
+"""The simulated car on the bus (``tvhil sim``): sends its sensors, applies the controller's torque commands.
+
+Per control period: sense, send every sensor message due (at its DBC ``GenMsgCycleTime``; ``VEH_IMU`` last, as the
+cycle's trigger), collect torque commands, decide what the inverters apply, advance the plant one period.
+
+Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST and every signal is
+in range (INITIAL frames only resynchronise). When no valid command arrived for ``fallback_after_cycles`` cycles in
+a row the inverters fall back to an equal split of the driver's T_sum (M_z = 0) until valid commands return; in
+between, the last valid command is held. Every rejected frame, fallback cycle and fallback event is counted.
+
+Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
+:class:`~tvhil.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
+what is applied. ``lockstep`` advances only after the command that echoes the latest VEH_IMU counter arrives (or after
+``command_timeout_s``, counted as a miss); with a deterministic controller the run is bit-identical from run to
+run. Real time paces cycles by the wall clock; sensors go out on schedule whatever the controller does, and a
+matching command later than one period is a deadline miss. Before the maneuver starts, the node arms: it sends
+cycle-0 sensors every period (time frozen) until a valid command answers, so the start does not depend on which
+process came up first.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from sim.vehicle import SimulatedVehicle
+from tvhil.clock import Clock, LogicalClock
+from tvhil.codec import (
+    Codec,
+    DriverFrame,
+    ImuFrame,
+    MotorStatusFrame,
+    Record,
+    SpeedFrame,
+    SteeringFrame,
+    TorqueCmdFrame,
+    TvStatusFrame,
+    WheelSpeedsFrame,
+)
+from tvhil.control.base import equal_split
+from tvhil.e2e import E2EStatus
+from tvhil.errors import BusError
+from tvhil.linkreport import latency_summary, node_summary
+from tvhil.signals import ControllerStatus, Mode, VehicleInputs
+from tvhil.sink import NullSink, TelemetrySink
+from tvhil.transport import Port
+
+_APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
+
+
+@dataclass
+class VehicleNodeReport:
+    """Counters of one simulated-car run."""
+
+    cycles: int = 0
+    commands_applied: int = 0
+    commands_rejected: Counter[str] = field(default_factory=Counter)
+    fallback_cycles: int = 0
+    fallback_events: int = 0
+    misses: int = 0
+    arming_cycles: int = 0
+    latency_s: list[float] = field(default_factory=list)
+
+
+class VehicleNode:
+    """See the module docstring."""
+
+    def __init__(
+        self,
+        port: Port,
+        codec: Codec,
+        car: SimulatedVehicle,
+        clock: Clock,
+        *,
+        lockstep: bool,
+        sink: TelemetrySink | None = None,
+        fallback_after_cycles: int = 3,
+        command_timeout_s: float = 0.5,
+        start_timeout_s: float = 15.0,
+    ) -> None:
+        self.port = port
+        self.codec = codec
+        self.car = car
+        self.clock = clock
+        self.lockstep = lockstep
+        self.sink = sink or NullSink()
+        self.fallback_after = fallback_after_cycles
+        self.command_timeout_s = command_timeout_s
+        self.start_timeout_s = start_timeout_s
+        self.report = VehicleNodeReport()
+        self.period_s = car.control_dt_s
+        period_ms = self.period_s * 1e3
+        infos = {i.name: i for i in codec.message_info()}
+        self._every: dict[str, int] = {
+            name: max(1, int(round((infos[name].cycle_time_ms or period_ms) / period_ms)))
+            for name in ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_DRIVER", "VEH_MOTOR_STATUS", "VEH_IMU")
+        }
+        self._cycle = 0
+        self._missing = 0
+        self.in_fallback = False
+        self._applied = (0.0, 0.0)
+        self._reject_count = 0
+        self._ctrl_status = ControllerStatus(mode=Mode.OFF)
+        self._armed = False
+        self._heard = False
+        self._t0 = 0.0
+
+    # ----------------------------------------------------------------------------------------- sending
+    def _sensor_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
+        st = self.car.state
+        ws = s.wheel_speeds_mps
+        return [
+            ("VEH_STEERING", SteeringFrame(s.steer_wheel_rad, s.steer_wheel_rate_radps)),
+            ("VEH_SPEED", SpeedFrame(max(s.vx_mps, 0.0))),
+            ("VEH_WHEEL_SPEEDS", WheelSpeedsFrame(abs(ws[0]), abs(ws[1]), abs(ws[2]), abs(ws[3]))),
+            ("VEH_DRIVER", DriverFrame(s.torque_sum_nm, s.tv_enable)),
+            ("VEH_MOTOR_STATUS", MotorStatusFrame(st.t_rl_nm, st.t_rr_nm, self.in_fallback, self._reject_count & 0xFF)),
+            ("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)),
+        ]
+
+    def _send_sensors(self, s: VehicleInputs) -> int:
+        """Send the messages due this cycle; returns the VEH_IMU counter sent (-1 if none was due)."""
+        echo = -1
+        for name, rec in self._sensor_records(s):
+            if self._cycle % self._every[name]:
+                continue
+            fid, data = self.codec.encode(rec, clip=True)
+            self.port.send(fid, data)
+            if name == "VEH_IMU":
+                echo = data[1] & 0x0F
+        return echo
+
+    # --------------------------------------------------------------------------------------- receiving
+    def _collect(self, echo: int, deadline_s: float, t_sent: float) -> TorqueCmdFrame | None:
+        """Receive until the echo (lockstep) or the deadline (real time); the newest valid command or None.
+
+        ``self._heard`` tells whether any CRC-correct command echoing ``echo`` arrived (INITIAL included).
+        """
+        newest: TorqueCmdFrame | None = None
+        answered = False
+        self._heard = False
+        while True:
+            left = deadline_s - time.perf_counter()
+            if left <= 0:
+                break
+            frame = self.port.recv(left)
+            if frame is None:
+                break
+            d = self.codec.decode(frame.arbitration_id, frame.data, self.clock.now(), is_extended_id=frame.is_extended_id)
+            if d is None:
+                continue
+            if isinstance(d.record, TvStatusFrame) and d.status in _APPLY:
+                r = d.record
+                self._ctrl_status = ControllerStatus(
+                    mode=Mode(r.mode) if r.mode in Mode._value2member_map_ else Mode.FAULT, faults=r.faults,
+                    mz_demand_nm=r.mz_demand_nm, solver_status=r.solver_status, solver_iterations=r.solver_iterations,
+                    step_time_s=r.step_time_s,
+                )
+                continue
+            if d.name != "TVC_TORQUE_CMD":
+                continue
+            rec = d.record
+            if isinstance(rec, TorqueCmdFrame) and rec.echo_counter == echo:
+                self._heard = True
+            if d.status not in _APPLY or rec is None or d.out_of_range or not isinstance(rec, TorqueCmdFrame):
+                why = d.status.name if d.status not in _APPLY else "OUT_OF_RANGE"
+                self.report.commands_rejected[why] += 1
+                self._reject_count += 1
+                continue
+            newest = rec
+            if rec.echo_counter == echo:
+                answered = True
+                self.report.latency_s.append(time.perf_counter() - t_sent)
+                if self.lockstep:
+                    break
+        if not answered:
+            self.report.misses += 1
+        return newest
+
+    # ------------------------------------------------------------------------------------------- cycles
+    def _arm(self, should_stop: Callable[[], bool]) -> None:
+        """Send cycle-0 sensors every period until a valid command answers (time frozen)."""
+        t_end = time.perf_counter() + self.start_timeout_s
+        while time.perf_counter() < t_end and not should_stop():
+            s = self.car.sense()
+            t_sent = time.perf_counter()
+            echo = self._send_sensors(s)
+            self.report.arming_cycles += 1
+            self._collect(echo, t_sent + max(self.period_s, 0.05), t_sent)
+            if self._heard:
+                self._armed = True
+                self.report.misses = 0
+                self.report.latency_s.clear()
+                self.report.commands_rejected.clear()
+                self._reject_count = 0
+                return
+        if should_stop():
+            return
+        raise BusError(f"no valid torque command from the controller within {self.start_timeout_s:g} s")
+
+    def run_cycle(self) -> None:
+        """One control period: sense, send, collect, apply, advance."""
+        car = self.car
+        s = car.sense()
+        t_sent = time.perf_counter()
+        echo = self._send_sensors(s)
+        if self.lockstep:
+            wait = self.command_timeout_s
+        else:  # the window closes when the next period starts
+            wait = self._t0 + (self._cycle + 1) * self.period_s - self.clock.now()
+        cmd = self._collect(echo, t_sent + wait, t_sent)
+        rep = self.report
+        if cmd is not None:
+            self._missing = 0
+            self.in_fallback = False
+            self._applied = (cmd.torque_rl_nm, cmd.torque_rr_nm)
+            rep.commands_applied += 1
+        else:
+            self._missing += 1
+            if self._missing >= self.fallback_after:
+                if not self.in_fallback:
+                    rep.fallback_events += 1
+                self.in_fallback = True
+        if self.in_fallback:
+            rep.fallback_cycles += 1
+            t_rl, t_rr = equal_split(car.torque_sum_nm, car.params)
+        else:
+            t_rl, t_rr = self._applied
+        car.advance(t_rl, t_rr, self._ctrl_status)
+        self._cycle += 1
+        rep.cycles += 1
+        if isinstance(self.clock, LogicalClock):
+            self.clock.advance(self.period_s)
+        elif not self.lockstep:
+            self.clock.sleep_until(self._t0 + self._cycle * self.period_s)
+
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> VehicleNodeReport:
+        """Arm, then run the maneuver to its end (or until ``should_stop()``)."""
+        self._arm(should_stop)
+        self._t0 = self.clock.now()
+        while not self.car.done and not should_stop():
+            self.run_cycle()
+        return self.report
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able counters of this node (frames, E2E, inverter protection, latency, misses)."""
+        rep = self.report
+        return node_summary(
+            self.codec, self.port.frames_sent, self.port.frames_received,
+            cycles=rep.cycles, commands_applied=rep.commands_applied,
+            commands_rejected=dict(rep.commands_rejected), fallback_cycles=rep.fallback_cycles,
+            fallback_events=rep.fallback_events, misses=rep.misses, arming_cycles=rep.arming_cycles,
+            latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
+        )

@@ -1,0 +1,195 @@
+"""``tvhil demo``: the simulated car and the controller over CAN, one maneuver, then a summary.
+
+By default both nodes run in this process (two threads) on python-can's ``virtual`` bus, so it works with no
+set-up at all. With ``--interface`` (e.g. ``socketcan --channel vcan0``, or ``udp_multicast``) they run as two OS
+processes, ``tvhil run`` and ``tvhil sim``, that share nothing but the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from tvhil.commands.common import (
+    add_controller_options,
+    add_link_options,
+    bus_config_from,
+    make_controller,
+    stop_on_signals,
+    vehicle_from,
+    write_json,
+)
+from tvhil.commands.sim import add_scenario_options
+from tvhil.errors import BusError, UsageError
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Options of ``tvhil demo``."""
+    add_scenario_options(parser)
+    add_controller_options(parser)
+    parser.add_argument("--interface", default=None, metavar="NAME",
+                        help="run two OS processes over this python-can interface (default: one process, virtual bus)")
+    parser.add_argument("--channel", default=None, metavar="CH", help="channel for --interface (e.g. vcan0)")
+    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
+    add_link_options(parser)
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.set_defaults(func=run)
+
+
+def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    from sim.scenario import Scenario
+    from sim.vehicle_node import VehicleNode
+    from tvhil.clock import LogicalClock, WallClock
+    from tvhil.codec import Codec
+    from tvhil.controller_node import ControllerNode, NodeConfig
+    from tvhil.transport import BusConfig, open_bus
+
+    params = vehicle_from(args)
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period)
+    channel = f"tvhil-demo-{os.getpid()}"
+    stop = stop_on_signals()
+    car = sc.vehicle(control_dt_s=args.period)
+    port_v = open_bus(BusConfig("virtual", channel), log_path=args.log)
+    port_c = open_bus(BusConfig("virtual", channel))
+    codec_c = Codec()
+    cnode = ControllerNode(
+        port_c, codec_c, controller, params, LogicalClock() if args.lockstep else WallClock(),
+        config=NodeConfig(period_s=args.period, lockstep=args.lockstep),
+    )
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            cnode.run(lambda: done.is_set() or stop.is_set())
+        except BaseException as exc:  # surfaced in the main thread below
+            errors.append(exc)
+
+    th = threading.Thread(target=serve, name="tvhil-controller", daemon=True)
+    th.start()
+    vnode = VehicleNode(port_v, Codec(), car, LogicalClock() if args.lockstep else WallClock(), lockstep=args.lockstep)
+    try:
+        vnode.run(stop.is_set)
+    finally:
+        done.set()
+        th.join(timeout=5.0)
+        port_v.close()
+        port_c.close()
+        if args.out is not None:
+            car.trace.write(args.out)
+    if errors:
+        raise errors[0]
+    vs = vnode.summary()
+    vs["sim_time_s"] = car.t_s
+    return vs, cnode.summary(), car
+
+
+def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    import csv
+
+    tmp = Path(tempfile.mkdtemp(prefix="tvhil-demo-"))
+    bus = ["--interface", args.interface] + (["--channel", args.channel] if args.channel else [])
+    bus += ["--bitrate", str(args.bitrate)] if args.bitrate else []
+    mode = ["--lockstep" if args.lockstep else "--realtime", "--period", str(args.period)]
+    exe = [sys.executable, "-m", "tvhil.cli"]
+    vehicle = ["--vehicle", str(args.vehicle)] if args.vehicle else []
+    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--summary-json", str(tmp / "tvc.json")]
+    if args.controller_config:
+        ctrl_cmd += ["--controller-config", str(args.controller_config)]
+    trace = args.out or tmp / "truth.csv"
+    sim_cmd = exe + [
+        "sim", args.maneuver, "--speed", str(args.speed), "--mu", args.mu, "--grade", args.grade, "--wind", args.wind,
+        *bus, *mode, *vehicle, "--summary-json", str(tmp / "vehicle.json"), "--out", str(trace),
+    ]
+    if args.duration is not None:
+        sim_cmd += ["--duration", str(args.duration)]
+    if args.log:
+        sim_cmd += ["--log", str(args.log)]
+    ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        sim = subprocess.run(sim_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    finally:
+        ctrl.terminate()
+        try:
+            _, ctrl_err = ctrl.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            ctrl.kill()
+            _, ctrl_err = ctrl.communicate()
+    if sim.returncode != 0:
+        raise BusError(f"simulated car failed: {sim.stderr.strip().splitlines()[-1] if sim.stderr.strip() else sim.returncode}")
+    if ctrl.returncode not in (0, -15):
+        raise BusError(f"controller failed: {ctrl_err.strip().splitlines()[-1] if ctrl_err.strip() else ctrl.returncode}")
+    import json
+
+    vs = json.loads((tmp / "vehicle.json").read_text())
+    cs = json.loads((tmp / "tvc.json").read_text())
+    with open(trace) as fh:
+        rows = list(csv.DictReader(fh))
+    return vs, cs, rows
+
+
+def _kpis_from_car(car: Any) -> dict[str, float]:
+    if isinstance(car, list):  # rows of the CSV written by the other process
+        def col(name: str) -> list[float]:
+            return [float(r[name]) for r in car]
+    else:
+        def col(name: str) -> list[float]:
+            return list(car.trace[name])
+    r = col("r_rps")
+    beta = col("beta_rad")
+    ay = col("ay_mps2")
+    vx = col("vx_mps")
+    return {
+        "peak_yaw_rate_degps": math.degrees(max(abs(x) for x in r)),
+        "peak_sideslip_deg": math.degrees(max(abs(x) for x in beta)),
+        "peak_lateral_accel_mps2": max(abs(x) for x in ay),
+        "final_speed_kph": vx[-1] * 3.6,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo and print the summary."""
+    from tvhil.commands.common import bus_config_from as _unused  # noqa: F401 (keeps one import path for options)
+
+    if args.interface in (None, "virtual"):
+        where = "both nodes in one process on python-can's virtual bus (no set-up needed; " \
+                "--interface socketcan --channel vcan0 runs two OS processes over vcan)"
+        vs, cs, car = _in_process(args)
+    else:
+        if args.interface == "socketcan" and not args.channel:
+            args.channel = "vcan0"
+        where = f"two OS processes over {args.interface}" + (f" channel {args.channel}" if args.channel else "")
+        vs, cs, car = _two_processes(args)
+    kpis = _kpis_from_car(car)
+    from tvhil.codec import Codec
+    from tvhil.linkreport import format_frames_table
+
+    _ = Codec  # (the summaries are already keyed by message name)
+    mode = "lockstep" if args.lockstep else "real time"
+    print(f"tvhil demo: {args.maneuver} at {args.speed:g} km/h, mu {args.mu}, controller {args.controller}, {mode}, {where}")
+    print(f"  simulated {vs.get('sim_time_s', float('nan')):.2f} s in {vs['cycles']} control cycles of {args.period * 1e3:g} ms")
+    print("  frames per message:")
+    for line in format_frames_table(vs, cs):
+        print("  " + line)
+    e2e = {**{f"car<-{k}": v for k, v in vs["e2e_errors"].items()}, **{f"tvc<-{k}": v for k, v in cs["e2e_errors"].items()}}
+    print(f"  E2E errors: {e2e if e2e else 'none'}; commands rejected by the inverters: {vs['commands_rejected'] or 'none'}")
+    lat = vs["latency"]
+    print(f"  round-trip latency (sensor frame out -> matching command in): p50 {lat['p50_us']:.0f} us, "
+          f"p99 {lat['p99_us']:.0f} us, max {lat['max_us']:.0f} us over {lat['n']} cycles")
+    print(f"  misses {vs['misses']}; inverter fallbacks {vs['fallback_events']} ({vs['fallback_cycles']} cycles); "
+          f"controller safe-state entries {cs['degraded_events']}")
+    st = cs["step_time"]
+    print(f"  controller step time p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
+    print("  KPIs: " + ", ".join(f"{k} {v:.2f}" for k, v in kpis.items()))
+    write_json(args.summary_json, {"vehicle": vs, "controller": cs, "kpis": kpis})
+    if vs["fallback_events"] and args.lockstep:
+        raise UsageError("the inverters fell back during a lockstep run: the controller did not answer")
+    return 0

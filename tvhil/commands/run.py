@@ -1,0 +1,65 @@
+"""``tvhil run``: the torque-vectoring controller on a CAN bus (inputs in, torque commands and status out).
+
+Never imports the simulator: this is what runs against a real car.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from tvhil.commands.common import (
+    add_bus_options,
+    add_controller_options,
+    add_link_options,
+    add_vehicle_option,
+    bus_config_from,
+    make_controller,
+    non_negative,
+    stop_on_signals,
+    vehicle_from,
+    write_json,
+)
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Options of ``tvhil run``."""
+    add_bus_options(parser)
+    add_link_options(parser)
+    add_controller_options(parser)
+    add_vehicle_option(parser)
+    parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="stop after S seconds of wall time")
+    parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve the bus until SIGINT/SIGTERM (or ``--duration``); the last command has zero yaw moment."""
+    import time
+
+    from tvhil.clock import LogicalClock, WallClock
+    from tvhil.codec import Codec
+    from tvhil.controller_node import ControllerNode, NodeConfig
+    from tvhil.transport import open_bus
+
+    params = vehicle_from(args)
+    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period)
+    codec = Codec()
+    stop = stop_on_signals()
+    cfg = NodeConfig(period_s=args.period, lockstep=args.lockstep, recover_after_cycles=args.recover_after)
+    port = open_bus(bus_config_from(args), log_path=args.log)
+    clock = LogicalClock() if args.lockstep else WallClock()
+    node = ControllerNode(port, codec, controller, params, clock, config=cfg)
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+
+    def should_stop() -> bool:
+        return stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
+
+    try:
+        node.run(should_stop)
+    finally:
+        port.close()
+    summary = node.summary()
+    write_json(args.summary_json, summary)
+    print(json.dumps({k: summary[k] for k in ("cycles", "degraded_events", "step_time")}))
+    return 0

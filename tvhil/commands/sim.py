@@ -1,0 +1,69 @@
+"""``tvhil sim [MANEUVER]``: the simulated vehicle on a CAN bus (sensors out, torque commands in)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tvhil.commands.common import (
+    add_bus_options,
+    add_link_options,
+    add_vehicle_option,
+    bus_config_from,
+    non_negative,
+    stop_on_signals,
+    vehicle_from,
+    write_json,
+)
+
+
+def add_scenario_options(parser: argparse.ArgumentParser) -> None:
+    """Maneuver, speed, friction, grade, wind (shared by ``tvhil sim`` and ``tvhil demo``)."""
+    parser.add_argument("maneuver", nargs="?", default="sine-with-dwell", metavar="MANEUVER",
+                        help="constant | step-steer | sine-with-dwell | ramp-steer | double-lane-change (default sine-with-dwell)")
+    parser.add_argument("--speed", type=non_negative, default=80.0, metavar="KPH", help="speed, km/h (default 80)")
+    parser.add_argument("--mu", default="1.0", metavar="MU", help="friction, a number or 't:mu,...' schedule")
+    parser.add_argument("--grade", default="0", metavar="PCT", help="grade, percent, or a schedule")
+    parser.add_argument("--wind", default="0", metavar="MPS", help="head wind, m/s, or a schedule")
+    parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="override the maneuver's duration, s")
+    add_vehicle_option(parser)
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Options of ``tvhil sim``."""
+    add_scenario_options(parser)
+    add_bus_options(parser)
+    add_link_options(parser)
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.add_argument("--start-timeout", type=non_negative, default=15.0, metavar="S",
+                        help="how long to wait for the controller's first answer, s")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the simulated car until the maneuver ends (or SIGINT/SIGTERM)."""
+    from sim.scenario import Scenario
+    from sim.vehicle_node import VehicleNode
+    from tvhil.clock import LogicalClock, WallClock
+    from tvhil.codec import Codec
+    from tvhil.transport import open_bus
+
+    params = vehicle_from(args)
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    codec = Codec()
+    stop = stop_on_signals()
+    car = sc.vehicle(control_dt_s=args.period)
+    port = open_bus(bus_config_from(args), log_path=args.log)
+    node = VehicleNode(port, codec, car, LogicalClock() if args.lockstep else WallClock(), lockstep=args.lockstep, start_timeout_s=args.start_timeout)
+    try:
+        node.run(stop.is_set)
+    finally:
+        port.close()
+        if args.out is not None:
+            car.trace.write(args.out)
+    summary = node.summary()
+    summary["sim_time_s"] = car.t_s
+    write_json(args.summary_json, summary)
+    print(json.dumps({k: summary[k] for k in ("cycles", "misses", "fallback_events", "latency")}))
+    return 0

@@ -1,0 +1,241 @@
+"""The controller process's node: frames in, control law, torque command and status out (``tvhil run``).
+
+Split as opendbc splits a car port: :class:`~tvhil.carstate.CarState` parses and validates frames into inputs,
+the control law (any :class:`~tvhil.control.base.Controller`) computes torques, and this node encodes and sends
+them. It takes its bus port, clock and telemetry sink as arguments and never imports the simulator.
+
+Cycle: each ``VEH_IMU`` frame (the car's last frame of a cycle) triggers one control step whose torque command
+echoes the IMU frame's alive counter. In real time a trigger that does not come within 1.5 periods runs the cycle
+anyway, with the inputs missing. Safe state: inputs missing or invalid for ``degrade_after_cycles`` cycles in a row
+-> mode DEGRADED, M_z ramped to zero at ``mz_ramp_nmps`` on top of an equal split of the last known T_sum; the
+controller returns to normal after ``recover_after_cycles`` good cycles in a row (and is reset then). Shorter gaps
+hold the last command.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from tvhil.carstate import CarState
+from tvhil.clock import Clock, LogicalClock
+from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
+from tvhil.control.base import Controller
+from tvhil.errors import TvhilError
+from tvhil.linkreport import node_summary
+from tvhil.params import VehicleParams
+from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
+from tvhil.sink import NullSink, TelemetrySink
+from tvhil.stats import percentiles
+from tvhil.transport import Port
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Timing and safe-state settings of the controller node.
+
+    Attributes:
+        period_s: control period, s (the car's VEH_IMU cycle).
+        lockstep: the car waits for each answer; no wall-clock deadlines shape the output.
+        degrade_after_cycles: consecutive bad input cycles before the safe state.
+        recover_after_cycles: consecutive good cycles before leaving the safe state.
+        mz_ramp_nmps: rate at which the yaw moment is ramped to zero in the safe state, N m/s.
+        idle_timeout_s: in lockstep, how long to wait for frames before sending a heartbeat status, s.
+    """
+
+    period_s: float = 0.01
+    lockstep: bool = False
+    degrade_after_cycles: int = 3
+    recover_after_cycles: int = 10
+    mz_ramp_nmps: float = 20000.0
+    idle_timeout_s: float = 0.5
+
+
+@dataclass
+class ControllerNodeReport:
+    """Counters of one controller run."""
+
+    cycles: int = 0
+    triggered_cycles: int = 0
+    missed_triggers: int = 0
+    degraded_cycles: int = 0
+    degraded_events: int = 0
+    held_cycles: int = 0
+    step_time_us: list[float] = field(default_factory=list)
+
+
+class ControllerNode:
+    """See the module docstring. ``controller`` must be reset-able; ``params`` gives t_r, r_e and motor limits."""
+
+    def __init__(
+        self,
+        port: Port,
+        codec: Codec,
+        controller: Controller,
+        params: VehicleParams,
+        clock: Clock,
+        sink: TelemetrySink | None = None,
+        config: NodeConfig | None = None,
+    ) -> None:
+        self.port = port
+        self.codec = codec
+        self.controller = controller
+        self.params = params
+        self.clock = clock
+        self.sink = sink or NullSink()
+        self.cfg = config or NodeConfig()
+        self.carstate = CarState(codec)
+        self.report = ControllerNodeReport()
+        self._bad = 0
+        self._good = 0
+        self.degraded = False
+        self._last_cmd = (0.0, 0.0)
+        self._last_tsum = 0.0
+        self._last_status = ControllerStatus(mode=Mode.OFF)
+        self._mz_scale = params.track_rear_m / (2.0 * params.rolling_radius_m)
+        self._cmd_id = codec.frame_id(TorqueCmdFrame)
+        self._status_id = codec.frame_id(TvStatusFrame)
+
+    # ------------------------------------------------------------------------------------------ one cycle
+    def cycle(self, echo: int, triggered: bool) -> ControllerOutput:
+        """Run one control cycle and send the command and status frames."""
+        t0 = time.perf_counter()
+        now = self.clock.now()
+        inputs, faults = self.carstate.cycle(now)
+        rep = self.report
+        rep.cycles += 1
+        if triggered:
+            rep.triggered_cycles += 1
+        else:
+            rep.missed_triggers += 1
+        if inputs.valid:
+            self._good += 1
+            self._bad = 0
+            self._last_tsum = inputs.torque_sum_nm
+        else:
+            self._bad += 1
+            self._good = 0
+        if self.degraded and self._good >= self.cfg.recover_after_cycles:
+            self.degraded = False
+            self.controller.reset()
+        if not self.degraded and self._bad >= self.cfg.degrade_after_cycles:
+            self.degraded = True
+            rep.degraded_events += 1
+        if self.degraded:
+            out = self._safe_state(faults)
+            rep.degraded_cycles += 1
+        elif not inputs.valid:
+            rep.held_cycles += 1
+            st = self._last_status
+            out = ControllerOutput(self._last_cmd[0], self._last_cmd[1], ControllerStatus(
+                mode=st.mode, faults=faults, mz_demand_nm=st.mz_demand_nm, mz_achieved_nm=st.mz_achieved_nm,
+                solver_status=5,
+            ))
+        else:
+            out = self.controller.step(inputs)
+            out.status.faults |= faults
+        step_s = time.perf_counter() - t0
+        out.status.step_time_s = step_s
+        self._send(out, echo)
+        rep.step_time_us.append(step_s * 1e6)
+        self._last_cmd = (out.torque_rl_nm, out.torque_rr_nm)
+        self._last_status = out.status
+        self._log(now, inputs, out)
+        return out
+
+    def _safe_state(self, faults: int) -> ControllerOutput:
+        """Equal split of the last known T_sum plus the last yaw moment ramped towards zero."""
+        t_rl, t_rr = self._last_cmd
+        mz = self._mz_scale * (t_rr - t_rl)
+        step = self.cfg.mz_ramp_nmps * self.cfg.period_s
+        mz = max(mz - step, 0.0) if mz > 0 else min(mz + step, 0.0)
+        half = 0.5 * self._last_tsum
+        dt = mz / self._mz_scale * 0.5
+        lim = self.params.motor
+        lo, hi = -lim.peak_regen_torque_nm, lim.peak_traction_torque_nm
+        t_rl = min(max(half - dt, lo), hi)
+        t_rr = min(max(half + dt, lo), hi)
+        status = ControllerStatus(mode=Mode.DEGRADED, faults=faults, mz_demand_nm=mz, mz_achieved_nm=mz, solver_status=5)
+        return ControllerOutput(t_rl, t_rr, status)
+
+    def _send(self, out: ControllerOutput, echo: int) -> None:
+        st = out.status
+        cmd = TorqueCmdFrame(out.torque_rl_nm, out.torque_rr_nm, echo % 15)
+        fid, data = self.codec.encode(cmd, clip=True)
+        self.port.send(fid, data)
+        status = TvStatusFrame(
+            int(st.mode), st.faults & 0xFF, st.mz_demand_nm, min(max(st.solver_status, 0), 6),
+            min(max(st.solver_iterations, 0), 255), min(st.step_time_s, 4.095),
+        )
+        fid, data = self.codec.encode(status, clip=True)
+        self.port.send(fid, data)
+
+    def _log(self, t: float, inputs: VehicleInputs, out: ControllerOutput) -> None:
+        s = out.status
+        self.sink.scalars("tvc", t, {
+            "mode": float(s.mode), "faults": float(s.faults), "r_ref_rps": s.r_ref_rps, "yaw_rate_rps": inputs.yaw_rate_rps,
+            "vy_est_mps": s.vy_est_mps, "beta_est_rad": s.beta_est_rad, "mz_demand_nm": s.mz_demand_nm,
+            "mz_achieved_nm": s.mz_achieved_nm, "t_rl_cmd_nm": out.torque_rl_nm, "t_rr_cmd_nm": out.torque_rr_nm,
+            "solver_status": float(s.solver_status), "solver_iterations": float(s.solver_iterations),
+            "step_time_s": s.step_time_s,
+        })
+
+    # ------------------------------------------------------------------------------------------ main loop
+    def handle_frame(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> bool:
+        """Decode one received frame; runs a cycle when it is the trigger. True if a cycle ran."""
+        d = self.codec.decode(arbitration_id, data, self.clock.now(), is_extended_id=is_extended_id)
+        if d is None:
+            return False
+        if self.carstate.on_frame(d):
+            self.cycle(self.carstate.last_echo, triggered=True)
+            if isinstance(self.clock, LogicalClock):
+                self.clock.advance(self.cfg.period_s)
+            return True
+        return False
+
+    def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None) -> ControllerNodeReport:
+        """Serve the bus until ``should_stop()`` or ``max_cycles`` cycles; then send a zero-M_z command."""
+        cfg = self.cfg
+        miss_after = 1.5 * cfg.period_s
+        deadline = self.clock.now() + miss_after
+        try:
+            while not should_stop() and (max_cycles is None or self.report.cycles < max_cycles):
+                if cfg.lockstep:
+                    timeout = cfg.idle_timeout_s
+                else:
+                    timeout = max(0.0, deadline - self.clock.now())
+                frame = self.port.recv(timeout)
+                if frame is None:
+                    if not cfg.lockstep and self.clock.now() >= deadline:
+                        self.cycle(self.carstate.last_echo, triggered=False)
+                        deadline += cfg.period_s
+                    continue
+                if self.handle_frame(frame.arbitration_id, frame.data, frame.is_extended_id):
+                    deadline = self.clock.now() + miss_after
+        finally:
+            self.shutdown()
+        return self.report
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able counters of this node (frames, E2E, cycles, safe state, step time)."""
+        rep = self.report
+        return node_summary(
+            self.codec, self.port.frames_sent, self.port.frames_received,
+            cycles=rep.cycles, triggered_cycles=rep.triggered_cycles, missed_triggers=rep.missed_triggers,
+            held_cycles=rep.held_cycles, degraded_cycles=rep.degraded_cycles, degraded_events=rep.degraded_events,
+            input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
+            step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep,
+        )
+
+    def shutdown(self) -> None:
+        """Last command: equal split of the last T_sum (zero yaw moment)."""
+        half = 0.5 * self._last_tsum
+        lim = self.params.motor
+        half = min(max(half, -lim.peak_regen_torque_nm), lim.peak_traction_torque_nm)
+        try:
+            fid, data = self.codec.encode(TorqueCmdFrame(half, half, self.carstate.last_echo % 15), clip=True)
+            self.port.send(fid, data)
+        except TvhilError:
+            pass  # the bus may already be gone: shutting down regardless
+
