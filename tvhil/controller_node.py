@@ -194,8 +194,11 @@ class ControllerNode:
             return True
         return False
 
-    def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None) -> ControllerNodeReport:
-        """Serve the bus until ``should_stop()`` or ``max_cycles`` cycles; then send a zero-M_z command."""
+    def run(
+        self, should_stop: Callable[[], bool], max_cycles: int | None = None, final_command: bool = True
+    ) -> ControllerNodeReport:
+        """Serve the bus until ``should_stop()`` or ``max_cycles`` cycles; then send a zero-M_z command
+        (``final_command=False`` stops silently, as a crashed controller would: for tests)."""
         cfg = self.cfg
         miss_after = 1.5 * cfg.period_s
         deadline = self.clock.now() + miss_after
@@ -214,7 +217,8 @@ class ControllerNode:
                 if self.handle_frame(frame.arbitration_id, frame.data, frame.is_extended_id):
                     deadline = self.clock.now() + miss_after
         finally:
-            self.shutdown()
+            if final_command:
+                self.shutdown()
         return self.report
 
     def summary(self) -> dict[str, Any]:

@@ -9,18 +9,15 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import subprocess
 import sys
 import tempfile
-import threading
 from pathlib import Path
 from typing import Any
 
 from tvhil.commands.common import (
     add_controller_options,
     add_link_options,
-    bus_config_from,
     make_controller,
     stop_on_signals,
     vehicle_from,
@@ -44,52 +41,21 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    from sim.link import run_in_process
     from sim.scenario import Scenario
-    from sim.vehicle_node import VehicleNode
-    from tvhil.clock import LogicalClock, WallClock
-    from tvhil.codec import Codec
-    from tvhil.controller_node import ControllerNode, NodeConfig
-    from tvhil.transport import BusConfig, open_bus
 
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period)
-    channel = f"tvhil-demo-{os.getpid()}"
     stop = stop_on_signals()
-    car = sc.vehicle(control_dt_s=args.period)
-    port_v = open_bus(BusConfig("virtual", channel), log_path=args.log)
-    port_c = open_bus(BusConfig("virtual", channel))
-    codec_c = Codec()
-    cnode = ControllerNode(
-        port_c, codec_c, controller, params, LogicalClock() if args.lockstep else WallClock(),
-        config=NodeConfig(period_s=args.period, lockstep=args.lockstep),
-    )
-    done = threading.Event()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            cnode.run(lambda: done.is_set() or stop.is_set())
-        except BaseException as exc:  # surfaced in the main thread below
-            errors.append(exc)
-
-    th = threading.Thread(target=serve, name="tvhil-controller", daemon=True)
-    th.start()
-    vnode = VehicleNode(port_v, Codec(), car, LogicalClock() if args.lockstep else WallClock(), lockstep=args.lockstep)
-    try:
-        vnode.run(stop.is_set)
-    finally:
-        done.set()
-        th.join(timeout=5.0)
-        port_v.close()
-        port_c.close()
-        if args.out is not None:
-            car.trace.write(args.out)
-    if errors:
-        raise errors[0]
-    vs = vnode.summary()
+    link = run_in_process(sc, controller, lockstep=args.lockstep, period_s=args.period, log_path=args.log,
+                          should_stop=stop.is_set)
+    car = link.car
+    if args.out is not None:
+        car.trace.write(args.out)
+    vs = link.vehicle.summary()
     vs["sim_time_s"] = car.t_s
-    return vs, cnode.summary(), car
+    return vs, link.controller.summary(), car
 
 
 def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
@@ -157,8 +123,6 @@ def _kpis_from_car(car: Any) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print the summary."""
-    from tvhil.commands.common import bus_config_from as _unused  # noqa: F401 (keeps one import path for options)
-
     if args.interface in (None, "virtual"):
         where = "both nodes in one process on python-can's virtual bus (no set-up needed; " \
                 "--interface socketcan --channel vcan0 runs two OS processes over vcan)"
@@ -169,10 +133,8 @@ def run(args: argparse.Namespace) -> int:
         where = f"two OS processes over {args.interface}" + (f" channel {args.channel}" if args.channel else "")
         vs, cs, car = _two_processes(args)
     kpis = _kpis_from_car(car)
-    from tvhil.codec import Codec
     from tvhil.linkreport import format_frames_table
 
-    _ = Codec  # (the summaries are already keyed by message name)
     mode = "lockstep" if args.lockstep else "real time"
     print(f"tvhil demo: {args.maneuver} at {args.speed:g} km/h, mu {args.mu}, controller {args.controller}, {mode}, {where}")
     print(f"  simulated {vs.get('sim_time_s', float('nan')):.2f} s in {vs['cycles']} control cycles of {args.period * 1e3:g} ms")

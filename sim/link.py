@@ -1,0 +1,86 @@
+"""Both nodes in one process on python-can's ``virtual`` bus: the zero-set-up HIL loop (``tvhil demo``, tests).
+
+The controller node runs in a thread, the simulated car in the caller's thread; they share nothing but the bus.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from sim.scenario import Scenario
+from sim.vehicle import SimulatedVehicle
+from sim.vehicle_node import VehicleNode
+from tvhil.clock import LogicalClock, WallClock
+from tvhil.codec import Codec
+from tvhil.control.base import Controller
+from tvhil.controller_node import ControllerNode, NodeConfig
+from tvhil.transport import BusConfig, open_bus
+
+_channels = itertools.count()
+
+
+@dataclass
+class LinkRun:
+    """A finished in-process run: both nodes (with their reports) and the simulated car (with its trace)."""
+
+    vehicle: VehicleNode
+    controller: ControllerNode
+    car: SimulatedVehicle
+
+
+def run_in_process(
+    scenario: Scenario,
+    controller: Controller,
+    *,
+    lockstep: bool = True,
+    period_s: float = 0.01,
+    log_path: Path | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+    controller_max_cycles: int | None = None,
+    controller_crashes: bool = False,
+    command_timeout_s: float = 0.5,
+    node_config: NodeConfig | None = None,
+) -> LinkRun:
+    """Run ``scenario`` with ``controller`` over a private virtual bus; ``log_path`` logs the car's frames.
+
+    ``controller_max_cycles`` stops the controller node after that many cycles, with its zero-M_z final command,
+    or without it when ``controller_crashes`` (a silent controller, for tests).
+    """
+    params = scenario.params
+    channel = f"tvhil-{os.getpid()}-{next(_channels)}"
+    car = scenario.vehicle(control_dt_s=period_s)
+    port_v = open_bus(BusConfig("virtual", channel), log_path=log_path)
+    port_c = open_bus(BusConfig("virtual", channel))
+    cfg = node_config or NodeConfig(period_s=period_s, lockstep=lockstep)
+    cnode = ControllerNode(port_c, Codec(), controller, params, LogicalClock() if lockstep else WallClock(), config=cfg)
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            cnode.run(lambda: done.is_set() or should_stop(), max_cycles=controller_max_cycles,
+                      final_command=not controller_crashes)
+        except BaseException as exc:  # re-raised in the caller's thread
+            errors.append(exc)
+
+    th = threading.Thread(target=serve, name="tvhil-controller", daemon=True)
+    th.start()
+    vnode = VehicleNode(
+        port_v, Codec(), car, LogicalClock() if lockstep else WallClock(), lockstep=lockstep,
+        command_timeout_s=command_timeout_s,
+    )
+    try:
+        vnode.run(should_stop)
+    finally:
+        done.set()
+        th.join(timeout=5.0)
+        port_v.close()
+        port_c.close()
+    if errors:
+        raise errors[0]
+    return LinkRun(vnode, cnode, car)

@@ -1,0 +1,164 @@
+"""The CAN link end to end on python-can's virtual bus: lockstep determinism, frame logs, the controller's safe
+state on missing inputs, the inverters' fallback on a silent controller, and clean shutdown."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.link import run_in_process
+from sim.scenario import Scenario
+from sim.vehicle import TRUTH_COLUMNS
+from tvhil.clock import LogicalClock
+from tvhil.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
+from tvhil.control.base import EqualSplit
+from tvhil.controller_node import ControllerNode, NodeConfig
+from tvhil.params import VehicleParams
+from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
+from tvhil.transport import BusConfig, read_log, open_bus
+
+
+class FixedMz:
+    """A test controller: equal split plus a constant yaw moment (so the safe state's ramp is visible)."""
+
+    name = "fixed-mz"
+
+    def __init__(self, params: VehicleParams, mz_nm: float) -> None:
+        self.p = params
+        self.mz = mz_nm
+
+    def step(self, inputs: VehicleInputs) -> ControllerOutput:
+        d = self.mz * self.p.rolling_radius_m / self.p.track_rear_m
+        half = 0.5 * inputs.torque_sum_nm
+        return ControllerOutput(half - d, half + d, ControllerStatus(mode=Mode.ACTIVE, mz_demand_nm=self.mz))
+
+    def reset(self) -> None:
+        pass
+
+
+def _scenario(params: VehicleParams, maneuver: str = "sine-with-dwell", duration: float | None = 3.0) -> Scenario:
+    return Scenario.from_options(params, maneuver, 80.0, duration_s=duration)
+
+
+def test_lockstep_runs_are_bit_identical(params: VehicleParams) -> None:
+    """Two lockstep runs give identical traces, and (with a deterministic controller) equal the frames' content."""
+    a = run_in_process(_scenario(params), FixedMz(params, 800.0))
+    b = run_in_process(_scenario(params), FixedMz(params, 800.0))
+    assert a.vehicle.report.misses == 0 and b.vehicle.report.misses == 0
+    assert len(a.car.trace) == 3000
+    for col in TRUTH_COLUMNS:
+        assert np.array_equal(a.car.trace[col], b.car.trace[col]), col
+    # the yaw moment made it through the DBC: 800 N m at 0.1 N m torque resolution
+    mz = params.track_rear_m / (2 * params.rolling_radius_m) * (a.car.trace["t_rr_cmd_nm"] - a.car.trace["t_rl_cmd_nm"])
+    assert np.abs(mz[10:] - 800.0).max() < params.track_rear_m / (2 * params.rolling_radius_m) * 0.1
+
+
+def test_frame_log_holds_every_frame(params: VehicleParams, tmp_path: Path) -> None:
+    """The car's candump log holds exactly the frames it sent and received, and each decodes with the DBC."""
+    log = tmp_path / "car.log"
+    run = run_in_process(_scenario(params, duration=1.0), EqualSplit(params), log_path=log)
+    frames = list(read_log(log))
+    port = run.vehicle.port
+    assert len(frames) == sum(port.frames_sent.values()) + sum(port.frames_received.values())
+    codec = Codec()
+    assert all(codec.decode(f.arbitration_id, f.data) is not None for f in frames)
+    asc = tmp_path / "car.asc"
+    run = run_in_process(_scenario(params, duration=0.5), EqualSplit(params), log_path=asc)
+    port = run.vehicle.port
+    assert len(list(read_log(asc))) == sum(port.frames_sent.values()) + sum(port.frames_received.values())
+
+
+def _feed(codec: Codec, node: ControllerNode, params: VehicleParams, drop_steering: bool) -> None:
+    """One sensor cycle into the node, as the car would send it (VEH_IMU last)."""
+    recs = [
+        SteeringFrame(0.2, 0.0), SpeedFrame(22.0), WheelSpeedsFrame(22.0, 22.0, 22.0, 22.0),
+        DriverFrame(400.0, True), ImuFrame(0.1, 0.0, 2.0),
+    ]
+    for rec in recs:
+        fid, data = codec.encode(rec)
+        if drop_steering and isinstance(rec, SteeringFrame):
+            continue
+        node.handle_frame(fid, data)
+
+
+class _CapturePort:
+    """A port double: records what the node sends (the node's only bus call in lockstep handle_frame)."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.frames_sent: dict[int, int] = {}
+        self.frames_received: dict[int, int] = {}
+
+    def send(self, fid: int, data: bytes) -> None:
+        self.sent.append((fid, data))
+
+
+def test_safe_state_on_missing_inputs(params: VehicleParams) -> None:
+    """Steering frames missing: hold for 2 cycles, DEGRADED from the 3rd, M_z ramped to 0 at the configured rate,
+    back to normal after recover_after good cycles."""
+    cfg = NodeConfig(period_s=0.01, lockstep=True, degrade_after_cycles=3, recover_after_cycles=5, mz_ramp_nmps=50000.0)
+    port = _CapturePort()
+    node = ControllerNode(port, Codec(), FixedMz(params, 1500.0), params, LogicalClock(), config=cfg)  # type: ignore[arg-type]
+    car = Codec()
+    rx = Codec()
+    cmds: list[TorqueCmdFrame] = []
+
+    def last_cmd() -> TorqueCmdFrame:
+        fid, data = [s for s in port.sent if s[0] == rx.frame_id(TorqueCmdFrame)][-1]
+        d = rx.decode(fid, data)
+        assert d is not None and isinstance(d.record, TorqueCmdFrame)
+        return d.record
+
+    scale = params.track_rear_m / (2 * params.rolling_radius_m)
+    for _ in range(3):
+        _feed(car, node, params, drop_steering=False)
+    assert not node.degraded
+    mz0 = scale * (last_cmd().torque_rr_nm - last_cmd().torque_rl_nm)
+    assert mz0 == pytest.approx(1500.0, abs=1.0)
+    modes = []
+    for k in range(8):
+        _feed(car, node, params, drop_steering=True)
+        modes.append(node.degraded)
+        cmds.append(last_cmd())
+    assert modes[:2] == [False, False] and all(modes[2:])
+    mz = [scale * (c.torque_rr_nm - c.torque_rl_nm) for c in cmds]
+    assert mz[0] == pytest.approx(mz0, abs=1.0) and mz[1] == pytest.approx(mz0, abs=1.0)  # hold last
+    step = cfg.mz_ramp_nmps * cfg.period_s
+    assert mz[2] == pytest.approx(mz0 - step, abs=1.0)
+    assert mz[4] == pytest.approx(0.0, abs=1.0)  # 1500 -> 0 in 3 steps of 500
+    assert cmds[-1].torque_rl_nm + cmds[-1].torque_rr_nm == pytest.approx(400.0, abs=0.2)  # T_sum kept
+    for k in range(5):
+        _feed(car, node, params, drop_steering=False)
+        assert node.degraded == (k < 4)
+    assert node.report.degraded_events == 1
+
+
+def test_inverters_fall_back_when_the_controller_goes_silent(params: VehicleParams) -> None:
+    """The controller stops answering after 50 cycles: the inverters apply an equal split of T_sum from the 3rd
+    missing cycle on (30 ms at 100 Hz), and count the event."""
+    run = run_in_process(
+        _scenario(params, "step-steer", duration=1.0), FixedMz(params, 1000.0), controller_max_cycles=52,
+        controller_crashes=True, command_timeout_s=0.02,
+    )
+    rep = run.vehicle.report
+    assert rep.fallback_events == 1
+    tr = run.car.trace
+    diff = tr["t_rr_cmd_nm"] - tr["t_rl_cmd_nm"]
+    cycles = np.arange(len(tr)) // 10  # 10 plant steps per control cycle
+    # the controller answered the arming cycle + 51 run cycles: cycles 0..50 carry M_z
+    assert np.all(np.abs(diff[cycles <= 50]) > 100)
+    # cycles 51, 52 hold the last command, 53 on is the equal split
+    assert np.all(np.abs(diff[(cycles > 50) & (cycles < 53)]) > 100)
+    assert np.all(diff[cycles >= 53] == 0.0)
+    assert rep.misses == 100 - 51
+    assert rep.fallback_cycles == 100 - 53
+
+
+def test_unknown_interface_is_one_line_error(params: VehicleParams) -> None:
+    from tvhil.errors import BusError
+
+    with pytest.raises(BusError) as ei:
+        open_bus(BusConfig("no_such_interface", "x"))
+    assert "no_such_interface" in str(ei.value) and "\n" not in str(ei.value)

@@ -1,0 +1,234 @@
+"""End-to-end (E2E) protection of CAN frames, AUTOSAR E2E profile 1 style. Pure Python: no CAN or DBC imports.
+
+Layout (the same for every tvhil frame, and fixed by ``dbc/tvhil.dbc``):
+
+* byte 0: CRC-8 SAE J1850 (polynomial 0x1D);
+* byte 1, bits 0..3 (DBC bits 8..11): the 4-bit alive counter.
+
+This is profile 1's default layout (CRCOffset = 0, CounterOffset = 8). The CRC is computed as in ``E2E_P01``
+with data ID mode ``E2E_P01_DATAID_BOTH``: over the low byte then the high byte of the message's 16-bit data ID,
+then over every payload byte except the CRC byte. As in profile 1, the CRC register starts at 0x00 for the data
+ID and no final XOR is applied (AUTOSAR ``Crc_CalculateCRC8`` chained with start value 0xFF and the profile's own
+final XOR 0xFF, which cancel); the AUTOSAR profile 1 example (data ID 0x123, 8 zero bytes) gives 0xCC with
+counter 0 and 0x91 with counter 1.
+
+Counter: profile 1 semantics, 0..14 then back to 0 (:data:`COUNTER_MODULO` = 15); 15 is invalid. A receiver that
+sees 15 in a frame with a correct CRC reports :attr:`E2EStatus.WRONG_SEQUENCE` and resynchronises.
+
+Receiver state machine (:class:`E2EReceiver`), per frame with a correct CRC, ``delta`` = received counter minus
+last accepted counter, modulo 15:
+
+* not synchronised (start, after :meth:`E2EReceiver.reset`, after a timeout or an invalid counter): INITIAL, and
+  the receiver locks onto the received counter;
+* ``delta == 0``: REPEATED (reference unchanged);
+* ``delta == 1``: OK;
+* ``2 <= delta <= max_delta_counter``: OK_SOME_LOST (``delta - 1`` frames lost);
+* ``delta > max_delta_counter``: WRONG_SEQUENCE, and the receiver re-locks onto the received counter, so the next
+  in-sequence frame is OK again (resynchronisation on the next good frame).
+
+A frame with a wrong CRC reports WRONG_CRC and leaves the state untouched. :meth:`E2EReceiver.check` reports
+NO_NEW_DATA once no frame arrived for more than ``timeout_s``; a timeout also drops synchronisation (after a long
+gap the 4-bit counter difference is ambiguous), so the next good frame is INITIAL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Final
+
+#: the alive counter runs 0..COUNTER_MODULO-1 (profile 1: 0..14)
+COUNTER_MODULO: Final = 15
+#: byte holding the CRC
+CRC_BYTE: Final = 0
+#: byte whose low nibble holds the alive counter
+COUNTER_BYTE: Final = 1
+
+_POLY: Final = 0x1D
+
+
+def _make_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ _POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_TABLE: Final = _make_table()
+
+
+def crc8_register(data: bytes | bytearray | memoryview, register: int) -> int:
+    """Run the CRC-8 SAE J1850 register (polynomial 0x1D, MSB first) over ``data``; no final XOR."""
+    table = _TABLE
+    crc = register
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc
+
+
+def crc8_j1850(data: bytes | bytearray | memoryview, init: int = 0xFF) -> int:
+    """CRC-8 SAE J1850 as AUTOSAR ``Crc_CalculateCRC8``: polynomial 0x1D, initial register ``init``, final XOR 0xFF.
+
+    Check value: ``crc8_j1850(b"123456789") == 0x4B``. To continue a CRC over a further block (AUTOSAR
+    ``IsFirstCall = FALSE``), pass ``init=previous_result ^ 0xFF``.
+    """
+    return crc8_register(data, init) ^ 0xFF
+
+
+def data_id_prefix(data_id: int) -> int:
+    """CRC register after the data ID bytes (low, then high; profile 1 DATAID_BOTH, start register 0x00)."""
+    if not 0 <= data_id <= 0xFFFF:
+        raise ValueError(f"E2E data ID {data_id} is not a 16-bit unsigned integer")
+    return _TABLE[_TABLE[data_id & 0xFF] ^ (data_id >> 8)]
+
+
+def p01_crc(data_id: int, payload: bytes | bytearray | memoryview) -> int:
+    """Profile 1 CRC of ``payload`` (byte 0, the CRC byte itself, is excluded) for ``data_id``."""
+    return crc8_register(memoryview(payload)[1:], data_id_prefix(data_id))
+
+
+def protect(payload: bytearray, data_id: int, counter: int) -> None:
+    """Write ``counter`` into the low nibble of byte 1 and the profile 1 CRC into byte 0, in place."""
+    if not 0 <= counter < COUNTER_MODULO:
+        raise ValueError(f"E2E counter {counter} outside 0..{COUNTER_MODULO - 1}")
+    if len(payload) < 2:
+        raise ValueError("an E2E-protected payload needs at least 2 bytes (CRC and counter)")
+    payload[COUNTER_BYTE] = (payload[COUNTER_BYTE] & 0xF0) | counter
+    payload[CRC_BYTE] = p01_crc(data_id, payload)
+
+
+class E2EStatus(IntEnum):
+    """Result of the E2E check of one received frame (or of a timeout check)."""
+
+    OK = 0              # CRC correct, counter incremented by exactly one
+    OK_SOME_LOST = 1    # CRC correct, counter jumped by 2..max_delta_counter (some frames lost)
+    REPEATED = 2        # CRC correct, same counter as the previous frame (stale data)
+    WRONG_SEQUENCE = 3  # CRC correct, counter jumped by more than max_delta_counter or is invalid (15)
+    WRONG_CRC = 4       # CRC mismatch: the frame is corrupted or is not the expected message
+    NO_NEW_DATA = 5     # no frame received within the timeout
+    INITIAL = 6         # CRC correct, first frame after start or after a loss of synchronisation
+
+    @property
+    def is_usable(self) -> bool:
+        """The frame's data passed the CRC and is new: OK, OK_SOME_LOST or INITIAL.
+
+        INITIAL frames are CRC-correct but their counter could not be verified yet; a consumer that needs a
+        verified sequence accepts only OK and OK_SOME_LOST.
+        """
+        return self in _USABLE
+
+
+_USABLE: Final = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL})
+
+
+class E2ESender:
+    """Alive counter of one transmitted message (0, 1, ..., 14, 0, ...)."""
+
+    def __init__(self, data_id: int, start: int = 0) -> None:
+        data_id_prefix(data_id)  # validates
+        if not 0 <= start < COUNTER_MODULO:
+            raise ValueError(f"E2E counter {start} outside 0..{COUNTER_MODULO - 1}")
+        self.data_id = data_id
+        self.counter = start  # the counter the next frame carries
+
+    def next_counter(self) -> int:
+        """The counter for the next frame; advances the sender."""
+        value = self.counter
+        self.counter = (value + 1) % COUNTER_MODULO
+        return value
+
+    def protect(self, payload: bytearray) -> int:
+        """Write the next counter and the CRC into ``payload`` in place; returns the counter used."""
+        counter = self.next_counter()
+        protect(payload, self.data_id, counter)
+        return counter
+
+
+@dataclass
+class E2EReceiver:
+    """E2E profile 1 check of one received message (state machine in the module docstring).
+
+    Attributes:
+        data_id: the message's 16-bit E2E data ID.
+        max_delta_counter: largest counter increment still accepted (as OK_SOME_LOST when > 1).
+        timeout_s: a gap longer than this between frames (or between the last frame and :meth:`check`) is a
+            timeout, s.
+        status: the status of the last received frame or timeout check; NO_NEW_DATA before the first frame.
+        counts: number of frames per status; NO_NEW_DATA counts timeout episodes (transitions from receiving
+            to timed out), not check calls, and not the wait for the very first frame.
+        last_counter: the last accepted counter (None when not synchronised).
+        last_rx_s: time of the last frame with a correct CRC, s (None before the first one).
+    """
+
+    data_id: int
+    max_delta_counter: int = 2
+    timeout_s: float = 0.03
+    status: E2EStatus = field(default=E2EStatus.NO_NEW_DATA, init=False)
+    counts: dict[E2EStatus, int] = field(default_factory=lambda: {s: 0 for s in E2EStatus}, init=False)
+    last_counter: int | None = field(default=None, init=False)
+    last_rx_s: float | None = field(default=None, init=False)
+    _prefix: int = field(default=0, init=False, repr=False)
+    _timed_out: bool = field(default=False, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._prefix = data_id_prefix(self.data_id)
+        if not 1 <= self.max_delta_counter < COUNTER_MODULO:
+            raise ValueError(f"max_delta_counter {self.max_delta_counter} outside 1..{COUNTER_MODULO - 1}")
+        if not self.timeout_s > 0.0:
+            raise ValueError(f"E2E timeout {self.timeout_s} s must be positive")
+
+    def reset(self) -> None:
+        """Drop synchronisation (the next good frame is INITIAL); keeps the counts."""
+        self.last_counter = None
+        self.last_rx_s = None
+        self._timed_out = False
+        self.status = E2EStatus.NO_NEW_DATA
+
+    def receive(self, payload: bytes | bytearray | memoryview, t_s: float) -> E2EStatus:
+        """Check one received payload (CRC byte 0, counter low nibble of byte 1) that arrived at ``t_s`` (s)."""
+        if len(payload) < 2 or crc8_register(memoryview(payload)[1:], self._prefix) != payload[CRC_BYTE]:
+            return self._set(E2EStatus.WRONG_CRC)
+        if self.last_rx_s is not None and t_s - self.last_rx_s > self.timeout_s:
+            self._timeout()
+        self.last_rx_s = t_s
+        self._timed_out = False
+        counter = payload[COUNTER_BYTE] & 0x0F
+        if counter >= COUNTER_MODULO:
+            self.last_counter = None
+            return self._set(E2EStatus.WRONG_SEQUENCE)
+        last = self.last_counter
+        self.last_counter = counter
+        if last is None:
+            return self._set(E2EStatus.INITIAL)
+        delta = (counter - last) % COUNTER_MODULO
+        if delta == 0:
+            return self._set(E2EStatus.REPEATED)
+        if delta == 1:
+            return self._set(E2EStatus.OK)
+        if delta <= self.max_delta_counter:
+            return self._set(E2EStatus.OK_SOME_LOST)
+        return self._set(E2EStatus.WRONG_SEQUENCE)
+
+    def check(self, now_s: float) -> E2EStatus:
+        """NO_NEW_DATA when no good frame arrived within ``timeout_s`` before ``now_s`` (s), else the last status."""
+        if self.last_rx_s is not None and now_s - self.last_rx_s <= self.timeout_s:
+            return self.status
+        if self.last_rx_s is not None:
+            self._timeout()
+        self.status = E2EStatus.NO_NEW_DATA
+        return E2EStatus.NO_NEW_DATA
+
+    def _timeout(self) -> None:
+        if not self._timed_out:
+            self.counts[E2EStatus.NO_NEW_DATA] += 1
+        self._timed_out = True
+        self.last_counter = None
+        self.last_rx_s = None
+
+    def _set(self, status: E2EStatus) -> E2EStatus:
+        self.status = status
+        self.counts[status] += 1
+        return status

@@ -1,0 +1,358 @@
+"""CAN bus access: open a bus, send and receive frames, log them. The only module of tvhil that imports python-can.
+
+No python-can type leaks out: callers see :class:`BusConfig`, :class:`Frame` and :class:`Port`, and every failure
+is a :class:`~tvhil.errors.BusError` (bus) or :class:`~tvhil.errors.LogFormatError` (log file) with one line of
+text naming the interface and channel (or the file).
+
+Bus configuration (:func:`resolve_config`): explicit :class:`BusConfig` fields first, then python-can's own
+resolution (``can.util.load_config``: ``can.rc``, the environment variables ``CAN_INTERFACE``, ``CAN_CHANNEL``,
+``CAN_BITRATE``, ``CAN_CONFIG``, then the config files ``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
+``~/.canrc`` on Linux/macOS or ``can.ini`` on Windows). When no interface is configured anywhere, tvhil uses
+``socketcan`` on ``vcan0``.
+
+``receive_own_messages`` is always False: a port never receives the frames it sent itself. The controller must
+not decode its own commands as inputs, and the frame log records sent frames in :meth:`Port.send`, so each frame
+appears in a log exactly once. Interfaces that cannot suppress their own frames (``udp_multicast``: python-can
+does not implement ``receive_own_messages`` there, and multicast loopback delivers every datagram back to its
+sender) get the same behaviour from the port, which drops the echo of each frame it sent (see :class:`Port`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Final
+
+import can
+from can.io.generic import MessageWriter
+from can.io.logger import MESSAGE_WRITERS
+from can.io.player import MESSAGE_READERS
+
+from tvhil.errors import BusError, LogFormatError
+
+DEFAULT_INTERFACE: Final = "socketcan"
+DEFAULT_CHANNEL: Final = "vcan0"
+#: interfaces that deliver a bus's own frames back to it whatever receive_own_messages says
+ECHOING_INTERFACES: Final = frozenset({"udp_multicast"})
+#: most sent frames whose echo a port waits for at once (older ones are forgotten)
+MAX_PENDING_ECHOES: Final = 4096
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """What bus to open. None fields are resolved by python-can's configuration (see the module docstring).
+
+    Attributes:
+        interface: python-can interface name (``socketcan``, ``virtual``, ``pcan``, ``kvaser``, ...).
+        channel: interface channel (``vcan0``, ``can0``, ``PCAN_USBBUS1``, a virtual bus name, ...).
+        bitrate: nominal bit rate, bit/s (ignored by interfaces that do not set it, e.g. socketcan, virtual).
+        extra: further keyword arguments for the python-can bus class.
+    """
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _configured_interface() -> bool:
+    """Does any python-can configuration source name an interface?"""
+    sources: list[Mapping[str, Any]] = [can.rc, can.util.load_environment_config(), can.util.load_file_config()]
+    return any(src.get("interface") or src.get("bustype") for src in sources)
+
+
+def _describe(cfg: Mapping[str, Any]) -> str:
+    return f"interface {cfg.get('interface')!r}, channel {cfg.get('channel')!r}"
+
+
+def resolve_config(cfg: BusConfig | None = None) -> dict[str, Any]:
+    """The keyword arguments tvhil passes to the python-can bus: ``cfg`` merged over python-can's configuration.
+
+    Raises:
+        BusError: the configuration names an unknown interface or is otherwise invalid.
+    """
+    cfg = cfg or BusConfig()
+    given: dict[str, Any] = dict(cfg.extra)
+    if cfg.interface:
+        given["interface"] = cfg.interface
+    if cfg.channel is not None:
+        given["channel"] = cfg.channel
+    if cfg.bitrate is not None:
+        given["bitrate"] = cfg.bitrate
+    if "interface" not in given and not _configured_interface():
+        given["interface"] = DEFAULT_INTERFACE
+    try:
+        resolved = dict(can.util.load_config(config=given))
+    except Exception as exc:  # python-can raises NotImplementedError, ValueError, TypeError, JSON errors, ...
+        raise BusError(f"cannot open CAN bus ({_describe(given)}): {_one_line(exc)}") from None
+    if resolved.get("channel") is None and resolved.get("interface") == DEFAULT_INTERFACE:
+        resolved["channel"] = DEFAULT_CHANNEL
+    resolved["receive_own_messages"] = False
+    return resolved
+
+
+def open_bus(cfg: BusConfig | None = None, *, log_path: Path | None = None) -> Port:
+    """Open a CAN bus and wrap it in a :class:`Port` (optionally logging every frame to ``log_path``).
+
+    Raises:
+        BusError: unknown interface, missing channel or device, missing driver or library (vendor DLL, msgpack for
+            ``udp_multicast``, ...), or any other failure of the interface; one line naming interface and channel.
+        LogFormatError: ``log_path`` has a suffix python-can cannot write, or cannot be created.
+    """
+    resolved = resolve_config(cfg)
+    try:
+        bus = can.Bus(ignore_config=True, **resolved)
+    except Exception as exc:  # vendor back ends raise anything from OSError to NameError when a driver is missing
+        hint = ""
+        if resolved.get("interface") == "socketcan":
+            hint = " (the kernel needs SocketCAN and the interface must exist and be up: see `tvhil vcan up`)"
+        raise BusError(f"cannot open CAN bus ({_describe(resolved)}): {_one_line(exc)}{hint}") from None
+    try:
+        channel = resolved.get("channel")
+        return Port(bus, log_path=log_path, channel=None if channel is None else str(channel),
+                    description=f"{resolved.get('interface')}:{channel}",
+                    drop_echoes=resolved.get("interface") in ECHOING_INTERFACES)
+    except BaseException:
+        bus.shutdown()
+        raise
+
+
+@dataclass(slots=True)
+class Frame:
+    """One CAN frame as tvhil sees it.
+
+    Attributes:
+        timestamp_s: receive (or send) time, s; the interface's clock (epoch time for socketcan and virtual).
+        arbitration_id: CAN identifier.
+        data: payload bytes.
+        is_extended_id: 29-bit identifier.
+        is_error_frame: an error frame reported by the interface.
+        is_remote_frame: a remote transmission request.
+        channel: the interface channel it was seen on.
+        is_rx: received (True) or sent by this port (False).
+    """
+
+    timestamp_s: float
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = False
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
+    channel: str | None = None
+    is_rx: bool = True
+
+
+def _to_frame(msg: can.Message) -> Frame:
+    return Frame(
+        timestamp_s=msg.timestamp, arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+        is_extended_id=msg.is_extended_id, is_error_frame=msg.is_error_frame, is_remote_frame=msg.is_remote_frame,
+        channel=None if msg.channel is None else str(msg.channel), is_rx=msg.is_rx,
+    )
+
+
+def _open_writer(path: Path) -> MessageWriter:
+    suffix = path.suffix.lower()
+    if suffix not in MESSAGE_WRITERS and suffix != ".gz":
+        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r} "
+                             f"(known: {', '.join(sorted(MESSAGE_WRITERS))})")
+    try:
+        return can.Logger(path)
+    except Exception as exc:
+        raise LogFormatError(f"{path}: cannot write CAN log: {_one_line(exc)}") from None
+
+
+class Port:
+    """A CAN bus port: send and receive :class:`Frame` objects, count them, optionally log them.
+
+    Reception uses ``bus.recv`` directly in the caller's thread, not a ``can.Notifier`` with a
+    ``BufferedReader``: no extra thread, frames come out in exactly the order the interface queued them, and a
+    lockstep loop (simulator and controller on a ``virtual`` bus) stays deterministic. A port is not thread-safe:
+    use it from one thread.
+
+    Args:
+        bus: the opened python-can bus (see :func:`open_bus`); the port owns it and shuts it down on close.
+        log_path: if given, every frame sent and received is written with ``can.Logger`` (the format follows the
+            suffix: ``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...), flushed and closed on
+            :meth:`close`. Frames are logged in the order the port handles them (``send`` / ``recv`` calls); a
+            received frame keeps the interface's receive time stamp, so time stamps in the log can be slightly out
+            of order when frames queued up before ``recv`` was called.
+        channel: the channel name, recorded with sent frames (received frames carry the interface's).
+        description: ``interface:channel``, for messages.
+        drop_echoes: the interface hands this bus's own frames back (:data:`ECHOING_INTERFACES`); the port then
+            drops, for every frame it sent, the first received frame with the same identifier, format and data.
+            That cannot swallow another node's frame as long as each identifier has a single sender (as in any CAN
+            design); :func:`open_bus` sets it.
+
+    Attributes:
+        frames_sent: frames sent, per identifier.
+        frames_received: frames received, per identifier (error frames excluded).
+        error_frames: error frames received.
+        echoes_dropped: own frames handed back by the interface and dropped (``drop_echoes``).
+    """
+
+    def __init__(
+        self, bus: can.BusABC, *, log_path: Path | None = None, channel: str | None = None, description: str = "",
+        drop_echoes: bool = False,
+    ) -> None:
+        self._bus = bus
+        self.channel = channel
+        self.description = description or str(bus.channel_info)
+        self.log_path = Path(log_path) if log_path is not None else None
+        self._writer = _open_writer(self.log_path) if self.log_path is not None else None
+        self.frames_sent: Counter[int] = Counter()
+        self.frames_received: Counter[int] = Counter()
+        self.error_frames = 0
+        self.echoes_dropped = 0
+        self._drop_echoes = drop_echoes
+        self._pending: deque[tuple[int, bool, bytes]] = deque()
+        self._pending_count: Counter[tuple[int, bool, bytes]] = Counter()
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        """The port (and its bus) is closed."""
+        return self._closed
+
+    def _log(self, msg: can.Message) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.on_message_received(msg)
+        except Exception as exc:
+            raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+
+    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> Frame:
+        """Send one classical CAN data frame; returns it as sent (time stamp: ``time.time()``, s).
+
+        Raises:
+            BusError: the port is closed, the frame is invalid (identifier range, more than 8 bytes) or the
+                interface refused it (transmit buffer full, bus off, ...).
+        """
+        if self._closed:
+            raise BusError(f"CAN bus {self.description}: send on a closed port")
+        if len(data) > 8 or not 0 <= arbitration_id <= (0x1FFFFFFF if is_extended_id else 0x7FF):
+            raise BusError(f"CAN bus {self.description}: invalid frame ID 0x{arbitration_id:X} with "
+                           f"{len(data)} bytes (classical CAN: 11/29-bit ID, at most 8 bytes)")
+        msg = can.Message(
+            timestamp=time.time(), arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
+            is_rx=False, channel=self.channel, check=False,
+        )
+        try:
+            self._bus.send(msg)
+        except can.CanError as exc:
+            raise BusError(f"CAN bus {self.description}: send 0x{arbitration_id:X} failed: {_one_line(exc)}") \
+                from None
+        self.frames_sent[arbitration_id] += 1
+        if self._drop_echoes:
+            key = (arbitration_id, is_extended_id, bytes(data))
+            self._pending.append(key)
+            self._pending_count[key] += 1
+            if len(self._pending) > MAX_PENDING_ECHOES:
+                self._forget(self._pending.popleft())
+        self._log(msg)
+        return _to_frame(msg)
+
+    def _forget(self, key: tuple[int, bool, bytes]) -> None:
+        self._pending_count[key] -= 1
+        if not self._pending_count[key]:
+            del self._pending_count[key]
+
+    def _is_echo(self, msg: can.Message) -> bool:
+        key = (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+        if key not in self._pending_count:
+            return False
+        self._pending.remove(key)  # the oldest occurrence
+        self._forget(key)
+        self.echoes_dropped += 1
+        return True
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        """The next received frame, waiting up to ``timeout_s`` (s; 0 = poll, None = forever); None on timeout.
+
+        Raises:
+            BusError: the port is closed or the interface failed.
+        """
+        if self._closed:
+            raise BusError(f"CAN bus {self.description}: receive on a closed port")
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            try:
+                msg = self._bus.recv(timeout_s)
+            except can.CanError as exc:
+                raise BusError(f"CAN bus {self.description}: receive failed: {_one_line(exc)}") from None
+            if msg is None:
+                return None
+            if not (self._pending_count and not msg.is_error_frame and self._is_echo(msg)):
+                break
+            if deadline is not None:  # an echo is not a frame: keep waiting for the rest of the timeout
+                timeout_s = max(0.0, deadline - time.monotonic())
+        if msg.is_error_frame:
+            self.error_frames += 1
+        else:
+            self.frames_received[msg.arbitration_id] += 1
+        self._log(msg)
+        return _to_frame(msg)
+
+    def close(self) -> None:
+        """Flush and close the log, shut the bus down. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._writer is not None:
+                self._writer.stop()
+        except Exception as exc:
+            raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
+        finally:
+            self._bus.shutdown()
+
+    def __enter__(self) -> Port:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"Port({self.description}, {state}, sent={sum(self.frames_sent.values())}, " \
+               f"received={sum(self.frames_received.values())})"
+
+
+def read_log(path: Path) -> Iterator[Frame]:
+    """The frames of a CAN log file, in file order; the format follows the suffix (``.log``, ``.asc``, ...).
+
+    Raises:
+        LogFormatError: unknown suffix, missing file or a malformed entry (raised while iterating).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in MESSAGE_READERS and suffix != ".gz":
+        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r} "
+                             f"(known: {', '.join(sorted(MESSAGE_READERS))})")
+    if not path.is_file():
+        raise LogFormatError(f"{path}: no such file")
+    return _iter_log(path)
+
+
+def _iter_log(path: Path) -> Iterator[Frame]:
+    try:
+        reader = can.LogReader(path)
+    except Exception as exc:
+        raise LogFormatError(f"{path}: cannot read CAN log: {_one_line(exc)}") from None
+    with reader:
+        try:
+            for msg in reader:
+                yield _to_frame(msg)
+        except Exception as exc:  # readers raise ValueError, IndexError, struct.error, ... on malformed entries
+            raise LogFormatError(f"{path}: malformed CAN log: {_one_line(exc)}") from None
