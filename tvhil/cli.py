@@ -23,7 +23,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tvhil.commands.sim", "run the simulated vehicle on a CAN bus"),
     "run": ("tvhil.commands.run", "run the torque-vectoring controller on a CAN bus"),
     "demo": ("tvhil.commands.demo", "simulated car and controller over CAN: run a maneuver and summarise"),
-    "bench": ("tvhil.commands.bench", "benchmarks: plant, controller, codec"),
+    "bench": ("tvhil.commands.bench", "benchmarks: plant, controller, codec, bus loops"),
+    "eval": ("tvhil.commands.eval", "run the maneuver suite per controller and write a KPI report"),
+    "replay": ("tvhil.commands.replay", "run the controller open loop on a recorded CAN log"),
+    "sweep": ("tvhil.commands.sweep", "tune and validate over a matrix of conditions"),
 }
 
 

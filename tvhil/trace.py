@@ -40,6 +40,19 @@ class Trace:
     def __contains__(self, column: object) -> bool:
         return column in self._index
 
+    @classmethod
+    def read_csv(cls, path: Path) -> "Trace":
+        """A trace written by :meth:`write` as CSV (floats round-trip exactly)."""
+        try:
+            with open(path, newline="") as fh:
+                reader = csv.reader(fh)
+                tr = cls(next(reader))
+                for row in reader:
+                    tr.append(tuple(float(x) for x in row))
+        except (OSError, StopIteration, ValueError) as exc:
+            raise UsageError(f"{path}: not a tvhil trace CSV: {exc}") from None
+        return tr
+
     def write(self, path: Path) -> None:
         """Write as CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow)."""
         suffix = path.suffix.lower()

@@ -41,6 +41,8 @@ def add_controller_options(parser: argparse.ArgumentParser, default: str = "lqr"
     """``--controller off|lqr`` and ``--controller-config FILE``."""
     parser.add_argument("--controller", default=default, metavar="NAME", help=f"{' | '.join(CONTROLLERS)} (default {default})")
     parser.add_argument("--controller-config", type=Path, default=None, metavar="FILE", help="controller TOML (default: shipped)")
+    parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
+                        help="friction the controller assumes (default: the simulated road's lowest mu; for `run`: its config)")
 
 
 def vehicle_from(args: argparse.Namespace) -> VehicleParams:
@@ -50,9 +52,10 @@ def vehicle_from(args: argparse.Namespace) -> VehicleParams:
 
 
 def make_controller(
-    name: str, params: VehicleParams, config_path: Path | None = None, dt_s: float = 0.01
+    name: str, params: VehicleParams, config_path: Path | None = None, dt_s: float = 0.01, mu: float | None = None
 ) -> Controller:
-    """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds."""
+    """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds; ``mu`` overrides the
+    friction coefficient the controller assumes (default: its configuration's)."""
     if name == "off":
         return EqualSplit(params)
     if name == "lqr":
@@ -60,7 +63,7 @@ def make_controller(
         from tvhil.control.controller import TorqueVectoringController
 
         cfg = load_controller_config(config_path)
-        return TorqueVectoringController(params, cfg, dt_s=dt_s)
+        return TorqueVectoringController(params, cfg, dt_s=dt_s, mu=mu)
     raise UsageError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 

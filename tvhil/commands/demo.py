@@ -46,7 +46,8 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
 
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
-    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period)
+    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period,
+                                 mu=args.controller_mu or sc.mu.min())
     stop = stop_on_signals()
     link = run_in_process(sc, controller, lockstep=args.lockstep, period_s=args.period, log_path=args.log,
                           should_stop=stop.is_set)
@@ -55,11 +56,11 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
         car.trace.write(args.out)
     vs = link.vehicle.summary()
     vs["sim_time_s"] = car.t_s
-    return vs, link.controller.summary(), car
+    return vs, link.controller.summary(), car.trace
 
 
 def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
-    import csv
+    from tvhil.trace import Trace
 
     tmp = Path(tempfile.mkdtemp(prefix="tvhil-demo-"))
     bus = ["--interface", args.interface] + (["--channel", args.channel] if args.channel else [])
@@ -67,7 +68,12 @@ def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
     mode = ["--lockstep" if args.lockstep else "--realtime", "--period", str(args.period)]
     exe = [sys.executable, "-m", "tvhil.cli"]
     vehicle = ["--vehicle", str(args.vehicle)] if args.vehicle else []
-    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--summary-json", str(tmp / "tvc.json")]
+    from sim.scenario import Scenario
+
+    sc = Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    ctrl_mu = args.controller_mu or sc.mu.min()
+    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--controller-mu", str(ctrl_mu),
+                      "--summary-json", str(tmp / "tvc.json")]
     if args.controller_config:
         ctrl_cmd += ["--controller-config", str(args.controller_config)]
     trace = args.out or tmp / "truth.csv"
@@ -97,28 +103,31 @@ def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
 
     vs = json.loads((tmp / "vehicle.json").read_text())
     cs = json.loads((tmp / "tvc.json").read_text())
-    with open(trace) as fh:
-        rows = list(csv.DictReader(fh))
-    return vs, cs, rows
+    return vs, cs, Trace.read_csv(trace)
 
 
-def _kpis_from_car(car: Any) -> dict[str, float]:
-    if isinstance(car, list):  # rows of the CSV written by the other process
-        def col(name: str) -> list[float]:
-            return [float(r[name]) for r in car]
-    else:
-        def col(name: str) -> list[float]:
-            return list(car.trace[name])
-    r = col("r_rps")
-    beta = col("beta_rad")
-    ay = col("ay_mps2")
-    vx = col("vx_mps")
-    return {
-        "peak_yaw_rate_degps": math.degrees(max(abs(x) for x in r)),
-        "peak_sideslip_deg": math.degrees(max(abs(x) for x in beta)),
-        "peak_lateral_accel_mps2": max(abs(x) for x in ay),
-        "final_speed_kph": vx[-1] * 3.6,
-    }
+def _kpis(args: argparse.Namespace, trace: Any) -> dict[str, Any]:
+    from sim.evaluate import Case, trace_kpis
+    from sim.scenario import Scenario
+
+    params = vehicle_from(args)
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    return trace_kpis(params, Case(args.maneuver, sc.mu.min(), args.controller, args.speed), trace, sc.maneuver)
+
+
+def _kpi_line(k: dict[str, Any]) -> str:
+    parts = [
+        f"yaw-rate RMS error {k['yaw_rate_rms_error_degps']:.2f} deg/s",
+        f"peak sideslip {k['peak_sideslip_deg']:.2f} deg",
+        f"peak a_y {k['peak_lateral_accel_mps2']:.2f} m/s^2",
+        f"final speed {k['final_speed_kph']:.1f} km/h",
+    ]
+    f = k.get("fmvss126")
+    if f:
+        verdict = "pass" if f["pass_stability"] and f["pass_responsiveness"] else "FAIL"
+        parts.append(f"FMVSS 126 {verdict} (ratios {f['ratio_1s']:.2f} / {f['ratio_1_75s']:.2f}, "
+                     f"lateral {f['lateral_displacement_m']:.2f} m)")
+    return ", ".join(parts)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -132,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             args.channel = "vcan0"
         where = f"two OS processes over {args.interface}" + (f" channel {args.channel}" if args.channel else "")
         vs, cs, car = _two_processes(args)
-    kpis = _kpis_from_car(car)
+    kpis = _kpis(args, car)
     from tvhil.linkreport import format_frames_table
 
     mode = "lockstep" if args.lockstep else "real time"
@@ -150,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
           f"controller safe-state entries {cs['degraded_events']}")
     st = cs["step_time"]
     print(f"  controller step time p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
-    print("  KPIs: " + ", ".join(f"{k} {v:.2f}" for k, v in kpis.items()))
+    print("  KPIs: " + _kpi_line(kpis))
     write_json(args.summary_json, {"vehicle": vs, "controller": cs, "kpis": kpis})
     if vs["fallback_events"] and args.lockstep:
         raise UsageError("the inverters fell back during a lockstep run: the controller did not answer")

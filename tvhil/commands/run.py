@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from tvhil.transport import open_bus
 
     params = vehicle_from(args)
-    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period)
+    controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period, mu=args.controller_mu)
     codec = Codec()
     stop = stop_on_signals()
     cfg = NodeConfig(period_s=args.period, lockstep=args.lockstep, recover_after_cycles=args.recover_after)
