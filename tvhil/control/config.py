@@ -1,0 +1,285 @@
+"""Controller configuration: a frozen, validated record loaded from TOML (SI units; the key names carry the unit).
+
+The shipped default is ``tvhil/data/controller.toml`` (every number there is commented with its reason). A user
+file is optional and only needs the keys it changes: it is laid over the default, table by table. Dotted
+``overrides`` (``{"reference.mu": 0.6, "dt_s": 0.001}``) are laid over both, e.g. for a per-run friction value.
+Every bad key raises one :class:`~tvhil.errors.ConfigError` naming the key and the file it came from.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any, Mapping
+
+from tvhil.errors import ConfigError
+from tvhil.tomlconf import Section, load_toml
+
+
+@dataclass(frozen=True)
+class ActivationConfig:
+    """Speed hysteresis: active once vx >= on_speed_mps, inactive once vx < off_speed_mps."""
+
+    on_speed_mps: float
+    off_speed_mps: float
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx;
+    first-order steering filter with time constant steer_filter_tau_s; mu is the controller's assumed friction."""
+
+    target_understeer_ratio: float
+    friction_fraction: float
+    mu: float
+    steer_filter_tau_s: float
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Lateral Kalman filter noise (see :mod:`tvhil.control.estimator`) and the speed cross-check."""
+
+    min_speed_mps: float
+    q_vy_m2ps3: float
+    q_r_rad2ps3: float
+    yaw_rate_std_rps: float
+    ay_std_mps2: float
+    vy0_std_mps: float
+    r0_std_rps: float
+    speed_tol_abs_mps: float
+    speed_tol_rel: float
+    saturating_tyres: bool
+    saturation_accel_fraction: float
+
+
+@dataclass(frozen=True)
+class LqrConfig:
+    """Bryson weights of the LQR, its speed grid and the anti-windup."""
+
+    vy_err_mps: float
+    r_err_rps: float
+    int_err_rad: float
+    mz_scale_nm: float
+    grid_min_mps: float
+    grid_max_mps: float
+    grid_step_mps: float
+    antiwindup_time_s: float
+
+
+@dataclass(frozen=True)
+class YawMomentConfig:
+    """Total yaw-moment clip and the sideslip limiter (beta_limit_deg_per_mu * mu beyond the reference sideslip)."""
+
+    mz_max_nm: float
+    beta_limit_deg_per_mu: float
+    beta_gain_nm_per_rad: float
+    limiter_weight_gain: float
+
+
+@dataclass(frozen=True)
+class OsqpConfig:
+    """OSQP settings for the allocator's scaled problem."""
+
+    eps_abs: float
+    eps_rel: float
+    max_iter: int
+    check_termination: int
+    rho: float
+    adaptive_rho_interval: int
+
+
+@dataclass(frozen=True)
+class AllocationConfig:
+    """Allocator weights ((N m)^-2), the power-limit speed floor, saturation and fault thresholds."""
+
+    backend: str
+    w_mz: float
+    w_tsum: float
+    w_dt: float
+    omega_min_radps: float
+    lateral_budget_fraction: float
+    saturation_tol_nm: float
+    fault_after_s: float
+    osqp: OsqpConfig
+
+
+@dataclass(frozen=True)
+class DegradedConfig:
+    """Invalid inputs: the yaw moment ramps to zero at mz_ramp_nmps."""
+
+    mz_ramp_nmps: float
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything the torque-vectoring controller is tuned by. ``source`` names the file(s) it came from."""
+
+    dt_s: float
+    activation: ActivationConfig
+    reference: ReferenceConfig
+    estimator: EstimatorConfig
+    lqr: LqrConfig
+    yaw_moment: YawMomentConfig
+    allocation: AllocationConfig
+    degraded: DegradedConfig
+    source: str = field(default="", compare=False)
+    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "ControllerConfig":
+        """A copy with dotted keys replaced (``{"reference.mu": 0.5}``), validated again."""
+        data = _apply_dotted(copy.deepcopy(dict(self.raw)), overrides, "overrides")
+        return _parse(data, f"overrides on {self.source}")
+
+    def with_mu(self, mu: float) -> "ControllerConfig":
+        """A copy with the assumed friction coefficient ``reference.mu`` replaced."""
+        return self.with_overrides({"reference.mu": mu})
+
+
+def default_controller_path() -> Path:
+    """The shipped controller configuration."""
+    return Path(str(files("tvhil") / "data" / "controller.toml"))
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    for k, v in top.items():
+        if isinstance(v, Mapping) and isinstance(base.get(k), dict):
+            base[k] = _merge(base[k], v)
+        else:
+            base[k] = copy.deepcopy(v)
+    return base
+
+
+def _apply_dotted(data: dict[str, Any], overrides: Mapping[str, Any], where: str) -> dict[str, Any]:
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = data
+        for part in parts[:-1]:
+            nxt = node.get(part)
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"{where}: unknown key '{key}'")
+            node = nxt
+        if parts[-1] not in node:
+            raise ConfigError(f"{where}: unknown key '{key}'")
+        node[parts[-1]] = value
+    return data
+
+
+def _fail(where: str, key: str, value: object, why: str) -> ConfigError:
+    return ConfigError(f"{where}: key '{key}' = {value!r} {why}")
+
+
+def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
+    root = Section(data, where)
+    dt = root.number("dt_s", gt=0.0, le=0.1)
+    act = root.table("activation")
+    ref = root.table("reference")
+    est = root.table("estimator")
+    lqr = root.table("lqr")
+    ym = root.table("yaw_moment")
+    alloc = root.table("allocation")
+    osq = alloc.table("osqp")
+    deg = root.table("degraded")
+    activation = ActivationConfig(
+        on_speed_mps=act.number("on_speed_mps", gt=0.0, lt=100.0),
+        off_speed_mps=act.number("off_speed_mps", gt=0.0, lt=100.0),
+    )
+    reference = ReferenceConfig(
+        target_understeer_ratio=ref.number("target_understeer_ratio", ge=0.0, le=2.0),
+        friction_fraction=ref.number("friction_fraction", gt=0.0, le=1.0),
+        mu=ref.number("mu", gt=0.0, le=2.0),
+        steer_filter_tau_s=ref.number("steer_filter_tau_s", ge=0.0, lt=1.0),
+    )
+    estimator = EstimatorConfig(
+        min_speed_mps=est.number("min_speed_mps", gt=0.0),
+        q_vy_m2ps3=est.number("q_vy_m2ps3", gt=0.0),
+        q_r_rad2ps3=est.number("q_r_rad2ps3", gt=0.0),
+        yaw_rate_std_rps=est.number("yaw_rate_std_rps", gt=0.0),
+        ay_std_mps2=est.number("ay_std_mps2", gt=0.0),
+        vy0_std_mps=est.number("vy0_std_mps", gt=0.0),
+        r0_std_rps=est.number("r0_std_rps", gt=0.0),
+        speed_tol_abs_mps=est.number("speed_tol_abs_mps", gt=0.0),
+        speed_tol_rel=est.number("speed_tol_rel", gt=0.0, lt=1.0),
+        saturating_tyres=est.boolean("saturating_tyres"),
+        saturation_accel_fraction=est.number("saturation_accel_fraction", ge=0.0, le=1.0),
+    )
+    lqr_c = LqrConfig(
+        vy_err_mps=lqr.number("vy_err_mps", gt=0.0),
+        r_err_rps=lqr.number("r_err_rps", gt=0.0),
+        int_err_rad=lqr.number("int_err_rad", gt=0.0),
+        mz_scale_nm=lqr.number("mz_scale_nm", gt=0.0),
+        grid_min_mps=lqr.number("grid_min_mps", gt=0.0),
+        grid_max_mps=lqr.number("grid_max_mps", gt=0.0, le=150.0),
+        grid_step_mps=lqr.number("grid_step_mps", gt=0.0),
+        antiwindup_time_s=lqr.number("antiwindup_time_s", gt=0.0),
+    )
+    yaw = YawMomentConfig(
+        mz_max_nm=ym.number("mz_max_nm", gt=0.0),
+        beta_limit_deg_per_mu=ym.number("beta_limit_deg_per_mu", gt=0.0, lt=45.0),
+        beta_gain_nm_per_rad=ym.number("beta_gain_nm_per_rad", ge=0.0),
+        limiter_weight_gain=ym.number("limiter_weight_gain", ge=1.0, le=1e4),
+    )
+    osqp_c = OsqpConfig(
+        eps_abs=osq.number("eps_abs", gt=0.0, lt=1e-2),
+        eps_rel=osq.number("eps_rel", ge=0.0, lt=1e-2),
+        max_iter=osq.integer("max_iter", ge=10, le=100000),
+        check_termination=osq.integer("check_termination", ge=1, le=1000),
+        rho=osq.number("rho", gt=0.0),
+        adaptive_rho_interval=osq.integer("adaptive_rho_interval", ge=0, le=100000),
+    )
+    allocation = AllocationConfig(
+        backend=alloc.string("backend", choices=("osqp", "exact")),
+        w_mz=alloc.number("w_mz", gt=0.0),
+        w_tsum=alloc.number("w_tsum", gt=0.0),
+        w_dt=alloc.number("w_dt", ge=0.0),
+        omega_min_radps=alloc.number("omega_min_radps", gt=0.0),
+        lateral_budget_fraction=alloc.number("lateral_budget_fraction", gt=0.0, le=1.0),
+        saturation_tol_nm=alloc.number("saturation_tol_nm", gt=0.0),
+        fault_after_s=alloc.number("fault_after_s", gt=0.0, le=10.0),
+        osqp=osqp_c,
+    )
+    degraded = DegradedConfig(mz_ramp_nmps=deg.number("mz_ramp_nmps", gt=0.0))
+    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, root):
+        sec.finish()
+    # cross-key checks
+    if activation.off_speed_mps >= activation.on_speed_mps:
+        raise _fail(where, "activation.off_speed_mps", activation.off_speed_mps,
+                    f"must be below activation.on_speed_mps = {activation.on_speed_mps} (hysteresis)")
+    if estimator.min_speed_mps > activation.off_speed_mps:
+        raise _fail(where, "estimator.min_speed_mps", estimator.min_speed_mps,
+                    f"must not exceed activation.off_speed_mps = {activation.off_speed_mps} (the filter must run whenever the controller is active)")
+    if lqr_c.grid_max_mps <= lqr_c.grid_min_mps:
+        raise _fail(where, "lqr.grid_max_mps", lqr_c.grid_max_mps, f"must exceed lqr.grid_min_mps = {lqr_c.grid_min_mps}")
+    if lqr_c.grid_min_mps > activation.off_speed_mps:
+        raise _fail(where, "lqr.grid_min_mps", lqr_c.grid_min_mps,
+                    f"must not exceed activation.off_speed_mps = {activation.off_speed_mps} (gains are needed wherever the controller is active)")
+    if lqr_c.grid_step_mps > lqr_c.grid_max_mps - lqr_c.grid_min_mps:
+        raise _fail(where, "lqr.grid_step_mps", lqr_c.grid_step_mps, "is larger than the grid span")
+    if not math.isfinite(dt):
+        raise _fail(where, "dt_s", dt, "must be finite")
+    return ControllerConfig(
+        dt_s=dt, activation=activation, reference=reference, estimator=estimator, lqr=lqr_c, yaw_moment=yaw,
+        allocation=allocation, degraded=degraded, source=where, raw=data,
+    )
+
+
+def load_controller_config(path: Path | str | None = None, overrides: Mapping[str, Any] | None = None) -> ControllerConfig:
+    """The shipped default, with the user file ``path`` (optional, partial) and dotted ``overrides`` laid over it.
+
+    Raises:
+        ConfigError: naming the file and the key, for an unknown key, a wrong type, a value out of its physical
+            range, or an impossible combination (e.g. off-speed >= on-speed).
+    """
+    default = default_controller_path()
+    data = load_toml(default)
+    where = str(default)
+    if path is not None:
+        user = Path(path)
+        data = _merge(data, load_toml(user))
+        where = str(user)
+    cfg = _parse(data, where)
+    if overrides:
+        cfg = cfg.with_overrides(overrides)
+    return cfg

@@ -1,0 +1,406 @@
+"""The torque-vectoring controller ("lqr"): reference, estimation, yaw-moment demand and OSQP allocation.
+
+One :meth:`TorqueVectoringController.step` per control period (``config.dt_s``)::
+
+    inputs --> delta = steering-wheel angle / steering ratio
+           --> vx (speed signal, cross-checked with the undriven front wheels)
+           --> Kalman filter [vy, r] on the linear model at vx (exact ZOH), measurements r, a_y
+           --> normal loads from a_x, a_y; lateral tyre forces from the estimated slip angles
+           --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed)
+           --> M_z = M_ff (steady state of the linear model at r_ref)
+                   - K(vx) [vy - vy_ss, r - r_ref, integral(r - r_ref)]     (gain-scheduled LQR)
+                   + sideslip limiter, clipped to +-mz_max
+           --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/rate bounds
+           --> anti-windup: conditional integration + back-calculation of the integral part
+
+Modes (:class:`~tvhil.signals.Mode`), first match wins:
+
+* OFF: ``tv_enable`` false. Equal split of T_sum.
+* DEGRADED: ``valid`` false, a non-finite or implausible input (Fault.INPUT_RANGE), or the speed signal disagrees
+  with the front wheels (also INPUT_RANGE). The last torque difference ramps to zero at ``degraded.mz_ramp_nmps``;
+  T_sum is the input's if finite, else the last command's. ``valid`` = false alone sets no fault bit here: the node
+  that decoded the frames knows whether it was a timeout or an E2E failure and sets INPUT_TIMEOUT / INPUT_E2E.
+* INACTIVE: below the speed hysteresis (on >= 5 m/s, off < 3 m/s by default). Equal split.
+* FAULT: ACTIVE, but the solver has fallen back for ``allocation.fault_after_s`` in a row. Fallback output.
+* ACTIVE: torque vectoring.
+
+Every output (all modes) is clipped to the motor limits and rate-limited from the last command at the motor's slew
+rate (bumpless transfer between modes); the integrator is reset whenever the mode is not ACTIVE/FAULT.
+The estimator keeps running in OFF and INACTIVE (whenever inputs are usable) so it has converged on activation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from tvhil.control.allocation import AllocationResult, AllocationWeights, TorqueAllocator
+from tvhil.control.config import ControllerConfig, load_controller_config
+from tvhil.control.estimator import KalmanNoise, LateralKalmanFilter, estimate_speed
+from tvhil.control.loads import WheelBounds, lateral_forces, normal_loads, slip_angles, torque_bounds
+from tvhil.control.lqr import LqrSchedule, LqrWeights, build_schedule, speed_grid
+from tvhil.control.qp import SolverCode
+from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference
+from tvhil.control.solver import OsqpSettings
+from tvhil.errors import ConfigError
+from tvhil.params import VehicleParams
+from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
+
+#: plausibility limits of the decoded inputs (beyond them: Fault.INPUT_RANGE, mode DEGRADED)
+MAX_SPEED_MPS = 100.0
+MIN_SPEED_MPS = -10.0
+MAX_YAW_RATE_RPS = 3.0
+MAX_ACCEL_MPS2 = 30.0
+STEER_MARGIN = 1.1          # times the steering lock
+TORQUE_SUM_MARGIN = 1.5     # times the two motors' peak traction torque
+
+_ACTIVE_LIKE = (Mode.ACTIVE, Mode.FAULT)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+class TorqueVectoringController:
+    """The LQR + OSQP torque-vectoring controller (``name = "lqr"``); see the module docstring.
+
+    Args:
+        params: vehicle parameters (the controller's model of the car).
+        config: controller configuration (default: the shipped ``tvhil/data/controller.toml``).
+        mu: the assumed friction coefficient for this run; overrides ``config.reference.mu``.
+        dt_s: control period, s; overrides ``config.dt_s``.
+
+    Raises:
+        ConfigError: if the weights break the priority rule (w_mz c^2 > w_tsum) or a value is impossible.
+        SolverError: if a Riccati equation or the OSQP setup fails.
+    """
+
+    name = "lqr"
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        config: ControllerConfig | None = None,
+        *,
+        mu: float | None = None,
+        dt_s: float | None = None,
+    ) -> None:
+        cfg = config if config is not None else load_controller_config()
+        over: dict[str, float] = {}
+        if mu is not None:
+            over["reference.mu"] = mu
+        if dt_s is not None:
+            over["dt_s"] = dt_s
+        if over:
+            cfg = cfg.with_overrides(over)
+        self.params = params
+        self.config = cfg
+        self.dt_s = cfg.dt_s
+        self.mu = cfg.reference.mu
+        self.c = params.track_rear_m / (2.0 * params.rolling_radius_m)
+        al = cfg.allocation
+        if not al.w_mz * self.c * self.c > al.w_tsum:
+            raise ConfigError(
+                f"{cfg.source}: key 'allocation.w_mz' = {al.w_mz} breaks the priority rule w_mz (t_r/2r_e)^2 > w_tsum "
+                f"({al.w_mz * self.c * self.c:g} <= {al.w_tsum:g}): the yaw moment must win over T_sum"
+            )
+        lq = cfg.lqr
+        self.schedule: LqrSchedule = build_schedule(
+            params, self.dt_s, LqrWeights(lq.vy_err_mps, lq.r_err_rps, lq.int_err_rad, lq.mz_scale_nm),
+            speed_grid(lq.grid_min_mps, lq.grid_max_mps, lq.grid_step_mps),
+        )
+        rc = cfg.reference
+        self.reference = YawReference(params, rc.target_understeer_ratio * params.understeer_gradient, rc.friction_fraction)
+        self._steer_filter = FirstOrderLowPass(rc.steer_filter_tau_s, self.dt_s)
+        self._hyst = ActivationHysteresis(cfg.activation.on_speed_mps, cfg.activation.off_speed_mps)
+        es = cfg.estimator
+        self.kf = LateralKalmanFilter(
+            params,
+            KalmanNoise(es.q_vy_m2ps3, es.q_r_rad2ps3, es.yaw_rate_std_rps, es.ay_std_mps2, es.vy0_std_mps, es.r0_std_rps),
+            self.dt_s,
+            es.min_speed_mps,
+            saturating=es.saturating_tyres,
+            saturation_accel_fraction=es.saturation_accel_fraction,
+        )
+        os_ = al.osqp
+        self.allocator = TorqueAllocator(
+            params,
+            AllocationWeights(al.w_mz, al.w_tsum, al.w_dt),
+            OsqpSettings(
+                eps_abs=os_.eps_abs, eps_rel=os_.eps_rel, max_iter=os_.max_iter,
+                check_termination=os_.check_termination, rho=os_.rho, adaptive_rho=True,
+                adaptive_rho_interval=os_.adaptive_rho_interval,
+            ),
+            backend=al.backend,
+        )
+        self._fault_cycles = max(1, int(math.ceil(al.fault_after_s / self.dt_s - 1e-9)))
+        self._steer_max_rad = math.radians(params.max_steer_wheel_deg)
+        self._kin_beta = params.lr_m / params.wheelbase_m
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget all internal state (filters, integrator, last command, counters)."""
+        self._steer_filter.reset()
+        self._hyst.reset()
+        self.kf.reset()
+        self.allocator.set_mz_weight_gain(1.0)
+        self._integ = 0.0
+        self._t_last = (0.0, 0.0)
+        self._mz_prev = 0.0
+        self._delta_prev = 0.0
+        self._fallback_count = 0
+        self._consecutive_fallbacks = 0
+        self._mode = Mode.OFF
+        self._last_bounds: WheelBounds | None = None
+
+    def set_mu(self, mu: float) -> None:
+        """Change the assumed friction coefficient from the next step on (0 < mu <= 2)."""
+        if not (0.0 < mu <= 2.0):
+            raise ConfigError(f"assumed friction mu = {mu!r} is not physical (must be > 0 and <= 2)")
+        self.mu = mu
+
+    @property
+    def last_command_nm(self) -> tuple[float, float]:
+        """The last (T_RL, T_RR) command, N m (the rate limit's and the allocator's T_last)."""
+        return self._t_last
+
+    @property
+    def fallback_count(self) -> int:
+        """Solver fallbacks since the last reset."""
+        return self._fallback_count
+
+    # ------------------------------------------------------------------ helpers
+    def _rate_limited(self, t_rl: float, t_rr: float) -> tuple[float, float]:
+        mot = self.params.motor
+        step = mot.torque_rate_limit_nmps * self.dt_s
+        lo, hi = -mot.peak_regen_torque_nm, mot.peak_traction_torque_nm
+        a = _clip(_clip(t_rl, self._t_last[0] - step, self._t_last[0] + step), lo, hi)
+        b = _clip(_clip(t_rr, self._t_last[1] - step, self._t_last[1] + step), lo, hi)
+        return a, b
+
+    def _inputs_plausible(self, u: VehicleInputs) -> bool:
+        p = self.params
+        vals = (u.steer_wheel_rad, u.vx_mps, u.yaw_rate_rps, u.ax_mps2, u.ay_mps2, u.torque_sum_nm)
+        for v in vals:
+            if not math.isfinite(v):
+                return False
+        return (
+            MIN_SPEED_MPS <= u.vx_mps <= MAX_SPEED_MPS
+            and abs(u.yaw_rate_rps) <= MAX_YAW_RATE_RPS
+            and abs(u.ax_mps2) <= MAX_ACCEL_MPS2
+            and abs(u.ay_mps2) <= MAX_ACCEL_MPS2
+            and abs(u.steer_wheel_rad) <= STEER_MARGIN * self._steer_max_rad
+            and abs(u.torque_sum_nm) <= TORQUE_SUM_MARGIN * 2.0 * p.motor.peak_traction_torque_nm
+        )
+
+    # ------------------------------------------------------------------ the step
+    def step(self, inputs: VehicleInputs) -> ControllerOutput:
+        """Compute this cycle's wheel torques (N m at the wheel) and the full status record."""
+        t0 = time.perf_counter_ns()
+        p = self.params
+        cfg = self.config
+        dt = self.dt_s
+        mu = self.mu
+        st = ControllerStatus()
+        extra = st.extra
+        faults = 0
+
+        plausible = self._inputs_plausible(inputs)
+        delta = inputs.steer_wheel_rad / p.steering_ratio if plausible else self._delta_prev
+        r_meas = inputs.yaw_rate_rps
+        ws = inputs.wheel_speeds_mps
+        speed_ok = False
+        vx = math.nan
+        if plausible:
+            es = cfg.estimator
+            spd = estimate_speed(inputs.vx_mps, ws, delta, r_meas, p.lf_m, es.speed_tol_abs_mps, es.speed_tol_rel)
+            vx = spd.vx_mps
+            speed_ok = spd.plausible
+            extra["vx_front_mps"] = spd.vx_front_mps
+        if not (plausible and speed_ok):
+            faults |= 1 << Fault.INPUT_RANGE
+        usable = inputs.valid and plausible and speed_ok
+
+        # ---- mode
+        if usable:
+            active_speed = self._hyst.update(vx)
+        else:
+            active_speed = self._hyst.active
+        if not inputs.tv_enable:
+            mode = Mode.OFF
+        elif not usable:
+            mode = Mode.DEGRADED
+        elif not active_speed:
+            mode = Mode.INACTIVE
+        else:
+            mode = Mode.ACTIVE
+
+        tsum = inputs.torque_sum_nm if math.isfinite(inputs.torque_sum_nm) else self._t_last[0] + self._t_last[1]
+        st.delta_rad = delta
+        st.solver_status = int(SolverCode.NOT_RUN)
+        st.vy_est_mps = self.kf.vy
+        r_ref = 0.0
+        delta_ff = 0.0
+        bounds = self._last_bounds
+
+        if usable:
+            # ---- estimation (runs in every usable mode)
+            fz = normal_loads(p, vx, inputs.ax_mps2, inputs.ay_mps2)
+            re = p.rolling_radius_m
+            vy, _r_est = self.kf.step(
+                vx, r_meas, inputs.ay_mps2, delta, self._mz_prev, self._delta_prev, fz,
+                (self._t_last[0] / re, self._t_last[1] / re), mu, math.hypot(inputs.ax_mps2, inputs.ay_mps2),
+            )
+            alphas = slip_angles(p, vx, vy, r_meas, delta)
+            fy = lateral_forces(p, alphas, fz, mu)
+            bounds = torque_bounds(p, (ws[2], ws[3]), (fz[2], fz[3]), (fy[2], fy[3]), mu, self._t_last, dt,
+                                   cfg.allocation.omega_min_radps, cfg.allocation.lateral_budget_fraction)
+            self._last_bounds = bounds
+            st.vy_est_mps = vy
+            st.beta_est_rad = math.atan2(vy, vx) if vx > 0.0 else 0.0
+            st.fz_est_n = fz
+            st.fy_est_n = fy
+            motor_side = bounds.motor_hi if tsum >= 0.0 else bounds.motor_lo
+            st.motor_bound_nm = motor_side
+            st.power_bound_nm = bounds.power
+            st.friction_bound_nm = bounds.friction
+            st.t_min_nm = bounds.t_min
+            st.t_max_nm = bounds.t_max
+            extra["vx_est_mps"] = vx
+            extra["vy_std_mps"] = self.kf.vy_std_mps
+            extra["rate_reconciled"] = float(bounds.rate_reconciled[0] or bounds.rate_reconciled[1])
+            # ---- reference (filter runs in every usable mode)
+            delta_f = self._steer_filter.step(delta)
+            extra["delta_filtered_rad"] = delta_f
+            if vx > 0.0:
+                r_ref, delta_ff, saturated = self.reference.reference(vx, delta_f, mu)
+                st.r_ref_rps = r_ref
+                extra["r_ref_saturated"] = float(saturated)
+
+        if mode is Mode.ACTIVE and bounds is not None:
+            t_rl, t_rr, mode, faults = self._active(st, vx, r_meas, r_ref, delta_ff, tsum, bounds, faults)
+        else:
+            if mode is Mode.ACTIVE:  # unreachable: ACTIVE implies usable inputs, hence bounds
+                mode = Mode.DEGRADED
+            self._integ = 0.0
+            self._consecutive_fallbacks = 0
+            self.allocator.set_mz_weight_gain(1.0)
+            if mode is Mode.DEGRADED:
+                # ramp the torque difference (hence M_z) to zero
+                half_diff = 0.5 * (self._t_last[1] - self._t_last[0])
+                dstep = cfg.degraded.mz_ramp_nmps * dt / (2.0 * self.c)
+                half_diff = _clip(0.0, half_diff - dstep, half_diff + dstep)
+                t_rl, t_rr = 0.5 * tsum - half_diff, 0.5 * tsum + half_diff
+            else:
+                t_rl = t_rr = 0.5 * tsum
+            t_rl, t_rr = self._rate_limited(t_rl, t_rr)
+            st.mz_achieved_nm = self.c * (t_rr - t_rl)
+
+        # ---- bookkeeping
+        self._t_last = (t_rl, t_rr)
+        self._mz_prev = self.c * (t_rr - t_rl)
+        self._delta_prev = delta
+        self._mode = mode
+        st.mode = mode
+        st.faults = faults
+        st.fallback_count = self._fallback_count
+        st.step_time_s = (time.perf_counter_ns() - t0) * 1e-9
+        return ControllerOutput(t_rl, t_rr, st)
+
+    def _anti_windup(self, q: float, e_r: float, excess_nm: float, k_i: float) -> float:
+        """Integrator update with anti-windup; returns the new q (rad).
+
+        ``excess_nm`` = M_z,raw - M_z,achieved (unclipped demand minus what the allocator delivered). Unsaturated
+        (|excess| <= allocation.saturation_tol_nm): q += e_r dt. Saturated:
+
+        * conditional integration: e_r is integrated only if that moves the demand back towards what is
+          achievable (the integral contribution -k_i q changes by -k_i e_r dt against the excess);
+        * back-calculation of the integral part only: while -k_i q pushes into the saturation (same sign as the
+          excess) it bleeds towards zero, d(-k_i q)/dt = -excess / T_t, never past zero. (Back-calculating the whole
+          excess would wind the integrator the other way whenever the proportional part alone saturates.)
+
+        |k_i q| is clamped to mz_max. A fallback cycle freezes the integrator (the caller skips the update).
+        """
+        cfg = self.config
+        dt = self.dt_s
+        if abs(excess_nm) <= cfg.allocation.saturation_tol_nm:
+            q += dt * e_r
+        else:
+            if -k_i * e_r * excess_nm < 0.0:
+                q += dt * e_r
+            u_i = -k_i * q
+            if u_i * excess_nm > 0.0:
+                step = excess_nm * dt / cfg.lqr.antiwindup_time_s
+                u_new = u_i - step
+                if u_new * u_i < 0.0:
+                    u_new = 0.0
+                q = -u_new / k_i
+        q_max = cfg.yaw_moment.mz_max_nm / k_i
+        return _clip(q, -q_max, q_max)
+
+    def _active(
+        self, st: ControllerStatus, vx: float, r_meas: float, r_ref: float, delta_ff: float, tsum: float,
+        bounds: WheelBounds, faults: int,
+    ) -> tuple[float, float, Mode, int]:
+        """Yaw-moment demand, allocation and anti-windup for an ACTIVE cycle."""
+        cfg = self.config
+        ym = cfg.yaw_moment
+        dt = self.dt_s
+        extra = st.extra
+        k_vy, k_r, k_i = self.schedule.gains_at(vx)
+        vy = st.vy_est_mps
+        vy_ss, mz_ff = self.reference.steady_state(vx, r_ref, delta_ff)
+        e_vy = vy - vy_ss
+        e_r = r_meas - r_ref
+        mz_fb = -(k_vy * e_vy + k_r * e_r + k_i * self._integ)
+        # sideslip limiter: beyond |beta_ss| + beta_lim(mu), a moment of the sign of beta (it turns the heading
+        # towards the velocity, i.e. opposes the growth of |beta|)
+        beta = st.beta_est_rad
+        beta_ss = math.atan2(vy_ss, vx)
+        beta_bound = abs(beta_ss) + math.radians(ym.beta_limit_deg_per_mu) * self.mu
+        excess = abs(beta) - beta_bound
+        limiter = excess > 0.0
+        mz_beta = math.copysign(ym.beta_gain_nm_per_rad * excess, beta) if limiter else 0.0
+        mz_raw = mz_ff + mz_fb + mz_beta
+        mz_dem = _clip(mz_raw, -ym.mz_max_nm, ym.mz_max_nm)
+        if mz_dem != mz_raw:
+            faults |= 1 << Fault.SAFETY_CLIP
+        self.allocator.set_mz_weight_gain(ym.limiter_weight_gain if limiter else 1.0)
+        res: AllocationResult = self.allocator.allocate(mz_dem, tsum, self._t_last, bounds.t_min, bounds.t_max)
+        mode = Mode.ACTIVE
+        if res.fallback:
+            self._fallback_count += 1
+            self._consecutive_fallbacks += 1
+            faults |= 1 << Fault.SOLVER_FALLBACK
+            if self._consecutive_fallbacks >= self._fault_cycles:
+                mode = Mode.FAULT
+        else:
+            self._consecutive_fallbacks = 0
+        t_rl, t_rr = self._rate_limited(res.t_rl_nm, res.t_rr_nm)
+        mz_ach = self.c * (t_rr - t_rl)
+        if abs(mz_ach - mz_dem) > cfg.allocation.saturation_tol_nm:
+            faults |= 1 << Fault.ALLOCATOR_SATURATED
+        if not res.fallback and k_i > 0.0:
+            self._integ = self._anti_windup(self._integ, e_r, mz_raw - mz_ach, k_i)
+        st.mz_ff_nm = mz_ff
+        st.mz_fb_nm = mz_fb
+        st.mz_demand_nm = mz_dem
+        st.mz_achieved_nm = mz_ach
+        st.solver_status = int(res.code)
+        st.solver_iterations = res.iterations
+        st.solve_time_s = res.solve_time_s
+        extra["mz_beta_nm"] = mz_beta
+        extra["mz_unclipped_nm"] = mz_raw
+        extra["beta_ss_rad"] = beta_ss
+        extra["beta_bound_rad"] = beta_bound
+        extra["limiter_active"] = float(limiter)
+        extra["vy_ss_mps"] = vy_ss
+        extra["r_err_rps"] = e_r
+        extra["integrator_rad"] = self._integ
+        extra["k_vy"] = k_vy
+        extra["k_r"] = k_r
+        extra["k_int"] = k_i
+        extra["raw_violation_nm"] = res.raw_violation_nm
+        extra["tsum_achieved_nm"] = t_rl + t_rr
+        return t_rl, t_rr, mode, faults

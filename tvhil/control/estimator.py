@@ -1,0 +1,363 @@
+"""State estimation: longitudinal speed, and lateral velocity (sideslip) by a Kalman filter on the linear model.
+
+Lateral Kalman filter
+---------------------
+State x = [vy (m/s), r (rad/s)], known inputs u = [M_z (N m), delta (rad)]. The model is the controller's linear
+single-track model (:mod:`tvhil.linear`) at the *current* speed, discretised every cycle by the exact zero-order hold
+(:func:`zoh_2x2`, plain floats; it equals :func:`tvhil.linear.discretize` to rounding, see the tests)::
+
+    x[k+1] = Ad x[k] + Bd M_z[k] + Ed delta[k] + w[k]
+
+Measurements y = [r_gyro, a_y] with::
+
+    r   = [0, 1] x
+    a_y = dvy/dt + vx r = A[0,:] x + B[0] M_z + E[0] delta + vx r
+        = [A11, A12 + vx] x + [0, C_af/m] [M_z, delta]          (B[0] = 0)
+
+i.e. C = [[0, 1], [A11, A12 + vx]], D = [[0, 0], [0, E1]]; the a_y row is the linear tyre forces over the mass,
+(F_yf + F_yr)/m, which is what makes vy observable.
+
+Extension at the friction limit (``saturating=True``, the shipped configuration): the same filter with the tyre
+forces of the same single-track model saturated per wheel at mu F_z (vector scaling with the rear drive force, as
+the plant's friction ellipse). The prediction is the local-linearisation step x+ = x + G(J dt) f(x, u) with J the
+Jacobian and G = integral_0^dt exp(J s) ds, and the a_y row is the tangent of h(x). While no tyre is saturated
+J = A, x + G f = Ad x + Bd M_z + Ed delta and h = C x + D u *exactly*: the linear filter above. Beyond the knee,
+the tangent stiffness falls (to 0 for a pure slide), a_y no longer pulls vy towards the linear-tyre answer (the
+linear filter's failure at the limit: vy error 1.9 m/s in a sine with dwell at 80 km/h) and the prediction
+integrates the saturated forces, i.e. the kinematics dvy/dt = a_y - vx r. Saturation is modelled only while the
+measured |a| >= ``saturation_accel_fraction`` mu g (a wrong estimate that believes itself saturated could
+otherwise never be corrected) with mu = max(mu_assumed, |a|/g). It depends on the assumed mu: with mu assumed well
+above the road's it degrades to the linear filter.
+
+Noise (defaults in ``tvhil/data/controller.toml`` [estimator], reasons there):
+
+* process: white continuous-time accelerations on dvy/dt and dr/dt with spectral densities ``q_vy`` ((m/s^2)^2 s)
+  and ``q_r`` ((rad/s^2)^2 s), discretised as Qd = diag(q_vy, q_r) dt (first order in dt; the exact Van Loan
+  integral differs by O(||A|| dt) relative, < 6 % at 100 Hz above 5 m/s). Spectral densities make the filter
+  behave the same at 100 Hz and 1 kHz.
+* measurement: per-sample standard deviations of the gyro and the lateral accelerometer.
+
+Below ``min_speed_mps`` the linear model is singular (NOTES.md erratum 7): the filter is held at the kinematic
+(no tyre slip) sideslip vy = vx l_r tan(delta) / L, r = r_gyro, and its covariance is reset.
+
+Everything is plain floats (2 x 2 algebra written out), which is ~10x faster than numpy for this size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tvhil.params import VehicleParams
+
+
+def zoh_2x2(
+    a11: float, a12: float, a21: float, a22: float, dt_s: float
+) -> tuple[tuple[float, float, float, float], tuple[float, float, float, float]]:
+    """Exact ZOH of a 2 x 2 system: (Ad, G) with Ad = exp(A dt) and G = integral_0^dt exp(A s) ds (row-major).
+
+    Then Bd = G B and Ed = G E. Method: phi1(M) = sum M^k/(k+1)! with M = A dt scaled by 2^-s so ||M|| <= 1/2
+    (14-term Horner, truncation < 1e-17), then s doublings phi1(2M) = phi1(M) (2I + M phi1(M)) / 2, and
+    Ad = I + M phi1(M), G = dt phi1(A dt).
+    """
+    m11, m12, m21, m22 = a11 * dt_s, a12 * dt_s, a21 * dt_s, a22 * dt_s
+    norm = max(abs(m11) + abs(m12), abs(m21) + abs(m22))
+    s = 0
+    while norm > 0.5:
+        norm *= 0.5
+        s += 1
+    sc = 0.5**s
+    h11, h12, h21, h22 = m11 * sc, m12 * sc, m21 * sc, m22 * sc
+    # Horner: F = I/(N+1)!; F = I/(k+1)! + H F for k = N-1 .. 0
+    n_terms = 14
+    coef = 1.0 / math.factorial(n_terms + 1)
+    f11, f12, f21, f22 = coef, 0.0, 0.0, coef
+    for k in range(n_terms - 1, -1, -1):
+        c = 1.0 / math.factorial(k + 1)
+        f11, f12, f21, f22 = (
+            c + h11 * f11 + h12 * f21,
+            h11 * f12 + h12 * f22,
+            h21 * f11 + h22 * f21,
+            c + h21 * f12 + h22 * f22,
+        )
+    for _ in range(s):
+        # E = I + H F ; F <- F (I + E) / 2 ; H <- 2 H
+        e11 = 1.0 + h11 * f11 + h12 * f21
+        e12 = h11 * f12 + h12 * f22
+        e21 = h21 * f11 + h22 * f21
+        e22 = 1.0 + h21 * f12 + h22 * f22
+        g11, g12, g21, g22 = 1.0 + e11, e12, e21, 1.0 + e22
+        f11, f12, f21, f22 = (
+            0.5 * (f11 * g11 + f12 * g21),
+            0.5 * (f11 * g12 + f12 * g22),
+            0.5 * (f21 * g11 + f22 * g21),
+            0.5 * (f21 * g12 + f22 * g22),
+        )
+        h11, h12, h21, h22 = 2.0 * h11, 2.0 * h12, 2.0 * h21, 2.0 * h22
+    ad = (
+        1.0 + m11 * f11 + m12 * f21,
+        m11 * f12 + m12 * f22,
+        m21 * f11 + m22 * f21,
+        1.0 + m21 * f12 + m22 * f22,
+    )
+    g = (dt_s * f11, dt_s * f12, dt_s * f21, dt_s * f22)
+    return ad, g
+
+
+def model_coefficients(p: VehicleParams, vx_mps: float) -> tuple[float, float, float, float, float, float, float]:
+    """(A11, A12, A21, A22, B2, E1, E2) of the linear model at ``vx_mps`` as floats (same as :func:`tvhil.linear.linearize`)."""
+    m, iz = p.mass_kg, p.yaw_inertia_kgm2
+    lf, lr = p.lf_m, p.lr_m
+    cf, cr = p.c_alpha_front_npr, p.c_alpha_rear_npr
+    v = vx_mps
+    return (
+        -(cf + cr) / (m * v),
+        -(lf * cf - lr * cr) / (m * v) - v,
+        -(lf * cf - lr * cr) / (iz * v),
+        -(lf * lf * cf + lr * lr * cr) / (iz * v),
+        1.0 / iz,
+        cf / m,
+        lf * cf / iz,
+    )
+
+
+@dataclass(frozen=True)
+class KalmanNoise:
+    """Noise model of the lateral filter.
+
+    Attributes:
+        q_vy: spectral density of the unmodelled lateral acceleration, (m/s^2)^2 s.
+        q_r: spectral density of the unmodelled yaw acceleration, (rad/s^2)^2 s.
+        yaw_rate_std_rps: gyro noise per sample, rad/s.
+        ay_std_mps2: lateral accelerometer noise per sample, m/s^2.
+        vy0_std_mps: initial vy standard deviation (after a reset), m/s.
+        r0_std_rps: initial r standard deviation (after a reset), rad/s.
+    """
+
+    q_vy: float
+    q_r: float
+    yaw_rate_std_rps: float
+    ay_std_mps2: float
+    vy0_std_mps: float = 0.5
+    r0_std_rps: float = 0.05
+
+
+_INF = math.inf
+
+
+def _wheel_force(c_half: float, alpha: float, fx: float, cap: float) -> tuple[float, float]:
+    """One tyre: (lateral force N, tangent stiffness -dF_y/dalpha N/rad).
+
+    Linear -c_half alpha; when the force vector (fx, -c_half alpha) is longer than ``cap`` = mu F_z it is scaled to
+    length cap with its direction kept (the friction ellipse as the plant applies it, sim/MODEL.md item 5). Then
+    F_y = cap f0 / n and -dF_y/dalpha = c_half cap fx^2 / n^3: zero for a pure lateral slide, positive with drive
+    torque.
+    """
+    f0 = -c_half * alpha
+    n2 = fx * fx + f0 * f0
+    if n2 <= cap * cap:
+        return f0, c_half
+    n = math.sqrt(n2)
+    return cap * f0 / n, c_half * cap * fx * fx / (n2 * n)
+
+
+class LateralKalmanFilter:
+    """Kalman filter for [vy, r] on the linear model at the current speed (see the module docstring).
+
+    ``saturating=False`` is the purely linear filter; ``True`` adds per-wheel tyre saturation (equal to the linear
+    filter until a tyre saturates). ``saturated`` tells whether the last update saw a saturated tyre.
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        noise: KalmanNoise,
+        dt_s: float,
+        min_speed_mps: float,
+        saturating: bool = True,
+        saturation_accel_fraction: float = 0.5,
+    ) -> None:
+        self.params = params
+        self.noise = noise
+        self.dt_s = dt_s
+        self.min_speed_mps = min_speed_mps
+        self.saturating = saturating
+        self.saturation_accel_fraction = saturation_accel_fraction
+        self._kin = params.lr_m / params.wheelbase_m
+        self.saturated = False
+        self.reset()
+
+    def reset(self, vy_mps: float = 0.0, r_rps: float = 0.0) -> None:
+        """Set the state and the initial covariance."""
+        self.vy = vy_mps
+        self.r = r_rps
+        n = self.noise
+        self.p11 = n.vy0_std_mps**2
+        self.p12 = 0.0
+        self.p22 = n.r0_std_rps**2
+        self.running = False
+        self.innovation = (0.0, 0.0)
+
+    @property
+    def vy_std_mps(self) -> float:
+        """Posterior standard deviation of vy, m/s."""
+        return math.sqrt(max(self.p11, 0.0))
+
+    def _forces(
+        self, vx: float, vy: float, r: float, delta: float, caps: tuple[float, float, float, float],
+        fx_rear: tuple[float, float],
+    ) -> tuple[float, float, float, float]:
+        """Single-track slip angles (as in the linear model), per-wheel forces: (F_f, k_f, F_r, k_r), N and N/rad."""
+        p = self.params
+        a_f = (vy + p.lf_m * r) / vx - delta
+        a_r = (vy - p.lr_m * r) / vx
+        cf2, cr2 = 0.5 * p.c_alpha_front_npr, 0.5 * p.c_alpha_rear_npr
+        f1, k1 = _wheel_force(cf2, a_f, 0.0, caps[0])
+        f2, k2 = _wheel_force(cf2, a_f, 0.0, caps[1])
+        f3, k3 = _wheel_force(cr2, a_r, fx_rear[0], caps[2])
+        f4, k4 = _wheel_force(cr2, a_r, fx_rear[1], caps[3])
+        return f1 + f2, k1 + k2, f3 + f4, k3 + k4
+
+    def step(
+        self,
+        vx_mps: float,
+        r_meas_rps: float,
+        ay_meas_mps2: float,
+        delta_rad: float,
+        mz_prev_nm: float,
+        delta_prev_rad: float,
+        fz_n: tuple[float, float, float, float] | None = None,
+        fx_rear_n: tuple[float, float] = (0.0, 0.0),
+        mu: float = 1.0,
+        accel_mps2: float = 0.0,
+    ) -> tuple[float, float]:
+        """One predict (inputs of the last period: ``mz_prev_nm``, ``delta_prev_rad``) + update with this cycle's
+        measurements (``delta_rad`` enters the a_y row). ``fz_n`` (wheel loads, N), ``fx_rear_n`` (rear drive forces,
+        N), ``mu`` (assumed friction) and ``accel_mps2`` (measured |a|) define the saturation; ignored when the filter
+        is linear or ``fz_n`` is None. Returns (vy, r) estimates, m/s and rad/s."""
+        if not vx_mps >= self.min_speed_mps:
+            v = max(vx_mps, 0.0)
+            self.reset(v * self._kin * math.tan(delta_rad), r_meas_rps)
+            return self.vy, self.r
+        p = self.params
+        n = self.noise
+        dt = self.dt_s
+        vx = vx_mps
+        m, iz, lf, lr = p.mass_kg, p.yaw_inertia_kgm2, p.lf_m, p.lr_m
+        mu_k = max(mu, accel_mps2 / p.gravity_mps2)
+        if self.saturating and fz_n is not None and accel_mps2 >= self.saturation_accel_fraction * mu_k * p.gravity_mps2:
+            caps = (mu_k * fz_n[0], mu_k * fz_n[1], mu_k * fz_n[2], mu_k * fz_n[3])
+        else:
+            caps = (_INF, _INF, _INF, _INF)
+        # --- predict: x+ = x + G(J dt) f(x, u_prev)
+        vy, r = self.vy, self.r
+        ff, kf, fr, kr = self._forces(vx, vy, r, delta_prev_rad, caps, fx_rear_n)
+        f1 = (ff + fr) / m - vx * r
+        f2 = (lf * ff - lr * fr + mz_prev_nm) / iz
+        j11 = -(kf + kr) / (m * vx)
+        j12 = -(lf * kf - lr * kr) / (m * vx) - vx
+        j21 = -(lf * kf - lr * kr) / (iz * vx)
+        j22 = -(lf * lf * kf + lr * lr * kr) / (iz * vx)
+        (d11, d12, d21, d22), (g11, g12, g21, g22) = zoh_2x2(j11, j12, j21, j22, dt)
+        vy_p = vy + g11 * f1 + g12 * f2
+        r_p = r + g21 * f1 + g22 * f2
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        # Ad P Ad^T + Qd
+        t11 = d11 * p11 + d12 * p12
+        t12 = d11 * p12 + d12 * p22
+        t21 = d21 * p11 + d22 * p12
+        t22 = d21 * p12 + d22 * p22
+        p11 = t11 * d11 + t12 * d12 + n.q_vy * dt
+        p12 = t11 * d21 + t12 * d22
+        p22 = t21 * d21 + t22 * d22 + n.q_r * dt
+        # --- update: h = [r, (F_f + F_r)/m], H = [[0, 1], [c1, c2]]
+        ff, kf, fr, kr = self._forces(vx, vy_p, r_p, delta_rad, caps, fx_rear_n)
+        self.saturated = kf < p.c_alpha_front_npr or kr < p.c_alpha_rear_npr
+        c1 = -(kf + kr) / (m * vx)
+        c2 = -(lf * kf - lr * kr) / (m * vx)
+        ra = n.yaw_rate_std_rps**2
+        rb = n.ay_std_mps2**2
+        # P H^T columns: PH[:,0] = P[:,1]; PH[:,1] = P [c1, c2]^T
+        pc11, pc21 = p12, p22
+        pc12 = p11 * c1 + p12 * c2
+        pc22 = p12 * c1 + p22 * c2
+        # S = H P H^T + R
+        s11 = p22 + ra
+        s12 = pc22
+        s22 = c1 * pc12 + c2 * pc22 + rb
+        det = s11 * s22 - s12 * s12
+        i11, i12, i22 = s22 / det, -s12 / det, s11 / det
+        # K = P H^T S^-1
+        k11 = pc11 * i11 + pc12 * i12
+        k12 = pc11 * i12 + pc12 * i22
+        k21 = pc21 * i11 + pc22 * i12
+        k22 = pc21 * i12 + pc22 * i22
+        nu1 = r_meas_rps - r_p
+        nu2 = ay_meas_mps2 - (ff + fr) / m
+        self.vy = vy_p + k11 * nu1 + k12 * nu2
+        self.r = r_p + k21 * nu1 + k22 * nu2
+        # Joseph form P = (I - KH) P (I - KH)^T + K R K^T
+        l11 = 1.0 - k12 * c1
+        l12 = -k11 - k12 * c2
+        l21 = -k22 * c1
+        l22 = 1.0 - k21 - k22 * c2
+        u11 = l11 * p11 + l12 * p12
+        u12 = l11 * p12 + l12 * p22
+        u21 = l21 * p11 + l22 * p12
+        u22 = l21 * p12 + l22 * p22
+        self.p11 = u11 * l11 + u12 * l12 + k11 * k11 * ra + k12 * k12 * rb
+        self.p12 = u11 * l21 + u12 * l22 + k11 * k21 * ra + k12 * k22 * rb
+        self.p22 = u21 * l21 + u22 * l22 + k21 * k21 * ra + k22 * k22 * rb
+        self.innovation = (nu1, nu2)
+        self.running = True
+        return self.vy, self.r
+
+
+@dataclass(frozen=True)
+class SpeedEstimate:
+    """Longitudinal speed estimate: the value used, the front-wheel cross-check and whether they agree."""
+
+    vx_mps: float
+    vx_front_mps: float
+    plausible: bool
+
+
+def front_wheel_speed(
+    wheel_speeds_mps: tuple[float, float, float, float], delta_rad: float, r_rps: float, lf_m: float
+) -> float:
+    """vx from the undriven front wheels, m/s (NaN if not finite).
+
+    The mean FL/FR circumferential speed is vx cos(delta) + (vy + r l_f) sin(delta) (NOTES.md items 1-2; the
+    +-r t_f/2 terms cancel in the mean). vy is left out on purpose (it is an estimate, and the cross-check must not
+    depend on the estimator): the error is vy sin(delta), < 0.3 m/s for |beta| < 5 deg at delta = 0.2 rad.
+    """
+    mean = 0.5 * (wheel_speeds_mps[0] + wheel_speeds_mps[1])
+    c = math.cos(delta_rad)
+    return (mean - r_rps * lf_m * math.sin(delta_rad)) / c if c > 0.1 else mean
+
+
+def estimate_speed(
+    speed_mps: float,
+    wheel_speeds_mps: tuple[float, float, float, float],
+    delta_rad: float,
+    r_rps: float,
+    lf_m: float,
+    tol_abs_mps: float,
+    tol_rel: float,
+) -> SpeedEstimate:
+    """vx: the vehicle speed signal, cross-checked against the undriven front wheels.
+
+    The speed signal is used when it is finite and >= 0; otherwise the front-wheel value is used. ``plausible`` is
+    False when both are finite and differ by more than max(tol_abs, tol_rel * speed), or when neither is usable.
+    """
+    vf = front_wheel_speed(wheel_speeds_mps, delta_rad, r_rps, lf_m)
+    s_ok = math.isfinite(speed_mps) and speed_mps >= 0.0
+    f_ok = math.isfinite(vf)
+    if s_ok and f_ok:
+        agree = abs(speed_mps - vf) <= max(tol_abs_mps, tol_rel * abs(speed_mps))
+        return SpeedEstimate(speed_mps, vf, agree)
+    if s_ok:
+        return SpeedEstimate(speed_mps, vf, True)
+    if f_ok:
+        return SpeedEstimate(max(vf, 0.0), vf, True)
+    return SpeedEstimate(math.nan, vf, False)

@@ -1,0 +1,181 @@
+"""Wheel normal loads, lateral tyre forces and the per-wheel torque bounds of the allocator (SI units, floats).
+
+Normal loads (NOTES.md item 6 with errata 2 and 3; the controller assumes a flat road, theta = 0, and no wind)::
+
+    F_zf = (l_r m g - h m a_x - h_a F_aero) / L,   F_zr = m g - F_zf,   F_aero = 0.5 rho C_d A_f vx^2
+    M_x = h m a_y,  M_xf = M_x l_r / L,  M_xr = M_x l_f / L
+    F_zFL = F_zf/2 - M_xf/t_f,  F_zFR = F_zf/2 + M_xf/t_f,  F_zRL = F_zr/2 - M_xr/t_r,  F_zRR = F_zr/2 + M_xr/t_r
+
+(each wheel changes by M_x,axle / t, the physical moment balance, erratum 3; rear wheels start from F_zr/2,
+erratum 2). a_x, a_y are the measured IMU accelerations, so there is no algebraic loop here. A wheel's load is kept
+in [0, F_z,axle] (wheel lift: the other wheel carries the axle).
+
+Lateral forces: linear tyre per wheel, F_y,i = -(C_axle / 2) alpha_i (NOTES.md items 1-4, "each wheel has half"),
+with alpha_i = atan(v_y',i / v_x',i) from the estimated (vx, vy, r, delta), saturated at +-mu F_z,i.
+
+Torque bounds per rear wheel (N m at the wheel), all symmetric intervals except the motor's::
+
+    motor:    -regen <= T <= traction
+    power:    |T| <= P / max(|omega|, omega_min),   omega = wheel speed / r_e
+    friction: |T| <= r_e sqrt(max((mu F_z)^2 - F_y^2, 0))      (friction ellipse, NOTES.md item 5), with |F_y|
+              counted at most k mu F_z (see :func:`friction_bound`)
+    rate:     |T - T_last| <= rate dt
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tvhil.params import VehicleParams
+
+
+def normal_loads(p: VehicleParams, vx_mps: float, ax_mps2: float, ay_mps2: float) -> tuple[float, float, float, float]:
+    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring)."""
+    m, g, h, L = p.mass_kg, p.gravity_mps2, p.cg_height_m, p.wheelbase_m
+    f_aero = 0.5 * p.air_density_kgpm3 * p.drag_coefficient * p.frontal_area_m2 * vx_mps * vx_mps
+    fzf = (p.lr_m * m * g - h * m * ax_mps2 - p.aero_height_m * f_aero) / L
+    fzf = min(max(fzf, 0.0), m * g)
+    fzr = m * g - fzf
+    mx = h * m * ay_mps2
+    dzf = mx * p.lr_m / L / p.track_front_m
+    dzr = mx * p.lf_m / L / p.track_rear_m
+    hf, hr = 0.5 * fzf, 0.5 * fzr
+    dzf = min(max(dzf, -hf), hf)
+    dzr = min(max(dzr, -hr), hr)
+    return hf - dzf, hf + dzf, hr - dzr, hr + dzr
+
+
+def slip_angles(
+    p: VehicleParams, vx_mps: float, vy_mps: float, r_rps: float, delta_rad: float
+) -> tuple[float, float, float, float]:
+    """alpha_i = atan2(v_y', v_x') per wheel (FL, FR, RL, RR), rad (NOTES.md items 1-3; front wheels steer delta)."""
+    lf, lr = p.lf_m, p.lr_m
+    tf2, tr2 = 0.5 * p.track_front_m, 0.5 * p.track_rear_m
+    c, s = math.cos(delta_rad), math.sin(delta_rad)
+    vyf = vy_mps + r_rps * lf
+    vyr = vy_mps - r_rps * lr
+    out: list[float] = []
+    for vxi, vyi, steer in ((vx_mps - r_rps * tf2, vyf, True), (vx_mps + r_rps * tf2, vyf, True),
+                            (vx_mps - r_rps * tr2, vyr, False), (vx_mps + r_rps * tr2, vyr, False)):
+        if steer:
+            vxw, vyw = vxi * c + vyi * s, -vxi * s + vyi * c
+        else:
+            vxw, vyw = vxi, vyi
+        out.append(math.atan2(vyw, vxw) if vxw > 0.0 else 0.0)
+    return out[0], out[1], out[2], out[3]
+
+
+def lateral_forces(
+    p: VehicleParams, alphas: tuple[float, float, float, float], fz: tuple[float, float, float, float], mu: float
+) -> tuple[float, float, float, float]:
+    """F_y,i = -(C_axle/2) alpha_i saturated at +-mu F_z,i, N (wheel frame)."""
+    cf2, cr2 = 0.5 * p.c_alpha_front_npr, 0.5 * p.c_alpha_rear_npr
+    out: list[float] = []
+    for i, a in enumerate(alphas):
+        f = -(cf2 if i < 2 else cr2) * a
+        lim = mu * fz[i]
+        out.append(min(max(f, -lim), lim))
+    return out[0], out[1], out[2], out[3]
+
+
+@dataclass(frozen=True)
+class WheelBounds:
+    """Per rear wheel (RL, RR) torque limits, N m at the wheel.
+
+    Attributes:
+        motor_lo / motor_hi: the motor's regen (negative) and traction limits.
+        power: P / omega (a symmetric magnitude).
+        friction: r_e sqrt((mu F_z)^2 - F_y^2) (a symmetric magnitude).
+        rate_lo / rate_hi: T_last -+ rate dt.
+        t_min / t_max: the final box (intersection; see :func:`torque_bounds` for the empty case).
+        rate_reconciled: per wheel, True where the static box and the rate box did not intersect.
+    """
+
+    motor_lo: tuple[float, float]
+    motor_hi: tuple[float, float]
+    power: tuple[float, float]
+    friction: tuple[float, float]
+    rate_lo: tuple[float, float]
+    rate_hi: tuple[float, float]
+    t_min: tuple[float, float]
+    t_max: tuple[float, float]
+    rate_reconciled: tuple[bool, bool]
+
+
+def power_bound(p: VehicleParams, wheel_speed_mps: float, omega_min_radps: float) -> float:
+    """P / max(|omega|, omega_min), N m; a non-finite wheel speed counts as 0 (the motor limit then rules)."""
+    w = abs(wheel_speed_mps) / p.rolling_radius_m if math.isfinite(wheel_speed_mps) else 0.0
+    return p.motor.power_limit_w / max(w, omega_min_radps)
+
+
+def friction_bound(p: VehicleParams, fz_n: float, fy_n: float, mu: float, lateral_budget: float = 1.0) -> float:
+    """r_e sqrt(max((mu F_z)^2 - F_y^2, 0)) with |F_y| counted at most ``lateral_budget`` mu F_z, N m.
+
+    With ``lateral_budget`` = k < 1 a wheel always keeps r_e mu F_z sqrt(1 - k^2) of longitudinal capacity: once the
+    estimated lateral force exceeds k mu F_z the car already slides beyond what the reference asks for (the
+    reference caps a_y at k mu g), and rotating the saturated force vector to use that capacity costs at most
+    (1 - k) mu F_z of lateral force while the torque difference it allows is what brings the car back.
+    """
+    cap = mu * fz_n
+    lim = lateral_budget * cap
+    fy = lim if fy_n > lim else -lim if fy_n < -lim else fy_n
+    return p.rolling_radius_m * math.sqrt(max(cap * cap - fy * fy, 0.0))
+
+
+def torque_bounds(
+    p: VehicleParams,
+    rear_wheel_speeds_mps: tuple[float, float],
+    fz_rear_n: tuple[float, float],
+    fy_rear_n: tuple[float, float],
+    mu: float,
+    t_last_nm: tuple[float, float],
+    dt_s: float,
+    omega_min_radps: float,
+    lateral_budget: float = 1.0,
+) -> WheelBounds:
+    """The allocator's box per rear wheel: [max(lower bounds), min(upper bounds)].
+
+    The static box (motor, power, friction) always contains 0. If the rate box around the last command does not
+    reach it (the friction bound fell faster than the motor can follow), the rate limit wins: the box collapses to
+    the reachable point nearest the static box (T_last -+ rate dt), flagged in ``rate_reconciled``. The motor cannot
+    move faster anyway, and a command it cannot follow would make the achieved-moment bookkeeping wrong.
+    """
+    mot = p.motor
+    step = mot.torque_rate_limit_nmps * dt_s
+    pw: list[float] = []
+    fr: list[float] = []
+    rlo: list[float] = []
+    rhi: list[float] = []
+    tmin: list[float] = []
+    tmax: list[float] = []
+    rec: list[bool] = []
+    for i in range(2):
+        pb = power_bound(p, rear_wheel_speeds_mps[i], omega_min_radps)
+        fb = friction_bound(p, fz_rear_n[i], fy_rear_n[i], mu, lateral_budget)
+        lo_s = max(-mot.peak_regen_torque_nm, -pb, -fb)
+        hi_s = min(mot.peak_traction_torque_nm, pb, fb)
+        lo_r, hi_r = t_last_nm[i] - step, t_last_nm[i] + step
+        lo, hi = max(lo_s, lo_r), min(hi_s, hi_r)
+        reconciled = False
+        if lo > hi:
+            reconciled = True
+            lo = hi = hi_r if hi_r < lo_s else lo_r
+        pw.append(pb)
+        fr.append(fb)
+        rlo.append(lo_r)
+        rhi.append(hi_r)
+        tmin.append(lo)
+        tmax.append(hi)
+        rec.append(reconciled)
+    return WheelBounds(
+        motor_lo=(-mot.peak_regen_torque_nm, -mot.peak_regen_torque_nm),
+        motor_hi=(mot.peak_traction_torque_nm, mot.peak_traction_torque_nm),
+        power=(pw[0], pw[1]),
+        friction=(fr[0], fr[1]),
+        rate_lo=(rlo[0], rlo[1]),
+        rate_hi=(rhi[0], rhi[1]),
+        t_min=(tmin[0], tmin[1]),
+        t_max=(tmax[0], tmax[1]),
+        rate_reconciled=(rec[0], rec[1]),
+    )

@@ -1,0 +1,115 @@
+"""Yaw-rate reference, the steady-state feedforward, the driver-input shaping filter and the activation hysteresis.
+
+Reference (rad/s)::
+
+    r_ref = vx delta_f / (L + K_ref vx^2),   |r_ref| <= k mu g / vx
+
+with delta_f the road-wheel angle after a first-order low-pass (time constant ``tau``), K_ref = ratio * K (the
+car's own understeer gradient, NOTES.md erratum 4), and the bound the yaw rate at which the steady-state lateral
+acceleration vx r reaches the fraction k of the friction limit mu g. mu is the controller's *assumed* friction
+(``[reference] mu`` in the controller TOML, overridable per run); it is not estimated.
+
+Feedforward: the linear model's steady state with yaw rate r_ref (0 = A x + B M_z + E delta, x = [vy_ss, r_ref])::
+
+    vy_ss = -(A12 r_ref + E1 delta) / A11,   M_z,ff = -I_z (A21 vy_ss + A22 r_ref + E2 delta)
+
+The delta used there is clipped to the angle at which the reference saturates (|delta| <= r_max / G_ref(vx)):
+steering further does not add front lateral force on a real (saturating) tyre, so it must not add counter-moment.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tvhil.control.estimator import model_coefficients
+from tvhil.params import VehicleParams
+
+
+class FirstOrderLowPass:
+    """y' = (u - y) / tau, discretised exactly for a input held over the period: y += (1 - exp(-dt/tau)) (u - y)."""
+
+    def __init__(self, tau_s: float, dt_s: float) -> None:
+        self.alpha = 1.0 if tau_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_s)
+        self.y = 0.0
+        self.initialised = False
+
+    def reset(self, value: float | None = None) -> None:
+        """Forget the state; the next sample initialises it (or set it to ``value``)."""
+        if value is None:
+            self.initialised = False
+            self.y = 0.0
+        else:
+            self.y = value
+            self.initialised = True
+
+    def step(self, u: float) -> float:
+        """Filter one sample."""
+        if not self.initialised:
+            self.y = u
+            self.initialised = True
+        else:
+            self.y += self.alpha * (u - self.y)
+        return self.y
+
+
+@dataclass(frozen=True)
+class YawReference:
+    """r_ref(vx, delta_f) and the matching steady state; SI units.
+
+    Attributes:
+        k_ref_rad_per_mps2: the target understeer gradient K_ref, rad/(m/s^2).
+        friction_fraction: k in |r_ref| <= k mu g / vx.
+    """
+
+    params: VehicleParams
+    k_ref_rad_per_mps2: float
+    friction_fraction: float
+
+    def gain(self, vx_mps: float) -> float:
+        """Reference steady-state yaw gain r/delta = vx / (L + K_ref vx^2), 1/s."""
+        return vx_mps / (self.params.wheelbase_m + self.k_ref_rad_per_mps2 * vx_mps * vx_mps)
+
+    def r_max(self, vx_mps: float, mu: float) -> float:
+        """Friction bound on the reference, k mu g / vx, rad/s (inf at vx = 0)."""
+        if vx_mps <= 0.0:
+            return math.inf
+        return self.friction_fraction * mu * self.params.gravity_mps2 / vx_mps
+
+    def reference(self, vx_mps: float, delta_f_rad: float, mu: float) -> tuple[float, float, bool]:
+        """(r_ref rad/s, the delta the feedforward uses rad, saturated?)."""
+        g = self.gain(vx_mps)
+        r = g * delta_f_rad
+        rmax = self.r_max(vx_mps, mu)
+        if abs(r) <= rmax:
+            return r, delta_f_rad, False
+        d_sat = rmax / g if g > 0.0 else 0.0
+        return math.copysign(rmax, r), math.copysign(d_sat, delta_f_rad), True
+
+    def steady_state(self, vx_mps: float, r_ref_rps: float, delta_rad: float) -> tuple[float, float]:
+        """(vy_ss m/s, M_z,ff N m): the linear model's equilibrium with yaw rate ``r_ref_rps`` at ``delta_rad``."""
+        a11, a12, a21, a22, _b2, e1, e2 = model_coefficients(self.params, vx_mps)
+        vy = -(a12 * r_ref_rps + e1 * delta_rad) / a11
+        mz = -self.params.yaw_inertia_kgm2 * (a21 * vy + a22 * r_ref_rps + e2 * delta_rad)
+        return vy, mz
+
+
+class ActivationHysteresis:
+    """Active once vx >= on_speed, inactive again once vx < off_speed (off < on)."""
+
+    def __init__(self, on_speed_mps: float, off_speed_mps: float) -> None:
+        self.on_speed_mps = on_speed_mps
+        self.off_speed_mps = off_speed_mps
+        self.active = False
+
+    def reset(self) -> None:
+        """Back to inactive."""
+        self.active = False
+
+    def update(self, vx_mps: float) -> bool:
+        """The new state for speed ``vx_mps`` (NaN -> inactive)."""
+        if self.active:
+            self.active = vx_mps >= self.off_speed_mps
+        else:
+            self.active = vx_mps >= self.on_speed_mps
+        return self.active
