@@ -19,7 +19,8 @@ from tvhil.clock import LogicalClock, WallClock
 from tvhil.codec import Codec
 from tvhil.control.base import Controller
 from tvhil.controller_node import ControllerNode, NodeConfig
-from tvhil.transport import BusConfig, open_bus
+from tvhil.faults import FaultPlan, FaultyPort
+from tvhil.transport import BusConfig, Port, open_bus
 
 _channels = itertools.count()
 
@@ -45,10 +46,13 @@ def run_in_process(
     controller_crashes: bool = False,
     command_timeout_s: float = 0.5,
     node_config: NodeConfig | None = None,
+    vehicle_faults: FaultPlan | None = None,
+    controller_faults: FaultPlan | None = None,
 ) -> LinkRun:
     """Run ``scenario`` with ``controller`` over a private virtual bus; ``log_path`` logs the car's frames.
 
-    ``controller_max_cycles`` stops the controller node after that many cycles, with its zero-M_z final command,
+    ``vehicle_faults`` / ``controller_faults`` inject faults on the car's sensor frames / the controller's
+    commands (:mod:`tvhil.faults`, on each node's clock). ``controller_max_cycles`` stops the controller node after that many cycles, with its zero-M_z final command,
     or without it when ``controller_crashes`` (a silent controller, for tests).
     """
     params = scenario.params
@@ -57,7 +61,16 @@ def run_in_process(
     port_v = open_bus(BusConfig("virtual", channel), log_path=log_path)
     port_c = open_bus(BusConfig("virtual", channel))
     cfg = node_config or NodeConfig(period_s=period_s, lockstep=lockstep)
-    cnode = ControllerNode(port_c, Codec(), controller, params, LogicalClock() if lockstep else WallClock(), config=cfg)
+    clock_c = LogicalClock() if lockstep else WallClock()
+    clock_v = LogicalClock() if lockstep else WallClock()
+    codec_c, codec_v = Codec(), Codec()
+    bus_c: Port | FaultyPort = port_c
+    bus_v: Port | FaultyPort = port_v
+    if controller_faults:
+        bus_c = FaultyPort(port_c, controller_faults, codec_c, clock_c.now, period_s)
+    if vehicle_faults:
+        bus_v = FaultyPort(port_v, vehicle_faults, codec_v, clock_v.now, period_s)
+    cnode = ControllerNode(bus_c, codec_c, controller, params, clock_c, config=cfg)  # type: ignore[arg-type]
     done = threading.Event()
     errors: list[BaseException] = []
 
@@ -71,8 +84,7 @@ def run_in_process(
     th = threading.Thread(target=serve, name="tvhil-controller", daemon=True)
     th.start()
     vnode = VehicleNode(
-        port_v, Codec(), car, LogicalClock() if lockstep else WallClock(), lockstep=lockstep,
-        command_timeout_s=command_timeout_s,
+        bus_v, codec_v, car, clock_v, lockstep=lockstep, command_timeout_s=command_timeout_s,  # type: ignore[arg-type]
     )
     try:
         vnode.run(should_stop)

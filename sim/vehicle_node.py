@@ -61,6 +61,7 @@ class VehicleNodeReport:
     fallback_events: int = 0
     misses: int = 0
     arming_cycles: int = 0
+    bus_errors: int = 0
     latency_s: list[float] = field(default_factory=list)
 
 
@@ -127,7 +128,10 @@ class VehicleNode:
             if self._cycle % self._every[name]:
                 continue
             fid, data = self.codec.encode(rec, clip=True)
-            self.port.send(fid, data)
+            try:
+                self.port.send(fid, data)
+            except BusError:
+                self.report.bus_errors += 1
             if name == "VEH_IMU":
                 echo = data[1] & 0x0F
         return echo
@@ -145,7 +149,12 @@ class VehicleNode:
             left = deadline_s - time.perf_counter()
             if left <= 0:
                 break
-            frame = self.port.recv(left)
+            try:
+                frame = self.port.recv(left)
+            except BusError:
+                self.report.bus_errors += 1
+                time.sleep(min(left, self.period_s))  # the interface is gone: no command this cycle
+                break
             if frame is None:
                 break
             d = self.codec.decode(frame.arbitration_id, frame.data, self.clock.now(), is_extended_id=frame.is_extended_id)
@@ -253,4 +262,5 @@ class VehicleNode:
             commands_rejected=dict(rep.commands_rejected), fallback_cycles=rep.fallback_cycles,
             fallback_events=rep.fallback_events, misses=rep.misses, arming_cycles=rep.arming_cycles,
             latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
+            bus_errors=rep.bus_errors,
         )

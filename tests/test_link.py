@@ -16,26 +16,9 @@ from tvhil.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame,
 from tvhil.control.base import EqualSplit
 from tvhil.controller_node import ControllerNode, NodeConfig
 from tvhil.params import VehicleParams
-from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
 from tvhil.transport import BusConfig, read_log, open_bus
 
-
-class FixedMz:
-    """A test controller: equal split plus a constant yaw moment (so the safe state's ramp is visible)."""
-
-    name = "fixed-mz"
-
-    def __init__(self, params: VehicleParams, mz_nm: float) -> None:
-        self.p = params
-        self.mz = mz_nm
-
-    def step(self, inputs: VehicleInputs) -> ControllerOutput:
-        d = self.mz * self.p.rolling_radius_m / self.p.track_rear_m
-        half = 0.5 * inputs.torque_sum_nm
-        return ControllerOutput(half - d, half + d, ControllerStatus(mode=Mode.ACTIVE, mz_demand_nm=self.mz))
-
-    def reset(self) -> None:
-        pass
+from tests.doubles import FixedMz
 
 
 def _scenario(params: VehicleParams, maneuver: str = "sine-with-dwell", duration: float | None = 3.0) -> Scenario:

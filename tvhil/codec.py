@@ -32,7 +32,7 @@ from cantools.database.can import Database, Message, Signal
 from cantools.database.errors import DecodeError, EncodeError, UnsupportedDatabaseFormatError
 from cantools.database.errors import Error as CantoolsError
 
-from tvhil.e2e import COUNTER_MODULO, E2ESender, E2EReceiver, E2EStatus, crc8_register, data_id_prefix
+from tvhil.e2e import COUNTER_MODULO, E2ESender, E2EReceiver, E2EStatus, crc8_register, data_id_prefix, protect
 from tvhil.errors import CodecError, DbcError
 
 # --------------------------------------------------------------------------------------------------------------
@@ -591,6 +591,37 @@ class Codec:
         if plan is None:
             raise CodecError(f"no tvhil message {message!r}")
         return plan.frame_id
+
+    def name_of(self, arbitration_id: int) -> str | None:
+        """DBC message name of an identifier (None when not a tvhil message)."""
+        plan = self._by_id.get(arbitration_id)
+        return None if plan is None else plan.name
+
+    def reprotect(self, name: str, data: bytes, counter: int | None = None) -> bytes:
+        """``data`` with the alive counter replaced (if given) and the E2E CRC recomputed (fault injection)."""
+        plan = self._by_name[name]
+        buf = bytearray(data)
+        if counter is None:
+            counter = buf[1] & 0x0F
+        protect(buf, plan.data_id, counter % COUNTER_MODULO)
+        return bytes(buf)
+
+    def out_of_range_payload(self, name: str, data: bytes) -> bytes:
+        """``data`` with its first physical signal set to the raw extreme beyond the DBC maximum (or minimum) and a
+        valid CRC: a frame that passes E2E but carries an implausible value (fault injection)."""
+        plan = self._by_name[name]
+        for fp in plan.fields:
+            sp = fp.plan
+            lo_raw, hi_raw = sp.raw_range()
+            for raw in (hi_raw, lo_raw):
+                value = raw * sp.scale + sp.offset
+                if (sp.maximum is not None and value > sp.maximum) or (sp.minimum is not None and value < sp.minimum):
+                    as_int = int.from_bytes(data, "big" if sp.big_endian else "little")
+                    as_int &= ~(sp.mask << sp.shift)
+                    as_int |= (raw & sp.mask) << sp.shift
+                    out = as_int.to_bytes(len(data), "big" if sp.big_endian else "little")
+                    return self.reprotect(name, out)
+        raise CodecError(f"{name}: no signal can carry a value outside its DBC range")
 
     def message_name(self, record_type: type[Any]) -> str:
         """DBC message name of a record type."""

@@ -22,9 +22,10 @@ from tvhil.carstate import CarState
 from tvhil.clock import Clock, LogicalClock
 from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
 from tvhil.control.base import Controller
-from tvhil.errors import TvhilError
+from tvhil.errors import BusError, TvhilError
 from tvhil.linkreport import node_summary
 from tvhil.params import VehicleParams
+from tvhil.safety import OutputSafety, SafetyLimits
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
 from tvhil.stats import percentiles
@@ -42,6 +43,7 @@ class NodeConfig:
         recover_after_cycles: consecutive good cycles before leaving the safe state.
         mz_ramp_nmps: rate at which the yaw moment is ramped to zero in the safe state, N m/s.
         idle_timeout_s: in lockstep, how long to wait for frames before sending a heartbeat status, s.
+        safety_mz_max_nm: the output safety layer's |M_z| limit, N m (the torque and rate limits are the motors').
     """
 
     period_s: float = 0.01
@@ -50,6 +52,7 @@ class NodeConfig:
     recover_after_cycles: int = 10
     mz_ramp_nmps: float = 20000.0
     idle_timeout_s: float = 0.5
+    safety_mz_max_nm: float = 5000.0
 
 
 @dataclass
@@ -62,6 +65,7 @@ class ControllerNodeReport:
     degraded_cycles: int = 0
     degraded_events: int = 0
     held_cycles: int = 0
+    bus_errors: int = 0
     step_time_us: list[float] = field(default_factory=list)
 
 
@@ -94,6 +98,10 @@ class ControllerNode:
         self._last_tsum = 0.0
         self._last_status = ControllerStatus(mode=Mode.OFF)
         self._mz_scale = params.track_rear_m / (2.0 * params.rolling_radius_m)
+        self.safety = OutputSafety(
+            SafetyLimits.for_vehicle(params, self.cfg.period_s, self.cfg.safety_mz_max_nm), self._mz_scale
+        )
+        self._sent: tuple[float, float] | None = None
         self._cmd_id = codec.frame_id(TorqueCmdFrame)
         self._status_id = codec.frame_id(TvStatusFrame)
 
@@ -135,6 +143,7 @@ class ControllerNode:
         else:
             out = self.controller.step(inputs)
             out.status.faults |= faults
+        self._guard(out)
         step_s = time.perf_counter() - t0
         out.status.step_time_s = step_s
         self._send(out, echo)
@@ -143,6 +152,21 @@ class ControllerNode:
         self._last_status = out.status
         self._log(now, inputs, out)
         return out
+
+    def _guard(self, out: ControllerOutput) -> None:
+        """The output safety layer: clip ``out`` in place into the limits, relative to the previous command sent
+        (at start-up: the torques the inverters report they apply, so a (re)started controller takes over
+        without a step), flag SAFETY_CLIP, and tell the control law what was really sent."""
+        prev = self._sent if self._sent is not None else self.carstate.motor_torques_nm
+        v = self.safety.check(out.torque_rl_nm, out.torque_rr_nm, prev)
+        if v.violated:
+            out.status.faults |= 1 << Fault.SAFETY_CLIP
+            out.torque_rl_nm = v.t_rl_nm
+            out.torque_rr_nm = v.t_rr_nm
+        self._sent = (out.torque_rl_nm, out.torque_rr_nm)
+        sync = getattr(self.controller, "sync_command", None)
+        if sync is not None:
+            sync(out.torque_rl_nm, out.torque_rr_nm)
 
     def _safe_state(self, faults: int) -> ControllerOutput:
         """Equal split of the last known T_sum plus the last yaw moment ramped towards zero."""
@@ -160,15 +184,23 @@ class ControllerNode:
         return ControllerOutput(t_rl, t_rr, status)
 
     def _send(self, out: ControllerOutput, echo: int) -> None:
+        try:
+            self._send_frames(out, echo)
+        except BusError:
+            self.report.bus_errors += 1  # the bus went away: keep cycling, the inverters fall back on their own
+
+    def _send_frames(self, out: ControllerOutput, echo: int) -> None:
+        """TVC_STATUS first, then TVC_TORQUE_CMD: a car that stops listening on the matching command has the
+        same cycle's status already (one frame time of latency, deterministic lockstep traces)."""
         st = out.status
-        cmd = TorqueCmdFrame(out.torque_rl_nm, out.torque_rr_nm, echo % 15)
-        fid, data = self.codec.encode(cmd, clip=True)
-        self.port.send(fid, data)
         status = TvStatusFrame(
             int(st.mode), st.faults & 0xFF, st.mz_demand_nm, min(max(st.solver_status, 0), 6),
             min(max(st.solver_iterations, 0), 255), min(st.step_time_s, 4.095),
         )
         fid, data = self.codec.encode(status, clip=True)
+        self.port.send(fid, data)
+        cmd = TorqueCmdFrame(out.torque_rl_nm, out.torque_rr_nm, echo % 15)
+        fid, data = self.codec.encode(cmd, clip=True)
         self.port.send(fid, data)
 
     def _log(self, t: float, inputs: VehicleInputs, out: ControllerOutput) -> None:
@@ -208,7 +240,15 @@ class ControllerNode:
                     timeout = cfg.idle_timeout_s
                 else:
                     timeout = max(0.0, deadline - self.clock.now())
-                frame = self.port.recv(timeout)
+                try:
+                    frame = self.port.recv(timeout)
+                except BusError:
+                    # interface down or closed: no inputs this cycle (safe state after 3), try again
+                    self.report.bus_errors += 1
+                    frame = None
+                    if cfg.lockstep:
+                        continue
+                    self.clock.sleep_until(min(deadline, self.clock.now() + cfg.period_s))
                 if frame is None:
                     if not cfg.lockstep and self.clock.now() >= deadline:
                         self.cycle(self.carstate.last_echo, triggered=False)
@@ -228,6 +268,7 @@ class ControllerNode:
             self.codec, self.port.frames_sent, self.port.frames_received,
             cycles=rep.cycles, triggered_cycles=rep.triggered_cycles, missed_triggers=rep.missed_triggers,
             held_cycles=rep.held_cycles, degraded_cycles=rep.degraded_cycles, degraded_events=rep.degraded_events,
+            safety_clips=dict(self.safety.by_kind), bus_errors=rep.bus_errors,
             input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
             step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep,
         )

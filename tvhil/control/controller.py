@@ -160,6 +160,11 @@ class TorqueVectoringController:
             raise ConfigError(f"assumed friction mu = {mu!r} is not physical (must be > 0 and <= 2)")
         self.mu = mu
 
+    def sync_command(self, t_rl_nm: float, t_rr_nm: float) -> None:
+        """The command actually sent (after the node's output safety layer), N m: the next step's rate limit
+        and torque-change penalty start from it."""
+        self._t_last = (t_rl_nm, t_rr_nm)
+
     @property
     def last_command_nm(self) -> tuple[float, float]:
         """The last (T_RL, T_RR) command, N m (the rate limit's and the allocator's T_last)."""

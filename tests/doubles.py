@@ -1,0 +1,24 @@
+"""Test doubles shared by the link and fault tests."""
+
+from __future__ import annotations
+
+from tvhil.params import VehicleParams
+from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
+
+
+class FixedMz:
+    """A test controller: equal split plus a constant yaw moment (so ramps and fallbacks are visible)."""
+
+    name = "fixed-mz"
+
+    def __init__(self, params: VehicleParams, mz_nm: float) -> None:
+        self.p = params
+        self.mz = mz_nm
+
+    def step(self, inputs: VehicleInputs) -> ControllerOutput:
+        d = self.mz * self.p.rolling_radius_m / self.p.track_rear_m
+        half = 0.5 * inputs.torque_sum_nm
+        return ControllerOutput(half - d, half + d, ControllerStatus(mode=Mode.ACTIVE, mz_demand_nm=self.mz))
+
+    def reset(self) -> None:
+        pass
