@@ -20,12 +20,15 @@ process came up first.
 
 from __future__ import annotations
 
+from array import array
+
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from sim.vehicle import SimulatedVehicle
+from sim.vehicle_telemetry import VehicleTelemetry
 from tvhil.clock import Clock, LogicalClock
 from tvhil.codec import (
     Codec,
@@ -45,7 +48,7 @@ from tvhil.errors import BusError
 from tvhil.linkreport import latency_summary, node_summary
 from tvhil.signals import ControllerStatus, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
-from tvhil.transport import Port
+from tvhil.transport import PortLike
 
 _APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
 
@@ -62,7 +65,12 @@ class VehicleNodeReport:
     misses: int = 0
     arming_cycles: int = 0
     bus_errors: int = 0
-    latency_s: list[float] = field(default_factory=list)
+    #: cycles at which a run of cycles without a valid command began, and at which the fallback started
+    missing_starts: list[int] = field(default_factory=list)
+    fallback_starts: list[int] = field(default_factory=list)
+    #: largest wheel-torque change of the first command applied after each fallback, N m
+    takeover_steps_nm: list[float] = field(default_factory=list)
+    latency_s: array[float] = field(default_factory=lambda: array("d"))
 
 
 class VehicleNode:
@@ -70,7 +78,7 @@ class VehicleNode:
 
     def __init__(
         self,
-        port: Port,
+        port: PortLike,
         codec: Codec,
         car: SimulatedVehicle,
         clock: Clock,
@@ -107,6 +115,7 @@ class VehicleNode:
         self._armed = False
         self._heard = False
         self._t0 = 0.0
+        self.telemetry = VehicleTelemetry(self.sink, car)
 
     # ----------------------------------------------------------------------------------------- sending
     def _sensor_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
@@ -201,7 +210,7 @@ class VehicleNode:
             if self._heard:
                 self._armed = True
                 self.report.misses = 0
-                self.report.latency_s.clear()
+                del self.report.latency_s[:]
                 self.report.commands_rejected.clear()
                 self._reject_count = 0
                 return
@@ -223,14 +232,21 @@ class VehicleNode:
         rep = self.report
         if cmd is not None:
             self._missing = 0
+            new = (cmd.torque_rl_nm, cmd.torque_rr_nm)
+            if self.in_fallback:
+                before = equal_split(car.torque_sum_nm, car.params)
+                rep.takeover_steps_nm.append(max(abs(new[0] - before[0]), abs(new[1] - before[1])))
             self.in_fallback = False
-            self._applied = (cmd.torque_rl_nm, cmd.torque_rr_nm)
+            self._applied = new
             rep.commands_applied += 1
         else:
             self._missing += 1
+            if self._missing == 1:
+                rep.missing_starts.append(self._cycle)
             if self._missing >= self.fallback_after:
                 if not self.in_fallback:
                     rep.fallback_events += 1
+                    rep.fallback_starts.append(self._cycle)
                 self.in_fallback = True
         if self.in_fallback:
             rep.fallback_cycles += 1
@@ -240,6 +256,7 @@ class VehicleNode:
         car.advance(t_rl, t_rr, self._ctrl_status)
         self._cycle += 1
         rep.cycles += 1
+        self.telemetry.on_cycle(self)
         if isinstance(self.clock, LogicalClock):
             self.clock.advance(self.period_s)
         elif not self.lockstep:
@@ -262,5 +279,6 @@ class VehicleNode:
             commands_rejected=dict(rep.commands_rejected), fallback_cycles=rep.fallback_cycles,
             fallback_events=rep.fallback_events, misses=rep.misses, arming_cycles=rep.arming_cycles,
             latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
-            bus_errors=rep.bus_errors,
+            bus_errors=rep.bus_errors, missing_starts=rep.missing_starts, fallback_starts=rep.fallback_starts,
+            takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),
         )

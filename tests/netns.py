@@ -10,6 +10,10 @@ import sys
 
 import pytest
 
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\""
 
 

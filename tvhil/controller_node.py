@@ -14,6 +14,8 @@ hold the last command.
 
 from __future__ import annotations
 
+from array import array
+
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -29,7 +31,7 @@ from tvhil.safety import OutputSafety, SafetyLimits
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
 from tvhil.stats import percentiles
-from tvhil.transport import Port
+from tvhil.transport import PortLike
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ class ControllerNodeReport:
     degraded_events: int = 0
     held_cycles: int = 0
     bus_errors: int = 0
-    step_time_us: list[float] = field(default_factory=list)
+    step_time_us: array[float] = field(default_factory=lambda: array("d"))
 
 
 class ControllerNode:
@@ -74,7 +76,7 @@ class ControllerNode:
 
     def __init__(
         self,
-        port: Port,
+        port: PortLike,
         codec: Codec,
         controller: Controller,
         params: VehicleParams,
@@ -155,9 +157,13 @@ class ControllerNode:
 
     def _guard(self, out: ControllerOutput) -> None:
         """The output safety layer: clip ``out`` in place into the limits, relative to the previous command sent
-        (at start-up: the torques the inverters report they apply, so a (re)started controller takes over
-        without a step), flag SAFETY_CLIP, and tell the control law what was really sent."""
-        prev = self._sent if self._sent is not None else self.carstate.motor_torques_nm
+        (at start-up, and while the inverters report their fallback, i.e. do not apply our commands: relative to the
+        torques they report applying, so a (re)started controller takes over without a step), flag SAFETY_CLIP,
+        and tell the control law what was really sent."""
+        cs = self.carstate
+        prev = self._sent
+        if cs.motor_torques_nm is not None and (prev is None or cs.motor_fallback):
+            prev = cs.motor_torques_nm
         v = self.safety.check(out.torque_rl_nm, out.torque_rr_nm, prev)
         if v.violated:
             out.status.faults |= 1 << Fault.SAFETY_CLIP
@@ -211,6 +217,15 @@ class ControllerNode:
             "mz_achieved_nm": s.mz_achieved_nm, "t_rl_cmd_nm": out.torque_rl_nm, "t_rr_cmd_nm": out.torque_rr_nm,
             "solver_status": float(s.solver_status), "solver_iterations": float(s.solver_iterations),
             "step_time_s": s.step_time_s,
+            # telemetry additions (issue 6): the torque bounds per wheel, solver time and step time in us
+            "t_rl_min_nm": s.t_min_nm[0], "t_rl_max_nm": s.t_max_nm[0], "t_rr_min_nm": s.t_min_nm[1],
+            "t_rr_max_nm": s.t_max_nm[1], "motor_bound_rl_nm": s.motor_bound_nm[0],
+            "motor_bound_rr_nm": s.motor_bound_nm[1], "power_bound_rl_nm": s.power_bound_nm[0],
+            "power_bound_rr_nm": s.power_bound_nm[1], "friction_bound_rl_nm": s.friction_bound_nm[0],
+            "friction_bound_rr_nm": s.friction_bound_nm[1], "mz_ff_nm": s.mz_ff_nm, "mz_fb_nm": s.mz_fb_nm,
+            "solve_time_us": s.solve_time_s * 1e6, "step_time_us": s.step_time_s * 1e6,
+            "fallback_count": float(s.fallback_count), "steer_wheel_rad": inputs.steer_wheel_rad,
+            "vx_mps": inputs.vx_mps, "torque_sum_nm": inputs.torque_sum_nm,
         })
 
     # ------------------------------------------------------------------------------------------ main loop

@@ -24,7 +24,7 @@ from typing import Any, Callable
 from tvhil.codec import Codec
 from tvhil.errors import BusError, ConfigError, UsageError
 from tvhil.tomlconf import Section, load_toml
-from tvhil.transport import Frame, Port
+from tvhil.transport import Frame, PortLike
 
 
 class FaultKind(str, Enum):
@@ -58,6 +58,8 @@ class FaultRule:
         bits: bits flipped by ``corrupt``.
         babble_frames: frames of ID 0x000 sent with every frame by ``babble``.
         receive: ``bus_gone`` also fails receiving (False: only sending fails).
+        node: which node's send path: ``car`` or ``tvc`` (default: the message's sender, ``car`` for node-wide
+            kinds).
     """
 
     kind: FaultKind
@@ -69,6 +71,7 @@ class FaultRule:
     bits: int = 1
     babble_frames: int = 10
     receive: bool = True
+    node: str = "car"
 
     def active(self, t_s: float) -> bool:
         """Inside the time window."""
@@ -100,6 +103,12 @@ def parse_rule(text: str) -> FaultRule:
         if not eq:
             raise UsageError(f"--fault {text!r}: expected key=value, got {o!r}")
         key = names.get(k.strip(), k.strip())
+        if key == "node":
+            data[key] = v.strip()
+            continue
+        if key == "receive":
+            data[key] = v.strip().lower() in ("1", "true", "yes")
+            continue
         try:
             data[key] = int(v) if key in ("delay_cycles", "bits", "babble_frames") else float(v)
         except ValueError:
@@ -123,6 +132,7 @@ def _rule_from(sec: Section) -> FaultRule:
         bits=sec.integer("bits", default=1, ge=1, le=64),
         babble_frames=sec.integer("babble_frames", default=10, ge=1, le=1000),
         receive=sec.boolean("receive", default=True),
+        node=sec.string("node", default="tvc" if (message or "").startswith("TVC_") else "car", choices=("car", "tvc")),
     )
     sec.finish()
     if rule.end_s <= rule.start_s:
@@ -151,6 +161,11 @@ def plan_from_options(path: Path | None, inline: list[str] | None, seed: int | N
     return FaultPlan(tuple(parse_rule(t) for t in inline or []), seed or 0)
 
 
+def for_node(plan: FaultPlan, node: str) -> FaultPlan:
+    """The rules of ``plan`` that act on ``node``'s send path (``car`` or ``tvc``)."""
+    return FaultPlan(tuple(r for r in plan.rules if r.node == node), plan.seed)
+
+
 @dataclass
 class _Held:
     release_s: float
@@ -172,7 +187,7 @@ class FaultyPort:
     ``clock`` is the node's time (s); ``period_s`` converts ``delay_cycles`` into time.
     """
 
-    def __init__(self, port: Port, plan: FaultPlan, codec: Codec, clock: Callable[[], float], period_s: float) -> None:
+    def __init__(self, port: PortLike, plan: FaultPlan, codec: Codec, clock: Callable[[], float], period_s: float) -> None:
         self.port = port
         self.plan = plan
         self.codec = codec
@@ -197,11 +212,6 @@ class FaultyPort:
     def frames_received(self) -> Any:
         """Counters of the wrapped port."""
         return self.port.frames_received
-
-    @property
-    def log_path(self) -> Path | None:
-        """The wrapped port's log."""
-        return self.port.log_path
 
     def close(self) -> None:
         """Close the wrapped port."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from tvhil.codec import Codec
 from tvhil.stats import percentiles
@@ -37,7 +37,7 @@ def node_summary(codec: Codec, sent: Mapping[int, int], received: Mapping[int, i
     }
 
 
-def latency_summary(latency_s: list[float]) -> dict[str, float]:
+def latency_summary(latency_s: Sequence[float]) -> dict[str, float]:
     """Round-trip latency percentiles in microseconds."""
     return {f"{k}_us" if k != "n" else k: v for k, v in percentiles(latency_s, 1e6).items()}
 

@@ -60,8 +60,8 @@ class Trace:
             write_csv(path, self.columns, self.rows)
         elif suffix == ".parquet":
             try:
-                import pyarrow as pa  # type: ignore[import-not-found]
-                import pyarrow.parquet as pq  # type: ignore[import-not-found]
+                import pyarrow as pa
+                import pyarrow.parquet as pq
             except ImportError:
                 raise UsageError(f"{path}: Parquet output needs pyarrow (pip install 'tvhil[parquet]')") from None
             table = pa.table({c: self[c] for c in self.columns})

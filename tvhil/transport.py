@@ -25,7 +25,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import can
 from can.io.generic import MessageWriter
@@ -329,6 +329,32 @@ class Port:
                f"received={sum(self.frames_received.values())})"
 
 
+class PortLike(Protocol):
+    """What a node needs of a port: :class:`Port` and wrappers such as :class:`tvhil.faults.FaultyPort`."""
+
+    @property
+    def frames_sent(self) -> Mapping[int, int]:
+        """Frames sent, per identifier."""
+        ...
+
+    @property
+    def frames_received(self) -> Mapping[int, int]:
+        """Frames received, per identifier."""
+        ...
+
+    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> object:
+        """Send one frame."""
+        ...
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        """Receive one frame or None on timeout."""
+        ...
+
+    def close(self) -> None:
+        """Flush logs and close."""
+        ...
+
+
 def read_log(path: Path) -> Iterator[Frame]:
     """The frames of a CAN log file, in file order; the format follows the suffix (``.log``, ``.asc``, ...).
 
@@ -356,3 +382,314 @@ def _iter_log(path: Path) -> Iterator[Frame]:
                 yield _to_frame(msg)
         except Exception as exc:  # readers raise ValueError, IndexError, struct.error, ... on malformed entries
             raise LogFormatError(f"{path}: malformed CAN log: {_one_line(exc)}") from None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# offline replay: reading any CAN log robustly, writing frames stamped with the log's time
+
+#: text formats python-can reads line by line: after a malformed line, reading resumes at the next one
+TEXT_LOG_SUFFIXES: Final = frozenset({".log", ".asc", ".csv", ".trc"})
+#: most malformed entries quoted in :attr:`LogSource.examples`
+MAX_LOG_EXAMPLES: Final = 3
+
+
+def log_format(path: Path) -> tuple[str, bool]:
+    """(format suffix, gzip-compressed) of a CAN log file name: ``x.log`` -> (".log", False), ``x.asc.gz`` ->
+    (".asc", True).
+
+    Raises:
+        LogFormatError: a suffix python-can cannot read (the message lists the ones it can).
+    """
+    path = Path(path)
+    suffixes = [s.lower() for s in path.suffixes]
+    compressed = bool(suffixes) and suffixes[-1] == ".gz"
+    suffix = (suffixes[-2] if len(suffixes) >= 2 else "") if compressed else (suffixes[-1] if suffixes else "")
+    if suffix not in MESSAGE_READERS:
+        known = ", ".join(sorted(MESSAGE_READERS))
+        shown = "".join(path.suffixes[-2:] if compressed else path.suffixes[-1:]) or "(no suffix)"
+        raise LogFormatError(f"{path}: unknown CAN log format {shown!r} (python-can reads: {known}; "
+                             f"each also gzip-compressed as e.g. .log.gz)")
+    return suffix, compressed
+
+
+class _Lines:
+    """The lines of a text log, handed to a python-can reader and counted.
+
+    After the reader fails on a malformed line, a new reader takes the same object and continues with the next
+    line; it first gets the file's *preamble* again (the lines before the first frame: a CSV header, TRC ``;$``
+    lines, ASC ``date``/``base`` lines), so it is in the state the first reader was in.
+    """
+
+    def __init__(self, text: Any) -> None:
+        self._text = text
+        self._pending: list[str] = []
+        self.preamble: list[str] = []
+        self.in_preamble = True
+        self.line_no = 0
+        self.last = ""
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        if self._pending:
+            return self._pending.pop()
+        line: str = next(self._text)
+        self.line_no += 1
+        self.last = line
+        if self.in_preamble:
+            self.preamble.append(line)
+        return line
+
+    def readline(self) -> str:
+        """The next line, "" at the end (for readers that call ``readline``)."""
+        try:
+            return next(self)
+        except StopIteration:
+            return ""
+
+    def first_frame_read(self) -> None:
+        """The reader produced its first frame: the preamble ends before that frame's line."""
+        if self.in_preamble:
+            self.in_preamble = False
+            if self.preamble:
+                self.preamble.pop()
+
+    def skip_bad_line(self) -> None:
+        """The reader failed on the last line: never feed it again, and restart with the preamble."""
+        if self.in_preamble and self.preamble and self.preamble[-1] is self.last:
+            self.preamble.pop()
+        self._pending = list(reversed(self.preamble))
+
+    def close(self) -> None:
+        """Readers close their file when done; the :class:`LogSource` owns it and closes it."""
+
+
+class LogSource:
+    """The frames of a CAN log file, in file order, for offline replay: any format python-can reads, chosen by
+    suffix (``.log`` candump ``-L``, ``.asc``, ``.blf``, ``.trc``, ``.csv``, ``.db``, ``.mf4`` with asammdf, each also
+    as ``.gz``).
+
+    Bad entries never end in a traceback:
+
+    * text formats (:data:`TEXT_LOG_SUFFIXES`): a malformed line (garbage, a line cut short by a truncated file) is
+      counted in :attr:`skipped`, quoted in :attr:`examples` (the first :data:`MAX_LOG_EXAMPLES`) and skipped;
+      reading goes on with the next line;
+    * binary formats: python-can cannot resynchronise after a corrupt record, so iteration ends with a
+      :class:`~tvhil.errors.LogFormatError` naming the file and how many frames came before it; the frames already
+      yielded stand.
+
+    Error frames are counted in :attr:`error_frames` and not yielded.
+
+    Args:
+        path: the log file.
+
+    Raises:
+        LogFormatError: unknown suffix, missing file (here); an unreadable file or a corrupt binary record (while
+            iterating).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.suffix, self.compressed = log_format(self.path)
+        if not self.path.is_file():
+            raise LogFormatError(f"{self.path}: no such file")
+        self.size_bytes = self.path.stat().st_size
+        self.frames = 0
+        self.skipped = 0
+        self.error_frames = 0
+        self.examples: list[str] = []
+        self._raw: Any = None
+        self._lines: _Lines | None = None
+
+    def fraction_read(self) -> float | None:
+        """How much of the file has been read, 0..1 (None when the format does not tell)."""
+        raw = self._raw
+        if raw is None or not self.size_bytes:
+            return None
+        try:
+            return min(1.0, float(raw.tell()) / self.size_bytes)
+        except (OSError, ValueError):
+            return None
+
+    def _note(self, where: str, exc: BaseException) -> None:
+        self.skipped += 1
+        if len(self.examples) < MAX_LOG_EXAMPLES:
+            self.examples.append(f"{where}: {_one_line(exc)}")
+
+    def __iter__(self) -> Iterator[Frame]:
+        try:
+            raw = open(self.path, "rb")
+        except OSError as exc:
+            raise LogFormatError(f"{self.path}: cannot read: {exc.strerror}") from None
+        self._raw = raw
+        try:
+            if self.suffix in TEXT_LOG_SUFFIXES:
+                yield from self._iter_text(raw)
+            else:
+                yield from self._iter_binary(raw)
+        finally:
+            self.close()
+
+    def _iter_text(self, raw: Any) -> Iterator[Frame]:
+        import gzip
+        import io
+
+        binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
+        lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
+        self._lines = lines
+        reader_type: Any = MESSAGE_READERS[self.suffix]
+        last_failure = -1
+        while True:
+            try:
+                reader = reader_type(file=lines)
+                for msg in reader:
+                    lines.first_frame_read()
+                    if msg.is_error_frame:
+                        self.error_frames += 1
+                        continue
+                    frame = _to_frame(msg)
+                    if self.suffix == ".log" and not lines.last.endswith("\n") and _odd_candump(lines.last):
+                        raise ValueError("odd number of hex digits (line cut short?)")
+                    self.frames += 1
+                    yield frame
+                return
+            except (OSError, EOFError) as exc:  # gzip: truncated or corrupt stream
+                raise LogFormatError(f"{self.path}: cannot read past line {lines.line_no} "
+                                     f"({self.frames} frames read): {_one_line(exc)}") from None
+            except Exception as exc:  # python-can's readers raise ValueError, IndexError, TypeError, ...
+                if lines.line_no == last_failure:
+                    raise LogFormatError(f"{self.path}: malformed CAN log at line {lines.line_no}: "
+                                         f"{_one_line(exc)}") from None
+                last_failure = lines.line_no
+                self._note(f"line {lines.line_no} {lines.last.strip()[:60]!r}", exc)
+                lines.skip_bad_line()
+
+    def _iter_binary(self, raw: Any) -> Iterator[Frame]:
+        import gzip
+
+        fileobj = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
+        reader_type: Any = MESSAGE_READERS[self.suffix]
+        try:
+            reader = reader_type(self.path) if self.suffix == ".db" else reader_type(file=fileobj)
+        except NotImplementedError as exc:  # .mf4 without asammdf
+            raise LogFormatError(f"{self.path}: cannot read {self.suffix} logs here: {_one_line(exc)} "
+                                 "(pip install 'python-can[mf4]')") from None
+        except Exception as exc:
+            raise LogFormatError(f"{self.path}: cannot read CAN log: {_one_line(exc)}") from None
+        try:
+            for msg in reader:
+                if msg.is_error_frame:
+                    self.error_frames += 1
+                    continue
+                self.frames += 1
+                yield _to_frame(msg)
+        except Exception as exc:  # struct.error, zlib.error, ValueError, ... on a corrupt or truncated record
+            raise LogFormatError(f"{self.path}: corrupt or truncated CAN log after {self.frames} frames: "
+                                 f"{_one_line(exc) if str(exc) else type(exc).__name__}") from None
+        finally:
+            try:
+                reader.stop()
+            except Exception:
+                pass
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        raw, self._raw = self._raw, None
+        if raw is not None:
+            raw.close()
+
+
+def _odd_candump(line: str) -> bool:
+    """A candump line whose data field has an odd number of hex digits (python-can would pad it silently)."""
+    parts = line.split()
+    if len(parts) < 3 or "#" not in parts[2]:
+        return True
+    data = parts[2].split("#", 1)[1]
+    return not data.startswith(("R", "r", "#")) and len(data) % 2 == 1
+
+
+class LogPort(Port):
+    """A :class:`Port` without a bus, for offline replay: every frame sent goes to a CAN log (or nowhere when
+    ``log_path`` is None), stamped with :attr:`now_s`, the caller's time line (a replayed log's time stamps);
+    nothing is ever received. The format follows the suffix, as for :class:`Port`.
+
+    Args:
+        log_path: where the sent frames go, or None.
+        channel: the channel recorded with each frame.
+
+    Attributes:
+        now_s: the time stamp given to the next frame sent, s.
+    """
+
+    def __init__(self, log_path: Path | None = None, *, channel: str | None = "tvhil") -> None:
+        # deliberately not Port.__init__ (it needs a bus); the same attributes, no bus
+        self.channel = channel
+        self.description = "replay"
+        self.log_path = Path(log_path) if log_path is not None else None
+        self._writer = _open_writer(self.log_path) if self.log_path is not None else None
+        self.frames_sent = Counter()
+        self.frames_received = Counter()
+        self.error_frames = 0
+        self.echoes_dropped = 0
+        self._drop_echoes = False
+        self._pending = deque()
+        self._pending_count = Counter()
+        self._closed = False
+        self.now_s = 0.0
+
+    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> Frame:
+        """Write one frame stamped :attr:`now_s` (BusError for an invalid frame or a closed port)."""
+        if self._closed:
+            raise BusError(f"CAN bus {self.description}: send on a closed port")
+        if len(data) > 8 or not 0 <= arbitration_id <= (0x1FFFFFFF if is_extended_id else 0x7FF):
+            raise BusError(f"CAN bus {self.description}: invalid frame ID 0x{arbitration_id:X} with "
+                           f"{len(data)} bytes (classical CAN: 11/29-bit ID, at most 8 bytes)")
+        msg = can.Message(
+            timestamp=self.now_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
+            is_rx=False, channel=self.channel, check=False,
+        )
+        self.frames_sent[arbitration_id] += 1
+        self._log(msg)
+        return _to_frame(msg)
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        """Nothing is ever received: None."""
+        return None
+
+    def close(self) -> None:
+        """Flush and close the log. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._writer is not None:
+            try:
+                self._writer.stop()
+            except Exception as exc:
+                raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
+
+
+def write_log(path: Path, frames: Iterator[Frame] | list[Frame]) -> int:
+    """Write ``frames`` to a CAN log (format by suffix, time stamps kept); returns how many were written.
+
+    Raises:
+        LogFormatError: unknown suffix or the file cannot be written.
+    """
+    writer = _open_writer(Path(path))
+    n = 0
+    try:
+        for f in frames:
+            writer.on_message_received(can.Message(
+                timestamp=f.timestamp_s, arbitration_id=f.arbitration_id, data=f.data,
+                is_extended_id=f.is_extended_id, is_remote_frame=f.is_remote_frame, is_error_frame=f.is_error_frame,
+                channel=f.channel, is_rx=f.is_rx, check=False,
+            ))
+            n += 1
+    except Exception as exc:
+        raise LogFormatError(f"{path}: cannot write CAN log: {_one_line(exc)}") from None
+    finally:
+        try:
+            writer.stop()
+        except Exception:
+            pass
+    return n

@@ -1,0 +1,28 @@
+"""Run inside a private network namespace: car and controller as real processes (udp_multicast, real time), each
+writing a CAN log; SIGTERM (or SIGINT) both mid-run and record what each reported (argv[1] = out dir,
+argv[2] = signal name)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+out = Path(sys.argv[1])
+sig = getattr(signal, sys.argv[2])
+bus = ["--interface", "udp_multicast", "--channel", "239.74.0.10", "--realtime"]
+tvhil = [sys.executable, "-m", "tvhil.cli"]
+tvc = subprocess.Popen(tvhil + ["run", *bus, "--log", str(out / "tvc.asc"), "--summary-json", str(out / "tvc.json")],
+                       stderr=open(out / "tvc.err", "wb"), stdout=subprocess.DEVNULL)
+car = subprocess.Popen(tvhil + ["sim", "sine-with-dwell", *bus, "--log", str(out / "car.log"),
+                                "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
+                       stderr=open(out / "car.err", "wb"), stdout=subprocess.DEVNULL)
+time.sleep(3.0)
+car.send_signal(sig)
+car.wait(timeout=30)
+tvc.send_signal(sig)
+tvc.wait(timeout=30)
+json.dump({"car": car.returncode, "tvc": tvc.returncode}, open(out / "rc.json", "w"))

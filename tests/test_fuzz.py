@@ -1,0 +1,99 @@
+"""Fuzzing: random frames on every identifier either node listens to never crash it or move it out of a safe
+state (hypothesis, derandomised so the run is reproducible)."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sim.scenario import Scenario
+from sim.vehicle_node import VehicleNode
+from tvhil.clock import LogicalClock
+from tvhil.codec import Codec, TorqueCmdFrame
+from tvhil.controller_node import ControllerNode, NodeConfig
+from tvhil.params import VehicleParams, load_vehicle
+from tvhil.signals import Mode
+from tvhil.transport import Frame
+
+from tests.doubles import FixedMz
+
+PARAMS = load_vehicle()
+CODEC = Codec()
+CAR_IDS = [i.frame_id for i in CODEC.message_info() if i.name.startswith("VEH_")]
+TVC_IDS = [i.frame_id for i in CODEC.message_info() if i.name.startswith("TVC_")]
+
+frames = st.lists(
+    st.tuples(st.sampled_from(CAR_IDS + TVC_IDS + [0x000, 0x7FF]), st.binary(min_size=0, max_size=8)),
+    min_size=1, max_size=60,
+)
+FUZZ = settings(max_examples=150, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+class _Capture:
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.frames_sent: dict[int, int] = {}
+        self.frames_received: dict[int, int] = {}
+
+    def send(self, fid: int, data: bytes) -> None:
+        self.sent.append((fid, data))
+
+
+def _within_limits(p: VehicleParams, t_rl: float, t_rr: float) -> bool:
+    m = p.motor
+    return all(math.isfinite(t) and -m.peak_regen_torque_nm - 1 <= t <= m.peak_traction_torque_nm + 1 for t in (t_rl, t_rr))
+
+
+@FUZZ
+@given(frames)
+def test_controller_node_survives_random_frames_and_stays_safe(seq: list[tuple[int, bytes]]) -> None:
+    port = _Capture()
+    node = ControllerNode(port, Codec(), FixedMz(PARAMS, 3000.0), PARAMS, LogicalClock(),  # type: ignore[arg-type]
+                          config=NodeConfig(lockstep=True))
+    for _ in range(3):  # no inputs for 3 cycles: the safe state
+        node.cycle(0, triggered=False)
+    assert node.degraded
+    rx = Codec()
+    for fid, data in seq:
+        node.handle_frame(fid, data)
+    assert node.degraded  # random frames never bring it back (10 verified good cycles needed)
+    for fid, data in port.sent:
+        d = rx.decode(fid, data)
+        if d is not None and isinstance(d.record, TorqueCmdFrame):
+            assert _within_limits(PARAMS, d.record.torque_rl_nm, d.record.torque_rr_nm)
+    assert node._last_status.mode in (Mode.DEGRADED, Mode.OFF)  # noqa: SLF001
+
+
+class _Replay:
+    """A port double that hands the car a fixed list of frames, then nothing."""
+
+    def __init__(self, seq: list[tuple[int, bytes]]) -> None:
+        self.queue = [Frame(0.0, fid, data) for fid, data in seq]
+        self.frames_sent: dict[int, int] = {}
+        self.frames_received: dict[int, int] = {}
+
+    def send(self, fid: int, data: bytes) -> None:
+        pass
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        return self.queue.pop(0) if self.queue else None
+
+
+@FUZZ
+@given(frames)
+def test_vehicle_node_survives_random_frames_and_stays_safe(seq: list[tuple[int, bytes]]) -> None:
+    sc = Scenario.from_options(PARAMS, "constant", 80.0, duration_s=0.2)
+    car = sc.vehicle()
+    node = VehicleNode(_Replay(seq), Codec(), car, LogicalClock(), lockstep=True, command_timeout_s=10.0)  # type: ignore[arg-type]
+    for _ in range(4):
+        node.run_cycle()  # the double returns None once its frames are used up, which ends each cycle's wait
+    assert not node.port.queue  # type: ignore[attr-defined]  # every fuzz frame was consumed
+    # random frames are not commands the inverters apply (or, if one is, it is in range); after 3 cycles without a
+    # valid command the inverters are in their fallback
+    assert node.report.commands_applied <= len(seq)
+    tr = car.trace
+    assert all(_within_limits(PARAMS, a, b) for a, b in zip(tr["t_rl_cmd_nm"], tr["t_rr_cmd_nm"]))
+    if node.report.commands_applied == 0:
+        assert node.in_fallback
