@@ -43,7 +43,16 @@ class MotorModel:
         """Applied torque after one step, given the previous applied torque and the command. N m."""
         if command_nm != command_nm:  # NaN command: hold (the inverter ignores it)
             command_nm = applied_nm
-        lo, hi = torque_limits_nm(self.limits, omega_rps)
+        lim = self.limits
+        lo = -lim.peak_regen_torque_nm
+        hi = lim.peak_traction_torque_nm
+        w = omega_rps if omega_rps > 0.0 else -omega_rps
+        if w > OMEGA_MIN_RPS:  # the power limit (as torque_limits_nm, inlined: this runs twice per plant step)
+            pw = lim.power_limit_w / w
+            if pw < hi:
+                hi = pw
+            if -pw > lo:
+                lo = -pw
         target = hi if command_nm > hi else lo if command_nm < lo else command_nm
         change = (target - applied_nm) * self._alpha
         m = self._max_step

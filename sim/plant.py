@@ -143,12 +143,11 @@ class Plant:
         mx = h * m * ay
         d_f = mx * (self._lr / L) / (2.0 * self._hw_f)  # M_xf / t_f
         d_r = mx * (self._lf / L) / (2.0 * self._hw_r)  # M_xr / t_r
-        return (
-            max(0.5 * fzf - d_f, 0.0),
-            max(0.5 * fzf + d_f, 0.0),
-            max(0.5 * fzr - d_r, 0.0),
-            max(0.5 * fzr + d_r, 0.0),
-        )
+        fl = 0.5 * fzf - d_f
+        fr = 0.5 * fzf + d_f
+        rl = 0.5 * fzr - d_r
+        rr = 0.5 * fzr + d_r
+        return (fl if fl > 0.0 else 0.0, fr if fr > 0.0 else 0.0, rl if rl > 0.0 else 0.0, rr if rr > 0.0 else 0.0)
 
     # ------------------------------------------------------------------------------------ forces (items 1-5)
     def tyre_forces(
@@ -191,19 +190,22 @@ class Plant:
     ) -> tuple[float, float, float, float, float, float]:
         """(dvx, dvy, dr, dX, dY, dpsi) of NOTES.md item 8 (full body-frame sums, errata 5 and 6)."""
         mu = env.mu
-        return self._rhs(
-            vx, vy, r, psi, math.cos(delta), math.sin(delta), t_rl / self._re, t_rr / self._re,
+        dvx, dvy, dr = self._rhs(vx, vy, r, (
+            math.cos(delta), math.sin(delta), t_rl / self._re, t_rr / self._re,
             mu * fz[0], mu * fz[1], mu * fz[2], mu * fz[3], env.wind_mps,
             self._f * (fz[0] + fz[1] + fz[2] + fz[3]), self._m * self._g * math.sin(env.grade_rad),
-        )
+        ))
+        cp = math.cos(psi)
+        sp = math.sin(psi)
+        return dvx, dvy, dr, vx * cp - vy * sp, vx * sp + vy * cp, r
 
     def _rhs(
-        self,
-        vx: float, vy: float, r: float, psi: float, cd: float, sd: float, fx_rl: float, fx_rr: float,
-        cap_fl: float, cap_fr: float, cap_rl: float, cap_rr: float, wind: float, roll_n: float, grade_n: float,
-    ) -> tuple[float, float, float, float, float, float]:
-        """The right-hand side with everything that is constant over a step precomputed (cos/sin of delta,
-        rear drive forces, friction caps mu F_z, rolling-resistance force at full speed, grade force)."""
+        self, vx: float, vy: float, r: float,
+        held: tuple[float, float, float, float, float, float, float, float, float, float, float],
+    ) -> tuple[float, float, float]:
+        """(dvx, dvy, dr) with everything constant over a step in ``held``: cos/sin of delta, rear drive forces,
+        friction caps mu F_z (FL, FR, RL, RR), head wind, rolling-resistance force at full speed, grade force."""
+        cd, sd, fx_rl, fx_rr, cap_fl, cap_fr, cap_rl, cap_rr, wind, roll_n, grade_n = held
         lf, lr, hf, hr, cwf, cwr, m, iz, aero_k = self._const
         tyre = _tyre
         vy_f = vy + r * lf
@@ -223,15 +225,10 @@ class Plant:
         va = vx + wind
         roll = roll_n if vx > 2.0 else roll_n * math.tanh(vx / V_ROLL_FADE_MPS)  # tanh(20) == 1.0 in float
         resist = aero_k * va * abs(va) + roll + grade_n
-        cp = math.cos(psi)
-        sp = math.sin(psi)
         return (
             (fx_fl + fx_fr + fxc + fxd - resist) / m + vy * r,
             (fy_fl + fy_fr + fyc + fyd) / m - vx * r,
             mz / iz,
-            vx * cp - vy * sp,
-            vx * sp + vy * cp,
-            r,
         )
 
     # ------------------------------------------------------------------------------------------- stepping
@@ -264,20 +261,24 @@ class Plant:
             env.wind_mps, self._f * (fz[0] + fz[1] + fz[2] + fz[3]), self._m * self._g * math.sin(env.grade_rad),
         )
         d = self._rhs
-        k1 = d(vx, vy, r, psi, *held)
+        k1 = d(vx, vy, r, held)
         h2 = 0.5 * dt
-        k2 = d(vx + h2 * k1[0], vy + h2 * k1[1], r + h2 * k1[2], psi + h2 * k1[5], *held)
-        k3 = d(vx + h2 * k2[0], vy + h2 * k2[1], r + h2 * k2[2], psi + h2 * k2[5], *held)
-        k4 = d(vx + dt * k3[0], vy + dt * k3[1], r + dt * k3[2], psi + dt * k3[5], *held)
-        s6 = dt / 6.0
+        k2 = d(vx + h2 * k1[0], vy + h2 * k1[1], r + h2 * k1[2], held)
+        k3 = d(vx + h2 * k2[0], vy + h2 * k2[1], r + h2 * k2[2], held)
+        k4 = d(vx + dt * k3[0], vy + dt * k3[1], r + dt * k3[2], held)
         dvx = (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]) / 6.0
         dvy = (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]) / 6.0
-        st.vx = vx + dt * dvx
-        st.vy = vy + dt * dvy
-        st.r = r + s6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-        st.x = x + s6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-        st.y = y + s6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-        st.psi = psi + s6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+        vx1 = vx + dt * dvx
+        vy1 = vy + dt * dvy
+        r1 = r + dt * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]) / 6.0
+        # pose: trapezoidal rule on the heading rate and on the inertial velocity (second order, error ~1e-9 m
+        # per step at 1 kHz; the pose feeds nothing back into the dynamics)
+        psi1 = psi + 0.5 * dt * (r + r1)
+        c0, s0 = math.cos(psi), math.sin(psi)
+        c1, s1 = math.cos(psi1), math.sin(psi1)
+        st.x = x + 0.5 * dt * ((vx * c0 - vy * s0) + (vx1 * c1 - vy1 * s1))
+        st.y = y + 0.5 * dt * ((vx * s0 + vy * c0) + (vx1 * s1 + vy1 * c1))
+        st.vx, st.vy, st.r, st.psi = vx1, vy1, r1, psi1
         st.t_rl_nm = t_rl
         st.t_rr_nm = t_rr
         st.ax = dvx - st.vy * st.r
