@@ -65,6 +65,8 @@ class VehicleNodeReport:
     misses: int = 0
     arming_cycles: int = 0
     bus_errors: int = 0
+    run_wall_s: float = 0.0
+    run_cpu_s: float = 0.0
     #: cycles at which a run of cycles without a valid command began, and at which the fallback started
     missing_starts: list[int] = field(default_factory=list)
     fallback_starts: list[int] = field(default_factory=list)
@@ -266,8 +268,11 @@ class VehicleNode:
         """Arm, then run the maneuver to its end (or until ``should_stop()``)."""
         self._arm(should_stop)
         self._t0 = self.clock.now()
+        w0, c0 = time.perf_counter(), time.process_time()
         while not self.car.done and not should_stop():
             self.run_cycle()
+        self.report.run_wall_s = time.perf_counter() - w0
+        self.report.run_cpu_s = time.process_time() - c0
         return self.report
 
     def summary(self) -> dict[str, Any]:
@@ -281,4 +286,6 @@ class VehicleNode:
             latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
             bus_errors=rep.bus_errors, missing_starts=rep.missing_starts, fallback_starts=rep.fallback_starts,
             takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),
+            run_wall_s=rep.run_wall_s, run_cpu_s=rep.run_cpu_s,
+            sim_s_per_wall_s=(rep.cycles * self.period_s / rep.run_wall_s) if rep.run_wall_s > 0 else 0.0,
         )

@@ -285,7 +285,7 @@ class ControllerNode:
             held_cycles=rep.held_cycles, degraded_cycles=rep.degraded_cycles, degraded_events=rep.degraded_events,
             safety_clips=dict(self.safety.by_kind), bus_errors=rep.bus_errors,
             input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
-            step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep,
+            step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep, cpu_s=time.process_time(),
         )
 
     def shutdown(self) -> None:
