@@ -20,6 +20,7 @@ from tvhil.codec import Codec
 from tvhil.control.base import Controller
 from tvhil.controller_node import ControllerNode, NodeConfig
 from tvhil.faults import FaultPlan, FaultyPort
+from tvhil.sink import NullSink, RestampSink, TelemetrySink
 from tvhil.transport import BusConfig, Port, open_bus
 
 _channels = itertools.count()
@@ -48,12 +49,14 @@ def run_in_process(
     node_config: NodeConfig | None = None,
     vehicle_faults: FaultPlan | None = None,
     controller_faults: FaultPlan | None = None,
+    sink: TelemetrySink | None = None,
 ) -> LinkRun:
     """Run ``scenario`` with ``controller`` over a private virtual bus; ``log_path`` logs the car's frames.
 
     ``vehicle_faults`` / ``controller_faults`` inject faults on the car's sensor frames / the controller's
     commands (:mod:`tvhil.faults`, on each node's clock). ``controller_max_cycles`` stops the controller node after that many cycles, with its zero-M_z final command,
-    or without it when ``controller_crashes`` (a silent controller, for tests).
+    or without it when ``controller_crashes`` (a silent controller, for tests). ``sink`` takes both nodes'
+    telemetry (the caller closes it); the controller's signals are stamped with the car's simulated time.
     """
     params = scenario.params
     channel = f"tvhil-{os.getpid()}-{next(_channels)}"
@@ -70,7 +73,9 @@ def run_in_process(
         bus_c = FaultyPort(port_c, controller_faults, codec_c, clock_c.now, period_s)
     if vehicle_faults:
         bus_v = FaultyPort(port_v, vehicle_faults, codec_v, clock_v.now, period_s)
-    cnode = ControllerNode(bus_c, codec_c, controller, params, clock_c, config=cfg)  # type: ignore[arg-type]
+    sink = sink or NullSink()
+    csink = sink if isinstance(sink, NullSink) else RestampSink(sink, lambda: car.t_s)
+    cnode = ControllerNode(bus_c, codec_c, controller, params, clock_c, sink=csink, config=cfg)
     done = threading.Event()
     errors: list[BaseException] = []
 
@@ -84,7 +89,8 @@ def run_in_process(
     th = threading.Thread(target=serve, name="tvhil-controller", daemon=True)
     th.start()
     vnode = VehicleNode(
-        bus_v, codec_v, car, clock_v, lockstep=lockstep, command_timeout_s=command_timeout_s,  # type: ignore[arg-type]
+        bus_v, codec_v, car, clock_v, lockstep=lockstep, command_timeout_s=command_timeout_s,
+        sink=sink,
     )
     try:
         vnode.run(should_stop)

@@ -4,13 +4,22 @@ from __future__ import annotations
 
 import argparse
 import math
+import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING
 
 from tvhil.control.base import Controller, EqualSplit
 from tvhil.errors import UsageError
 from tvhil.params import VehicleParams, load_vehicle
 
-CONTROLLERS = ("off", "lqr")
+if TYPE_CHECKING:
+    from tvhil.clock import Clock
+    from tvhil.codec import Codec
+    from tvhil.faults import FaultPlan, FaultyPort
+    from tvhil.transport import BusConfig, Port
+
+CONTROLLERS = ("off", "lqr", "mpc")
 
 
 def non_negative(text: str) -> float:
@@ -38,7 +47,7 @@ def add_vehicle_option(parser: argparse.ArgumentParser) -> None:
 
 
 def add_controller_options(parser: argparse.ArgumentParser, default: str = "lqr") -> None:
-    """``--controller off|lqr`` and ``--controller-config FILE``."""
+    """``--controller off|lqr|mpc`` and ``--controller-config FILE``."""
     parser.add_argument("--controller", default=default, metavar="NAME", help=f"{' | '.join(CONTROLLERS)} (default {default})")
     parser.add_argument("--controller-config", type=Path, default=None, metavar="FILE", help="controller TOML (default: shipped)")
     parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
@@ -64,6 +73,12 @@ def make_controller(
 
         cfg = load_controller_config(config_path)
         return TorqueVectoringController(params, cfg, dt_s=dt_s, mu=mu)
+    if name == "mpc":
+        from tvhil.control.config import load_controller_config
+        from tvhil.control.mpc import MpcController
+
+        cfg = load_controller_config(config_path)
+        return MpcController(params, cfg, dt_s=dt_s, mu=mu)
     raise UsageError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 
@@ -75,7 +90,7 @@ def add_bus_options(parser: argparse.ArgumentParser, default_interface: str | No
     parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
 
 
-def bus_config_from(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def bus_config_from(args: argparse.Namespace) -> BusConfig:
     """The :class:`~tvhil.transport.BusConfig` named by the bus options."""
     from tvhil.transport import BusConfig
 
@@ -94,10 +109,9 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the run's counters as JSON")
 
 
-def stop_on_signals():  # type: ignore[no-untyped-def]
+def stop_on_signals() -> threading.Event:
     """A ``threading.Event`` set by SIGINT or SIGTERM (so loops stop cleanly and flush their logs)."""
     import signal
-    import threading
 
     ev = threading.Event()
 
@@ -120,3 +134,82 @@ def write_json(path: Path | None, data: object) -> None:
         path.write_text(json.dumps(data, indent=2, default=str))
     except OSError as exc:
         raise UsageError(f"{path}: cannot write: {exc.strerror}") from None
+
+
+def add_fault_options(parser: argparse.ArgumentParser) -> None:
+    """``--faults FILE``, ``--fault SPEC`` (repeatable) and ``--fault-seed N`` (see :mod:`tvhil.faults`)."""
+    parser.add_argument("--faults", type=Path, default=None, metavar="FILE", help="fault-injection plan (TOML)")
+    parser.add_argument("--fault", action="append", default=None, metavar="SPEC",
+                        help="inject a fault: KIND[:MESSAGE][,p=P,start=S,end=S,delay=N,bits=N,node=car|tvc]")
+    parser.add_argument("--fault-seed", type=int, default=None, metavar="N", help="seed of the fault plan")
+
+
+def fault_plan_from(args: argparse.Namespace) -> FaultPlan:
+    """The :class:`~tvhil.faults.FaultPlan` named by the fault options."""
+    from tvhil.faults import plan_from_options
+
+    return plan_from_options(args.faults, args.fault, args.fault_seed)
+
+
+def wrap_faults(port: Port, plan: FaultPlan, codec: Codec, clock: Clock, period_s: float) -> Port | FaultyPort:
+    """``port`` behind a fault injector when ``plan`` has rules, else ``port`` itself."""
+    if not plan:
+        return port
+    from tvhil.faults import FaultyPort
+
+    return FaultyPort(port, plan, codec, clock.now, period_s)
+
+
+# ------------------------------------------------------------------------------------------ telemetry (Rerun)
+if TYPE_CHECKING:
+    from tvhil.sink import TelemetrySink
+
+
+def rerun_target_arg(text: str):  # type: ignore[no-untyped-def]
+    """argparse type of ``--rerun``: a :class:`~tvhil.telemetry.RerunTarget` (no Rerun import until it is used)."""
+    from tvhil.telemetry import parse_rerun_target
+
+    try:
+        return parse_rerun_target(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_rerun_options(parser: argparse.ArgumentParser) -> None:
+    """``--rerun spawn[=PORT] | connect[=HOST:PORT] | save=FILE.rrd | off`` and ``--recording-id ID``."""
+    parser.add_argument("--rerun", type=rerun_target_arg, default="off", metavar="TARGET",
+                        help="telemetry to Rerun: spawn[=PORT] (start a local viewer), connect[=HOST:PORT] "
+                             "(default 127.0.0.1:9876), save=FILE.rrd, off (default)")
+    parser.add_argument("--recording-id", default=None, metavar="ID",
+                        help="Rerun recording id; give every process of one run the same (default: a fresh UUID)")
+
+
+def telemetry_sink_from(args: argparse.Namespace, *, timeline: str = "sim_time", time_kind: str = "duration",
+                        wall_time: bool = False) -> "TelemetrySink":
+    """The telemetry sink named by ``--rerun`` (a :class:`~tvhil.sink.NullSink` when off); ``timeline`` and
+    ``time_kind`` say what the times given to it are (``log_time`` and ``timestamp`` for a CAN log's stamps)."""
+    from tvhil.sink import NullSink
+
+    target = getattr(args, "rerun", None)
+    if target is None or not target.enabled:
+        return NullSink()
+    from tvhil.telemetry import RerunSink
+
+    return RerunSink(target, recording_id=getattr(args, "recording_id", None), timeline=timeline,
+                     time_kind=time_kind, wall_time=wall_time)
+
+
+def close_telemetry(sink: object) -> dict[str, object] | None:
+    """Close ``sink``; its counters (None for a sink without them), with one line on stderr when it dropped data."""
+    import sys
+
+    close = getattr(sink, "close", None)
+    if close is not None:
+        close()
+    summary = getattr(sink, "summary", None)
+    if summary is None:
+        return None
+    out: dict[str, object] = summary()
+    if out.get("dropped"):
+        print(f"tvhil: telemetry: {sink.summary_line()}", file=sys.stderr)  # type: ignore[attr-defined]
+    return out

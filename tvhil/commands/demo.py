@@ -17,7 +17,11 @@ from typing import Any
 
 from tvhil.commands.common import (
     add_controller_options,
+    add_fault_options,
     add_link_options,
+    add_rerun_options,
+    close_telemetry,
+    fault_plan_from,
     make_controller,
     stop_on_signals,
     vehicle_from,
@@ -36,6 +40,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", default=None, metavar="CH", help="channel for --interface (e.g. vcan0)")
     parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
     add_link_options(parser)
+    add_fault_options(parser)
+    add_rerun_options(parser)
     parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
     parser.set_defaults(func=run)
 
@@ -49,13 +55,26 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period,
                                  mu=args.controller_mu or sc.mu.min())
     stop = stop_on_signals()
-    link = run_in_process(sc, controller, lockstep=args.lockstep, period_s=args.period, log_path=args.log,
-                          should_stop=stop.is_set)
+    from tvhil.faults import for_node
+
+    plan = fault_plan_from(args)
+    from tvhil.commands.common import telemetry_sink_from
+
+    sink = telemetry_sink_from(args)
+    try:
+        link = run_in_process(sc, controller, lockstep=args.lockstep, period_s=args.period, log_path=args.log,
+                              should_stop=stop.is_set, vehicle_faults=for_node(plan, "car"),
+                              controller_faults=for_node(plan, "tvc"), command_timeout_s=0.05 if plan else 0.5,
+                              sink=sink)
+    finally:
+        telemetry = close_telemetry(sink)
     car = link.car
     if args.out is not None:
         car.trace.write(args.out)
     vs = link.vehicle.summary()
     vs["sim_time_s"] = car.t_s
+    if telemetry is not None:
+        vs["telemetry"] = telemetry
     return vs, link.controller.summary(), car.trace
 
 
@@ -85,6 +104,11 @@ def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         sim_cmd += ["--duration", str(args.duration)]
     if args.log:
         sim_cmd += ["--log", str(args.log)]
+    faults = (["--faults", str(args.faults)] if args.faults else []) + [a for f in args.fault or [] for a in ("--fault", f)]
+    faults += ["--fault-seed", str(args.fault_seed)] if args.fault_seed is not None else []
+    sim_cmd += faults
+    ctrl_cmd += faults
+    merge = _rerun_children(args, tmp, sim_cmd, ctrl_cmd)
     ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         sim = subprocess.run(sim_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -103,7 +127,40 @@ def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
 
     vs = json.loads((tmp / "vehicle.json").read_text())
     cs = json.loads((tmp / "tvc.json").read_text())
+    if merge is not None:
+        from tvhil.telemetry import merge_rrd
+
+        merge_rrd(merge[0], merge[1])
     return vs, cs, Trace.read_csv(trace)
+
+
+def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctrl_cmd: list[str]
+                    ) -> tuple[list[Path], Path] | None:
+    """``--rerun`` for the two processes: one recording id for both; ``save``: each child saves its own file,
+    merged afterwards (returns (inputs, output)); ``spawn``: one viewer started here, both children connect."""
+    target = args.rerun
+    if not target.enabled:
+        return None
+    import uuid
+
+    rid = args.recording_id or str(uuid.uuid4())
+    args.recording_id = rid
+    ids = ["--recording-id", rid]
+    if target.mode == "save":
+        parts = [tmp / "vehicle.rrd", tmp / "tvc.rrd"]
+        sim_cmd += ["--rerun", f"save={parts[0]}", *ids]
+        ctrl_cmd += ["--rerun", f"save={parts[1]}", *ids]
+        return parts, target.path
+    if target.mode == "spawn":
+        from tvhil.telemetry import spawn_viewer
+
+        spawn_viewer(target.port)
+        spec = f"connect=127.0.0.1:{target.port}"
+    else:
+        spec = f"connect={target.host}:{target.port}"
+    sim_cmd += ["--rerun", spec, *ids]
+    ctrl_cmd += ["--rerun", spec, *ids]
+    return None
 
 
 def _kpis(args: argparse.Namespace, trace: Any) -> dict[str, Any]:
@@ -160,7 +217,13 @@ def run(args: argparse.Namespace) -> int:
     st = cs["step_time"]
     print(f"  controller step time p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
     print("  KPIs: " + _kpi_line(kpis))
+    for who, tel in (("car", vs.get("telemetry")), ("controller", cs.get("telemetry"))):
+        if tel:
+            print(f"  telemetry ({who}): rerun {tel['target']}, recording {tel['recording_id']}, {tel['rows_sent']} rows "
+                  f"sent, {tel['dropped']} dropped" + (" (viewer not reachable)" if tel.get("viewer_reachable") is False else ""))
+    if args.rerun.mode == "save" and args.interface not in (None, "virtual"):
+        print(f"  recording: {args.rerun.path} (both processes' recordings merged, recording id {args.recording_id})")
     write_json(args.summary_json, {"vehicle": vs, "controller": cs, "kpis": kpis})
-    if vs["fallback_events"] and args.lockstep:
+    if vs["fallback_events"] and args.lockstep and not (args.faults or args.fault):
         raise UsageError("the inverters fell back during a lockstep run: the controller did not answer")
     return 0

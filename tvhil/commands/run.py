@@ -10,6 +10,12 @@ import json
 
 from tvhil.commands.common import (
     add_bus_options,
+    add_rerun_options,
+    close_telemetry,
+    telemetry_sink_from,
+    add_fault_options,
+    fault_plan_from,
+    wrap_faults,
     add_controller_options,
     add_link_options,
     add_vehicle_option,
@@ -28,13 +34,22 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_link_options(parser)
     add_controller_options(parser)
     add_vehicle_option(parser)
+    add_fault_options(parser)
+    add_rerun_options(parser)
     parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="stop after S seconds of wall time")
     parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
+    from tvhil.commands.run_mapped import add_map_options
+
+    add_map_options(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Serve the bus until SIGINT/SIGTERM (or ``--duration``); the last command has zero yaw moment."""
+    if args.map is not None or args.dbc is not None:  # another car's traffic: inputs through its DBC and a map
+        from tvhil.commands.run_mapped import run_mapped
+
+        return run_mapped(args)
     import time
 
     from tvhil.clock import LogicalClock, WallClock
@@ -47,9 +62,14 @@ def run(args: argparse.Namespace) -> int:
     codec = Codec()
     stop = stop_on_signals()
     cfg = NodeConfig(period_s=args.period, lockstep=args.lockstep, recover_after_cycles=args.recover_after)
+    from tvhil.faults import for_node
+
+    plan = for_node(fault_plan_from(args), "tvc")
     port = open_bus(bus_config_from(args), log_path=args.log)
     clock = LogicalClock() if args.lockstep else WallClock()
-    node = ControllerNode(port, codec, controller, params, clock, config=cfg)
+    sink = telemetry_sink_from(args, wall_time=not args.lockstep)
+    node = ControllerNode(wrap_faults(port, plan, codec, clock, args.period), codec, controller, params, clock,
+                          sink=sink, config=cfg)
     t_end = None if args.duration is None else time.monotonic() + args.duration
 
     def should_stop() -> bool:
@@ -59,7 +79,10 @@ def run(args: argparse.Namespace) -> int:
         node.run(should_stop)
     finally:
         port.close()
+        telemetry = close_telemetry(sink)
     summary = node.summary()
+    if telemetry is not None:
+        summary["telemetry"] = telemetry
     write_json(args.summary_json, summary)
     print(json.dumps({k: summary[k] for k in ("cycles", "degraded_events", "step_time")}))
     return 0

@@ -8,6 +8,12 @@ from pathlib import Path
 
 from tvhil.commands.common import (
     add_bus_options,
+    add_rerun_options,
+    close_telemetry,
+    telemetry_sink_from,
+    add_fault_options,
+    fault_plan_from,
+    wrap_faults,
     add_link_options,
     add_vehicle_option,
     bus_config_from,
@@ -35,6 +41,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_scenario_options(parser)
     add_bus_options(parser)
     add_link_options(parser)
+    add_fault_options(parser)
+    add_rerun_options(parser)
+    parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step in the trace")
     parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
     parser.add_argument("--start-timeout", type=non_negative, default=15.0, metavar="S",
                         help="how long to wait for the controller's first answer, s")
@@ -53,16 +62,25 @@ def run(args: argparse.Namespace) -> int:
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     codec = Codec()
     stop = stop_on_signals()
-    car = sc.vehicle(control_dt_s=args.period)
+    from tvhil.faults import for_node
+
+    plan = for_node(fault_plan_from(args), "car")
+    car = sc.vehicle(control_dt_s=args.period, record_every=max(1, args.record_every))
     port = open_bus(bus_config_from(args), log_path=args.log)
-    node = VehicleNode(port, codec, car, LogicalClock() if args.lockstep else WallClock(), lockstep=args.lockstep, start_timeout_s=args.start_timeout)
+    clock = LogicalClock() if args.lockstep else WallClock()
+    bus = wrap_faults(port, plan, codec, clock, args.period)
+    sink = telemetry_sink_from(args, wall_time=not args.lockstep)
+    node = VehicleNode(bus, codec, car, clock, lockstep=args.lockstep, start_timeout_s=args.start_timeout, sink=sink)
     try:
         node.run(stop.is_set)
     finally:
         port.close()
+        telemetry = close_telemetry(sink)
         if args.out is not None:
             car.trace.write(args.out)
     summary = node.summary()
+    if telemetry is not None:
+        summary["telemetry"] = telemetry
     summary["sim_time_s"] = car.t_s
     write_json(args.summary_json, summary)
     print(json.dumps({k: summary[k] for k in ("cycles", "misses", "fallback_events", "latency")}))

@@ -6,7 +6,14 @@ import argparse
 import math
 from pathlib import Path
 
-from tvhil.commands.common import add_controller_options, add_vehicle_option, make_controller, non_negative, vehicle_from
+from tvhil.commands.common import (
+    add_controller_options,
+    add_rerun_options,
+    add_vehicle_option,
+    make_controller,
+    non_negative,
+    vehicle_from,
+)
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +28,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step (default 1 = 1 kHz)")
     add_vehicle_option(parser)
     add_controller_options(parser, default="off")
+    add_rerun_options(parser)
     parser.set_defaults(func=run)
 
 
@@ -37,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     tr = res.trace
     if args.out is not None:
         tr.write(args.out)
+    telemetry = _log_rerun(args, res, params)
     r = tr["r_rps"]
     beta = tr["beta_rad"]
     ay = tr["ay_mps2"]
@@ -47,4 +56,22 @@ def run(args: argparse.Namespace) -> int:
     print(f"  peak sideslip        {math.degrees(float(abs(beta).max())):8.2f} deg")
     print(f"  peak lateral accel   {float(abs(ay).max()):8.2f} m/s^2 ({float(abs(ay).max()) / params.gravity_mps2:.2f} g)")
     print(f"  final speed          {float(tr['vx_mps'][-1]) * 3.6:8.2f} km/h")
+    if telemetry:
+        print(f"  telemetry: {telemetry}")
     return 0
+
+
+def _log_rerun(args: argparse.Namespace, res, params) -> str | None:  # type: ignore[no-untyped-def]
+    """``--rerun``: the finished trace as whole columns (``send_columns``), with the default blueprint."""
+    if not args.rerun.enabled:
+        return None
+    from sim.vehicle_telemetry import log_trace
+    from tvhil.telemetry import RerunSink
+
+    sink = RerunSink(args.rerun, recording_id=args.recording_id, max_queue=None, blueprint=True,
+                     recording_name=f"simulate {res.maneuver.name} {res.controller}")
+    try:
+        log_trace(sink, res.trace, res.maneuver, params)
+    finally:
+        sink.close()
+    return sink.summary_line()

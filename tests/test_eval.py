@@ -1,0 +1,108 @@
+"""``tvhil eval``: a two-run suite writes both reports with the expected fields, a plot and a recording per run,
+in suite order from a process pool; the exit status gates FMVSS 126 with the controller on at high friction only."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tvhil import kpi
+from tvhil.cli import main
+from tvhil.telemetry import read_rrd
+
+KPI_FIELDS = {"case", "maneuver", "mu", "controller", "yaw_rate_rms_error_degps", "peak_sideslip_deg",
+              "torque_change_energy_nm2"}
+
+
+def test_two_run_suite_writes_both_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ev"
+    rc = main(["eval", "--maneuvers", "sine-with-dwell", "--mu", "1.0", "--controllers", "off,lqr", "--jobs", "2",
+               "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    # not a terminal: one line per finished run on stderr
+    assert sorted(line.split()[-2] for line in cap.err.strip().splitlines() if line.startswith("eval: ")) == [
+        "sine-with-dwell_mu1_lqr", "sine-with-dwell_mu1_off"]
+    assert "gate (FMVSS 126, controller on, mu >= 0.9): PASS (1 gated, 0 failed)" in cap.out
+    report = json.loads((out / "report.json").read_text())
+    assert [r["kpis"]["case"] for r in report["runs"]] == ["sine-with-dwell_mu1_off", "sine-with-dwell_mu1_lqr"]
+    assert report["gate"]["gated_runs"] == ["sine-with-dwell_mu1_lqr"] and report["gate"]["passed"] is True
+    assert report["controllers"] == ["off", "lqr"] and report["mus"] == [1.0]
+    for run in report["runs"]:
+        k = run["kpis"]
+        assert KPI_FIELDS <= set(k)
+        f = k["fmvss126"]
+        assert {"ratio_1s", "ratio_1_75s", "lateral_displacement_m", "pass_stability", "pass_responsiveness"} <= set(f)
+        png, rrd = out / run["files"]["plot"], out / run["files"]["recording"]
+        assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        rec = read_rrd(rrd)
+        assert rec.entities["vehicle/state/r_rps"].rows == 5000 and rec.blueprints == 1
+    off, lqr = (r["kpis"] for r in report["runs"])
+    assert off["fmvss126"]["pass_stability"] is False and lqr["fmvss126"]["pass_stability"] is True
+    md = (out / "report.md").read_text()
+    assert "**Gate: PASS**" in md and "| run | yaw-rate RMS error" in md
+    assert "| sine-with-dwell_mu1_lqr |" in md and "gated: pass" in md and "reported (passive)" in md
+    assert "high-friction surface" in md
+
+
+def test_gate_fails_when_a_gated_run_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A gated run that fails FMVSS 126 makes the exit status 1 (thresholds made impossible, serial run)."""
+    monkeypatch.setattr(kpi, "FMVSS_RATIO_1S", -1.0)
+    out = tmp_path / "ev"
+    rc = main(["eval", "--maneuvers", "sine-with-dwell", "--mu", "1.0", "--controllers", "lqr", "--jobs", "1",
+               "--no-plots", "--no-recordings", "--out", str(out)])
+    assert rc == 1
+    assert "FMVSS 126 failed: sine-with-dwell_mu1_lqr" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["gate"]["passed"] is False and report["gate"]["failed"] == ["sine-with-dwell_mu1_lqr"]
+    assert "**Gate: FAIL**" in (out / "report.md").read_text()
+
+
+def test_low_friction_runs_are_reported_not_gated(tmp_path: Path) -> None:
+    """On mu 0.5 the controlled car misses FMVSS 126's lateral displacement: reported, exit status 0."""
+    out = tmp_path / "ev"
+    assert main(["eval", "--maneuvers", "sine-with-dwell", "--mu", "0.5", "--controllers", "lqr", "--jobs", "1",
+                 "--no-plots", "--no-recordings", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    run = report["runs"][0]["kpis"]
+    assert run["fmvss126"]["pass_responsiveness"] is False
+    assert report["gate"]["gated_runs"] == [] and report["gate"]["passed"] is True
+    assert "reported (mu < 0.9)" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--controllers", "warp"], "unknown controller"),
+    (["--maneuvers", "moonwalk"], "unknown maneuver"),
+    (["--mu", "x"], "--mu"),
+    (["--jobs", "0"], "--jobs"),
+])
+def test_bad_options_are_one_line_exit_2(args: list[str], needle: str, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "--out", str(tmp_path / "x"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+def test_progress_bar_on_a_terminal_and_lines_otherwise() -> None:
+    import io
+
+    from tvhil.commands.eval import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty = Tty()
+    p = Progress(2, tty)
+    p.update("a", None)
+    p.update("b", True)
+    text = tty.getvalue()
+    assert text.count("\r") == 2 and "2/2" in text and text.endswith("\n") and "[" in text
+    plain = io.StringIO()
+    q = Progress(2, plain)
+    q.update("a", None)
+    q.update("b", False)
+    assert plain.getvalue().splitlines() == ["eval: 1/2 a", "eval: 2/2 b FAIL"]

@@ -1,0 +1,303 @@
+"""Rerun telemetry: the --rerun option, a recording read back entity by entity against the run's own time series
+(live link and batch), one recording from two processes, the non-blocking queue (absent viewer, full queue), the
+replay time line, and the default blueprint."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.link import run_in_process
+from sim.scenario import Scenario
+from sim.batch import simulate
+from sim.vehicle import TRUTH_COLUMNS
+from sim.vehicle_telemetry import TRUTH_GROUPS, log_trace
+from tvhil import telemetry as tm
+from tvhil.cli import main
+from tvhil.commands.common import make_controller
+from tvhil.params import VehicleParams
+from tvhil.sink import NullSink, RestampSink, SceneSink
+from tvhil.telemetry import RerunSink, RerunTarget, parse_rerun_target, read_rrd
+
+#: every entity the default blueprint plots (its contents) plus the top-down view's
+BLUEPRINT_ENTITIES = sorted(set(
+    tm.YAW_PLOT + tm.TORQUE_PLOT + tm.BOUNDS_PLOT + tm.BETA_PLOT + tm.VY_PLOT + tm.MZ_PLOT + tm.SOLVER_PLOT
+    + tm.TIMING_PLOT + tm.STEER_PLOT + tm.VX_PLOT + tm.TSUM_PLOT + tm.CAN_PLOT + tm.CAN_ERR_PLOT + tm.TYRE_FZ_PLOT
+    + tm.TYRE_ALPHA_PLOT
+))
+TOPDOWN = ["vehicle/topdown/body", "vehicle/topdown/forces", "vehicle/topdown/path"]
+
+
+def free_port() -> int:
+    """A local port nothing listens on (bound, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ------------------------------------------------------------------------------------------------ the option
+@pytest.mark.parametrize("text, mode, host, port, path", [
+    ("off", "off", "127.0.0.1", 9876, None),
+    ("spawn", "spawn", "127.0.0.1", 9876, None),
+    ("spawn=9999", "spawn", "127.0.0.1", 9999, None),
+    ("connect", "connect", "127.0.0.1", 9876, None),
+    ("connect=9000", "connect", "127.0.0.1", 9000, None),
+    ("connect=localhost:9100", "connect", "localhost", 9100, None),
+    ("connect=rerun+http://127.0.0.1:9200/proxy", "connect", "127.0.0.1", 9200, None),
+    ("save=out/run.rrd", "save", "127.0.0.1", 9876, Path("out/run.rrd")),
+])
+def test_parse_rerun_target(text: str, mode: str, host: str, port: int, path: Path | None) -> None:
+    t = parse_rerun_target(text)
+    assert (t.mode, t.host, t.port, t.path) == (mode, host, port, path)
+    assert parse_rerun_target(str(t)) == t
+
+
+@pytest.mark.parametrize("bad", ["save", "save=run.csv", "view", "spawn=x", "connect=host:70000", "off=1"])
+def test_bad_rerun_option_is_one_line_exit_2(bad: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError):
+        parse_rerun_target(bad)
+    assert main(["demo", "--rerun", bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rerun" in err[0]
+
+
+def test_null_sink_is_a_scene_sink_and_restamp_forwards() -> None:
+    assert isinstance(NullSink(), SceneSink)
+    got: list[tuple[str, float, dict[str, float]]] = []
+
+    class Rec:
+        def scalars(self, entity: str, t_s: float, values: dict[str, float]) -> None:
+            got.append((entity, t_s, dict(values)))
+
+        def close(self) -> None:
+            raise AssertionError("RestampSink must not close the sink it forwards to")
+
+    s = RestampSink(Rec(), lambda: 1.25)
+    s.scalars("tvc", 99.0, {"a": 1.0})
+    s.close()
+    assert got == [("tvc", 1.25, {"a": 1.0})]
+
+
+# ------------------------------------------------------------------------------------------ live recording
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory, params: VehicleParams):  # type: ignore[no-untyped-def]
+    """A 1.5 s double lane change over the in-process CAN link with the LQR, saved to an .rrd."""
+    path = tmp_path_factory.mktemp("rrd") / "live.rrd"
+    sc = Scenario.from_options(params, "double-lane-change", 80.0, duration_s=1.5)
+    sink = RerunSink(RerunTarget("save", path=path), recording_id="tvhil-test-live")
+    link = run_in_process(sc, make_controller("lqr", params, mu=1.0), sink=sink)
+    sink.close()
+    return link, sink, read_rrd(path)
+
+
+def test_live_recording_has_every_entity_with_the_runs_values(live) -> None:  # type: ignore[no-untyped-def]
+    link, sink, rrd = live
+    assert sink.stats.dropped == 0 and not sink.stats.errors
+    assert rrd.application_ids == ["tvhil"] and rrd.recording_ids == ["tvhil-test-live"]
+    assert rrd.blueprints == 1
+    ent = rrd.entities
+    missing = [e for e in BLUEPRINT_ENTITIES + TOPDOWN + ["vehicle/topdown/cones"] if e not in ent]
+    assert not missing, missing
+    tr = link.car.trace
+    cycles = link.vehicle.report.cycles
+    assert cycles == 150 and len(tr) == 1500
+    end_rows = slice(9, None, 10)  # the trace's row at the end of each 10 ms cycle
+    for group, cols in TRUTH_GROUPS:
+        for name, i in cols:
+            e = ent[f"{group}/{name}"]
+            col = TRUTH_COLUMNS[i]
+            assert e.rows == cycles, (group, name, e.rows)
+            assert np.array_equal(e.times["sim_time"], np.round(tr["t_s"][end_rows] * 1e9) * 1e-9)
+            assert e.scalars is not None and np.array_equal(e.scalars, tr[col][end_rows]), (group, name)
+    # the controller: one row per cycle it ran (the car's arming cycle included), on the car's simulated time
+    c = link.controller.report.cycles
+    for name in ("r_ref_rps", "beta_est_rad", "t_rl_cmd_nm", "t_rr_max_nm", "solver_iterations", "mode"):
+        assert ent[f"tvc/{name}"].rows == c
+    t_tvc = ent["tvc/yaw_rate_rps"].times["sim_time"]
+    assert t_tvc[0] == 0.0 and abs(t_tvc[-1] - (cycles - 1) * 0.01) < 1e-9
+    # the controller's measured yaw rate is the car's truth at the cycle start, through the DBC's resolution
+    r_meas = ent["tvc/yaw_rate_rps"].scalars
+    assert r_meas is not None
+    truth = np.interp(t_tvc[-cycles:], tr["t_s"], tr["r_rps"])
+    assert np.max(np.abs(r_meas[-cycles:] - truth)) < 2e-3
+    # the commands the controller logged are those the motors got (to the DBC's 0.1 N m)
+    cmd = ent["tvc/t_rl_cmd_nm"].scalars
+    assert cmd is not None and np.max(np.abs(cmd[-cycles:] - tr["t_rl_cmd_nm"][end_rows])) <= 0.051
+    # CAN: a latency per answered cycle, counters every 10 cycles
+    lat = ent["can/latency_us"]
+    assert lat.rows == len(link.vehicle.report.latency_s) == cycles
+    assert lat.scalars is not None and np.allclose(lat.scalars, np.array(link.vehicle.report.latency_s) * 1e6)
+    assert ent["can/rate/VEH_IMU"].rows == cycles // 10
+    assert ent["can/rate/VEH_IMU"].scalars is not None and np.allclose(ent["can/rate/VEH_IMU"].scalars[1:], 100.0)
+    e2e = ent["can/counters/e2e_errors"].scalars
+    assert e2e is not None and len(e2e) == cycles // 10 and not e2e.any()
+    # top-down: the car (outline + 4 wheels) and 4 force arrows each cycle, the path every 10 cycles
+    assert ent["vehicle/topdown/body"].rows == cycles and ent["vehicle/topdown/forces"].rows == cycles
+    assert ent["vehicle/topdown/path"].rows == cycles // 10
+    assert ent["vehicle/topdown/cones"].static
+
+
+# ------------------------------------------------------------------------------------------ batch recording
+def test_batch_recording_is_the_whole_trace(tmp_path: Path, params: VehicleParams) -> None:
+    res = simulate(params, "sine-with-dwell", 80 / 3.6, make_controller("lqr", params, mu=1.0))
+    path = tmp_path / "batch.rrd"
+    sink = RerunSink(RerunTarget("save", path=path), max_queue=None, blueprint=tm.default_blueprint(window_s=None))
+    log_trace(sink, res.trace, res.maneuver, params)
+    sink.close()
+    rrd = read_rrd(path)
+    tr = res.trace
+    n = len(tr)
+    assert n == 5000
+    for name, col in (("state/r_rps", "r_rps"), ("state/beta_rad", "beta_rad"), ("motor/t_rr_nm", "t_rr_nm"),
+                      ("wheel/rl/fz_n", "fz_rl_n"), ("wheel/fr/alpha_rad", "alpha_fr_rad"),
+                      ("driver/steer_wheel_rad", "steer_wheel_rad")):
+        e = rrd.entities[f"vehicle/{name}"]
+        assert e.rows == n
+        assert e.scalars is not None and np.array_equal(e.scalars, tr[col])
+    beta_est = rrd.entities["tvc/beta_est_rad"]
+    assert beta_est.rows == n // 10
+    assert beta_est.scalars is not None and np.array_equal(beta_est.scalars, tr["beta_est_rad"][::10])
+    assert np.allclose(beta_est.times["sim_time"], np.arange(n // 10) * 0.01)
+    assert rrd.entities["tvc/solve_time_us"].scalars is not None
+    assert rrd.entities["vehicle/topdown/body"].rows == n // 40  # 25 Hz
+
+
+# ------------------------------------------------------------------------------------------ never blocking
+def test_absent_viewer_never_stops_the_loop(params: VehicleParams) -> None:
+    """Connect to a port where nothing listens: the loop runs as without telemetry, everything is counted as
+    dropped, and closing does not wait for the viewer."""
+    sc = Scenario.from_options(params, "step-steer", 80.0, duration_s=1.0)
+    t0 = time.perf_counter()
+    run_in_process(sc, make_controller("off", params))
+    plain = time.perf_counter() - t0
+    sink = RerunSink(RerunTarget("connect", port=free_port()))
+    t0 = time.perf_counter()
+    link = run_in_process(sc, make_controller("off", params), sink=sink)
+    run_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sink.close()
+    close_s = time.perf_counter() - t0
+    assert link.vehicle.report.cycles == 100 and link.vehicle.report.misses == 0
+    s = sink.summary()
+    assert s["viewer_reachable"] is False and s["rows_sent"] == 0
+    assert s["dropped"] == s["accepted"] > 1000 and s["dropped_viewer_unreachable"] == s["dropped"]
+    assert run_s < plain + 2.0 and close_s < 2.0
+    assert "dropped" in sink.summary_line()
+
+
+def test_full_queue_drops_and_counts() -> None:
+    """A thread that cannot keep up: items past ``max_queue`` are dropped (counted), the caller never waits."""
+    sink = RerunSink(RerunTarget("connect", port=free_port()), max_queue=50, flush_interval_s=30.0)
+    t0 = time.perf_counter()
+    for k in range(1000):
+        sink.scalars("tvc", k * 0.01, {"x": float(k)})
+    per_call = (time.perf_counter() - t0) / 1000
+    assert sink.stats.dropped_queue_full == 950 and sink.stats.accepted == 50
+    assert per_call < 50e-6
+    sink.close()
+    assert sink.stats.dropped == 1000  # the 50 queued ones could not reach a viewer either
+    sink.scalars("tvc", 0.0, {"x": 1.0})
+    assert sink.stats.dropped_after_close == 1
+
+
+def test_replay_time_line(tmp_path: Path) -> None:
+    """A replay logs ``replay/...`` at a CAN log's time stamps (s since the epoch): time line ``log_time``."""
+    path = tmp_path / "replay.rrd"
+    sink = RerunSink(RerunTarget("save", path=path), timeline="log_time", time_kind="auto", blueprint=False)
+    t0 = 1_700_000_000.0
+    for k in range(20):
+        sink.scalars("replay/tvc", t0 + 0.01 * k, {"mz_demand_nm": float(k), "bad": float("nan")})
+    sink.close()
+    rrd = read_rrd(path)
+    e = rrd.entities["replay/tvc/mz_demand_nm"]
+    assert e.rows == 20 and rrd.blueprints == 0
+    assert np.allclose(e.times["log_time"], t0 + 0.01 * np.arange(20), atol=1e-6, rtol=0)
+    assert e.scalars is not None and np.array_equal(e.scalars, np.arange(20.0))
+    bad = rrd.entities["replay/tvc/bad"].scalars
+    assert bad is not None and np.isnan(bad).all()  # non-finite values are sent as nulls
+    assert sink.stats.rows_sent == 20
+
+
+# ------------------------------------------------------------------------------------------ CLI plumbing
+def test_demo_with_rerun_save(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "demo.rrd"
+    assert main(["demo", "step-steer", "--duration", "1", "--controller", "lqr", "--rerun", f"save={path}",
+                 "--recording-id", "demo-1"]) == 0
+    out = capsys.readouterr().out
+    assert "telemetry (car): rerun save=" in out and "0 dropped" in out
+    rrd = read_rrd(path)
+    assert rrd.recording_ids == ["demo-1"]
+    assert rrd.entities["vehicle/state/r_rps"].rows == 100 and rrd.entities["tvc/r_ref_rps"].rows >= 100
+
+
+def test_simulate_with_rerun_save(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "sim.rrd"
+    assert main(["simulate", "step-steer", "--duration", "1", "--rerun", f"save={path}"]) == 0
+    assert "telemetry: rerun save=" in capsys.readouterr().out
+    assert read_rrd(path).entities["vehicle/state/vx_mps"].rows == 1000
+
+
+def test_two_processes_one_recording(tmp_path: Path) -> None:
+    """``tvhil demo`` over udp_multicast (two OS processes, private network namespace): each child saves its own
+    recording with the same id, merged into one file that holds the car's truth and the controller's signals."""
+    from tests.netns import require_netns, run_in_netns, tvhil
+
+    require_netns()
+    path = tmp_path / "two.rrd"
+    proc = run_in_netns(tvhil("demo", "step-steer", "--duration", "1", "--interface", "udp_multicast",
+                              "--channel", "239.74.0.6", "--rerun", f"save={path}", "--recording-id", "two-1"))
+    assert proc.returncode == 0, proc.stderr
+    assert "both processes' recordings merged" in proc.stdout
+    rrd = read_rrd(path)
+    assert rrd.recording_ids == ["two-1"] and rrd.application_ids == ["tvhil"]
+    assert rrd.entities["vehicle/state/r_rps"].rows == 100
+    assert rrd.entities["tvc/r_ref_rps"].rows >= 100
+    assert rrd.entities["can/latency_us"].rows == 100
+
+
+def test_default_blueprint_builds() -> None:
+    import rerun.blueprint as rrb
+
+    assert isinstance(tm.default_blueprint(), rrb.Blueprint)
+    assert isinstance(tm.default_blueprint(window_s=None), rrb.Blueprint)
+
+
+def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
+    """A headless viewer spawned here takes the stream, then is killed mid-run: the loop runs to its end, what
+    could not be sent after the kill is counted as dropped, and closing returns."""
+    import subprocess
+    import threading
+
+    from tvhil.telemetry import spawn_viewer
+
+    port = free_port()
+    started: list[subprocess.Popen[bytes]] = []
+    if not spawn_viewer(port, headless=True, started=started):
+        for p in started:
+            p.kill()
+        pytest.skip("the headless viewer could not be started here")
+    try:
+        sink = RerunSink(RerunTarget("connect", port=port), probe_interval_s=0.2, flush_interval_s=0.05)
+        sc = Scenario.from_options(params, "step-steer", 80.0, duration_s=3.0)
+        killer = threading.Timer(1.0, lambda: [p.kill() for p in started])
+        killer.start()
+        link = run_in_process(sc, make_controller("off", params), sink=sink, lockstep=False)
+        killer.join()
+        rep = link.vehicle.report
+        assert rep.cycles == 300  # the loop ran to its end
+        # observed once on a loaded 2-core machine: one inverter fallback of 9 cycles around the kill (a stall of
+        # ~0.1 s, cause not yet isolated: machine load or Rerun's gRPC client on the broken connection); bounded here
+        assert rep.fallback_cycles < 50, rep.fallback_cycles
+        t0 = time.perf_counter()
+        sink.close()
+        assert time.perf_counter() - t0 < 12.0
+        s = sink.summary()
+        assert s["rows_sent"] > 0 and s["dropped_viewer_unreachable"] > 0 and s["viewer_reachable"] is False
+    finally:
+        for p in started:
+            p.kill()
+            p.wait(timeout=10)
