@@ -401,11 +401,15 @@ class _MessagePlan:
 # the codec
 
 
-def load_database(dbc_path: Path | None = None) -> Database:
-    """Parse a DBC with cantools (strict: overlapping or out-of-frame signals are errors); DbcError on failure."""
+def load_database(dbc_path: Path | None = None, *, strict: bool = True) -> Database:
+    """Parse a DBC with cantools; DbcError on failure.
+
+    ``strict`` (default, tvhil's own DBC): overlapping or out-of-frame signals are errors. Production cars' DBCs
+    (opendbc's and others) often have overlapping signals and load only with ``strict=False``.
+    """
     path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
     try:
-        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=strict)
     except FileNotFoundError:
         raise DbcError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -864,3 +868,183 @@ def benchmark_codec(n: int = 5000, dbc_path: Path | None = None) -> dict[str, di
     keys = next(iter(result.values())).keys()
     result["mean"] = {k: sum(r[k] for r in result.values()) / len(SCHEMA) for k in keys}
     return result
+
+
+# --------------------------------------------------------------------------------------------------------------
+# another car's DBC (tvhil replay / tvhil run --map): decode chosen signals of chosen messages
+
+
+@dataclass(frozen=True, slots=True)
+class ForeignSignalInfo:
+    """DBC facts about one signal of a foreign DBC (no cantools types).
+
+    Attributes:
+        name: signal name.
+        unit: the DBC's unit text (often empty or unreliable in reverse-engineered DBCs).
+        scale: physical value per raw count (one LSB), in ``unit``.
+        offset: physical value of raw 0, in ``unit``.
+        length: bits.
+        fast: the compiled bit-extraction path handles it (integer, not multiplexed).
+    """
+
+    name: str
+    unit: str
+    scale: float
+    offset: float
+    length: int
+    fast: bool
+
+
+class MessageDecoder:
+    """Decodes the chosen signals of one foreign message into physical values (scale and offset applied, the DBC's
+    units), in the order asked for.
+
+    Integer, non-multiplexed signals use the compiled plans of :class:`SignalPlan` (the same extraction our
+    :class:`Codec` uses, checked against cantools in the tests); a message with any other requested signal (IEEE
+    float, multiplexed) goes through cantools' ``decode_message`` and yields NaN for a signal absent from a frame.
+
+    Attributes:
+        name: DBC message name.
+        frame_id: CAN identifier.
+        is_extended_id: 29-bit identifier.
+        length: the DBC's length, bytes. :meth:`decode` needs at least that many; extra bytes are ignored.
+        signals: the decoded signals, in order.
+        fast: the compiled path is used.
+    """
+
+    __slots__ = ("name", "frame_id", "is_extended_id", "length", "signals", "fast", "_ops", "_little", "_big", "_db")
+
+    def __init__(self, db: Database, message: Message, signals: tuple[str, ...]) -> None:
+        self.name: str = message.name
+        self.frame_id: int = message.frame_id
+        self.is_extended_id: bool = bool(message.is_extended_frame)
+        self.length: int = int(message.length)
+        self.signals = signals
+        self._db = db
+        by_name = {s.name: s for s in message.signals}
+        ops: list[tuple[bool, int, int, int, int, float, float]] = []
+        fast = True
+        for name in signals:
+            try:
+                p = SignalPlan.from_signal(by_name[name], self.length)
+            except ValueError:
+                fast = False
+                break
+            sign_bit = 1 << (p.length - 1) if p.signed else 0
+            ops.append((p.big_endian, p.shift, p.mask, sign_bit, 1 << p.length, float(p.scale), float(p.offset)))
+        self.fast = fast
+        self._ops = tuple(ops)
+        self._little = any(not op[0] for op in ops)
+        self._big = any(op[0] for op in ops)
+
+    def decode(self, data: bytes) -> list[float]:
+        """Physical values of the chosen signals of one payload of at least :attr:`length` bytes."""
+        if len(data) != self.length:
+            data = data[: self.length]
+        if not self.fast:
+            return self._decode_cantools(data)
+        little = int.from_bytes(data, "little") if self._little else 0
+        big = int.from_bytes(data, "big") if self._big else 0
+        out: list[float] = []
+        for be, shift, mask, sign_bit, full, scale, offset in self._ops:
+            raw = ((big if be else little) >> shift) & mask
+            if raw & sign_bit:
+                raw -= full
+            out.append(raw * scale + offset)
+        return out
+
+    def _decode_cantools(self, data: bytes) -> list[float]:
+        try:
+            values = self._db.decode_message(self.frame_id, data, decode_choices=False)
+        except (DecodeError, ValueError, KeyError, IndexError) as exc:
+            raise CodecError(f"{self.name}: {_one_line(str(exc))}") from None
+        assert isinstance(values, dict)
+        return [float(values[s]) if s in values else math.nan for s in self.signals]  # type: ignore[arg-type]
+
+
+class ForeignDecoder:
+    """Another car's DBC, parsed by cantools (non-strict), for decoding a production car's traffic.
+
+    Our :class:`Codec` is untouched by this: it stays the one codec of tvhil's own frames. The foreign DBC is only
+    read; only the messages and signals that a signal map asks for are compiled (:meth:`decoder`), so a frame of any
+    other identifier is skipped by a dictionary look-up before anything is decoded.
+
+    Args:
+        dbc_path: the DBC (``.dbc``; cantools' other formats ``.kcd``, ``.sym``, ``.arxml`` by suffix).
+        strict: cantools' strict mode (overlapping signals are errors); off by default, as opendbc's DBCs need.
+
+    Raises:
+        DbcError: the file is missing or does not parse (one line naming the file).
+    """
+
+    def __init__(self, dbc_path: Path, *, strict: bool = False) -> None:
+        self.path = Path(dbc_path)
+        if self.path.suffix.lower() in ("", ".dbc"):
+            self.db = load_database(self.path, strict=strict)
+        else:
+            self.db = _load_any_database(self.path, strict)
+        self._by_name: dict[str, Message] = {m.name: m for m in self.db.messages}
+        self._by_id: dict[tuple[int, bool], Message] = {
+            (m.frame_id, bool(m.is_extended_frame)): m for m in self.db.messages
+        }
+
+    def message_names(self) -> list[str]:
+        """Every message name in the DBC, sorted."""
+        return sorted(self._by_name)
+
+    def message_info(self, name: str) -> MessageInfo:
+        """Facts about the message ``name`` (KeyError when absent)."""
+        return _message_info(self._by_name[name])
+
+    def find_message(self, ref: str | int, is_extended_id: bool = False) -> str | None:
+        """The name of the message called ``ref`` (a name) or with identifier ``ref`` (an integer); None if absent."""
+        if isinstance(ref, int):
+            m = self._by_id.get((ref, is_extended_id))
+            return None if m is None else str(m.name)
+        return ref if ref in self._by_name else None
+
+    def signals(self, message: str) -> list[ForeignSignalInfo]:
+        """The signals of ``message``, in DBC order."""
+        m = self._by_name[message]
+        out = []
+        for s in m.signals:
+            try:
+                SignalPlan.from_signal(s, m.length)
+                fast = True
+            except ValueError:
+                fast = False
+            out.append(ForeignSignalInfo(s.name, s.unit or "", float(s.scale), float(s.offset), int(s.length), fast))
+        return out
+
+    def decoder(self, message: str, signals: tuple[str, ...]) -> MessageDecoder:
+        """A :class:`MessageDecoder` for ``signals`` of ``message`` (names checked by the caller)."""
+        return MessageDecoder(self.db, self._by_name[message], signals)
+
+    def cantools_decode(self, frame_id: int, data: bytes) -> dict[str, float]:
+        """Every signal of one frame through cantools ``decode_message`` alone (the reference, for tests and the
+        benchmark). Raises :class:`CodecError` when cantools cannot decode it."""
+        try:
+            values = self.db.decode_message(frame_id, data, decode_choices=False)
+        except (DecodeError, ValueError, KeyError, IndexError) as exc:
+            raise CodecError(f"0x{frame_id:X}: {_one_line(str(exc))}") from None
+        assert isinstance(values, dict)
+        return values  # type: ignore[return-value]
+
+    def cantools_decoder(self) -> Any:
+        """cantools' own bound ``decode_message`` (the side-by-side benchmark calls it directly)."""
+        return self.db.decode_message
+
+
+def _load_any_database(path: Path, strict: bool) -> Database:
+    """A non-DBC database format that cantools reads (by suffix); DbcError on failure."""
+    try:
+        db = cantools.database.load_file(str(path), strict=strict)
+    except FileNotFoundError:
+        raise DbcError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DbcError(f"{path}: cannot read: {exc}") from None
+    except (CantoolsError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DbcError(f"{path}: malformed database: {_one_line(str(exc)) or type(exc).__name__}") from None
+    if not isinstance(db, Database):
+        raise DbcError(f"{path}: not a CAN database")
+    return db

@@ -391,6 +391,8 @@ def _iter_log(path: Path) -> Iterator[Frame]:
 TEXT_LOG_SUFFIXES: Final = frozenset({".log", ".asc", ".csv", ".trc"})
 #: most malformed entries quoted in :attr:`LogSource.examples`
 MAX_LOG_EXAMPLES: Final = 3
+#: a text log whose first this many entries are all malformed is not a log of its format: reading stops
+MAX_LEADING_MALFORMED: Final = 100
 
 
 def log_format(path: Path) -> tuple[str, bool]:
@@ -474,7 +476,8 @@ class LogSource:
 
     * text formats (:data:`TEXT_LOG_SUFFIXES`): a malformed line (garbage, a line cut short by a truncated file) is
       counted in :attr:`skipped`, quoted in :attr:`examples` (the first :data:`MAX_LOG_EXAMPLES`) and skipped;
-      reading goes on with the next line;
+      reading goes on with the next line; but a file whose first :data:`MAX_LEADING_MALFORMED` entries are all
+      malformed is not such a log: :class:`~tvhil.errors.LogFormatError`;
     * binary formats: python-can cannot resynchronise after a corrupt record, so iteration ends with a
       :class:`~tvhil.errors.LogFormatError` naming the file and how many frames came before it; the frames already
       yielded stand.
@@ -517,6 +520,13 @@ class LogSource:
         if len(self.examples) < MAX_LOG_EXAMPLES:
             self.examples.append(f"{where}: {_one_line(exc)}")
 
+    def _check_not_garbage(self) -> None:
+        """Give up on a file whose first :data:`MAX_LEADING_MALFORMED` entries are all malformed: it is not a log of
+        its suffix's format at all."""
+        if self.frames == 0 and self.skipped >= MAX_LEADING_MALFORMED:
+            raise LogFormatError(f"{self.path}: not a {self.suffix} CAN log: none of its first {self.skipped} "
+                                 f"entries is a frame ({self.examples[0]})")
+
     def __iter__(self) -> Iterator[Frame]:
         try:
             raw = open(self.path, "rb")
@@ -538,6 +548,9 @@ class LogSource:
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
+        if self.suffix == ".log":
+            yield from self._iter_candump(lines)
+            return
         reader_type: Any = MESSAGE_READERS[self.suffix]
         last_failure = -1
         while True:
@@ -548,11 +561,8 @@ class LogSource:
                     if msg.is_error_frame:
                         self.error_frames += 1
                         continue
-                    frame = _to_frame(msg)
-                    if self.suffix == ".log" and not lines.last.endswith("\n") and _odd_candump(lines.last):
-                        raise ValueError("odd number of hex digits (line cut short?)")
                     self.frames += 1
-                    yield frame
+                    yield _to_frame(msg)
                 return
             except (OSError, EOFError) as exc:  # gzip: truncated or corrupt stream
                 raise LogFormatError(f"{self.path}: cannot read past line {lines.line_no} "
@@ -563,7 +573,52 @@ class LogSource:
                                          f"{_one_line(exc)}") from None
                 last_failure = lines.line_no
                 self._note(f"line {lines.line_no} {lines.last.strip()[:60]!r}", exc)
+                self._check_not_garbage()
                 lines.skip_bad_line()
+
+    def _iter_candump(self, lines: _Lines) -> Iterator[Frame]:
+        """candump ``-L`` lines: the plain data frames (nearly all of them) parsed here, straight into
+        :class:`Frame`; anything else (CAN FD, remote and error frames) by python-can's own reader, one line at a
+        time. A line neither accepts is malformed: counted, quoted and skipped. Unlike python-can, an odd number of
+        hex digits is malformed, not padded with a zero nibble (it is what a line cut short looks like)."""
+        import io
+
+        from can.io.canutils import CanutilsLogReader
+
+        fromhex = bytes.fromhex
+        for line in lines:
+            parts = line.split()
+            n = len(parts)
+            if n == 0:
+                continue
+            try:
+                if (n == 3 or (n == 4 and parts[3] in ("R", "T", "r", "t"))) and parts[0][:1] == "(":
+                    ts, channel, body = parts[0], parts[1], parts[2]
+                    i = body.find("#")
+                    if i > 0 and body[i + 1:i + 2] not in ("#", "R", "r") and ts[-1] == ")":
+                        can_id = int(body[:i], 16)
+                        if not can_id & _CAN_ERR_FLAG:
+                            hexdata = body[i + 1:]
+                            if len(hexdata) & 1:
+                                raise ValueError("odd number of hex digits (a line cut short?)")
+                            data = fromhex(hexdata)
+                            if len(data) > 8:
+                                raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
+                            self.frames += 1
+                            yield Frame(float(ts[1:-1]), can_id & 0x1FFFFFFF, data, i > 3, False, False, channel,
+                                        n == 3 or parts[3] in ("R", "r"))
+                            continue
+                msgs = list(CanutilsLogReader(file=io.StringIO(line)))
+            except Exception as exc:  # ValueError from int/float/fromhex, python-can's own errors
+                self._note(f"line {lines.line_no} {line.strip()[:60]!r}", exc)
+                self._check_not_garbage()
+                continue
+            for msg in msgs:
+                if msg.is_error_frame:
+                    self.error_frames += 1
+                    continue
+                self.frames += 1
+                yield _to_frame(msg)
 
     def _iter_binary(self, raw: Any) -> Iterator[Frame]:
         import gzip
@@ -584,6 +639,13 @@ class LogSource:
                     continue
                 self.frames += 1
                 yield _to_frame(msg)
+            # python-can's BLF reader stops quietly at a cut; the header knows the whole file's size
+            expected = getattr(reader, "file_size", None) if self.suffix == ".blf" and not self.compressed else None
+            if isinstance(expected, int) and 0 < self.size_bytes < expected:
+                raise LogFormatError(f"{self.path}: truncated CAN log: {self.size_bytes:,} of the {expected:,} bytes "
+                                     f"its header announces ({self.frames} frames read)")
+        except LogFormatError:
+            raise
         except Exception as exc:  # struct.error, zlib.error, ValueError, ... on a corrupt or truncated record
             raise LogFormatError(f"{self.path}: corrupt or truncated CAN log after {self.frames} frames: "
                                  f"{_one_line(exc) if str(exc) else type(exc).__name__}") from None
@@ -600,19 +662,14 @@ class LogSource:
             raw.close()
 
 
-def _odd_candump(line: str) -> bool:
-    """A candump line whose data field has an odd number of hex digits (python-can would pad it silently)."""
-    parts = line.split()
-    if len(parts) < 3 or "#" not in parts[2]:
-        return True
-    data = parts[2].split("#", 1)[1]
-    return not data.startswith(("R", "r", "#")) and len(data) % 2 == 1
+#: candump's error-frame flag in the identifier (python-can's CAN_ERR_FLAG)
+_CAN_ERR_FLAG: Final = 0x20000000
 
 
-class LogPort(Port):
-    """A :class:`Port` without a bus, for offline replay: every frame sent goes to a CAN log (or nowhere when
-    ``log_path`` is None), stamped with :attr:`now_s`, the caller's time line (a replayed log's time stamps);
-    nothing is ever received. The format follows the suffix, as for :class:`Port`.
+class LogPort:
+    """A port without a bus, for offline replay (a :class:`PortLike`): every frame sent goes to a CAN log (or
+    nowhere when ``log_path`` is None), stamped with :attr:`now_s`, the caller's time line (a replayed log's time
+    stamps); nothing is ever received. The format follows the suffix, as for :class:`Port`.
 
     Args:
         log_path: where the sent frames go, or None.
@@ -620,23 +677,22 @@ class LogPort(Port):
 
     Attributes:
         now_s: the time stamp given to the next frame sent, s.
+        frames_sent: frames sent, per identifier.
+        frames_received: always empty.
+
+    Raises:
+        LogFormatError: ``log_path`` has a suffix python-can cannot write, or cannot be created.
     """
 
     def __init__(self, log_path: Path | None = None, *, channel: str | None = "tvhil") -> None:
-        # deliberately not Port.__init__ (it needs a bus); the same attributes, no bus
         self.channel = channel
         self.description = "replay"
         self.log_path = Path(log_path) if log_path is not None else None
         self._writer = _open_writer(self.log_path) if self.log_path is not None else None
-        self.frames_sent = Counter()
-        self.frames_received = Counter()
-        self.error_frames = 0
-        self.echoes_dropped = 0
-        self._drop_echoes = False
-        self._pending = deque()
-        self._pending_count = Counter()
-        self._closed = False
+        self.frames_sent: Counter[int] = Counter()
+        self.frames_received: Counter[int] = Counter()
         self.now_s = 0.0
+        self._closed = False
 
     def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> Frame:
         """Write one frame stamped :attr:`now_s` (BusError for an invalid frame or a closed port)."""
@@ -650,7 +706,11 @@ class LogPort(Port):
             is_rx=False, channel=self.channel, check=False,
         )
         self.frames_sent[arbitration_id] += 1
-        self._log(msg)
+        if self._writer is not None:
+            try:
+                self._writer.on_message_received(msg)
+            except Exception as exc:
+                raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
         return _to_frame(msg)
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:

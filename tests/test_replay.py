@@ -1,0 +1,706 @@
+"""``tvhil replay`` and ``tvhil run --map``: a production car's recorded traffic decoded through its own DBC and a
+signal map, the controller run open loop on it, offline and live.
+
+The real sample (a 2017 Toyota RAV4, 60 s, comma2k19) is read from ``../shared/data/real-logs/`` and never copied;
+tests that need it skip when it is absent. The bad-input tests use a small synthetic car written here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.netns import require_netns, run_in_netns
+from tvhil.cli import main
+from tvhil.codec import Codec, ForeignDecoder, TorqueCmdFrame, TvStatusFrame
+from tvhil.e2e import E2EStatus
+from tvhil.params import load_vehicle
+from tvhil.replay import CSV_COLUMNS, prepare, replay_benchmark, run_replay
+from tvhil.signalmap import load_signal_map
+from tvhil.transport import Frame, LogSource, write_log
+
+RAV4_DIR = "data/real-logs/toyota_rav4_2017"
+RAV4_LOG = "rav4_2017_comma2k19_seg40_bus0.log"
+RAV4_DBC = "toyota_new_mc_pt_generated.dbc"
+RAV4_TRUTH = "ground_truth_processed_log.csv"
+MAP = "toyota_rav4_2017"
+STEER_ID, KIN_ID, WHEELS_ID = 0x25, 0x24, 0xAA
+CMD_ID, STATUS_ID = 0x0A0, 0x300
+
+
+# ------------------------------------------------------------------------------------------------ fixtures
+
+
+@pytest.fixture(scope="module")
+def rav4(shared_dir: Path) -> Path:
+    """The RAV4 sample's folder (skip when it is not there)."""
+    d = shared_dir / RAV4_DIR
+    if not all((d / f).is_file() for f in (RAV4_LOG, RAV4_DBC, RAV4_TRUTH)):
+        pytest.skip(f"the real RAV4 log is not at {d}")
+    return d
+
+
+@pytest.fixture(scope="module")
+def rav4_frames(rav4: Path) -> list[Frame]:
+    return list(LogSource(rav4 / RAV4_LOG))
+
+
+@pytest.fixture(scope="module")
+def replayed(rav4: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """One offline replay of the whole RAV4 log through the CLI: its summary, CSV rows and command log."""
+    out = tmp_path_factory.mktemp("rav4")
+    cmds, table, summary = out / "cmds.log", out / "cycles.csv", out / "summary.json"
+    assert main(["replay", str(rav4 / RAV4_LOG), "--dbc", str(rav4 / RAV4_DBC), "--map", MAP, "--out", str(cmds),
+                 "--csv", str(table), "--summary-json", str(summary)]) == 0
+    with open(table, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {"rows": rows, "cmds": cmds, "summary": json.loads(summary.read_text())}
+
+
+def _truth(rav4: Path) -> list[dict[str, float]]:
+    with open(rav4 / RAV4_TRUTH, newline="") as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def _col(rows: list[dict[str, str]], key: str) -> np.ndarray:
+    return np.array([float(r[key]) for r in rows])
+
+
+# ------------------------------------------------------------------------------------------------ decoding
+
+
+def test_candump_reader_equals_python_can(rav4: Path, rav4_frames: list[Frame]) -> None:
+    """The fast candump parser yields exactly python-can's frames (53,800 of them)."""
+    import can
+
+    from tvhil.transport import _to_frame
+
+    ref = [_to_frame(m) for m in can.LogReader(rav4 / RAV4_LOG)]
+    assert len(rav4_frames) == len(ref) == 53_800
+    assert rav4_frames == ref
+
+
+def test_foreign_decoder_equals_cantools_on_every_frame(rav4: Path, rav4_frames: list[Frame]) -> None:
+    """The compiled extraction gives cantools' decode_message values, exactly, for every signal of every frame of
+    the drive whose message the DBC knows (big-endian Toyota layouts included)."""
+    dec = ForeignDecoder(rav4 / RAV4_DBC)
+    decoders = {}
+    for name in dec.message_names():
+        info = dec.message_info(name)
+        sigs = tuple(s.name for s in dec.signals(name))
+        decoders[info.frame_id] = (dec.decoder(name, sigs), sigs)
+    checked = 0
+    for f in rav4_frames:
+        entry = decoders.get(f.arbitration_id)
+        if entry is None or len(f.data) < entry[0].length:
+            continue
+        d, sigs = entry
+        ref = dec.cantools_decode(f.arbitration_id, f.data)
+        assert d.decode(f.data) == [ref[s] for s in sigs], f"0x{f.arbitration_id:X} {f.data.hex()}"
+        checked += 1
+    assert checked > 30_000
+
+
+def test_decoded_steering_and_speed_match_ground_truth(rav4: Path, rav4_frames: list[Frame],
+                                                       replayed: dict[str, object]) -> None:
+    """Steering-wheel angle and speed decoded by the map equal comma's own decoded values within one LSB.
+
+    Alignment, found by inspecting both files: the ground truth has one row per STEER_ANGLE_SENSOR frame, and its
+    ``t_s`` is exactly that frame's time stamp in the log (same clock, same 6 decimals); its speed and wheel-speed
+    columns come from the WHEEL_SPEEDS frame of the same index, which follows it by 0 to 21 ms (``speed_mps`` is
+    the mean of the four wheel speeds, as openpilot's vEgoRaw). The replay runs one cycle per WHEEL_SPEEDS frame
+    (the map's trigger), stamped with its time; the steering it uses is the last STEER_ANGLE_SENSOR frame before it
+    in the log, found here by file order and looked up in the truth by its time stamp.
+    """
+    truth = _truth(rav4)
+    rows = replayed["rows"]
+    assert isinstance(rows, list)
+    steer_t = [f.timestamp_s for f in rav4_frames if f.arbitration_id == STEER_ID]
+    wheel_t = [f.timestamp_s for f in rav4_frames if f.arbitration_id == WHEELS_ID]
+    assert len(truth) == len(steer_t) == len(wheel_t) == len(rows) == 4974
+    assert [r["t_s"] for r in truth] == steer_t  # the truth's clock is the log's
+    assert all(0.0 <= w - s < 0.025 for w, s in zip(wheel_t, steer_t))  # same index: the group's wheel frame
+    # the steering frame each cycle saw: the last one before its trigger, in file order
+    last_steer: list[int] = []
+    k = -1
+    for f in rav4_frames:
+        if f.arbitration_id == STEER_ID:
+            k += 1
+        elif f.arbitration_id == WHEELS_ID:
+            last_steer.append(k)
+    steer_lsb_deg = 0.1     # STEER_FRACTION (STEER_ANGLE is 1.5 deg)
+    speed_lsb_mps = 0.01 / 3.6  # WHEEL_SPEED_xx, 0.01 km/h
+    worst_steer = worst_speed = 0.0
+    for i, row in enumerate(rows):
+        assert float(row["t_s"]) == wheel_t[i]
+        j = last_steer[i]
+        assert j >= 0
+        worst_steer = max(worst_steer, abs(math.degrees(float(row["steer_wheel_rad"])) - truth[j]["steering_angle_deg"]))
+        worst_speed = max(worst_speed, abs(float(row["vx_mps"]) - truth[i]["speed_mps"]))
+        for col, key in (("ws_fl_mps", "ws_fl_mps"), ("ws_fr_mps", "ws_fr_mps"), ("ws_rl_mps", "ws_rl_mps"),
+                         ("ws_rr_mps", "ws_rr_mps")):
+            assert abs(float(row[col]) - truth[i][key]) <= speed_lsb_mps
+    assert worst_steer <= steer_lsb_deg
+    assert worst_speed <= speed_lsb_mps
+    # and the drive is not trivial: the steering moved over several LSBs, the speed over 40 km/h
+    steer = _col(rows, "steer_wheel_rad")
+    assert math.degrees(steer.max() - steer.min()) > 5.0
+    assert _col(rows, "vx_mps").max() - _col(rows, "vx_mps").min() > 40 / 3.6
+
+
+def test_replay_runs_the_controller_on_every_cycle(replayed: dict[str, object]) -> None:
+    """The 60 s replay runs the LQR controller on all 4,974 cycles (one per WHEEL_SPEEDS frame, none missing) and
+    writes one TVC_TORQUE_CMD and one TVC_STATUS per cycle, encoded by our codec, stamped with the trigger's time."""
+    s = replayed["summary"]
+    rows = replayed["rows"]
+    assert isinstance(s, dict) and isinstance(rows, list)
+    assert s["frames"] == 53_800 and abs(s["log_s"] - 59.99) < 0.01
+    assert s["cycles"] == s["triggered"] == 4974 and s["missed"] == 0
+    assert s["modes"] == {"ACTIVE": 4974} and s["degraded_events"] == 0 and s["held_cycles"] == 0
+    assert s["source"]["decoded"] == {"KINEMATICS": 4974, "STEER_ANGLE_SENSOR": 4974, "WHEEL_SPEEDS": 4974}
+    assert s["source"]["skipped_by_id"] == 53_800 - 3 * 4974
+    assert s["malformed"] == 0 and s["error"] is None and not s["warnings"]
+    assert list(rows[0]) == list(CSV_COLUMNS)
+    assert all(r["valid"] == "1" and r["mode_name"] == "ACTIVE" and int(r["solver_iterations"]) > 0 for r in rows)
+    mz = _col(rows, "mz_demand_nm")
+    assert np.all(np.isfinite(mz)) and np.ptp(mz) > 100.0  # the controller answers the drive
+    codec = Codec()
+    frames = list(LogSource(replayed["cmds"]))  # type: ignore[arg-type]
+    cmds = [f for f in frames if f.arbitration_id == CMD_ID]
+    stats = [f for f in frames if f.arbitration_id == STATUS_ID]
+    assert len(cmds) == len(stats) == 4974 and len(frames) == 2 * 4974
+    for f, row in zip(cmds, rows):
+        assert f.timestamp_s == pytest.approx(float(row["t_s"]), abs=1e-6)
+        d = codec.decode(f.arbitration_id, f.data, f.timestamp_s)
+        assert d is not None and d.status in (E2EStatus.OK, E2EStatus.INITIAL)
+        assert isinstance(d.record, TorqueCmdFrame)
+        assert d.record.torque_rl_nm == pytest.approx(float(row["t_rl_nm"]), abs=0.051)
+        assert d.record.torque_rr_nm == pytest.approx(float(row["t_rr_nm"]), abs=0.051)
+    for f in stats:
+        d = codec.decode(f.arbitration_id, f.data, f.timestamp_s)
+        assert d is not None and isinstance(d.record, TvStatusFrame) and d.record.mode == 2
+
+
+def test_yaw_rate_is_consistent_with_the_bicycle_model(rav4: Path, replayed: dict[str, object]) -> None:
+    """Sanity check of the map's signs and units: the car's own yaw rate follows the steady-state bicycle model
+    r = vx delta / (L + K vx^2), delta = steering-wheel angle / ratio (the map's RAV4 parameters), and the lateral
+    acceleration follows vx r.
+
+    Measured on this drive: correlation 0.78 per sample, least-squares gain 0.88 (intercept -0.37 deg/s: the yaw
+    sensor's zero offset). Thresholds: correlation > 0.6 and gain 0.5..2. What they catch: a sign error in the
+    steering or the yaw rate gives -0.78; a deg/rad mix-up in either scales the gain by 57 (or 1/57); a decoy
+    signal that never moves gives no correlation. What keeps it below 1: the yaw rate's 0.244 deg/s LSB is about its
+    standard deviation on this nearly straight drive (0.25 deg/s), the sensor lags the steering by ~60-100 ms and
+    the steady-state formula ignores the yaw transient. For a_y (its own sign flipped by the map: ACCEL_Y is
+    positive right) the noise is larger (road camber, body roll, 0.036 m/s^2 LSB), so both sides are averaged over
+    80 cycles (~1 s): correlation 0.87 measured, > 0.7 required, gain 0.5..2 (1.08 measured).
+    """
+    rows = replayed["rows"]
+    assert isinstance(rows, list)
+    smap = load_signal_map(MAP, rav4 / RAV4_DBC)
+    p = smap.vehicle_params(load_vehicle())
+    sw, vx, r, ay = (_col(rows, k) for k in ("steer_wheel_rad", "vx_mps", "yaw_rate_rps", "ay_mps2"))
+    r_model = vx * (sw / p.steering_ratio) / (p.wheelbase_m + p.understeer_gradient * vx**2)
+    corr = np.corrcoef(r, r_model)[0, 1]
+    gain = np.polyfit(r_model, r, 1)[0]
+    assert corr > 0.6, corr
+    assert 0.5 < gain < 2.0, gain
+
+    def smooth(x: np.ndarray) -> np.ndarray:
+        return np.convolve(x, np.ones(80) / 80, mode="valid")
+
+    corr_ay = np.corrcoef(smooth(ay), smooth(vx * r))[0, 1]
+    gain_ay = np.polyfit(smooth(vx * r), smooth(ay), 1)[0]
+    assert corr_ay > 0.7, corr_ay
+    assert 0.5 < gain_ay < 2.0, gain_ay
+
+
+def test_decoy_signal_is_flagged(rav4: Path, tmp_path: Path) -> None:
+    """A map that takes the decoy STEER_ANGLE of STEER_TORQUE_SENSOR (0x260, always 0) replays, with a warning."""
+    text = (Path(__file__).resolve().parents[1] / "tvhil/maps/toyota_rav4_2017.toml").read_text()
+    text = text.replace('message = "STEER_ANGLE_SENSOR"\nsignals = ["STEER_ANGLE", "STEER_FRACTION"]',
+                        'message = "STEER_TORQUE_SENSOR"\nsignal = "STEER_ANGLE"')
+    decoy = tmp_path / "decoy.toml"
+    decoy.write_text(text)
+    res = run_replay(rav4 / RAV4_LOG, prepare(rav4 / RAV4_DBC, decoy, controller="off"))
+    assert any("steer_wheel_angle never changed" in w for w in res.warnings())
+
+
+# ------------------------------------------------------------------------------------------------ live swap-in
+
+
+def test_live_run_on_the_played_log_equals_offline_replay(rav4: Path, rav4_frames: list[Frame],
+                                                          tmp_path: Path) -> None:
+    """``tvhil run --dbc --map`` on a bus where python-can's own player plays the log (udp_multicast, both processes
+    in one private network namespace) sends the commands the offline replay computes for the same frames.
+
+    How cycles align: one cycle per trigger (WHEEL_SPEEDS) frame, in order, plus a cycle on each missing trigger
+    (none expected, but a stalled player makes one). The controller joins while the player already plays, so the
+    first frames are lost, and its state (filters, Kalman estimate, integrator) depends on its history; so the
+    offline side replays exactly the frames the live controller received, which its ``--log`` records with their
+    receive time stamps. Those frames must be the played log's, in its order and unaltered (a loaded machine may
+    drop a few from the receiving socket; without losses they are one contiguous run and replay as that run of
+    the log does). The offline replay of them gives every live command byte for byte (counters, echo, CRC),
+    missing-trigger cycles included: both decide them by the same rule on the same time stamps. Status
+    frames are equal except for the measured step time. After the player ends the live controller keeps cycling on
+    the missing trigger until SIGTERM, then sends its last command: those come after the compared ones.
+    """
+    require_netns()
+    excerpt = tmp_path / "excerpt.log"
+    t0 = rav4_frames[0].timestamp_s
+    played = [f for f in rav4_frames if f.timestamp_s - t0 < 12.0]
+    write_log(excerpt, played)
+    live, summary = tmp_path / "live.log", tmp_path / "live.json"
+    group = "239.74.7.1"
+    py = shlex.quote(sys.executable)
+    script = f"""
+{py} -m tvhil.cli run --interface udp_multicast --channel {group} --dbc {shlex.quote(str(rav4 / RAV4_DBC))} \\
+    --map {MAP} --log {shlex.quote(str(live))} --realtime --summary-json {shlex.quote(str(summary))} \\
+    > {shlex.quote(str(tmp_path / 'run.out'))} 2> {shlex.quote(str(tmp_path / 'run.err'))} &
+ctrl=$!
+{py} -m can.player -i udp_multicast -c {group} {shlex.quote(str(excerpt))} > /dev/null
+player=$?
+kill -TERM $ctrl
+wait $ctrl
+controller=$?
+echo "player=$player controller=$controller"
+[ $player -eq 0 ] && [ $controller -eq 0 ]
+"""
+    proc = run_in_netns(["sh", "-c", script], timeout_s=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr + (tmp_path / "run.err").read_text()
+    frames = list(LogSource(live))
+    rx = [f for f in frames if f.is_rx]
+    tx = [f for f in frames if not f.is_rx]
+    assert rx, "the controller received nothing"
+    key = [(f.arbitration_id, f.data) for f in played]
+    got = [(f.arbitration_id, f.data) for f in rx]
+    n0 = min(20, len(got))
+    start = next((k for k in range(len(key) - n0 + 1) if key[k:k + n0] == got[:n0]), None)
+    assert start is not None, "the received frames are not in the played log"
+    # in order and unaltered; a loaded machine may overflow the receiving socket's buffer and lose some (the
+    # comparison below holds whatever was lost: it replays what was received)
+    k, lost = start, 0
+    for item in got:
+        while k < len(key) and key[k] != item:
+            k, lost = k + 1, lost + 1
+        assert k < len(key), "a received frame is not in the played log in that order"
+        k += 1
+    assert lost <= 0.1 * len(got), f"{lost} of {len(got) + lost} frames lost after the controller joined"
+    triggers = sum(1 for f in rx if f.arbitration_id == WHEELS_ID)
+    assert triggers > 200, f"only {triggers} cycles overlap (the controller joined late)"
+    received = tmp_path / "received.log"
+    write_log(received, rx)
+    off_out = tmp_path / "offline_cmds.log"
+    assert main(["replay", str(received), "--dbc", str(rav4 / RAV4_DBC), "--map", MAP, "--out", str(off_out),
+                 "--summary-json", str(tmp_path / "offline.json")]) == 0
+    off = list(LogSource(off_out))
+    off_cmd = [f.data for f in off if f.arbitration_id == CMD_ID]
+    live_cmd = [f.data for f in tx if f.arbitration_id == CMD_ID]
+    offline = json.loads((tmp_path / "offline.json").read_text())
+    assert offline["triggered"] == triggers and len(off_cmd) == triggers + offline["missed"]
+    assert len(live_cmd) > len(off_cmd)  # then the cycles after the player stopped, and the last command
+    print(f"live swap-in: {len(got)} frames received, {lost} lost, {triggers} triggers, {offline['missed']} missed")
+    assert live_cmd[:len(off_cmd)] == off_cmd
+    codec = Codec()
+
+    def status(data: bytes) -> tuple[int, int, float, int, int]:
+        d = codec.decode(STATUS_ID, data)
+        assert d is not None and isinstance(d.record, TvStatusFrame)
+        r = d.record
+        return (r.mode, r.faults, r.mz_demand_nm, r.solver_status, r.solver_iterations)
+
+    off_st = [status(f.data) for f in off if f.arbitration_id == STATUS_ID]
+    live_st = [status(f.data) for f in tx if f.arbitration_id == STATUS_ID][:len(off_st)]
+    assert live_st == off_st
+    s = json.loads(summary.read_text())
+    assert s["triggered_cycles"] == triggers and s["map"]["decoded"]["WHEEL_SPEEDS"] == triggers
+    # and the frames it received are the log's: their offline replay equals that of the same run of the log
+    # itself (its own time stamps), cycle for cycle, unless the player stalled past a trigger timeout
+    if offline["missed"] == 0 and lost == 0:
+        same = tmp_path / "same_frames.log"
+        write_log(same, played[start:start + len(got)])
+        same_out = tmp_path / "same_cmds.log"
+        assert main(["replay", str(same), "--dbc", str(rav4 / RAV4_DBC), "--map", MAP, "--out", str(same_out)]) == 0
+        assert _cmds(same_out) == off_cmd
+
+
+# ------------------------------------------------------------------------------------------------ tvhil's own DBC
+
+
+def test_replay_of_a_demo_log_reproduces_the_recorded_commands(tmp_path: Path) -> None:
+    """Without --dbc/--map a log of tvhil's own DBC goes through Codec and CarState: replaying what ``tvhil demo``
+    recorded gives the recorded controller's TVC_TORQUE_CMD frames, byte for byte."""
+    rec = tmp_path / "demo.log"
+    assert main(["demo", "step-steer", "--duration", "1", "--controller", "lqr", "--log", str(rec)]) == 0
+    out, table = tmp_path / "replayed.log", tmp_path / "replayed.csv"
+    assert main(["replay", str(rec), "--out", str(out), "--csv", str(table), "--controller-mu", "1.0"]) == 0
+    recorded = [f.data for f in LogSource(rec) if f.arbitration_id == CMD_ID]
+    replayed = [f.data for f in LogSource(out) if f.arbitration_id == CMD_ID]
+    assert len(replayed) >= 100
+    assert recorded[:len(replayed)] == replayed
+
+
+# ------------------------------------------------------------------------------------------------ a small car
+
+MINI_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: CAR
+
+BO_ 256 STEER: 8 CAR
+ SG_ ANGLE : 0|16@1- (0.1,0) [-800|800] "deg" Vector__XXX
+ SG_ RATE : 16|16@1- (1,0) [-2000|2000] "deg/s" Vector__XXX
+
+BO_ 257 MOTION: 8 CAR
+ SG_ SPEED : 0|16@1+ (0.01,0) [0|300] "km/h" Vector__XXX
+ SG_ YAW : 16|16@1- (0.01,0) [-100|100] "deg/s" Vector__XXX
+ SG_ AY : 32|16@1- (0.001,0) [-30|30] "m/s^2" Vector__XXX
+
+BO_ 300 OTHER: 2 CAR
+ SG_ X : 0|16@1+ (1,0) [0|65535] "" Vector__XXX
+"""
+
+MINI_MAP = """name = "mini car"
+
+[control]
+trigger = "MOTION"
+period_s = 0.01
+trigger_timeout_s = 0.03
+stale_after_s = 0.05
+
+[vehicle]
+steering_ratio = 15.0
+
+[inputs.steer_wheel_angle]
+message = "STEER"
+signal = "ANGLE"
+unit = "deg"
+
+[inputs.vehicle_speed]
+message = "MOTION"
+signal = "SPEED"
+unit = "km/h"
+
+[inputs.yaw_rate]
+message = "MOTION"
+signal = "YAW"
+unit = "deg/s"
+
+[inputs.ay]
+message = "MOTION"
+signal = "AY"
+unit = "m/s^2"
+"""
+
+N_MINI = 300
+
+
+def _mini_frames(dbc: Path, n: int = N_MINI, hole: tuple[float, float] | None = None) -> list[Frame]:
+    """n cycles at 100 Hz: STEER, OTHER, then MOTION 1 ms later; a gentle sine steer at 72 km/h. ``hole``: no
+    MOTION frames in that time window (s)."""
+    db = ForeignDecoder(dbc).db
+    out: list[Frame] = []
+    L = load_vehicle().wheelbase_m
+    for k in range(n):
+        t = 100.0 + 0.01 * k
+        swa = 30.0 * math.sin(2 * math.pi * 0.5 * 0.01 * k)
+        v = 20.0
+        r = v * math.radians(swa) / 15.0 / L
+        out.append(Frame(t, 256, bytes(db.encode_message("STEER", {"ANGLE": round(swa, 1), "RATE": 0})),
+                         channel="can0"))
+        out.append(Frame(t + 0.0002, 300, bytes(db.encode_message("OTHER", {"X": k})), channel="can0"))
+        if hole is not None and hole[0] <= t + 0.001 < hole[1]:
+            continue
+        out.append(Frame(t + 0.001, 257, bytes(db.encode_message(
+            "MOTION", {"SPEED": v * 3.6, "YAW": round(math.degrees(r), 2), "AY": round(v * r, 3)})), channel="can0"))
+    return out
+
+
+@pytest.fixture
+def mini(tmp_path: Path) -> dict[str, Path]:
+    dbc = tmp_path / "mini.dbc"
+    dbc.write_text(MINI_DBC)
+    smap = tmp_path / "mini.toml"
+    smap.write_text(MINI_MAP)
+    log = tmp_path / "mini.log"
+    write_log(log, _mini_frames(dbc))
+    return {"dbc": dbc, "map": smap, "log": log, "dir": tmp_path}
+
+
+def _replay(mini: dict[str, Path], log: Path, *extra: str, tag: str = "out") -> tuple[int, Path, Path]:
+    d = mini["dir"]
+    out, table = d / f"{tag}_cmds.log", d / f"{tag}_cycles.csv"
+    rc = main(["replay", str(log), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]), "--out", str(out),
+               "--csv", str(table), "--controller", "off", *extra])
+    return rc, out, table
+
+
+def _rows(table: Path) -> list[dict[str, str]]:
+    with open(table, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _cmds(log: Path) -> list[bytes]:
+    return [f.data for f in LogSource(log) if f.arbitration_id == CMD_ID]
+
+
+def test_mini_car_replays(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, table = _replay(mini, mini["log"])
+    assert rc == 0
+    rows = _rows(table)
+    assert len(rows) == N_MINI and len(_cmds(out)) == N_MINI
+    assert all(r["valid"] == "1" for r in rows[1:])
+    text = capsys.readouterr()
+    assert "cycles 300 (300 triggered by MOTION" in text.out and "\r" not in text.err  # no progress bar: not a tty
+
+
+def test_garbage_lines_are_counted_and_skipped(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """Garbage lines anywhere (text, a bad identifier, binary junk, an odd number of hex digits, more than 8
+    bytes) are counted, quoted and skipped; the frames around them replay exactly as without them."""
+    _, clean_out, _ = _replay(mini, mini["log"], tag="clean")
+    lines = mini["log"].read_text().splitlines(keepends=True)
+    junk = ["hello world\n", "(100.5) can0 XYZ#00\n", "\x00\x01\x02\xff binary\n", "(100.6) can0 101#0\n",
+            "(100.7) can0 101#000000000000000000\n"]
+    bad = mini["dir"] / "garbage.log"
+    with open(bad, "w", encoding="utf-8", errors="surrogateescape") as fh:
+        fh.write(junk[0])
+        for i, line in enumerate(lines):
+            fh.write(line)
+            if i % 200 == 100:
+                fh.write(junk[(i // 200) % len(junk)])
+        fh.write(junk[-1])
+    rc, out, table = _replay(mini, bad, tag="garbage")
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "malformed entries skipped" in text and "line 1 'hello world'" in text
+    assert _cmds(out) == _cmds(clean_out)
+    assert len(_rows(table)) == N_MINI
+
+
+@pytest.mark.parametrize("cut_digits,kind", [(3, "malformed"), (4, "short")])
+def test_truncated_text_log_keeps_everything_before(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                    cut_digits: int, kind: str) -> None:
+    """A log cut in the middle of a MOTION line: the partial line is malformed (odd hex digits) or a frame
+    shorter than the DBC length; everything before it is replayed and written."""
+    text = mini["log"].read_text()
+    lines = text.splitlines(keepends=True)
+    k = next(i for i in range(len(lines) // 2, len(lines)) if " 101#" in lines[i])
+    cut = lines[k].index("#") + 1 + cut_digits
+    bad = mini["dir"] / "cut.log"
+    bad.write_text("".join(lines[:k]) + lines[k][:cut])
+    rc, out, table = _replay(mini, bad, tag="cut")
+    assert rc == 0
+    done = sum(1 for line in lines[:k] if " 101#" in line)
+    assert len(_rows(table)) == done == len(_cmds(out))
+    summary = capsys.readouterr().out
+    if kind == "malformed":
+        assert "1 malformed entries skipped" in summary and "odd number of hex digits" in summary
+    else:
+        assert "1 frames shorter than the DBC length skipped (MOTION 1)" in summary
+
+
+def test_short_frames_are_counted_and_skipped(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    frames = _mini_frames(mini["dbc"])
+    for i in (10, 20, 30):  # three STEER frames with 4 of their 8 bytes
+        assert frames[3 * i].arbitration_id == 256
+        frames[3 * i] = Frame(frames[3 * i].timestamp_s, 256, frames[3 * i].data[:4], channel="can0")
+    short = mini["dir"] / "short.log"
+    write_log(short, frames)
+    rc, _, table = _replay(mini, short, tag="short")
+    assert rc == 0
+    assert len(_rows(table)) == N_MINI
+    assert "3 frames shorter than the DBC length skipped (STEER 3)" in capsys.readouterr().out
+
+
+def test_truncated_binary_log_keeps_everything_before(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """A BLF cut in half: python-can reads up to the cut and stops quietly; the header's file size tells it was
+    cut. What came before is replayed and written (outputs flushed and closed); one error line, exit status 2."""
+    blf = mini["dir"] / "mini.blf"
+    write_log(blf, _mini_frames(mini["dbc"]))
+    data = blf.read_bytes()
+    cut = mini["dir"] / "cut.blf"
+    cut.write_bytes(data[: len(data) // 2])
+    rc, out, table = _replay(mini, cut, tag="blf")
+    assert rc == 2
+    rows = _rows(table)
+    assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1 and "truncated CAN log" in captured.err
+    assert "were replayed and written" in captured.err and "stopped early" in captured.out
+
+
+def test_other_formats_read_alike(mini: dict[str, Path]) -> None:
+    """The same frames as .asc, .blf, .trc, .csv and .log.gz replay to the same commands as the candump log."""
+    _, ref, _ = _replay(mini, mini["log"], tag="ref")
+    frames = list(LogSource(mini["log"]))
+    for suffix in (".asc", ".blf", ".trc", ".csv", ".log.gz"):
+        path = mini["dir"] / f"mini{suffix}"
+        write_log(path, frames)
+        rc, out, _ = _replay(mini, path, tag=suffix.strip("."))
+        assert rc == 0, suffix
+        assert _cmds(out) == _cmds(ref), suffix
+
+
+def test_period_trigger_runs_on_a_log_time_grid(mini: dict[str, Path]) -> None:
+    """Without a trigger message: one cycle every period_s of log time, on a grid from the first frame."""
+    m = mini["map"].read_text().replace('trigger = "MOTION"\n', "").replace("period_s = 0.01", "period_s = 0.02")
+    mini["map"].write_text(m)
+    rc, _, table = _replay(mini, mini["log"], tag="period")
+    assert rc == 0
+    t = _col(_rows(table), "t_s")
+    assert len(t) == int((N_MINI * 0.01) / 0.02) - 1
+    assert np.allclose(np.diff(t), 0.02) and t[0] == pytest.approx(100.02)
+
+
+def test_missing_trigger_runs_cycles_and_enters_the_safe_state(mini: dict[str, Path]) -> None:
+    """No MOTION frame for 0.3 s: cycles run on the log's clock after trigger_timeout_s, the inputs go stale, the
+    safe state is entered once, and left after 10 good cycles."""
+    holed = mini["dir"] / "hole.log"
+    write_log(holed, _mini_frames(mini["dbc"], hole=(101.0, 101.3)))
+    res = run_replay(holed, prepare(mini["dbc"], mini["map"], controller="off"), out_csv=mini["dir"] / "hole.csv")
+    assert res.missed == 28  # 101.0 - 0.009 + 0.03 .. 101.3: every 10 ms
+    assert res.degraded_events == 1
+    modes = [r["mode_name"] for r in _rows(mini["dir"] / "hole.csv")]
+    assert "DEGRADED" in modes and modes[-1] == "OFF"  # --controller off: equal split once recovered
+
+
+# ------------------------------------------------------------------------------------------------ bad input: one line
+
+
+def _error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tvhil: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    return err
+
+
+def test_unknown_suffix_and_missing_file(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    odd = mini["dir"] / "mini.xyz"
+    odd.write_text("x")
+    err = _error(capsys, ["replay", str(odd), "--dbc", str(mini["dbc"]), "--map", str(mini["map"])])
+    assert "unknown CAN log format '.xyz'" in err and ".asc" in err and ".blf" in err
+    err = _error(capsys, ["replay", str(mini["dir"] / "none.log")])
+    assert "no such file" in err
+
+
+def test_dbc_that_does_not_parse(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    bad = mini["dir"] / "bad.dbc"
+    bad.write_text('VERSION ""\nBO_ 256 STEER: 8 CAR\n SG_ ANGLE : 0|16@1- (0.1,0 [-800|800] "deg" X\n')
+    err = _error(capsys, ["replay", str(mini["log"]), "--dbc", str(bad), "--map", str(mini["map"])])
+    assert "bad.dbc: malformed DBC" in err
+    err = _error(capsys, ["replay", str(mini["log"]), "--dbc", str(mini["dir"] / "nope.dbc"), "--map", str(mini["map"])])
+    assert "nope.dbc: no such file" in err
+
+
+@pytest.mark.parametrize("old,new,expect", [
+    ('signal = "SPEED"', 'signal = "SPEDD"', "signal 'SPEDD' is not in message MOTION of mini.dbc (closest: SPEED"),
+    ('message = "STEER"', 'message = "STEAR"', "message 'STEAR' is not in mini.dbc (closest: STEER"),
+    ('signal = "ANGLE"', 'signal = "YAW"', "signal 'YAW' is not in message STEER of mini.dbc (closest: "),
+    ('trigger = "MOTION"', 'trigger = "MOTOIN"', "[control]: message 'MOTOIN' is not in mini.dbc (closest: MOTION"),
+    ('signal = "YAW"\nunit = "deg/s"', 'signal = "YAW"\nunit = "km/h"', "'km/h' is a speed, but yaw_rate is a"),
+    ('signal = "AY"', 'sgnal = "AY"', "give 'message' and 'signal'"),
+    ('unit = "m/s^2"', 'unit = "m/s^2"\nsign = 1\nscael = 2', "unknown key 'inputs.ay.scael'"),
+    ("[inputs.ay]", "[inputs.lateral]", "unknown key 'inputs.lateral'"),
+    ("stale_after_s = 0.05", "stale_after_s = -1", "key 'control.stale_after_s' = -1 is not physical"),
+    ("steering_ratio = 15.0", "steering_rato = 15.0", "unknown key 'vehicle.steering_rato'"),
+])
+def test_bad_map_is_one_line_naming_it(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                       old: str, new: str, expect: str) -> None:
+    text = mini["map"].read_text()
+    assert old in text
+    mini["map"].write_text(text.replace(old, new, 1))
+    err = _error(capsys, ["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"])])
+    assert expect in err and "mini.toml" in err
+
+
+def test_map_needs_a_dbc_and_dbc_needs_a_map(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    err = _error(capsys, ["replay", str(mini["log"]), "--dbc", str(mini["dbc"])])
+    assert "--dbc needs --map" in err
+    err = _error(capsys, ["replay", str(mini["log"]), "--map", str(mini["map"])])
+    assert "give --dbc FILE" in err
+    err = _error(capsys, ["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", "no_such_car"])
+    assert "no such signal map file" in err and "toyota_rav4_2017" in err
+    # a map naming its DBC next to it needs no --dbc
+    mini["map"].write_text('dbc = "mini.dbc"\n' + mini["map"].read_text())
+    assert main(["replay", str(mini["log"]), "--map", str(mini["map"]), "--controller", "off"]) == 0
+
+
+def test_run_refuses_a_car_that_uses_our_identifiers(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """Live, tvhil's command identifiers must be free on the car's bus."""
+    clash = mini["dir"] / "clash.dbc"
+    clash.write_text(MINI_DBC + '\nBO_ 160 BRAKES: 8 CAR\n SG_ P : 0|8@1+ (1,0) [0|255] "" Vector__XXX\n')
+    err = _error(capsys, ["run", "--interface", "virtual", "--channel", "clash", "--dbc", str(clash),
+                          "--map", str(mini["map"]), "--duration", "0"])
+    assert "0x0A0 (BRAKES)" in err
+
+
+def test_progress_bar_draws_and_erases() -> None:
+    import io
+
+    from tvhil.commands.replay import _ProgressBar
+    from tvhil.replay import ReplayProgress
+
+    buf = io.StringIO()
+    bar = _ProgressBar(buf)
+    bar(ReplayProgress(1024, 1.5, 0.5, 0.1))
+    assert "\rreplay [" in buf.getvalue() and " 50% 1,024 frames" in buf.getvalue()
+    bar(ReplayProgress(2048, 3.0, 1.0, 0.2, done=True))
+    assert buf.getvalue().endswith("\r\033[K")
+
+
+def test_replay_benchmark_reports_its_figures(rav4: Path) -> None:
+    """The bench section runs and reports the figures beside their targets (timing is judged by `tvhil bench`)."""
+    b = replay_benchmark(quick=True, data_dir=rav4)
+    assert b["log_frames"] == 53_800 and b["cycles"] == 4974
+    assert b["decode_frames_mapped"] == 3 * 4974
+    for k in ("replay_wall_s", "replay_cpu_s", "decode_mapped_s", "decode_cantools_s",
+              "decode_ratio_mapped_over_cantools"):
+        assert b[k] > 0
+
+
+def test_replay_telemetry_on_the_log_time_line(mini: dict[str, Path]) -> None:
+    """``--rerun save=FILE.rrd``: the replay loop's scalars (replay/inputs, replay/outputs) land on ``log_time``."""
+    pytest.importorskip("rerun")
+    from tvhil.telemetry import read_rrd
+
+    rrd = mini["dir"] / "replay.rrd"
+    rc, _, _ = _replay(mini, mini["log"], "--rerun", f"save={rrd}", tag="rrd")
+    assert rc == 0
+    entities = read_rrd(rrd).entities
+    for name in ("replay/inputs/steer_wheel_rad", "replay/inputs/yaw_rate_rps", "replay/outputs/mz_demand_nm",
+                 "replay/outputs/t_rl_nm"):
+        assert name in entities and "log_time" in entities[name].times, name
+        assert entities[name].rows == N_MINI
+
+
+def test_a_file_that_is_not_a_log_at_all(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """A text file named .log that holds no frame at all: one error after its first 100 lines, not 10^6 warnings."""
+    fake = mini["dir"] / "notes.log"
+    fake.write_text("".join(f"note {i}: nothing to see here\n" for i in range(1000)))
+    err = _error(capsys, ["replay", str(fake), "--dbc", str(mini["dbc"]), "--map", str(mini["map"])])
+    assert "not a .log CAN log: none of its first 100 entries is a frame" in err
+
+
+def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:
+    """The replay path is controller side: it runs without the simulator package ever being imported."""
+    import subprocess
+
+    code = (
+        "import sys\n"
+        "from tvhil.cli import main\n"
+        f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}])\n"
+        "assert rc == 0, rc\n"
+        "assert not [m for m in sys.modules if m == 'sim' or m.startswith('sim.')], 'sim imported'\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr

@@ -1,0 +1,84 @@
+"""``tvhil run --dbc CAR.dbc --map CAR.toml``: the controller live on another car's bus (its traffic decoded through
+its own DBC and a signal map, :mod:`tvhil.mapped`), instead of tvhil's own frames.
+
+The same cycle code as ``tvhil replay`` (:class:`~tvhil.mapped.MappedCarState`), so a log played onto a bus gives
+the commands its offline replay gives (tests/test_replay.py checks it over udp_multicast). Always real time: a
+production car does not wait for the controller (``--lockstep`` and ``--period`` do not apply; the map's
+``[control]`` sets the period and the trigger). Never imports the simulator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tvhil.commands.common import (
+    bus_config_from,
+    close_telemetry,
+    make_controller,
+    stop_on_signals,
+    telemetry_sink_from,
+    vehicle_from,
+    write_json,
+)
+from tvhil.errors import UsageError
+
+
+def add_map_options(parser: argparse.ArgumentParser) -> None:
+    """``--dbc FILE`` and ``--map FILE.toml`` (shared by ``tvhil run``)."""
+    parser.add_argument("--dbc", type=Path, default=None, metavar="FILE",
+                        help="another car's DBC: run on that car's traffic (needs --map; always real time)")
+    parser.add_argument("--map", default=None, metavar="FILE.toml",
+                        help="signal map of that car (a file or a shipped map's name, e.g. toyota_rav4_2017)")
+
+
+def run_mapped(args: argparse.Namespace) -> int:
+    """Serve a foreign car's bus until SIGINT/SIGTERM (or ``--duration``); print the counters as one JSON line."""
+    import time
+
+    from tvhil.clock import WallClock
+    from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
+    from tvhil.controller_node import NodeConfig
+    from tvhil.mapped import MappedControllerNode
+    from tvhil.signalmap import load_signal_map
+    from tvhil.transport import open_bus
+
+    if args.map is None:
+        raise UsageError("--dbc needs --map FILE.toml: the map says which of the DBC's signals are the controller's "
+                         "inputs")
+    if getattr(args, "faults", None) or getattr(args, "fault", None):
+        raise UsageError("fault injection (--faults/--fault) is not available with --map yet")
+    smap = load_signal_map(args.map, args.dbc)
+    codec = Codec()
+    for record in (TorqueCmdFrame, TvStatusFrame):
+        fid = codec.frame_id(record)
+        clash = smap.decoder.find_message(fid)
+        if clash is not None:
+            raise UsageError(f"{smap.decoder.path}: the car's DBC already uses 0x{fid:03X} ({clash}), the identifier "
+                             f"of tvhil's {codec.message_name(record)}: the commands would collide on its bus")
+    params = smap.vehicle_params(vehicle_from(args))
+    controller = make_controller(args.controller, params, args.controller_config, dt_s=smap.period_s,
+                                 mu=args.controller_mu)
+    stop = stop_on_signals()
+    cfg = NodeConfig(period_s=smap.period_s, lockstep=False, recover_after_cycles=args.recover_after)
+    port = open_bus(bus_config_from(args), log_path=args.log)
+    sink = telemetry_sink_from(args, wall_time=True)
+    node = MappedControllerNode(port, codec, controller, params, WallClock(), smap, sink=sink, config=cfg)
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+
+    def should_stop() -> bool:
+        return stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
+
+    try:
+        node.run(should_stop)
+    finally:
+        port.close()
+        telemetry = close_telemetry(sink)
+    summary = node.summary()
+    if telemetry is not None:
+        summary["telemetry"] = telemetry
+    write_json(args.summary_json, summary)
+    keys = ("cycles", "triggered_cycles", "missed_triggers", "degraded_events", "step_time")
+    print(json.dumps({**{k: summary[k] for k in keys}, "decoded": summary["map"]["decoded"]}))
+    return 0
