@@ -45,7 +45,7 @@ def run_in_process(
     should_stop: Callable[[], bool] = lambda: False,
     controller_max_cycles: int | None = None,
     controller_crashes: bool = False,
-    command_timeout_s: float = 0.5,
+    command_timeout_s: float = 2.0,
     node_config: NodeConfig | None = None,
     vehicle_faults: FaultPlan | None = None,
     controller_faults: FaultPlan | None = None,

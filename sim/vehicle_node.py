@@ -11,7 +11,8 @@ between, the last valid command is held. Every rejected frame, fallback cycle an
 Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
 :class:`~tvhil.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
 what is applied. ``lockstep`` advances only after the command that echoes the latest VEH_IMU counter arrives (or after
-``command_timeout_s``, counted as a miss); with a deterministic controller the run is bit-identical from run to
+``command_timeout_s``, counted as a miss; after a miss only ``dead_timeout_s`` until the controller answers
+again, and ``status_grace_s`` after the controller's status frame of the cycle when its command does not follow); with a deterministic controller the run is bit-identical from run to
 run. Real time paces cycles by the wall clock; sensors go out on schedule whatever the controller does, and a
 matching command later than one period is a deadline miss. Before the maneuver starts, the node arms: it sends
 cycle-0 sensors every period (time frozen) until a valid command answers, so the start does not depend on which
@@ -88,7 +89,9 @@ class VehicleNode:
         lockstep: bool,
         sink: TelemetrySink | None = None,
         fallback_after_cycles: int = 3,
-        command_timeout_s: float = 0.5,
+        command_timeout_s: float = 2.0,
+        dead_timeout_s: float = 0.02,
+        status_grace_s: float = 0.02,
         start_timeout_s: float = 15.0,
     ) -> None:
         self.port = port
@@ -99,6 +102,8 @@ class VehicleNode:
         self.sink = sink or NullSink()
         self.fallback_after = fallback_after_cycles
         self.command_timeout_s = command_timeout_s
+        self.dead_timeout_s = dead_timeout_s
+        self.status_grace_s = status_grace_s
         self.start_timeout_s = start_timeout_s
         self.report = VehicleNodeReport()
         self.period_s = car.control_dt_s
@@ -172,6 +177,10 @@ class VehicleNode:
             if d is None:
                 continue
             if isinstance(d.record, TvStatusFrame) and d.status in _APPLY:
+                if self.lockstep:
+                    # the controller sends its status right before the command of the same cycle: once the
+                    # status is here, a command that does not follow within the grace was lost on the way
+                    deadline_s = min(deadline_s, time.perf_counter() + self.status_grace_s)
                 r = d.record
                 self._ctrl_status = ControllerStatus(
                     mode=Mode(r.mode) if r.mode in Mode._value2member_map_ else Mode.FAULT, faults=r.faults,
@@ -227,7 +236,9 @@ class VehicleNode:
         t_sent = time.perf_counter()
         echo = self._send_sensors(s)
         if self.lockstep:
-            wait = self.command_timeout_s
+            # a live controller gets the long timeout; after a miss (dead or cut off) only the short one, until
+            # it answers again, so a lockstep run without a controller still moves at full speed
+            wait = self.command_timeout_s if self._missing == 0 else self.dead_timeout_s
         else:  # the window closes when the next period starts
             wait = self._t0 + (self._cycle + 1) * self.period_s - self.clock.now()
         cmd = self._collect(echo, t_sent + wait, t_sent)

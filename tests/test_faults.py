@@ -44,7 +44,7 @@ def _run(params: VehicleParams, path: str, rule: FaultRule, duration: float = 1.
     sc = Scenario.from_options(params, "constant", 80.0, duration_s=duration)
     plan = FaultPlan((rule,), seed=7)
     run = run_in_process(
-        sc, FixedMz(params, MZ), command_timeout_s=0.05,
+        sc, FixedMz(params, MZ),
         node_config=NodeConfig(period_s=0.01, lockstep=True, degrade_after_cycles=DEGRADE, recover_after_cycles=RECOVER),
         vehicle_faults=plan if path == "sensor" else None,
         controller_faults=plan if path == "command" else None,

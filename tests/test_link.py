@@ -123,7 +123,7 @@ def test_inverters_fall_back_when_the_controller_goes_silent(params: VehiclePara
     missing cycle on (30 ms at 100 Hz), and count the event."""
     run = run_in_process(
         _scenario(params, "step-steer", duration=1.0), FixedMz(params, 1000.0), controller_max_cycles=52,
-        controller_crashes=True, command_timeout_s=0.02,
+        controller_crashes=True,
     )
     rep = run.vehicle.report
     assert rep.fallback_events == 1

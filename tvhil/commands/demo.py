@@ -64,7 +64,7 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
     try:
         link = run_in_process(sc, controller, lockstep=args.lockstep, period_s=args.period, log_path=args.log,
                               should_stop=stop.is_set, vehicle_faults=for_node(plan, "car"),
-                              controller_faults=for_node(plan, "tvc"), command_timeout_s=0.05 if plan else 0.5,
+                              controller_faults=for_node(plan, "tvc"),
                               sink=sink)
     finally:
         telemetry = close_telemetry(sink)
