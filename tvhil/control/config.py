@@ -81,7 +81,8 @@ class YawMomentConfig:
 
 @dataclass(frozen=True)
 class OsqpConfig:
-    """OSQP settings for the allocator's scaled problem."""
+    """OSQP settings of one problem: [allocation.osqp] (the allocator's scaled 2-variable QP) or [mpc.osqp] (the
+    MPC's sparse QP)."""
 
     eps_abs: float
     eps_rel: float
@@ -114,6 +115,32 @@ class DegradedConfig:
 
 
 @dataclass(frozen=True)
+class MpcConfig:
+    """Model-predictive controller ("mpc", :mod:`tvhil.control.mpc`): horizon, cost scales, sideslip soft
+    constraint, steering prediction, disturbance estimate and OSQP settings for its sparse QP.
+
+    Cost scales are Bryson scales (the error that costs 1): ``vy_err_mps`` m/s, ``r_err_rps`` rad/s,
+    ``mz_scale_nm`` N m (moment beyond the steady state), ``tsum_err_nm`` N m, ``du_err_nm`` N m per step and wheel,
+    ``beta_slack_rad`` rad of sideslip beyond the bound (plus ``beta_l1_per_rad`` per rad, linear).
+    """
+
+    horizon: int
+    vy_err_mps: float
+    r_err_rps: float
+    mz_scale_nm: float
+    tsum_err_nm: float
+    du_err_nm: float
+    beta_limit_deg_per_mu: float
+    beta_slack_rad: float
+    beta_l1_per_rad: float
+    steer_prediction: str
+    steer_extrapolation_s: float
+    disturbance_tau_s: float
+    model_update_mps: float
+    osqp: OsqpConfig
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Everything the torque-vectoring controller is tuned by. ``source`` names the file(s) it came from."""
 
@@ -125,6 +152,7 @@ class ControllerConfig:
     yaw_moment: YawMomentConfig
     allocation: AllocationConfig
     degraded: DegradedConfig
+    mpc: MpcConfig
     source: str = field(default="", compare=False)
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -171,6 +199,38 @@ def _fail(where: str, key: str, value: object, why: str) -> ConfigError:
     return ConfigError(f"{where}: key '{key}' = {value!r} {why}")
 
 
+def _parse_osqp(osq: Section) -> OsqpConfig:
+    """An OSQP settings table ([allocation.osqp], [mpc.osqp])."""
+    return OsqpConfig(
+        eps_abs=osq.number("eps_abs", gt=0.0, lt=1e-2),
+        eps_rel=osq.number("eps_rel", ge=0.0, lt=1e-2),
+        max_iter=osq.integer("max_iter", ge=10, le=100000),
+        check_termination=osq.integer("check_termination", ge=1, le=1000),
+        rho=osq.number("rho", gt=0.0),
+        adaptive_rho_interval=osq.integer("adaptive_rho_interval", ge=0, le=100000),
+    )
+
+
+def _parse_mpc(mpc: Section, mosq: Section) -> MpcConfig:
+    """The [mpc] table (and its [mpc.osqp])."""
+    return MpcConfig(
+        horizon=mpc.integer("horizon", ge=1, le=200),
+        vy_err_mps=mpc.number("vy_err_mps", gt=0.0),
+        r_err_rps=mpc.number("r_err_rps", gt=0.0),
+        mz_scale_nm=mpc.number("mz_scale_nm", gt=0.0),
+        tsum_err_nm=mpc.number("tsum_err_nm", gt=0.0),
+        du_err_nm=mpc.number("du_err_nm", gt=0.0),
+        beta_limit_deg_per_mu=mpc.number("beta_limit_deg_per_mu", gt=0.0, lt=45.0),
+        beta_slack_rad=mpc.number("beta_slack_rad", gt=0.0, lt=1.0),
+        beta_l1_per_rad=mpc.number("beta_l1_per_rad", ge=0.0),
+        steer_prediction=mpc.string("steer_prediction", choices=("hold", "extrapolate")),
+        steer_extrapolation_s=mpc.number("steer_extrapolation_s", ge=0.0, le=2.0),
+        disturbance_tau_s=mpc.number("disturbance_tau_s", ge=0.0, le=10.0),
+        model_update_mps=mpc.number("model_update_mps", ge=0.0, le=5.0),
+        osqp=_parse_osqp(mosq),
+    )
+
+
 def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
     root = Section(data, where)
     dt = root.number("dt_s", gt=0.0, le=0.1)
@@ -182,6 +242,8 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
     alloc = root.table("allocation")
     osq = alloc.table("osqp")
     deg = root.table("degraded")
+    mpc_t = root.table("mpc")
+    mpc_osq = mpc_t.table("osqp")
     activation = ActivationConfig(
         on_speed_mps=act.number("on_speed_mps", gt=0.0, lt=100.0),
         off_speed_mps=act.number("off_speed_mps", gt=0.0, lt=100.0),
@@ -221,14 +283,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         beta_gain_nm_per_rad=ym.number("beta_gain_nm_per_rad", ge=0.0),
         limiter_weight_gain=ym.number("limiter_weight_gain", ge=1.0, le=1e4),
     )
-    osqp_c = OsqpConfig(
-        eps_abs=osq.number("eps_abs", gt=0.0, lt=1e-2),
-        eps_rel=osq.number("eps_rel", ge=0.0, lt=1e-2),
-        max_iter=osq.integer("max_iter", ge=10, le=100000),
-        check_termination=osq.integer("check_termination", ge=1, le=1000),
-        rho=osq.number("rho", gt=0.0),
-        adaptive_rho_interval=osq.integer("adaptive_rho_interval", ge=0, le=100000),
-    )
+    osqp_c = _parse_osqp(osq)
     allocation = AllocationConfig(
         backend=alloc.string("backend", choices=("osqp", "exact")),
         w_mz=alloc.number("w_mz", gt=0.0),
@@ -241,7 +296,8 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         osqp=osqp_c,
     )
     degraded = DegradedConfig(mz_ramp_nmps=deg.number("mz_ramp_nmps", gt=0.0))
-    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, root):
+    mpc_c = _parse_mpc(mpc_t, mpc_osq)
+    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, mpc_osq, mpc_t, root):
         sec.finish()
     # cross-key checks
     if activation.off_speed_mps >= activation.on_speed_mps:
@@ -261,7 +317,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         raise _fail(where, "dt_s", dt, "must be finite")
     return ControllerConfig(
         dt_s=dt, activation=activation, reference=reference, estimator=estimator, lqr=lqr_c, yaw_moment=yaw,
-        allocation=allocation, degraded=degraded, source=where, raw=data,
+        allocation=allocation, degraded=degraded, mpc=mpc_c, source=where, raw=data,
     )
 
 

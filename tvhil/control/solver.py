@@ -1,6 +1,12 @@
 """OSQP adapter: the only module of tvhil that imports :mod:`osqp`.
 
-It solves the allocator's 2-variable box QP (see :mod:`tvhil.control.qp`)::
+Two wrappers, both set up once with a fixed sparsity pattern and silent:
+
+* :class:`OsqpBoxQP`: the allocator's 2-variable box QP (see :mod:`tvhil.control.qp`), below;
+* :class:`OsqpSparseQP`: a general sparse QP (P, A as CSC patterns), used by the MPC (:mod:`tvhil.control.mpc_qp`):
+  each cycle ``solve(q, l, u[, Px, Ax][, x0, y0])`` = checks, ``update``, warm start, solve, status mapping.
+
+The allocator's problem::
 
     minimise 0.5 x^T P x + q^T x   subject to   l <= I x <= u
 
@@ -23,7 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numpy.typing import NDArray
 
+from tvhil.control.config import OsqpConfig
 from tvhil.control.qp import BoxQPSolution, SolverCode, check_box, objective
 from tvhil.errors import SolverError
 
@@ -39,6 +47,29 @@ _STATUS_MAP: dict[int, SolverCode] = {
     int(_S.OSQP_DUAL_INFEASIBLE): SolverCode.INFEASIBLE,
     int(_S.OSQP_DUAL_INFEASIBLE_INACCURATE): SolverCode.INFEASIBLE,
 }
+
+
+def _setup_osqp(
+    p_csc: sp.csc_matrix, q: NDArray[np.float64], a_csc: sp.csc_matrix, l: NDArray[np.float64],
+    u: NDArray[np.float64], s: "OsqpSettings",
+) -> osqp.OSQP:
+    """A set-up OSQP instance: silent (``verbose=False``, polishing as ``s`` says, off by default), warm starting on.
+
+    Raises:
+        SolverError: if OSQP rejects the data.
+    """
+    solver = osqp.OSQP()
+    try:
+        solver.setup(
+            p_csc, q, a_csc, l, u,
+            verbose=False, polishing=s.polishing, warm_starting=True,
+            eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
+            check_termination=s.check_termination, rho=s.rho, adaptive_rho=s.adaptive_rho,
+            adaptive_rho_interval=s.adaptive_rho_interval,
+        )
+    except Exception as exc:  # osqp raises ValueError/OSQPException/AssertionError on bad data
+        raise SolverError(f"OSQP setup failed: {exc!r}") from exc
+    return solver
 
 
 def osqp_status_to_code(status_val: int) -> SolverCode:
@@ -62,6 +93,13 @@ class OsqpSettings:
     adaptive_rho_interval: int = 0
     polishing: bool = False
 
+    @classmethod
+    def from_config(cls, cfg: OsqpConfig) -> "OsqpSettings":
+        """The settings of a configuration table ([allocation.osqp], [mpc.osqp]): adaptive rho on, polishing off."""
+        return cls(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
+                   check_termination=cfg.check_termination, rho=cfg.rho, adaptive_rho=True,
+                   adaptive_rho_interval=cfg.adaptive_rho_interval)
+
 
 class OsqpBoxQP:
     """A persistent OSQP instance for the 2-variable box QP (P given by its three upper-triangle entries)."""
@@ -83,18 +121,7 @@ class OsqpBoxQP:
         self._l = -np.ones(2)
         self._u = np.ones(2)
         self._px = np.zeros(3)
-        s = self.settings
-        self._solver = osqp.OSQP()
-        try:
-            self._solver.setup(
-                p_csc, self._q, a_csc, self._l, self._u,
-                verbose=False, polishing=s.polishing, warm_starting=True,
-                eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-                check_termination=s.check_termination, rho=s.rho, adaptive_rho=s.adaptive_rho,
-                adaptive_rho_interval=s.adaptive_rho_interval,
-            )
-        except Exception as exc:  # osqp raises ValueError/OSQPException/AssertionError on bad data
-            raise SolverError(f"OSQP setup failed: {exc!r}") from exc
+        self._solver = _setup_osqp(p_csc, self._q, a_csc, self._l, self._u, self.settings)
 
     @property
     def hessian(self) -> tuple[float, float, float]:
@@ -134,3 +161,176 @@ class OsqpBoxQP:
             return BoxQPSolution(math.nan, math.nan, code, int(info.iter), math.nan)
         p11, p12, p22 = self._p
         return BoxQPSolution(x1, x2, code, int(info.iter), objective(p11, p12, p22, q1, q2, x1, x2))
+
+
+@dataclass(frozen=True)
+class SparseQPSolution:
+    """One solve of :class:`OsqpSparseQP`.
+
+    Attributes:
+        x: primal solution (problem units; NaN when ``code`` is not SOLVED/SOLVED_INACCURATE). A view of the
+            wrapper's own buffer: it is overwritten by the next solve (copy it to keep it).
+        y: dual solution (multipliers of ``l <= A x <= u``), same buffer semantics as ``x``.
+        code: status code (:class:`~tvhil.control.qp.SolverCode`).
+        iterations: ADMM iterations.
+        objective: 0.5 x'Px + q'x at ``x`` (NaN on failure).
+        setup_changed: this solve refactorised the KKT system (new P or A values).
+    """
+
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    code: SolverCode
+    iterations: int
+    objective: float
+    setup_changed: bool
+
+
+class OsqpSparseQP:
+    """A persistent OSQP instance for a general sparse QP with a fixed sparsity pattern::
+
+        minimise 0.5 x'Px + q'x   subject to   l <= A x <= u
+
+    P (upper triangle) and A are given once as CSC triplets (``data``, ``indices``, ``indptr``); explicit zeros in
+    ``data`` are kept, so every entry that may ever become non-zero must be in the pattern. Each cycle
+    :meth:`solve` takes new values only: ``q``, ``l``, ``u`` and optionally ``Px``/``Ax`` (the full data arrays in
+    CSC order), and an optional warm start ``(x0, y0)`` (e.g. the shifted previous solution; without it OSQP starts
+    from its previous solution). Never prints: ``verbose=False`` and polishing off (the one path of the C library
+    that prints even with verbose off); ``tests/test_control_mpc_qp.py`` checks it with ``capfd``.
+
+    Bad data is caught before OSQP sees it: a NaN anywhere (or an infinite q/Px/Ax entry) gives ``NAN_INPUT``, some
+    ``l > u`` gives ``INFEASIBLE``; OSQP is then not called and its state (data and iterate) is unchanged.
+
+    Raises:
+        SolverError: if the setup fails (inconsistent shapes, non-convex P).
+    """
+
+    def __init__(
+        self,
+        p_csc: tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]],
+        q: NDArray[np.float64],
+        a_csc: tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]],
+        l: NDArray[np.float64],
+        u: NDArray[np.float64],
+        settings: OsqpSettings | None = None,
+    ) -> None:
+        self.settings = settings if settings is not None else OsqpSettings()
+        n = len(q)
+        m = len(l)
+        self.n = n
+        self.m = m
+        pd, pi, pp = p_csc
+        ad, ai, ap = a_csc
+        if len(pp) != n + 1 or len(ap) != n + 1 or len(u) != m:
+            raise SolverError(f"OSQP setup: inconsistent shapes (n = {n}, m = {m}, P/A indptr {len(pp)}/{len(ap)})")
+        if np.any(pi > np.repeat(np.arange(n), np.diff(pp))):
+            raise SolverError("OSQP setup: P must be given as its upper triangle")
+        # private copies: OSQP's Python layer keeps references to the arrays it is given
+        self._p_data = np.array(pd, dtype=np.float64)
+        self._a_data = np.array(ad, dtype=np.float64)
+        p_mat = sp.csc_matrix((self._p_data.copy(), np.array(pi), np.array(pp)), shape=(n, n))
+        a_mat = sp.csc_matrix((self._a_data.copy(), np.array(ai), np.array(ap)), shape=(m, n))
+        self._x = np.full(n, math.nan)
+        self._y = np.full(m, math.nan)
+        self._ok_m = np.zeros(m, dtype=bool)      # scratch for the checks (no allocation per solve)
+        self._ok_n = np.zeros(n, dtype=bool)
+        self._setup_args = (p_mat, np.array(q, dtype=np.float64), a_mat, np.array(l, dtype=np.float64),
+                            np.array(u, dtype=np.float64))
+        self._solver = self._setup()
+
+    def _setup(self) -> osqp.OSQP:
+        p_mat, q, a_mat, l, u = self._setup_args
+        solver = _setup_osqp(p_mat.copy(), q.copy(), a_mat.copy(), l.copy(), u.copy(), self.settings)
+        if solver.m != self.m or solver.n != self.n:
+            raise SolverError("OSQP setup: the solver changed the problem's shape")
+        return solver
+
+    def reset(self) -> None:
+        """Set the solver up again from the constructor's data: adaptive rho, the scaling and the stored (scaled)
+        data carry state from solve to solve, so only a fresh setup makes a replayed problem sequence give the same
+        iterates bit for bit. A full setup (~1 ms): not for the hot loop."""
+        self._solver = self._setup()
+        np.copyto(self._p_data, self._setup_args[0].data)
+        np.copyto(self._a_data, self._setup_args[2].data)
+
+    @property
+    def p_data(self) -> NDArray[np.float64]:
+        """The current values of P (upper triangle, CSC order); read-only use."""
+        return self._p_data
+
+    @property
+    def a_data(self) -> NDArray[np.float64]:
+        """The current values of A (CSC order); read-only use."""
+        return self._a_data
+
+    def solve(
+        self,
+        q: NDArray[np.float64],
+        l: NDArray[np.float64],
+        u: NDArray[np.float64],
+        px: NDArray[np.float64] | None = None,
+        ax: NDArray[np.float64] | None = None,
+        x0: NDArray[np.float64] | None = None,
+        y0: NDArray[np.float64] | None = None,
+    ) -> SparseQPSolution:
+        """Update the values (``px``/``ax`` only when given: a new P or A refactorises the KKT system, so pass them
+        only when they changed), warm-start from ``(x0, y0)`` when given, solve. See the class docstring for the
+        checks done before OSQP is called."""
+        bad = self._check(q, l, u, px, ax)
+        if bad is not None:
+            self._x.fill(math.nan)
+            self._y.fill(math.nan)
+            return SparseQPSolution(self._x, self._y, bad, 0, math.nan, False)
+        solver = self._solver
+        changed = px is not None or ax is not None
+        if changed:
+            if px is not None:
+                np.copyto(self._p_data, px)
+            if ax is not None:
+                np.copyto(self._a_data, ax)
+            solver.update(q=q, l=l, u=u, Px=self._p_data if px is not None else None,
+                          Ax=self._a_data if ax is not None else None)
+        else:
+            solver.update(q=q, l=l, u=u)
+        if x0 is not None or y0 is not None:
+            solver.warm_start(x=x0, y=y0)
+        res = solver.solve(raise_error=False)
+        info = res.info
+        code = osqp_status_to_code(info.status_val)
+        if res.x is None or res.y is None:  # pragma: no cover - OSQP always returns arrays (NaN on failure)
+            code = SolverCode.OTHER
+        else:
+            np.copyto(self._x, res.x)
+            np.copyto(self._y, res.y)
+        if code in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE) and not np.isfinite(self._x, out=self._ok_n).all():
+            code = SolverCode.OTHER
+        if code not in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE):
+            self._x.fill(math.nan)
+            return SparseQPSolution(self._x, self._y, code, int(info.iter), math.nan, changed)
+        return SparseQPSolution(self._x, self._y, code, int(info.iter), float(info.obj_val), changed)
+
+    def _check(
+        self,
+        q: NDArray[np.float64],
+        l: NDArray[np.float64],
+        u: NDArray[np.float64],
+        px: NDArray[np.float64] | None,
+        ax: NDArray[np.float64] | None,
+    ) -> SolverCode | None:
+        if len(q) != self.n or len(l) != self.m or len(u) != self.m:
+            raise ValueError(f"OSQP update: q/l/u lengths {len(q)}/{len(l)}/{len(u)}, expected {self.n}/{self.m}")
+        if px is not None and len(px) != len(self._p_data):
+            raise ValueError(f"OSQP update: Px has {len(px)} values, the pattern {len(self._p_data)}")
+        if ax is not None and len(ax) != len(self._a_data):
+            raise ValueError(f"OSQP update: Ax has {len(ax)} values, the pattern {len(self._a_data)}")
+        # sums are finite iff every entry is (barring overflow, impossible with O(1) scaled data); l <= u is
+        # False for a NaN bound too, so one comparison covers both bound checks
+        finite = math.isfinite(float(q.sum()))
+        if px is not None:
+            finite = finite and math.isfinite(float(px.sum()))
+        if ax is not None:
+            finite = finite and math.isfinite(float(ax.sum()))
+        if not finite:
+            return SolverCode.NAN_INPUT
+        if not np.less_equal(l, u, out=self._ok_m).all():
+            return SolverCode.NAN_INPUT if bool(np.any(np.isnan(l)) or np.any(np.isnan(u))) else SolverCode.INFEASIBLE
+        return None

@@ -1,0 +1,430 @@
+"""Model-predictive torque vectoring ("mpc"): yaw control and torque split in one sparse OSQP problem per cycle.
+
+:class:`MpcController` is the LQR controller (:class:`~tvhil.control.controller.TorqueVectoringController`) with
+its ACTIVE-cycle law replaced. Everything around that law is the LQR controller's own code, called, not copied:
+input plausibility, modes and hysteresis, the speed cross-check, the Kalman filter, the normal loads, lateral
+forces and torque bounds, the yaw-rate reference and its steering filter, the output rate limit and bookkeeping.
+The LQR law stays inside as the fallback: a cycle whose QP does not end SOLVED / SOLVED_INACCURATE (or gets
+non-finite data) uses the LQR + allocation command of the same cycle, with the same estimator state and the same
+last command (a second controller instance would run a second filter on a command it did not send).
+
+Each ACTIVE cycle (dt = ``config.dt_s``, horizon N = ``[mpc] horizon``)::
+
+    x0 = [vy, r] from the Kalman filter; vx = the speed estimate, held constant over the horizon
+    model: Ad, Bd, Ed = exact ZOH of the linear model (:func:`discrete_model`, the estimator's 2 x 2 routine) and
+           P_f = the DARE solution of (Ad, Bd, Q, R) on the LQR's speed grid, linearly interpolated
+           (:func:`terminal_schedule`); both refreshed whenever vx has moved more than ``model_update_mps`` from the
+           model's speed (new A/P values refactorise OSQP's KKT system; between refreshes only vectors change)
+    steering over the horizon: held ("hold") or extrapolated at the measured steering rate for at most
+           ``steer_extrapolation_s``, within the lock ("extrapolate"); in the dynamics it is clipped to the angle at
+           which the reference saturates (the feedforward's rule, :mod:`tvhil.control.reference`)
+    r_ref,k: the reference law (:class:`YawReference` gain and friction bound) on the predicted steering after the
+           controller's own first-order steering filter, continued over the horizon (precomputed filter responses)
+    w: disturbance = the one-step residual x0 - (Ad x0_prev + Bd M_z,prev + Ed delta_prev), low-passed with
+           ``disturbance_tau_s``, constant over the horizon (offset-free MPC: at the friction limit the linear model
+           is far off; w carries the difference)
+    targets: (vy_ss,k, M_ss,k) = the equilibrium of x = Ad x + Bd M + Ed delta_k + w with r = r_ref,k; the sideslip
+           bound |beta| <= |beta_ss| + beta_limit mu uses the equilibrium without w (the LQR limiter's threshold)
+    bounds: step 0 = the LQR's box (motor, power, friction ellipse, rate around the last command); steps >= 1 = the
+           static box (motor, power, friction, held over the horizon) widened only where the rate limit cannot
+           reach it yet, plus the rate rows between steps, so the problem is always feasible
+    QP: :mod:`tvhil.control.mpc_qp`; update(q, l, u[, Px, Ax]) + warm start from the shifted previous solution
+           (primal and dual; a cold guess after a gap or a failure)
+    command: the first step's torques, clipped to the step-0 box and rate-limited like every output
+
+Status: ``solver_status`` / ``solver_iterations`` / ``solve_time_s`` (OSQP update + solve; the QP build time is
+``extra["mpc_build_time_s"]``) are the MPC's; ``mz_ff_nm`` is the steady-state moment M_ss,0, ``mz_demand_nm`` the
+planned first moment, ``mz_fb_nm`` their difference; ``fallback_count`` counts the cycles that used the LQR command;
+``extra`` has the predictions, the slack and the disturbance. Fault bits: SOLVER_FALLBACK (LQR command used),
+SAFETY_CLIP (the planned |M_z| reached yaw_moment.mz_max_nm), ALLOCATOR_SATURATED (a first-step torque on its box).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from tvhil.control.config import ControllerConfig, load_controller_config
+from tvhil.control.controller import TorqueVectoringController
+from tvhil.control.estimator import model_coefficients, zoh_2x2
+from tvhil.control.loads import WheelBounds
+from tvhil.control.lqr import LqrSchedule, solve_dare, speed_grid
+from tvhil.control.mpc_qp import S_R, S_VY, Array, MpcQp, MpcStageData, MpcWeights
+from tvhil.control.qp import SolverCode
+from tvhil.control.solver import OsqpSettings, OsqpSparseQP, SparseQPSolution
+from tvhil.errors import SolverError
+from tvhil.linear import discretize, linearize
+from tvhil.params import VehicleParams
+from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
+
+_OK = (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE)
+#: a first-step torque within this of its box counts as on the bound (Fault.ALLOCATOR_SATURATED), N m
+_ON_BOUND_NM = 1.0
+
+
+def discrete_model(p: VehicleParams, vx_mps: float, dt_s: float) -> tuple[tuple[float, float, float, float], tuple[float, float], tuple[float, float]]:
+    """Exact ZOH of the linear model at ``vx_mps``: (Ad row-major, Bd, Ed) as floats (Bd per N m, Ed per rad).
+
+    Same numbers as :func:`tvhil.linear.discretize` (to rounding), computed with the estimator's 2 x 2 routine.
+    """
+    a11, a12, a21, a22, b2, e1, e2 = model_coefficients(p, vx_mps)
+    ad, g = zoh_2x2(a11, a12, a21, a22, dt_s)
+    bd = (g[1] * b2, g[3] * b2)
+    ed = (g[0] * e1 + g[1] * e2, g[2] * e1 + g[3] * e2)
+    return ad, bd, ed
+
+
+def terminal_schedule(p: VehicleParams, dt_s: float, weights: MpcWeights, grid_mps: tuple[float, ...]) -> LqrSchedule:
+    """P_f on the speed grid: the stabilising DARE solution of (Ad, Bd, Q, R) at each grid speed.
+
+    Q = diag(1/vy_err^2, 1/r_err^2) on [vy - vy_ss, r - r_ref], R = 1/mz_scale^2 on M_z - M_ss: the infinite-horizon
+    cost-to-go of the LQR with the MPC's stage weights, so without active constraints and without the T_sum and
+    torque-change terms the MPC's first move is that LQR's (tests/test_control_mpc_qp.py). Stored as the schedule's
+    three "gains" (p11, p12, p22), interpolated linearly like the LQR gains.
+
+    Raises:
+        SolverError: if a Riccati equation fails at some speed.
+    """
+    q, r = weights.q_matrix(), weights.r_matrix()
+    out: list[tuple[float, float, float]] = []
+    for v in grid_mps:
+        dm = discretize(linearize(p, v), dt_s)
+        try:
+            x = solve_dare(dm.Ad, dm.Bd, q, r)
+        except SolverError as exc:
+            raise SolverError(f"MPC terminal cost at vx = {v:g} m/s: {exc}") from None
+        out.append((float(x[0, 0]), float(x[0, 1]), float(x[1, 1])))
+    return LqrSchedule(tuple(grid_mps), tuple(out), dt_s)
+
+
+class MpcController(TorqueVectoringController):
+    """The model-predictive torque-vectoring controller (``name = "mpc"``); see the module docstring.
+
+    Args:
+        params: vehicle parameters (the controller's model of the car).
+        config: controller configuration (default: the shipped ``tvhil/data/controller.toml``, table [mpc]).
+        mu: the assumed friction coefficient for this run; overrides ``config.reference.mu``.
+        dt_s: control period, s; overrides ``config.dt_s``.
+        horizon: N; overrides ``config.mpc.horizon``.
+
+    Raises:
+        ConfigError: as the LQR controller.
+        SolverError: if a Riccati equation or an OSQP setup fails.
+    """
+
+    name = "mpc"
+    _mpc_ready = False
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        config: ControllerConfig | None = None,
+        *,
+        mu: float | None = None,
+        dt_s: float | None = None,
+        horizon: int | None = None,
+    ) -> None:
+        cfg = config if config is not None else load_controller_config()
+        if horizon is not None:
+            cfg = cfg.with_overrides({"mpc.horizon": horizon})
+        super().__init__(params, cfg, mu=mu, dt_s=dt_s)
+        mc = self.config.mpc
+        self.horizon = mc.horizon
+        self.weights = MpcWeights(mc.vy_err_mps, mc.r_err_rps, mc.mz_scale_nm, mc.tsum_err_nm, mc.du_err_nm,
+                                  mc.beta_slack_rad, mc.beta_l1_per_rad)
+        lq = self.config.lqr
+        self.terminal = terminal_schedule(params, self.dt_s, self.weights,
+                                          speed_grid(lq.grid_min_mps, lq.grid_max_mps, lq.grid_step_mps))
+        self.qp = MpcQp(self.horizon, self.dt_s, params.motor.peak_traction_torque_nm, self.c, self.weights)
+        self.data = MpcStageData.zeros(self.horizon)
+        d = self.data
+        d.rate_step_nm = params.motor.torque_rate_limit_nmps * self.dt_s
+        d.mz_max_nm = self.config.yaw_moment.mz_max_nm
+        self.qp.fill(d)
+        self._vx_model: float | None = None
+        self._matrices_new = False
+        self.solver = OsqpSparseQP(
+            (self.qp.px, self.qp.p_indices, self.qp.p_indptr), self.qp.q,
+            (self.qp.ax, self.qp.a_indices, self.qp.a_indptr), self.qp.l, self.qp.u,
+            OsqpSettings.from_config(mc.osqp),
+        )
+        n_h = self.horizon
+        self._z = np.zeros(self.qp.n)           # last good solution
+        self._y = np.zeros(self.qp.m)
+        self._z_ws = np.zeros(self.qp.n)        # warm start (shifted)
+        self._y_ws = np.zeros(self.qp.m)
+        self._reach = (np.arange(n_h, dtype=np.float64) + 1.0) * d.rate_step_nm   # (k+1) rate dt, N m
+        self._delta_pred = np.zeros(n_h + 1)
+        # steering over the horizon: delta_k = delta + rate * ramp_k (ramp_k = min(k dt, T_ex), k = 0..N); the
+        # reference's first-order filter (y_{k+1} = y_k + alpha (delta_{k+1} - y_k)) is linear, so its outputs
+        # y_1..y_N = g_k y_0 + h_k delta + hr_k rate with precomputed response vectors
+        alpha = self._steer_filter.alpha
+        t_ex = self.config.mpc.steer_extrapolation_s
+        self._ramp = np.minimum(np.arange(n_h + 1) * self.dt_s, t_ex)
+        lower = np.zeros((n_h, n_h + 1))
+        for k in range(n_h):
+            for j in range(1, k + 2):
+                lower[k, j] = alpha * (1.0 - alpha) ** (k + 1 - j)
+        self._filt_y0 = (1.0 - alpha) ** (np.arange(n_h) + 1.0)
+        self._filt_delta = lower.sum(axis=1)
+        self._filt_rate = lower @ self._ramp
+        self._filt_lower = lower
+        self._rhs0 = np.zeros(n_h)
+        self._rhs1 = np.zeros(n_h)
+        self._tmp = np.zeros(n_h)
+        self._steer_max_road = math.radians(params.max_steer_wheel_deg) / params.steering_ratio
+        self._alpha_w = 0.0 if mc.disturbance_tau_s <= 0.0 else 1.0 - math.exp(-self.dt_s / mc.disturbance_tau_s)
+        self._inputs: VehicleInputs | None = None
+        self.last_build_time_s = 0.0
+        self.last_solve_time_s = 0.0
+        self._mpc_ready = True
+        self._reset_mpc()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget all internal state: the LQR controller's and the MPC's (warm start, disturbance, counters)."""
+        super().reset()
+        if self._mpc_ready:
+            self._reset_mpc()
+            self.solver.reset()        # a fresh OSQP setup: runs after a reset repeat bit for bit
+
+    def _reset_mpc(self) -> None:
+        self._warm = False
+        self._vx_model = None          # the first cycle sets the model (and refactorises) as after construction
+        self._w = np.zeros(2)
+        self._x_prev: tuple[float, float] | None = None
+        self._delta_eff_prev = 0.0
+        self._mpc_ran = False
+        self.mpc_fallback_count = 0
+
+    def step(self, inputs: VehicleInputs) -> ControllerOutput:
+        """One control period (see the module docstring); outside ACTIVE/FAULT the MPC's memory is dropped."""
+        self._inputs = inputs
+        self._mpc_ran = False
+        out = super().step(inputs)
+        if not self._mpc_ran:
+            self._warm = False
+            self._x_prev = None
+            self._w.fill(0.0)
+        return out
+
+    # ------------------------------------------------------------------ the horizon
+    def _steer_rate(self) -> float:
+        """Road-wheel angle rate used by the "extrapolate" prediction, rad/s (0 for "hold" or a non-finite input)."""
+        if self.config.mpc.steer_prediction != "extrapolate" or self._inputs is None:
+            return 0.0
+        rate = self._inputs.steer_wheel_rate_radps / self.params.steering_ratio
+        return rate if math.isfinite(rate) else 0.0
+
+    def _fill_stage(self, d: MpcStageData, vx: float, x0: tuple[float, float], delta: float, tsum: float,
+                    bounds: WheelBounds) -> None:
+        """Every number of this cycle's QP (physical units) into ``d``."""
+        n_h = self.horizon
+        mu = self.mu
+        if self._vx_model is None or abs(vx - self._vx_model) > self.config.mpc.model_update_mps:
+            self._set_model(d, vx)
+        a = d.ad
+        ad = (float(a[0, 0]), float(a[0, 1]), float(a[1, 0]), float(a[1, 1]))
+        bd = (float(d.bd[0]), float(d.bd[1]))
+        ed = (float(d.ed[0]), float(d.ed[1]))
+        d.x0[0], d.x0[1] = x0
+        # steering: prediction (held or extrapolated, within the lock), the saturation clip of the feedforward
+        rate = self._steer_rate()
+        dp = self._delta_pred
+        np.multiply(self._ramp, rate, out=dp)
+        dp += delta
+        lim = self._steer_max_road
+        clipped = rate != 0.0 and (abs(float(dp[-1])) > lim)
+        if clipped:
+            np.clip(dp, -lim, lim, out=dp)
+        ref = self.reference
+        g = ref.gain(vx)
+        rmax = ref.r_max(vx, mu)
+        d_sat = rmax / g if g > 0.0 else 0.0
+        np.clip(dp[:n_h], -d_sat, d_sat, out=d.delta)
+        # disturbance: low-passed one-step residual of the model (same delta convention as the prediction)
+        w = self._w
+        if self._x_prev is not None and self._alpha_w > 0.0:
+            xp0, xp1 = self._x_prev
+            mz = self._mz_prev
+            de = self._delta_eff_prev
+            w0 = x0[0] - (ad[0] * xp0 + ad[1] * xp1 + bd[0] * mz + ed[0] * de)
+            w1 = x0[1] - (ad[2] * xp0 + ad[3] * xp1 + bd[1] * mz + ed[1] * de)
+            al = self._alpha_w
+            w[0] += al * (w0 - w[0])
+            w[1] += al * (w1 - w[1])
+        d.w[0], d.w[1] = w
+        self._x_prev = x0
+        self._delta_eff_prev = float(d.delta[0])
+        # references: the reference law (gain g, bound rmax) on the filtered predicted steering
+        r_ref = d.r_ref
+        if clipped:
+            np.dot(self._filt_lower, dp, out=r_ref)
+        else:
+            np.multiply(self._filt_delta, delta, out=r_ref)
+            if rate != 0.0:
+                np.multiply(self._filt_rate, rate, out=self._tmp)
+                r_ref += self._tmp
+        np.multiply(self._filt_y0, self._steer_filter.y, out=self._tmp)
+        r_ref += self._tmp
+        r_ref *= g
+        np.clip(r_ref, -rmax, rmax, out=r_ref)
+        # targets: equilibrium with r = r_ref (vectorised 2 x 2 solve), with the disturbance; the sideslip bound
+        # starts from the equilibrium without it (the reference's own steady state, as the LQR's limiter): with w
+        # the target sideslip grows with the model error exactly when the car slides
+        a00, a01, a10, a11 = ad
+        b0, b1 = bd
+        det = -(1.0 - a00) * b1 - b0 * a10
+        rhs0, rhs1, tmp = self._rhs0, self._rhs1, self._tmp
+        np.multiply(d.delta, ed[0], out=rhs0)
+        np.multiply(r_ref, a01, out=tmp)
+        rhs0 += tmp
+        np.multiply(d.delta, ed[1], out=rhs1)
+        np.multiply(r_ref, 1.0 - a11, out=tmp)
+        rhs1 -= tmp
+        bmax = d.beta_max
+        np.multiply(rhs0, -b1 / det, out=bmax)
+        np.multiply(rhs1, b0 / det, out=tmp)
+        bmax += tmp                                     # vy_ss without w, m/s
+        np.arctan2(bmax, vx, out=bmax)
+        np.abs(bmax, out=bmax)
+        bmax += math.radians(self.config.mpc.beta_limit_deg_per_mu) * mu
+        rhs0 += w[0]
+        rhs1 += w[1]
+        np.multiply(rhs0, -b1 / det, out=d.vy_ss)
+        np.multiply(rhs1, b0 / det, out=tmp)
+        d.vy_ss += tmp
+        np.multiply(rhs1, (1.0 - a00) / det, out=d.mz_ss)
+        np.multiply(rhs0, a10 / det, out=tmp)
+        d.mz_ss += tmp
+        # torque: T_sum, last command, boxes
+        d.tsum_nm = tsum
+        tl = self._t_last
+        d.t_last[0], d.t_last[1] = tl
+        lo, hi = d.box_lo, d.box_hi
+        reach = self._reach
+        for i in range(2):
+            lo_s = max(bounds.motor_lo[i], -bounds.power[i], -bounds.friction[i])
+            hi_s = min(bounds.motor_hi[i], bounds.power[i], bounds.friction[i])
+            np.minimum(lo_s, tl[i] + reach, out=lo[:, i])
+            np.maximum(hi_s, tl[i] - reach, out=hi[:, i])
+            lo[0, i] = bounds.t_min[i]
+            hi[0, i] = bounds.t_max[i]
+
+    def _set_model(self, d: MpcStageData, vx: float) -> None:
+        """The model at ``vx`` into ``d`` and the QP's matrices (A and P values: the next solve refactorises)."""
+        ad, bd, ed = discrete_model(self.params, vx, self.dt_s)
+        a = d.ad
+        a[0, 0], a[0, 1], a[1, 0], a[1, 1] = ad
+        d.bd[0], d.bd[1] = bd
+        d.ed[0], d.ed[1] = ed
+        p11, p12, p22 = self.terminal.gains_at(vx)
+        pf = d.pf
+        pf[0, 0], pf[0, 1], pf[1, 0], pf[1, 1] = p11, p12, p12, p22
+        d.vx_mps = vx
+        self.qp.fill_matrices(d)
+        self._vx_model = vx
+        self._matrices_new = True
+
+    def _warm_start(self) -> tuple[Array, Array]:
+        """The shifted previous solution (primal and dual), or a cold guess after a gap or a failure."""
+        if self._warm:
+            np.take(self._z, self.qp.shift_x, out=self._z_ws)
+            np.take(self._y, self.qp.shift_y, out=self._y_ws)
+        else:
+            self.qp.initial_guess(self.data, self._z_ws)
+            self._y_ws.fill(0.0)
+        return self._z_ws, self._y_ws
+
+    def solve_qp(self, vx: float, x0: tuple[float, float], delta: float, tsum: float, bounds: WheelBounds) -> SparseQPSolution:
+        """Build and solve this cycle's QP; keeps the solution for the next warm start when it succeeds.
+
+        ``x0`` = [vy m/s, r rad/s] now, ``delta`` the road-wheel angle (rad), ``tsum`` the driver's T_sum (N m),
+        ``bounds`` this cycle's torque bounds. Sets ``last_build_time_s`` (filling the QP) and
+        ``last_solve_time_s`` (OSQP update + warm start + solve), s.
+        """
+        t0 = time.perf_counter_ns()
+        d = self.data
+        self._fill_stage(d, vx, x0, delta, tsum, bounds)
+        qp = self.qp
+        qp.fill_vectors(d)
+        z0, y0 = self._warm_start()
+        new = self._matrices_new
+        self._matrices_new = False
+        t1 = time.perf_counter_ns()
+        sol = self.solver.solve(qp.q, qp.l, qp.u, qp.px if new else None, qp.ax if new else None, z0, y0)
+        t2 = time.perf_counter_ns()
+        self.last_build_time_s = (t1 - t0) * 1e-9
+        self.last_solve_time_s = (t2 - t1) * 1e-9
+        if sol.code in _OK:
+            np.copyto(self._z, sol.x)
+            np.copyto(self._y, sol.y)
+            self._warm = True
+        else:
+            self._warm = False
+        return sol
+
+    # ------------------------------------------------------------------ the ACTIVE law
+    def _active(
+        self, st: ControllerStatus, vx: float, r_meas: float, r_ref: float, delta_ff: float, tsum: float,
+        bounds: WheelBounds, faults: int,
+    ) -> tuple[float, float, Mode, int]:
+        """The MPC's ACTIVE cycle; the LQR law of the same cycle when the QP fails (see the module docstring)."""
+        self._mpc_ran = True
+        extra = st.extra
+        sol = self.solve_qp(vx, (self.kf.vy, self.kf.r), st.delta_rad, tsum, bounds)
+        extra["mpc_build_time_s"] = self.last_build_time_s
+        d = self.data
+        if sol.code not in _OK:
+            n_fb, n_consec = self._fallback_count, self._consecutive_fallbacks
+            t_rl, t_rr, mode, faults = super()._active(st, vx, r_meas, r_ref, delta_ff, tsum, bounds, faults)
+            self.mpc_fallback_count += 1
+            self._fallback_count = n_fb + 1
+            self._consecutive_fallbacks = n_consec + 1
+            faults |= 1 << Fault.SOLVER_FALLBACK
+            mode = Mode.FAULT if self._consecutive_fallbacks >= self._fault_cycles else Mode.ACTIVE
+            extra["lqr_solver_status"] = float(st.solver_status)
+            st.solver_status = int(sol.code)
+            st.solver_iterations = sol.iterations
+            st.solve_time_s = self.last_solve_time_s
+            extra["mpc_fallback"] = 1.0
+            return t_rl, t_rr, mode, faults
+        self._consecutive_fallbacks = 0
+        self._integ = 0.0   # the fallback LQR starts from a fresh integrator
+        qp = self.qp
+        ts = qp.ts
+        u0_rl, u0_rr = float(sol.x[0]) * ts, float(sol.x[1]) * ts
+        lo, hi = bounds.t_min, bounds.t_max
+        t_rl = lo[0] if u0_rl < lo[0] else hi[0] if u0_rl > hi[0] else u0_rl
+        t_rr = lo[1] if u0_rr < lo[1] else hi[1] if u0_rr > hi[1] else u0_rr
+        t_rl, t_rr = self._rate_limited(t_rl, t_rr)
+        c = self.c
+        mz_plan = c * (u0_rr - u0_rl)
+        mz_ach = c * (t_rr - t_rl)
+        ym = self.config.yaw_moment
+        tol = self.config.allocation.saturation_tol_nm
+        if abs(mz_plan) >= ym.mz_max_nm - tol:
+            faults |= 1 << Fault.SAFETY_CLIP
+        if min(u0_rl - lo[0], hi[0] - u0_rl, u0_rr - lo[1], hi[1] - u0_rr) < _ON_BOUND_NM:
+            faults |= 1 << Fault.ALLOCATOR_SATURATED
+        st.mz_ff_nm = float(d.mz_ss[0])
+        st.mz_demand_nm = mz_plan
+        st.mz_fb_nm = mz_plan - st.mz_ff_nm
+        st.mz_achieved_nm = mz_ach
+        st.solver_status = int(sol.code)
+        st.solver_iterations = sol.iterations
+        st.solve_time_s = self.last_solve_time_s
+        z = sol.x
+        extra["mpc_vy_pred_mps"] = float(z[qp.x_index(1, 0)]) * S_VY
+        extra["mpc_r_pred_rps"] = float(z[qp.x_index(1, 1)]) * S_R
+        extra["mpc_r_ref_end_rps"] = float(d.r_ref[-1])
+        extra["mpc_slack_max_mps"] = float(np.max(z[qp.is_ :])) * S_VY
+        extra["mpc_w_vy_mps"] = float(self._w[0])
+        extra["mpc_w_r_rps"] = float(self._w[1])
+        extra["mpc_objective"] = sol.objective
+        extra["mpc_kkt_refactored"] = float(sol.setup_changed)
+        extra["tsum_achieved_nm"] = t_rl + t_rr
+        extra["r_err_rps"] = r_meas - r_ref
+        return t_rl, t_rr, Mode.ACTIVE, faults
