@@ -1,0 +1,85 @@
+"""``tvhil sweep SPEC.toml [--out DIR] [--jobs N] [--ray [ADDRESS]] [--quick]``: run every case of a sweep spec in
+lockstep batch mode (no bus; the same controller code) and write a results table and a report.
+
+The spec format is documented in :mod:`sim.sweep_spec`; the runner in :mod:`sim.sweep`. Exit status: 0 when every
+gate passes, 1 when a gate fails or a case raised (the first failing cases are named on stderr), 2 for a bad spec
+or option. The simulator is imported only inside :func:`run` (``tvhil run`` never imports it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from tvhil.errors import UsageError
+
+
+def _jobs(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError("must be >= 1")
+    return n
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return n
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Options of ``tvhil sweep``."""
+    parser.add_argument("spec", type=Path, metavar="SPEC.toml", help="sweep specification (see examples/sweeps/)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output folder; a rerun into it skips finished cases (default: sweep-NAME)")
+    parser.add_argument("--jobs", type=_jobs, default=None, metavar="N",
+                        help=f"worker processes, or the CPUs of a local Ray instance (default: all cores, {os.cpu_count()})")
+    parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                        help="run the cases as Ray tasks: no ADDRESS or 'local' starts a private instance on "
+                             "127.0.0.1; 'auto', HOST:PORT or ray://HOST:PORT joins a cluster (needs tvhil[ray])")
+    parser.add_argument("--quick", action="store_true", help="smoke run: first and last value of every axis, one draw")
+    parser.add_argument("--fresh", action="store_true", help="discard the finished results in --out and rerun every case")
+    parser.add_argument("--no-plots", action="store_true", help="write no PNG plots")
+    parser.add_argument("--list", type=_count, default=10, metavar="N", help="failing cases named on stderr (default 10)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sweep; 1 when a gate fails or a case raised."""
+    from sim.sweep import run_sweep
+    from sim.sweep_report import case_label
+    from sim.sweep_spec import load_spec
+
+    if args.ray is not None and args.ray.endswith(".toml"):
+        raise UsageError(f"--ray {args.ray}: that looks like the spec; put it first: tvhil sweep SPEC.toml --ray [ADDRESS]")
+    spec = load_spec(args.spec)
+    if args.quick:
+        spec = spec.quick()
+    out = args.out if args.out is not None else Path(f"sweep-{spec.name}")
+    outcome = run_sweep(spec, out, jobs=args.jobs, ray_address=args.ray, use_ray=args.ray is not None,
+                        fresh=args.fresh, plots=not args.no_plots)
+    print(outcome.summary_line())
+    print(f"report: {out / 'report.md'}")
+    for note in outcome.notes:
+        print(f"note: {note}")
+    if outcome.passed:
+        return 0
+    n = args.list
+    if outcome.failures:
+        print(f"tvhil: sweep: {len(outcome.failures)} of {outcome.gated} gated cases fail"
+              + (f"; first {min(n, len(outcome.failures))}:" if n else ""), file=sys.stderr)
+        for c, why in outcome.failures[:n]:
+            print(f"  {c.case_id} #{c.index} ({case_label(spec, c)}): {'; '.join(why)}", file=sys.stderr)
+    if outcome.errors:
+        ne = len(outcome.errors)
+        print(f"tvhil: sweep: {ne} case{'s' if ne != 1 else ''} raised an error (see report.md)", file=sys.stderr)
+    return 1
