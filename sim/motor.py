@@ -38,17 +38,20 @@ class MotorModel:
         tau = limits.response_time_constant_s
         self._alpha = 1.0 - math.exp(-dt_s / tau) if tau > 0 else 1.0
         self._max_step = limits.torque_rate_limit_nmps * dt_s
+        # the limits as plain floats (read twice per plant step)
+        self._lo = -limits.peak_regen_torque_nm
+        self._hi = limits.peak_traction_torque_nm
+        self._power_w = limits.power_limit_w
 
     def update(self, applied_nm: float, command_nm: float, omega_rps: float) -> float:
         """Applied torque after one step, given the previous applied torque and the command. N m."""
         if command_nm != command_nm:  # NaN command: hold (the inverter ignores it)
             command_nm = applied_nm
-        lim = self.limits
-        lo = -lim.peak_regen_torque_nm
-        hi = lim.peak_traction_torque_nm
+        lo = self._lo
+        hi = self._hi
         w = omega_rps if omega_rps > 0.0 else -omega_rps
         if w > OMEGA_MIN_RPS:  # the power limit (as torque_limits_nm, inlined: this runs twice per plant step)
-            pw = lim.power_limit_w / w
+            pw = self._power_w / w
             if pw < hi:
                 hi = pw
             if -pw > lo:

@@ -118,6 +118,20 @@ class Plant:
         self._const = (
             self._lf, self._lr, self._hw_f, self._hw_r, self._cw_f, self._cw_r, self._m, self._iz, self._aero_k,
         )
+        L = self._L
+        self._load_const = (self._h * self._m, self._ha, L, self._lr / L, 2.0 * self._hw_f, self._lf / L,
+                            2.0 * self._hw_r)
+        self._grade_terms: tuple[float, float, float, float] = (math.nan, 0.0, 0.0, 0.0)
+        self._set_grade(0.0)
+
+    def _set_grade(self, grade_rad: float) -> tuple[float, float, float, float]:
+        """(grade, lr m g cos - h m g sin, m g cos, m g sin) as :meth:`normal_loads` and the grade force compute
+        them (the same operations in the same order)."""
+        m, g, h = self._m, self._g, self._h
+        cos_t = math.cos(grade_rad)
+        sin_t = math.sin(grade_rad)
+        self._grade_terms = (grade_rad, self._lr * m * g * cos_t - h * m * g * sin_t, m * g * cos_t, m * g * sin_t)
+        return self._grade_terms
 
     # ----------------------------------------------------------------------------------------- loads (item 6)
     def aero_drag_n(self, vx: float, wind_mps: float) -> float:
@@ -204,18 +218,62 @@ class Plant:
         held: tuple[float, float, float, float, float, float, float, float, float, float, float],
     ) -> tuple[float, float, float]:
         """(dvx, dvy, dr) with everything constant over a step in ``held``: cos/sin of delta, rear drive forces,
-        friction caps mu F_z (FL, FR, RL, RR), head wind, rolling-resistance force at full speed, grade force."""
+        friction caps mu F_z (FL, FR, RL, RR), head wind, rolling-resistance force at full speed, grade force.
+
+        The four tyres are :func:`_tyre` written out in place (the same expressions in the same order, so the same
+        floats): four calls per evaluation and four evaluations per step made the calls a third of a step's time.
+        """
         cd, sd, fx_rl, fx_rr, cap_fl, cap_fr, cap_rl, cap_rr, wind, roll_n, grade_n = held
         lf, lr, hf, hr, cwf, cwr, m, iz, aero_k = self._const
-        tyre = _tyre
+        atan = math.atan
         vy_f = vy + r * lf
         vy_r = vy - r * lr
         vx_l = vx - r * hf
         vx_r = vx + r * hf
-        fxa, fya, _ = tyre(vx_l * cd + vy_f * sd, -vx_l * sd + vy_f * cd, cwf, 0.0, cap_fl)
-        fxb, fyb, _ = tyre(vx_r * cd + vy_f * sd, -vx_r * sd + vy_f * cd, cwf, 0.0, cap_fr)
-        fxc, fyc, _ = tyre(vx - r * hr, vy_r, cwr, fx_rl, cap_rl)
-        fxd, fyd, _ = tyre(vx + r * hr, vy_r, cwr, fx_rr, cap_rr)
+        # front left: _tyre(vx_l cd + vy_f sd, -vx_l sd + vy_f cd, cwf, 0.0, cap_fl)
+        vxw = vx_l * cd + vy_f * sd
+        den = vxw if vxw > 0.0 else -vxw
+        if den < V_SLIP_MIN_MPS:
+            den = V_SLIP_MIN_MPS
+        fya = -cwf * atan((-vx_l * sd + vy_f * cd) / den)
+        fxa = 0.0
+        n2 = fxa * fxa + fya * fya
+        if n2 > cap_fl * cap_fl:
+            s = cap_fl / math.sqrt(n2)
+            fxa, fya = fxa * s, fya * s
+        # front right
+        vxw = vx_r * cd + vy_f * sd
+        den = vxw if vxw > 0.0 else -vxw
+        if den < V_SLIP_MIN_MPS:
+            den = V_SLIP_MIN_MPS
+        fyb = -cwf * atan((-vx_r * sd + vy_f * cd) / den)
+        fxb = 0.0
+        n2 = fxb * fxb + fyb * fyb
+        if n2 > cap_fr * cap_fr:
+            s = cap_fr / math.sqrt(n2)
+            fxb, fyb = fxb * s, fyb * s
+        # rear left: _tyre(vx - r hr, vy_r, cwr, fx_rl, cap_rl)
+        vxw = vx - r * hr
+        den = vxw if vxw > 0.0 else -vxw
+        if den < V_SLIP_MIN_MPS:
+            den = V_SLIP_MIN_MPS
+        fyc = -cwr * atan(vy_r / den)
+        fxc = fx_rl
+        n2 = fxc * fxc + fyc * fyc
+        if n2 > cap_rl * cap_rl:
+            s = cap_rl / math.sqrt(n2)
+            fxc, fyc = fxc * s, fyc * s
+        # rear right
+        vxw = vx + r * hr
+        den = vxw if vxw > 0.0 else -vxw
+        if den < V_SLIP_MIN_MPS:
+            den = V_SLIP_MIN_MPS
+        fyd = -cwr * atan(vy_r / den)
+        fxd = fx_rr
+        n2 = fxd * fxd + fyd * fyd
+        if n2 > cap_rr * cap_rr:
+            s = cap_rr / math.sqrt(n2)
+            fxd, fyd = fxd * s, fyd * s
         # front wheels rotated into the body frame
         fx_fl = fxa * cd - fya * sd
         fy_fl = fxa * sd + fya * cd
@@ -251,14 +309,36 @@ class Plant:
         # wheel rotational speeds of the rear wheels (free-rolling: no wheel-spin degree of freedom)
         om_rl = (st.vx - st.r * hr) / re
         om_rr = (st.vx + st.r * hr) / re
-        t_rl = self.motor.update(st.t_rl_nm, t_rl_cmd, om_rl)
-        t_rr = self.motor.update(st.t_rr_nm, t_rr_cmd, om_rr)
-        fz = self.normal_loads(st.ax, st.ay, st.vx, env.grade_rad, env.wind_mps)
+        motor = self.motor.update
+        t_rl = motor(st.t_rl_nm, t_rl_cmd, om_rl)
+        t_rr = motor(st.t_rr_nm, t_rr_cmd, om_rr)
         vx, vy, r, x, y, psi = st.vx, st.vy, st.r, st.x, st.y, st.psi
+        # wheel loads: normal_loads(st.ax, st.ay, vx, grade, wind) written out, the same floats: its products
+        # evaluate left to right, so the leading constant factors and the grade terms are taken from
+        # _grade_terms (recomputed when the grade changes) without changing a bit
+        grade = env.grade_rad
+        wind = env.wind_mps
+        gt = self._grade_terms
+        if gt[0] != grade or gt[0] != gt[0]:
+            gt = self._set_grade(grade)
+        _, static_f, mg_cos, grade_n = gt
+        hm, ha, L, lr_l, two_hf, lf_l, two_hr = self._load_const
+        va = vx + wind
+        f_aero = self._aero_k * va * abs(va)
+        fzf = (static_f - hm * st.ax - ha * f_aero) / L
+        fzr = mg_cos - fzf
+        mx = hm * st.ay
+        d_f = mx * lr_l / two_hf
+        d_r = mx * lf_l / two_hr
+        fl = 0.5 * fzf - d_f
+        fr = 0.5 * fzf + d_f
+        rl = 0.5 * fzr - d_r
+        rr = 0.5 * fzr + d_r
+        fz = (fl if fl > 0.0 else 0.0, fr if fr > 0.0 else 0.0, rl if rl > 0.0 else 0.0, rr if rr > 0.0 else 0.0)
         mu = env.mu
         held = (
             math.cos(delta), math.sin(delta), t_rl / re, t_rr / re, mu * fz[0], mu * fz[1], mu * fz[2], mu * fz[3],
-            env.wind_mps, self._f * (fz[0] + fz[1] + fz[2] + fz[3]), self._m * self._g * math.sin(env.grade_rad),
+            wind, self._f * (fz[0] + fz[1] + fz[2] + fz[3]), grade_n,
         )
         d = self._rhs
         k1 = d(vx, vy, r, held)

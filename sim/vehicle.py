@@ -135,17 +135,26 @@ class SimulatedVehicle:
         dt = plant.dt_s
         inv_ratio = 1.0 / self._ratio
         sw_start = self._prev_steer
-        for _ in range(self.steps_per_cycle):
-            if self._k >= self._n_steps:
-                break
-            t = self._k * dt
-            self._update_env(t)
-            sw = self._steer(t)
-            plant.step(st, sw * inv_ratio, t_rl_cmd_nm, t_rr_cmd_nm, env)
-            self._k += 1
+        # constant road and air (the usual case): the environment set at construction never changes
+        varying = not (self.mu.constant and self.grade.constant and self.wind.constant)
+        steer = self.maneuver.steer
+        max_sw = self._max_sw
+        step = plant.step
+        record = self._record
+        every = self.record_every
+        k = self._k
+        k_end = min(k + self.steps_per_cycle, self._n_steps)
+        while k < k_end:
+            t = k * dt
+            if varying:
+                self._update_env(t)
+            sw = max(-max_sw, min(max_sw, steer(t, st)))  # _steer(t), written out
+            step(st, sw * inv_ratio, t_rl_cmd_nm, t_rr_cmd_nm, env)
+            k += 1
+            self._k = k
             self.steer_wheel_rad = sw
-            if self._k % self.record_every == 0:
-                self._record(sw)
+            if k % every == 0:
+                record(sw)
         self._steer_rate = (self.steer_wheel_rad - sw_start) / self.control_dt_s
         self._prev_steer = self.steer_wheel_rad
 
@@ -153,11 +162,13 @@ class SimulatedVehicle:
         st = self.state
         env = self.env
         self.plant.record_forces(st, env)
+        fz, fx, fy, al = st.fz, st.fx, st.fy, st.alpha
+        t_cmd = self.t_cmd
         self.trace.append(
             (
                 st.t_s, sw, st.delta, st.vx, st.vy, st.r, st.beta_rad, st.x, st.y, st.psi, st.ax, st.ay,
-                self.torque_sum_nm, self.t_cmd[0], self.t_cmd[1], st.t_rl_nm, st.t_rr_nm, st.mz_rear_nm,
-                *st.fz, *st.fx, *st.fy, *st.alpha, env.mu, env.grade_rad, env.wind_mps,
+                self.torque_sum_nm, t_cmd[0], t_cmd[1], st.t_rl_nm, st.t_rr_nm, st.mz_rear_nm,
+                fz[0], fz[1], fz[2], fz[3], fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
+                al[0], al[1], al[2], al[3], env.mu, env.grade_rad, env.wind_mps, *self._status_row,
             )
-            + self._status_row
         )

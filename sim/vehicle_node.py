@@ -1,7 +1,8 @@
 """The simulated car on the bus (``tvhil sim``): sends its sensors, applies the controller's torque commands.
 
 Per control period: sense, send every sensor message due (at its DBC ``GenMsgCycleTime``; ``VEH_IMU`` last, as the
-cycle's trigger), collect torque commands, decide what the inverters apply, advance the plant one period.
+cycle's trigger, every period: at ``--period 0.001`` the trigger and the command run at 1 kHz, the other messages
+stay at their cycle times), collect torque commands, decide what the inverters apply, advance the plant one period.
 
 Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST and every signal is
 in range (INITIAL frames only resynchronise). When no valid command arrived for ``fallback_after_cycles`` cycles in
@@ -14,7 +15,11 @@ what is applied. ``lockstep`` advances only after the command that echoes the la
 ``command_timeout_s``, counted as a miss; after a miss only ``dead_timeout_s`` until the controller answers
 again, and ``status_grace_s`` after the controller's status frame of the cycle when its command does not follow); with a deterministic controller the run is bit-identical from run to
 run. Real time paces cycles by the wall clock; sensors go out on schedule whatever the controller does, and a
-matching command later than one period is a deadline miss. Before the maneuver starts, the node arms: it sends
+matching command later than one period is a deadline miss; once the cycle's command is in, the plant advances at
+once and the node sleeps to the next period (frames that come after it are read in the next cycle). A lockstep
+node under a real-time scheduling policy (``chrt -f``) polls the bus for up to 1 ms before it blocks
+(:func:`tvhil.clock.lockstep_spin_s`); the run loop keeps the garbage collector to chosen moments
+(:func:`tvhil.clock.frozen_heap`). Before the maneuver starts, the node arms: it sends
 cycle-0 sensors every period (time frozen) until a valid command answers, so the start does not depend on which
 process came up first.
 """
@@ -30,7 +35,7 @@ from typing import Any, Callable
 
 from sim.vehicle import SimulatedVehicle
 from sim.vehicle_telemetry import VehicleTelemetry
-from tvhil.clock import Clock, LogicalClock
+from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
 from tvhil.codec import (
     Codec,
     DriverFrame,
@@ -52,6 +57,8 @@ from tvhil.sink import NullSink, TelemetrySink
 from tvhil.transport import PortLike
 
 _APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
+#: the sensor messages in the order they go out each cycle (VEH_IMU, the trigger, last)
+_SENSORS = ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_DRIVER", "VEH_MOTOR_STATUS", "VEH_IMU")
 
 
 @dataclass
@@ -92,6 +99,7 @@ class VehicleNode:
         command_timeout_s: float = 2.0,
         dead_timeout_s: float = 0.02,
         status_grace_s: float = 0.02,
+        spin_s: float | None = None,
         start_timeout_s: float = 15.0,
     ) -> None:
         self.port = port
@@ -103,6 +111,8 @@ class VehicleNode:
         self.fallback_after = fallback_after_cycles
         self.command_timeout_s = command_timeout_s
         self.dead_timeout_s = dead_timeout_s
+        #: polling before blocking in lockstep under a real-time scheduler (tvhil.clock.lockstep_spin_s)
+        self.spin_s = 0.0 if not lockstep else lockstep_spin_s(True) if spin_s is None else spin_s
         self.status_grace_s = status_grace_s
         self.start_timeout_s = start_timeout_s
         self.report = VehicleNodeReport()
@@ -111,8 +121,12 @@ class VehicleNode:
         infos = {i.name: i for i in codec.message_info()}
         self._every: dict[str, int] = {
             name: max(1, int(round((infos[name].cycle_time_ms or period_ms) / period_ms)))
-            for name in ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_DRIVER", "VEH_MOTOR_STATUS", "VEH_IMU")
+            for name in _SENSORS
         }
+        # the cycle's trigger goes every control period whatever its DBC cycle time (at 1 kHz the controller runs
+        # every 1 ms on VEH_IMU; the other sensors keep their DBC cycle times)
+        self._every["VEH_IMU"] = 1
+        self._sensor_ids = {name: codec.frame_id(name) for name in _SENSORS}
         self._cycle = 0
         self._missing = 0
         self.in_fallback = False
@@ -137,15 +151,45 @@ class VehicleNode:
             ("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)),
         ]
 
+    def _due_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
+        """The records of the messages due this cycle, in :meth:`_sensor_records` order (only those are built)."""
+        every = self._every
+        cyc = self._cycle
+        if cyc % every["VEH_STEERING"] == 0 and cyc % every["VEH_SPEED"] == 0 and cyc % every["VEH_DRIVER"] == 0 \
+                and cyc % every["VEH_WHEEL_SPEEDS"] == 0 and cyc % every["VEH_MOTOR_STATUS"] == 0:
+            return self._sensor_records(s)
+        return self._some_records(s)
+
+    def _some_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
+        """The due subset of :meth:`_sensor_records` (VEH_IMU is due every cycle)."""
+        every = self._every
+        cyc = self._cycle
+        st = self.car.state
+        out: list[tuple[str, Record]] = []
+        if cyc % every["VEH_STEERING"] == 0:
+            out.append(("VEH_STEERING", SteeringFrame(s.steer_wheel_rad, s.steer_wheel_rate_radps)))
+        if cyc % every["VEH_SPEED"] == 0:
+            out.append(("VEH_SPEED", SpeedFrame(max(s.vx_mps, 0.0))))
+        if cyc % every["VEH_WHEEL_SPEEDS"] == 0:
+            ws = s.wheel_speeds_mps
+            out.append(("VEH_WHEEL_SPEEDS", WheelSpeedsFrame(abs(ws[0]), abs(ws[1]), abs(ws[2]), abs(ws[3]))))
+        if cyc % every["VEH_DRIVER"] == 0:
+            out.append(("VEH_DRIVER", DriverFrame(s.torque_sum_nm, s.tv_enable)))
+        if cyc % every["VEH_MOTOR_STATUS"] == 0:
+            out.append(("VEH_MOTOR_STATUS", MotorStatusFrame(st.t_rl_nm, st.t_rr_nm, self.in_fallback,
+                                                             self._reject_count & 0xFF)))
+        out.append(("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)))  # every cycle
+        return out
+
     def _send_sensors(self, s: VehicleInputs) -> int:
         """Send the messages due this cycle; returns the VEH_IMU counter sent (-1 if none was due)."""
         echo = -1
-        for name, rec in self._sensor_records(s):
-            if self._cycle % self._every[name]:
-                continue
-            fid, data = self.codec.encode(rec, clip=True)
+        encode = self.codec.encode
+        send = self.port.send
+        for name, rec in self._due_records(s):
+            fid, data = encode(rec, clip=True)
             try:
-                self.port.send(fid, data)
+                send(fid, data)
             except BusError:
                 self.report.bus_errors += 1
             if name == "VEH_IMU":
@@ -154,19 +198,28 @@ class VehicleNode:
 
     # --------------------------------------------------------------------------------------- receiving
     def _collect(self, echo: int, deadline_s: float, t_sent: float) -> TorqueCmdFrame | None:
-        """Receive until the echo (lockstep) or the deadline (real time); the newest valid command or None.
+        """Receive until the command that answers ``echo`` or the deadline; the newest valid command or None
+        (lockstep and real time alike: the deadline is the lockstep timeout or, in real time, the next period).
 
         ``self._heard`` tells whether any CRC-correct command echoing ``echo`` arrived (INITIAL included).
         """
         newest: TorqueCmdFrame | None = None
         answered = False
         self._heard = False
+        spin_until = t_sent + self.spin_s
         while True:
-            left = deadline_s - time.perf_counter()
+            now = time.perf_counter()
+            left = deadline_s - now
             if left <= 0:
                 break
             try:
-                frame = self.port.recv(left)
+                if now < spin_until:  # poll (yielding the CPU) before blocking: no wake-up latency
+                    frame = self.port.recv(0.0)
+                    if frame is None:
+                        time.sleep(0)
+                        continue
+                else:
+                    frame = self.port.recv(left)
             except BusError:
                 self.report.bus_errors += 1
                 time.sleep(min(left, self.period_s))  # the interface is gone: no command this cycle
@@ -202,8 +255,10 @@ class VehicleNode:
             if rec.echo_counter == echo:
                 answered = True
                 self.report.latency_s.append(time.perf_counter() - t_sent)
-                if self.lockstep:
-                    break
+                # answered: in real time too, the plant advances now and the node sleeps to the next period
+                # (frames still to come are taken by the next cycle's collection), so the next sensor frames
+                # go out on time instead of after this cycle's plant steps
+                break
         if not answered:
             self.report.misses += 1
         return newest
@@ -236,6 +291,8 @@ class VehicleNode:
         t_sent = time.perf_counter()
         echo = self._send_sensors(s)
         if self.lockstep:
+            collect_young(self._cycle)  # while the controller works on the frames just sent
+        if self.lockstep:
             # a live controller gets the long timeout; after a miss (dead or cut off) only the short one, until
             # it answers again, so a lockstep run without a controller still moves at full speed
             wait = self.command_timeout_s if self._missing == 0 else self.dead_timeout_s
@@ -247,8 +304,9 @@ class VehicleNode:
             self._missing = 0
             new = (cmd.torque_rl_nm, cmd.torque_rr_nm)
             if self.in_fallback:
-                before = equal_split(car.torque_sum_nm, car.params)
-                rep.takeover_steps_nm.append(max(abs(new[0] - before[0]), abs(new[1] - before[1])))
+                # the step from the torques the motors were applying (what VEH_MOTOR_STATUS reported this cycle)
+                st = car.state
+                rep.takeover_steps_nm.append(max(abs(new[0] - st.t_rl_nm), abs(new[1] - st.t_rr_nm)))
             self.in_fallback = False
             self._applied = new
             rep.commands_applied += 1
@@ -273,17 +331,19 @@ class VehicleNode:
         if isinstance(self.clock, LogicalClock):
             self.clock.advance(self.period_s)
         elif not self.lockstep:
+            collect_young(self._cycle)  # in the slack before the next period
             self.clock.sleep_until(self._t0 + self._cycle * self.period_s)
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> VehicleNodeReport:
         """Arm, then run the maneuver to its end (or until ``should_stop()``)."""
-        self._arm(should_stop)
-        self._t0 = self.clock.now()
-        w0, c0 = time.perf_counter(), time.process_time()
-        while not self.car.done and not should_stop():
-            self.run_cycle()
-        self.report.run_wall_s = time.perf_counter() - w0
-        self.report.run_cpu_s = time.process_time() - c0
+        with frozen_heap():
+            self._arm(should_stop)
+            self._t0 = self.clock.now()
+            w0, c0 = time.perf_counter(), time.process_time()
+            while not self.car.done and not should_stop():
+                self.run_cycle()
+            self.report.run_wall_s = time.perf_counter() - w0
+            self.report.run_cpu_s = time.process_time() - c0
         return self.report
 
     def summary(self) -> dict[str, Any]:

@@ -29,7 +29,8 @@ def test_kill_and_restart(tmp_path: Path, params: VehicleParams) -> None:
     assert kill_fb - starts_before[-1] <= 2
     # the restart: E2E resynchronised through INITIAL and the takeover step is within the rate limit
     assert car["e2e_counts"]["TVC_TORQUE_CMD"]["INITIAL"] >= 2
-    step_limit = params.motor.torque_rate_limit_nmps * 0.01 + 0.5  # one cycle of slew + DBC rounding
+    # one cycle of slew from the applied torques the motor status reported, + its 0.1 N m DBC resolution
+    step_limit = params.motor.torque_rate_limit_nmps * 0.01 + 0.1
     assert car["takeover_steps_nm"] and max(car["takeover_steps_nm"]) <= step_limit
     assert car["commands_applied"] > 300
     # stable: the car never left the linear range during the gap

@@ -301,3 +301,168 @@ def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
         for p in started:
             p.kill()
             p.wait(timeout=10)
+
+
+# ------------------------------------------------------------------------------------------ the logging process
+def _gone(pid: int) -> bool:
+    """The process ``pid`` has exited (a zombie nobody reaps counts as exited)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if _gone(pid):
+            return True
+        time.sleep(0.05)
+    return _gone(pid)
+
+
+def test_rerun_runs_in_a_logging_process_only() -> None:
+    """The caller's process never imports Rerun (nor pyarrow): a fresh interpreter saves a recording and lists its
+    modules after closing."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "only.rrd"
+        code = ("import sys; from pathlib import Path; from tvhil.telemetry import RerunSink, RerunTarget; "
+                "s = RerunSink(RerunTarget('save', path=Path(sys.argv[1]))); s.scalars('tvc', 0.0, {'x': 1.0}); "
+                "s.close(); print(sorted(m for m in sys.modules if m.split('.')[0] in "
+                "('rerun', 'rerun_bindings', 'pyarrow'))); print(s.stats.rows_sent, s.stats.errors)")
+        proc = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.splitlines() == ["[]", "1 []"]
+        assert read_rrd(path).entities["tvc/x"].rows == 1
+
+
+def test_logging_process_is_nicer_in_its_own_process_group_and_exits_on_close(tmp_path: Path) -> None:
+    import os
+
+    sink = RerunSink(RerunTarget("save", path=tmp_path / "p.rrd"))
+    pid = sink.logger_pid
+    assert pid is not None and pid != os.getpid() and sink.stats.logger_ready_s is not None
+    assert os.getpgid(pid) != os.getpgid(0)  # a Ctrl-C on the terminal does not reach it
+    assert os.getsid(pid) == os.getsid(0)  # same session: its niceness counts against the loop (autogroup)
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 10)
+    sink.scalars("tvc", 0.0, {"x": 1.0})
+    sink.close()
+    assert _gone(pid)
+    assert sink.stats.rows_sent == 1 and sink.stats.logger_received == sink.stats.handed_off == 1
+
+
+def test_owner_killed_leaves_no_orphan_and_a_complete_file(tmp_path: Path) -> None:
+    """SIGKILL the sink's owner: its logging process sees the pipe close, writes what it was given and exits."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "killed.rrd"
+    code = (
+        "import os, signal, sys, time; from pathlib import Path; from tvhil.telemetry import RerunSink, RerunTarget\n"
+        "s = RerunSink(RerunTarget('save', path=Path(sys.argv[1])), recording_id='killed', flush_interval_s=0.05)\n"
+        "for k in range(500): s.scalars('tvc', k * 0.01, {'x': float(k)})\n"
+        "t_end = time.monotonic() + 30\n"
+        "while s.stats.handed_off < 500 and time.monotonic() < t_end: time.sleep(0.01)\n"
+        "print(s.logger_pid, flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr
+    pid = int(proc.stdout.split()[0])
+    assert _wait_gone(pid, 20.0), "the logging process outlived its owner"
+    rrd = read_rrd(path)
+    assert rrd.recording_ids == ["killed"]
+    e = rrd.entities["tvc/x"]
+    assert e.rows == 500 and e.scalars is not None and np.array_equal(e.scalars, np.arange(500.0))
+
+
+def test_close_is_bounded_when_the_logging_process_hangs(tmp_path: Path) -> None:
+    """A logging process that stops answering (SIGSTOP) is killed at the close timeout; what it was handed is
+    counted as lost."""
+    import os
+    import signal
+
+    sink = RerunSink(RerunTarget("save", path=tmp_path / "hang.rrd"), close_timeout_s=2.0)
+    pid = sink.logger_pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    for k in range(100):
+        sink.scalars("tvc", k * 0.01, {"x": float(k)})
+    t0 = time.perf_counter()
+    sink.close()
+    assert time.perf_counter() - t0 < 6.0
+    assert _wait_gone(pid, 5.0)
+    s = sink.summary()
+    assert s["dropped_logger_lost"] == 100 and s["dropped"] == 100
+    assert any("killed" in e for e in s["errors"])
+
+
+def test_dead_logging_process_never_stops_the_caller() -> None:
+    """The logging process dies mid-run: the caller's calls still return at once, everything after is counted as
+    lost, and closing returns."""
+    import os
+    import signal
+
+    sink = RerunSink(RerunTarget("connect", port=free_port()), flush_interval_s=0.05)
+    pid = sink.logger_pid
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    t0 = time.perf_counter()
+    for k in range(2000):
+        sink.scalars("tvc", k * 0.01, {"x": float(k)})
+        if k % 100 == 0:
+            time.sleep(0.01)
+    assert (time.perf_counter() - t0) < 2.0
+    t0 = time.perf_counter()
+    sink.close()
+    assert time.perf_counter() - t0 < 2.0
+    s = sink.summary()
+    assert s["accepted"] == 2000 and s["dropped_logger_lost"] == 2000 and s["rows_sent"] == 0
+    assert any("logging process" in e for e in s["errors"])
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_signal_mid_run_leaves_a_complete_recording(tmp_path: Path, sig: str) -> None:
+    """``tvhil demo --realtime --rerun save=...`` stopped by SIGINT to its whole process group (a Ctrl-C) or by
+    SIGTERM: the demo closes the sink, the recording holds every cycle the car ran, and no logging process is
+    left behind."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "sig.rrd"
+    summary = tmp_path / "sig.json"
+    proc = subprocess.Popen([sys.executable, "-m", "tvhil.cli", "demo", "step-steer", "--duration", "20", "--realtime",
+                             "--rerun", f"save={path}", "--recording-id", "sig-1", "--summary-json", str(summary)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t_end = time.monotonic() + 60
+        while not path.exists() and time.monotonic() < t_end and proc.poll() is None:
+            time.sleep(0.1)  # the logging process has opened the file: the loop starts now
+        time.sleep(2.0)
+        if sig == "SIGINT":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    vs = json.loads(summary.read_text())["vehicle"]
+    tel = vs["telemetry"]
+    assert 20 < vs["cycles"] < 2000 and tel["dropped"] == 0 and not tel["errors"]
+    assert _gone(tel["logger_pid"])
+    rrd = read_rrd(path)
+    assert rrd.recording_ids == ["sig-1"]
+    assert rrd.entities["vehicle/state/r_rps"].rows == vs["cycles"]
+    assert rrd.entities["can/latency_us"].rows == vs["latency"]["n"]
+    assert rrd.entities["tvc/r_ref_rps"].rows >= vs["cycles"] - 1

@@ -32,6 +32,10 @@ TRIGGER = "VEH_IMU"
 REQUIRED = ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_IMU", "VEH_DRIVER")
 #: usable for data (INITIAL is CRC-correct and new; its sequence is verified from the next frame on)
 _USABLE = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL})
+_STATUS_NAME = {s: s.name for s in E2EStatus}
+_E2E_BIT = 1 << Fault.INPUT_E2E
+_TIMEOUT_BIT = 1 << Fault.INPUT_TIMEOUT
+_RANGE_BIT = 1 << Fault.INPUT_RANGE
 
 
 @dataclass
@@ -51,13 +55,18 @@ class CarState:
         motor_torques_nm: last achieved (RL, RR) wheel torques from VEH_MOTOR_STATUS, or None.
     """
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, period_s: float | None = None) -> None:
         self.codec = codec
         infos = {i.name: i for i in codec.message_info()}
         trig_ms = infos[TRIGGER].cycle_time_ms or 10
+        # the control period the trigger comes at: its DBC cycle time unless the node runs faster or slower
+        # (e.g. 1 kHz: VEH_IMU every 1 ms, the other messages still at their DBC cycle times)
+        period_ms = period_s * 1e3 if period_s is not None else trig_ms
         self._slots = {
-            name: _Slot(max(1, int(round((infos[name].cycle_time_ms or trig_ms) / trig_ms)))) for name in REQUIRED
+            name: _Slot(1 if name == TRIGGER else max(1, int(round((infos[name].cycle_time_ms or trig_ms) / period_ms))))
+            for name in REQUIRED
         }
+        self._slot_list = list(self._slots.values())
         self._inputs = VehicleInputs(valid=False)
         self._steer: SteeringFrame | None = None
         self.last_echo = 0
@@ -68,7 +77,7 @@ class CarState:
 
     def on_frame(self, d: DecodedFrame) -> bool:
         """Take one decoded frame; True when it is the cycle trigger (time to run a control step)."""
-        self.frames_by_status[d.status.name] += 1
+        self.frames_by_status[_STATUS_NAME[d.status]] += 1
         slot = self._slots.get(d.name)
         good = d.status in _USABLE and d.record is not None
         if slot is not None:
@@ -111,22 +120,23 @@ class CarState:
         Called once per trigger (or per missed trigger in real time). Ages every message by one cycle.
         """
         faults = 0
-        for slot in self._slots.values():
+        for slot in self._slot_list:
             if slot.age >= slot.allowance:
-                faults |= 1 << (Fault.INPUT_E2E if slot.bad_e2e else Fault.INPUT_TIMEOUT)
+                faults |= _E2E_BIT if slot.bad_e2e else _TIMEOUT_BIT
             if slot.bad_range:
-                faults |= 1 << Fault.INPUT_RANGE
+                faults |= _RANGE_BIT
             slot.age += 1
             slot.bad_e2e = False
             slot.bad_range = False
         inp = self._inputs
         inp.t_s = t_s
-        inp.valid = faults == 0 and all(
-            math.isfinite(v) for v in (inp.steer_wheel_rad, inp.vx_mps, inp.yaw_rate_rps, inp.ay_mps2, inp.torque_sum_nm)
-        )
-        for bit in Fault:
-            if faults & (1 << bit):
-                self.faults_count[bit.name] += 1
+        isfinite = math.isfinite
+        inp.valid = (faults == 0 and isfinite(inp.steer_wheel_rad) and isfinite(inp.vx_mps)
+                     and isfinite(inp.yaw_rate_rps) and isfinite(inp.ay_mps2) and isfinite(inp.torque_sum_nm))
+        if faults:
+            for bit in Fault:
+                if faults & (1 << bit):
+                    self.faults_count[bit.name] += 1
         out = VehicleInputs(
             inp.t_s, inp.steer_wheel_rad, inp.steer_wheel_rate_radps, inp.vx_mps, inp.wheel_speeds_mps,
             inp.yaw_rate_rps, inp.ax_mps2, inp.ay_mps2, inp.torque_sum_nm, inp.tv_enable, inp.valid,

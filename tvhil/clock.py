@@ -6,7 +6,12 @@ would differ with machine load; it advances a :class:`LogicalClock` by one perio
 
 from __future__ import annotations
 
+import gc
+import os
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Protocol
 
 
@@ -22,6 +27,11 @@ class Clock(Protocol):
         ...
 
 
+#: how long before its target :meth:`WallClock.sleep_until` stops sleeping and spins (a sleep overshoots by the
+#: timer slack, 50 us for normal threads, 0 under SCHED_FIFO, plus the wake-up latency), s
+SPIN_S = 0.0002
+
+
 class WallClock:
     """Monotonic wall time (``time.monotonic``), s since the clock was made."""
 
@@ -33,14 +43,16 @@ class WallClock:
         return time.monotonic() - self._t0
 
     def sleep_until(self, t_s: float) -> None:
-        """Sleep until ``t_s`` (coarse sleep, then a short spin for sub-millisecond accuracy)."""
+        """Sleep until ``t_s``: a coarse sleep to :data:`SPIN_S` before it, then a spin that yields the CPU
+        (``sleep(0)``) for sub-millisecond accuracy. (The spin used to start 1.5 ms early, which at 1 kHz is the
+        whole period.)"""
         while True:
             left = t_s - self.now()
             if left <= 0:
                 return
-            if left > 0.002:
-                time.sleep(left - 0.0015)
-            elif left > 0.0002:
+            if left > SPIN_S:
+                time.sleep(left - SPIN_S)
+            else:
                 time.sleep(0)
 
 
@@ -62,3 +74,74 @@ class LogicalClock:
         """Jump to ``t_s`` (never backwards)."""
         if t_s > self._t:
             self._t = t_s
+
+
+_freeze_lock = threading.Lock()
+_freeze_depth = 0
+_gc_was_enabled = True
+#: a node's loop runs a young-generation collection every this many cycles, at a point of its cycle where it
+#: waits anyway (see :func:`collect_young`)
+COLLECT_EVERY_CYCLES = 100
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Around a node's run loop: no garbage collection at moments the loop does not choose.
+
+    On entry: one full collection, then every object alive goes to the collector's permanent generation
+    (``gc.freeze``), so nothing during the loop traverses the start-up heap (imports, DBC, solver: a full
+    collection of it takes 10-30 ms, a stall of many 1 kHz periods), and automatic collection is switched off (a
+    young-generation collection, ~0.3 ms when it comes by itself every ~700 allocations, made a 1 kHz loop miss
+    its deadline every 0.69 s). The loop calls :func:`collect_young` where it can afford it. On exit everything is
+    as before. Nested and concurrent uses (both nodes in one process) restore when the last one ends.
+    """
+    global _freeze_depth, _gc_was_enabled
+    with _freeze_lock:
+        if _freeze_depth == 0:
+            _gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        _freeze_depth += 1
+    try:
+        yield
+    finally:
+        with _freeze_lock:
+            _freeze_depth -= 1
+            if _freeze_depth == 0:
+                gc.unfreeze()
+                if _gc_was_enabled:
+                    gc.enable()
+
+
+def collect_young(cycle: int) -> None:
+    """Every :data:`COLLECT_EVERY_CYCLES` cycles, collect the two young generations (objects made since the loop
+    started; the start-up heap is frozen): tens of microseconds, at a moment the caller picks. A no-op when
+    automatic collection is on (outside :func:`frozen_heap`)."""
+    if cycle % COLLECT_EVERY_CYCLES == 0 and not gc.isenabled():
+        gc.collect(1)
+
+
+#: how long a lockstep node under a real-time scheduling policy polls for the other node's frames before it
+#: blocks (see :func:`lockstep_spin_s`), s
+LOCKSTEP_SPIN_S = 0.001
+
+
+def realtime_policy() -> bool:
+    """This process runs under SCHED_FIFO or SCHED_RR (e.g. started with ``chrt -f``)."""
+    try:
+        return os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except (AttributeError, OSError):  # not Linux
+        return False
+
+
+def lockstep_spin_s(lockstep: bool) -> float:
+    """How long a node polls (yielding the CPU between polls) before blocking on the bus, s.
+
+    In lockstep each node waits on the other all the time, and a blocked process needs a wake-up (on a virtual
+    machine 50-150 us, twice per cycle), so polling instead makes lockstep faster; but only where the process is
+    not time-shared with others: under SCHED_FIFO/RR (:func:`realtime_policy`) a poll that yields gives the CPU
+    to the other node, under the normal scheduler it competes with it and makes lockstep slower. So
+    :data:`LOCKSTEP_SPIN_S` in lockstep under a real-time policy, else 0. Real-time runs never poll: they sleep
+    between periods."""
+    return LOCKSTEP_SPIN_S if lockstep and realtime_policy() else 0.0

@@ -395,6 +395,56 @@ class _MessagePlan:
     cycle_time_ms: int
     any_big: bool
     message: Message
+    #: the straight-line decoder and encoder generated from dec_ops / enc_ops (see _compile_plan_functions)
+    decode_fn: Any = None
+    encode_fn: Any = None
+
+
+def _compile_plan_functions(plan: _MessagePlan, engineering: Any) -> None:
+    """Generate ``plan.decode_fn(data) -> (record, out_of_range)`` and ``plan.encode_fn(record, counter, clip) ->
+    payload``: the loop over ``dec_ops`` / ``enc_ops`` unrolled for this message, one statement per signal and no
+    per-signal tuple unpacking or list building (it was a loop over the ops until issue 10). The same operations on the same constants (taken
+    from the plan's ops as objects, not as text) in the same order, so the same results bit for bit; the tests
+    compare both with cantools over random values and payloads."""
+    env: dict[str, Any] = {"record_type": plan.record_type, "crc": crc8_register, "prefix": plan.prefix,
+                           "eng": engineering, "plan": plan, "fields": plan.fields}
+    src = ["def decode_fn(data):", "    little = int.from_bytes(data, 'little')"]
+    if plan.any_big:
+        src.append("    big = int.from_bytes(data, 'big')")
+    args: list[str] = []
+    for i, (be, shift, mask, sign_bit, full, scale, offset, lo, hi, kind, si, name) in enumerate(plan.dec_ops):
+        env.update({f"sc{i}": scale, f"of{i}": offset, f"lo{i}": lo, f"hi{i}": hi, f"si{i}": si, f"nm{i}": name})
+        src.append(f"    r{i} = ({'big' if be else 'little'} >> {shift}) & {mask}")
+        if sign_bit:
+            src.append(f"    if r{i} & {sign_bit}:")
+            src.append(f"        r{i} -= {full}")
+        src.append(f"    v{i} = r{i} * sc{i} + of{i}")
+        args.append(f"v{i} * si{i}" if kind == _FLOAT else f"r{i} != 0" if kind == _BOOL else f"round(v{i})")
+    src.append("    oor = ()")
+    for i in range(len(plan.dec_ops)):
+        src.append(f"    if not lo{i} <= v{i} <= hi{i}:")
+        src.append(f"        oor += (nm{i},)")
+    src.append(f"    return record_type({', '.join(args)}), oor")
+    src += ["def encode_fn(record, counter, clip):", "    little = counter << 8", "    big = 0"]
+    for i, (attr, be, shift, mask, scale, offset, lo, hi, kind, unit_per_si) in enumerate(plan.enc_ops):
+        env.update({f"esc{i}": scale, f"eof{i}": offset, f"elo{i}": lo, f"ehi{i}": hi, f"eu{i}": unit_per_si})
+        want = "float" if kind == _FLOAT else "int" if kind == _INT else "bool"
+        fast = f"x * eu{i}" if kind == _FLOAT else "x" if kind == _INT else "1 if x else 0"
+        src += [f"    x = record.{attr}",
+                f"    if type(x) is {want}:",
+                f"        v = {fast}",
+                "    else:",
+                f"        v = eng(plan, fields[{i}], x, clip)",
+                f"    if not elo{i} <= v <= ehi{i}:",
+                f"        v = eng(plan, fields[{i}], x, clip)",
+                f"    {'big' if be else 'little'} |= (round((v - eof{i}) / esc{i}) & {mask}) << {shift}"]
+    src += ["    if big:",
+            f"        little |= int.from_bytes(big.to_bytes({plan.length}, 'big'), 'little')",
+            f"    body = (little >> 8).to_bytes({plan.length - 1}, 'little')",
+            "    return bytes((crc(body, prefix),)) + body"]
+    exec(compile("\n".join(src), f"<tvhil.codec {plan.name}>", "exec"), env)
+    plan.decode_fn = env["decode_fn"]
+    plan.encode_fn = env["encode_fn"]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -509,6 +559,7 @@ class Codec:
                 raise DbcError(f"{self.path}: messages {data_ids[plan.data_id]} and {name} share E2EDataId "
                                f"{plan.data_id}")
             data_ids[plan.data_id] = name
+            _compile_plan_functions(plan, self._engineering)
             self._by_type[record_type] = plan
             self._by_id[plan.frame_id] = plan
             self._by_name[name] = plan
@@ -661,7 +712,7 @@ class Codec:
         elif not 0 <= counter < COUNTER_MODULO:
             raise CodecError(f"{plan.name}: alive counter {counter} outside 0..{COUNTER_MODULO - 1}")
         if self.fast:
-            return plan.frame_id, self._encode_fast(plan, record, counter, clip)
+            return plan.frame_id, plan.encode_fn(record, counter, clip)
         return plan.frame_id, self._encode_cantools(plan, record, counter, clip)
 
     @staticmethod
@@ -690,32 +741,6 @@ class Codec:
             raise CodecError(f"{where} = {v:g} {p.unit} ({fp.attr}={x!r}) outside the DBC range "
                              f"[{fp.minimum:g}, {fp.maximum:g}] {p.unit}")
         return fp.minimum if v < fp.minimum else fp.maximum
-
-    def _encode_fast(self, plan: _MessagePlan, record: Record, counter: int, clip: bool) -> bytes:
-        little = counter << 8
-        big = 0
-        for i, (attr, be, shift, mask, scale, offset, lo, hi, kind, unit_per_si) in enumerate(plan.enc_ops):
-            x = getattr(record, attr)
-            tx = type(x)
-            if tx is float and kind == _FLOAT:
-                v = x * unit_per_si
-            elif tx is int and kind == _INT:
-                v = x
-            elif tx is bool and kind == _BOOL:
-                v = 1 if x else 0
-            else:  # anything unusual (numpy scalars, ints for floats, ...) takes the checked path
-                v = self._engineering(plan, plan.fields[i], x, clip)
-            if not lo <= v <= hi:  # also catches NaN
-                v = self._engineering(plan, plan.fields[i], x, clip)
-            raw = round((v - offset) / scale) & mask
-            if be:
-                big |= raw << shift
-            else:
-                little |= raw << shift
-        if big:
-            little |= int.from_bytes(big.to_bytes(plan.length, "big"), "little")
-        body = (little >> 8).to_bytes(plan.length - 1, "little")
-        return bytes((crc8_register(body, plan.prefix),)) + body
 
     def _encode_cantools(self, plan: _MessagePlan, record: Record, counter: int, clip: bool) -> bytes:
         values: dict[str, float] = {
@@ -760,31 +785,10 @@ class Codec:
         if status is E2EStatus.WRONG_CRC:
             return DecodedFrame(plan.name, plan.frame_id, None, counter, status, t_s)
         if self.fast:
-            record, oor = self._decode_fast(plan, data)
+            record, oor = plan.decode_fn(data)
         else:
             record, oor = self._decode_cantools(plan, data)
         return DecodedFrame(plan.name, plan.frame_id, record, counter, status, t_s, oor)
-
-    @staticmethod
-    def _decode_fast(plan: _MessagePlan, data: bytes) -> tuple[Record, tuple[str, ...]]:
-        little = int.from_bytes(data, "little")
-        big = int.from_bytes(data, "big") if plan.any_big else 0
-        args: list[Any] = []
-        oor: tuple[str, ...] = ()
-        for be, shift, mask, sign_bit, full, scale, offset, lo, hi, kind, si, name in plan.dec_ops:
-            raw = ((big if be else little) >> shift) & mask
-            if raw & sign_bit:
-                raw -= full
-            v = raw * scale + offset
-            if not lo <= v <= hi:
-                oor += (name,)
-            if kind == _FLOAT:
-                args.append(v * si)
-            elif kind == _BOOL:
-                args.append(raw != 0)
-            else:
-                args.append(round(v))
-        return plan.record_type(*args), oor
 
     def _decode_cantools(self, plan: _MessagePlan, data: bytes) -> tuple[Record, tuple[str, ...]]:
         try:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from tvhil.carstate import CarState
-from tvhil.clock import Clock, LogicalClock
+from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
 from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
 from tvhil.control.base import Controller
 from tvhil.errors import BusError, TvhilError
@@ -46,6 +46,10 @@ class NodeConfig:
         mz_ramp_nmps: rate at which the yaw moment is ramped to zero in the safe state, N m/s.
         idle_timeout_s: in lockstep, how long to wait for frames before sending a heartbeat status, s.
         safety_mz_max_nm: the output safety layer's |M_z| limit, N m (the torque and rate limits are the motors').
+        status_every_cycles: send TVC_STATUS every this many cycles; None: its DBC cycle time over ``period_s``
+            (at least 1: every cycle at 100 Hz; every 10th at 1 kHz, which keeps a 1 kHz loop's bus load down).
+        spin_s: lockstep only: after each command, poll the bus this long before blocking; None: 1 ms under a
+            real-time scheduling policy, else 0 (:func:`tvhil.clock.lockstep_spin_s`).
     """
 
     period_s: float = 0.01
@@ -55,6 +59,8 @@ class NodeConfig:
     mz_ramp_nmps: float = 20000.0
     idle_timeout_s: float = 0.5
     safety_mz_max_nm: float = 5000.0
+    status_every_cycles: int | None = None
+    spin_s: float | None = None
 
 
 @dataclass
@@ -68,6 +74,8 @@ class ControllerNodeReport:
     degraded_events: int = 0
     held_cycles: int = 0
     bus_errors: int = 0
+    run_wall_s: float = 0.0
+    run_cpu_s: float = 0.0
     step_time_us: array[float] = field(default_factory=lambda: array("d"))
 
 
@@ -91,7 +99,7 @@ class ControllerNode:
         self.clock = clock
         self.sink = sink or NullSink()
         self.cfg = config or NodeConfig()
-        self.carstate = CarState(codec)
+        self.carstate = CarState(codec, period_s=self.cfg.period_s)
         self.report = ControllerNodeReport()
         self._bad = 0
         self._good = 0
@@ -106,6 +114,16 @@ class ControllerNode:
         self._sent: tuple[float, float] | None = None
         self._cmd_id = codec.frame_id(TorqueCmdFrame)
         self._status_id = codec.frame_id(TvStatusFrame)
+        if self.cfg.status_every_cycles is not None:
+            self._status_every = max(1, self.cfg.status_every_cycles)
+        else:
+            st_ms = next(i.cycle_time_ms for i in codec.message_info() if i.name == codec.message_name(TvStatusFrame))
+            self._status_every = max(1, int(round((st_ms or 10) / (self.cfg.period_s * 1e3))))
+        # a NullSink takes nothing: the 30-signal dict of every cycle is not even built
+        self._log_on = not isinstance(self.sink, NullSink)
+        self.spin_s = 0.0 if not self.cfg.lockstep else (
+            lockstep_spin_s(True) if self.cfg.spin_s is None else self.cfg.spin_s)
+        self._spin_until = 0.0
 
     # ------------------------------------------------------------------------------------------ one cycle
     def cycle(self, echo: int, triggered: bool) -> ControllerOutput:
@@ -149,10 +167,14 @@ class ControllerNode:
         step_s = time.perf_counter() - t0
         out.status.step_time_s = step_s
         self._send(out, echo)
+        collect_young(rep.cycles)  # while the car applies the command
+        if self.spin_s:
+            self._spin_until = time.perf_counter() + self.spin_s
         rep.step_time_us.append(step_s * 1e6)
         self._last_cmd = (out.torque_rl_nm, out.torque_rr_nm)
         self._last_status = out.status
-        self._log(now, inputs, out)
+        if self._log_on:
+            self._log(now, inputs, out)
         return out
 
     def _guard(self, out: ControllerOutput) -> None:
@@ -199,12 +221,13 @@ class ControllerNode:
         """TVC_STATUS first, then TVC_TORQUE_CMD: a car that stops listening on the matching command has the
         same cycle's status already (one frame time of latency, deterministic lockstep traces)."""
         st = out.status
-        status = TvStatusFrame(
-            int(st.mode), st.faults & 0xFF, st.mz_demand_nm, min(max(st.solver_status, 0), 6),
-            min(max(st.solver_iterations, 0), 255), min(st.step_time_s, 4.095),
-        )
-        fid, data = self.codec.encode(status, clip=True)
-        self.port.send(fid, data)
+        if self._status_every == 1 or (self.report.cycles - 1) % self._status_every == 0:
+            status = TvStatusFrame(
+                int(st.mode), st.faults & 0xFF, st.mz_demand_nm, min(max(st.solver_status, 0), 6),
+                min(max(st.solver_iterations, 0), 255), min(st.step_time_s, 4.095),
+            )
+            fid, data = self.codec.encode(status, clip=True)
+            self.port.send(fid, data)
         cmd = TorqueCmdFrame(out.torque_rl_nm, out.torque_rr_nm, echo % 15)
         fid, data = self.codec.encode(cmd, clip=True)
         self.port.send(fid, data)
@@ -249,6 +272,9 @@ class ControllerNode:
         cfg = self.cfg
         miss_after = 1.5 * cfg.period_s
         deadline = self.clock.now() + miss_after
+        w0, c0 = time.perf_counter(), time.process_time()
+        heap = frozen_heap()
+        heap.__enter__()
         try:
             while not should_stop() and (max_cycles is None or self.report.cycles < max_cycles):
                 if cfg.lockstep:
@@ -256,7 +282,13 @@ class ControllerNode:
                 else:
                     timeout = max(0.0, deadline - self.clock.now())
                 try:
-                    frame = self.port.recv(timeout)
+                    if time.perf_counter() < self._spin_until:  # poll (yielding) before blocking
+                        frame = self.port.recv(0.0)
+                        if frame is None:
+                            time.sleep(0)
+                            continue
+                    else:
+                        frame = self.port.recv(timeout)
                 except BusError:
                     # interface down or closed: no inputs this cycle (safe state after 3), try again
                     self.report.bus_errors += 1
@@ -272,6 +304,9 @@ class ControllerNode:
                 if self.handle_frame(frame.arbitration_id, frame.data, frame.is_extended_id):
                     deadline = self.clock.now() + miss_after
         finally:
+            self.report.run_wall_s = time.perf_counter() - w0
+            self.report.run_cpu_s = time.process_time() - c0
+            heap.__exit__(None, None, None)
             if final_command:
                 self.shutdown()
         return self.report
@@ -286,6 +321,7 @@ class ControllerNode:
             safety_clips=dict(self.safety.by_kind), bus_errors=rep.bus_errors,
             input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
             step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep, cpu_s=time.process_time(),
+            run_wall_s=rep.run_wall_s, run_cpu_s=rep.run_cpu_s, period_s=self.cfg.period_s,
         )
 
     def shutdown(self) -> None:

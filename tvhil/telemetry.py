@@ -1,18 +1,33 @@
 """Rerun behind the :class:`~tvhil.sink.TelemetrySink` protocol: the one module that imports ``rerun``.
 
-:class:`RerunSink` never blocks its caller. ``scalars``/``points``/``strips``/``arrows``/``columns`` append one
-tuple to a bounded in-memory queue (a ``deque``, well under a microsecond) and return; a background thread drains
-the queue every ``flush_interval_s``, groups what it found per entity and sends it in columns: the scalar signals of
-one entity group (e.g. every ``tvc/...`` signal of the flush) as ONE Arrow record batch with one time column
-(``send_record_batch``: one chunk per signal on Rerun's side, a tenth of the cost of one ``send_columns`` per
-signal), geometry with ``send_columns``. Everything that can take time happens in that thread: starting or
-reaching the viewer, opening the file, sending, flushing; it yields the GIL between batches.
+:class:`RerunSink` never blocks its caller, and no Rerun code runs in the caller's process. A node's call
+(``scalars``/``points``/``strips``/``arrows``/``columns``) pickles its item (0.4-2 microseconds for the nodes'
+dicts of floats) and appends the bytes to a bounded in-memory queue. A hand-off thread writes the
+queue to a pipe every ``flush_interval_s``, in frames of 256 items (the GIL is released while it writes, so it
+holds the GIL for some tens of microseconds at a time). At the other end of the pipe is a **logging process** of its own
+(a fresh interpreter, started by the sink, running at a lower CPU priority once started): it owns the
+``RecordingStream``, the blueprint, the viewer probe and reconnects, and sends what it received in columns: the
+scalar signals of one entity group (e.g. every ``tvc/...`` signal of the flush) as ONE Arrow record batch with one
+time column (``send_record_batch``: one chunk per signal on Rerun's side), geometry with ``send_columns``. Rerun's
+calls (tens of milliseconds each), its encoding and its file or network I/O so never take the loop's GIL nor its
+process's CPU time.
 
 What gets dropped is counted, never waited for:
 
-- ``dropped_queue_full``: the queue was at ``max_queue`` items (the thread fell behind: a slow viewer or machine);
+- ``dropped_queue_full``: the queue was at ``max_queue`` items (the logging process fell behind: a slow viewer or
+  machine; the pipe is full and the hand-off thread waits on it, never the loop);
 - ``dropped_unreachable``: the viewer's port did not accept a TCP connection (no viewer, or it was killed); the
-  thread probes it every ``probe_interval_s`` and resumes sending when a viewer is back.
+  logging process probes it every ``probe_interval_s`` and resumes sending when a viewer is back;
+- ``dropped_logger_lost``: handed to a logging process that died or was killed at the close timeout;
+- ``dropped_after_close``, and ``dropped_unserializable`` (an item that does not pickle).
+
+The logging process lives and dies with its owner: :meth:`RerunSink.close` hands over the rest, and returns once
+the process has sent it, flushed, closed the file and exited (bounded by ``close_timeout_s``, after which it is
+killed), so a saved recording is complete when ``close`` returns. The process runs in a process group of its own
+(a Ctrl-C on the terminal reaches only the owner, whose signal handler stops the loop and closes the sink), in the
+owner's session (with Linux autogroup, niceness only counts within a session); if the owner
+exits without closing, or is killed, the process sees the pipe close (or its parent change), sends what it has,
+closes the recording and exits; a watchdog bounds that too. Open sinks are closed at interpreter exit.
 
 Targets (``--rerun``): ``spawn[=PORT]`` (start a local viewer unless one already listens on the port, then stream
 to it), ``connect[=HOST:PORT]`` (stream to a running viewer; default ``127.0.0.1:9876``), ``save=FILE.rrd`` (write a
@@ -28,14 +43,22 @@ read a recording back, and the bundled CLI (``python -m rerun_cli``: viewer, ``r
 
 from __future__ import annotations
 
+import atexit
+import itertools
+import json
+import marshal
 import math
 import os
+import pickle
+import select
 import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
 import uuid
+import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -185,6 +208,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, *, headless: bool = False, wait_s: fl
                                 start_new_session=True, env=env)
     except OSError:
         return False
+    _nice_autogroup(proc.pid, 10)
     if started is not None:
         started.append(proc)
     t_end = time.monotonic() + wait_s
@@ -193,6 +217,16 @@ def spawn_viewer(port: int = DEFAULT_PORT, *, headless: bool = False, wait_s: fl
             return True
         time.sleep(0.1)
     return False
+
+
+def _nice_autogroup(pid: int, niceness: int) -> None:
+    """Lower the CPU weight of ``pid``'s session (Linux autogroup: with it on, the scheduler shares the CPU between
+    sessions first, and a nice value only counts inside its own session; the viewer runs in a session of its own).
+    Best effort."""
+    try:
+        Path(f"/proc/{pid}/autogroup").write_text(str(niceness))
+    except OSError:
+        pass
 
 
 def merge_rrd(inputs: Sequence[Path], output: Path, timeout_s: float = 120.0) -> None:
@@ -307,12 +341,18 @@ def default_blueprint(window_s: float | None = 10.0, timeline: str = "sim_time")
 # ------------------------------------------------------------------------------------------------ the sink
 @dataclass
 class SinkStats:
-    """Counters of a :class:`RerunSink` (items are calls; rows are time points sent)."""
+    """Counters of a :class:`RerunSink` (items are calls; rows are values and geometry rows sent).
+
+    ``accepted``, ``dropped_queue_full``, ``dropped_after_close``, ``dropped_unserializable``, ``handed_off`` and
+    ``max_queue_seen`` are counted in the caller's process; the others come from the logging process (it reports
+    them every flush and once more, complete, before it exits)."""
 
     accepted: int = 0
     dropped_queue_full: int = 0
     dropped_unreachable: int = 0
     dropped_after_close: int = 0
+    dropped_logger_lost: int = 0
+    dropped_unserializable: int = 0
     rows_sent: int = 0
     flushes: int = 0
     max_queue_seen: int = 0
@@ -320,24 +360,107 @@ class SinkStats:
     max_call_s: float = 0.0
     viewer_reachable: bool | None = None
     errors: list[str] = field(default_factory=list)
+    handed_off: int = 0
+    handed_off_bytes: int = 0
+    logger_received: int = 0
+    logger_cpu_s: float = 0.0
+    logger_pid: int | None = None
+    logger_ready_s: float | None = None
 
     @property
     def dropped(self) -> int:
         """Every item that never reached Rerun."""
-        return self.dropped_queue_full + self.dropped_unreachable + self.dropped_after_close
+        return (self.dropped_queue_full + self.dropped_unreachable + self.dropped_after_close
+                + self.dropped_logger_lost + self.dropped_unserializable)
 
 
-def _lower_thread_priority(niceness: int = 10) -> None:
-    """Lower the calling thread's CPU priority (Linux: per thread; threads it starts, such as Rerun's own sender
-    threads, inherit it), so the control loop wins the CPU when the machine is busy. Best effort."""
+# ----------------------------------------------------------------------------- the hand-off, on the wire
+#: frame: u32 little-endian length of what follows, one kind byte, the body
+_HDR = struct.Struct("<I")
+_F_CONFIG = b"C"  # parent -> logger, first: pickled settings
+_F_DATA = b"D"  # parent -> logger: marshal list of records (each one item, pickled by the node's call)
+_F_END = b"E"  # parent -> logger: close (send the rest, flush, report, exit)
+_F_STATS = b"S"  # logger -> parent: JSON counters
+#: records per data frame (bounds one GIL hold of the hand-off thread to some 10-30 us; it writes in between)
+_FRAME_RECORDS = 256
+#: asked-for capacity of the data pipe (Linux; the default 64 KiB would not absorb one flush)
+_PIPE_BYTES = 1 << 20
+_PICKLE = pickle.HIGHEST_PROTOCOL
+_PIPE_BUF = 4096  # writes up to this size to a pipe are atomic (POSIX)
+_MAX_PENDING = 50_000  # the logger sends early rather than hold more items than this
+
+
+def _write_frame(fd: int, kind: bytes, body: bytes) -> None:
+    """Write one frame to a blocking pipe (loops over partial writes, e.g. after a signal)."""
+    head = _HDR.pack(len(body) + 1) + kind
+    n = os.writev(fd, [head, body])
+    if n == len(head) + len(body):
+        return
+    rest = memoryview(head + body)[n:]
+    while rest:
+        rest = rest[os.write(fd, rest):]
+
+
+def _parse_frames(buf: bytearray) -> list[bytes]:
+    """Complete frames at the start of ``buf`` (removed from it), as kind byte + body."""
+    out: list[bytes] = []
+    pos = 0
+    while len(buf) - pos >= 5:
+        (n,) = _HDR.unpack_from(buf, pos)
+        if len(buf) - pos - 4 < n:
+            break
+        out.append(bytes(buf[pos + 4:pos + 4 + n]))
+        pos += 4 + n
+    if pos:
+        del buf[:pos]
+    return out
+
+
+def _grow_pipe(fd: int) -> None:
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + niceness))
-    except (AttributeError, OSError):
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), _PIPE_BYTES)
+    except (ImportError, OSError):
         pass
 
 
+def _set_niceness(value: int) -> None:
+    """Set the niceness of every thread of this process (Linux niceness is per thread: Rerun's own threads exist
+    by now). Best effort: lowering the priority always works, raising it back only with the right to."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, max(-20, min(19, value)))
+        except (AttributeError, OSError):
+            pass
+
+
+#: open sinks: closed at interpreter exit (so what is queued still reaches the file), forgotten in a forked child
+_OPEN: "weakref.WeakSet[RerunSink]" = weakref.WeakSet()
+
+
+def _close_open_sinks() -> None:
+    for sink in list(_OPEN):
+        sink.close()
+
+
+def _forget_in_forked_child() -> None:
+    for sink in list(_OPEN):
+        sink._forget()
+    _OPEN.clear()
+
+
+atexit.register(_close_open_sinks)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_in_forked_child)
+
+
 class RerunSink:
-    """A non-blocking Rerun sink (see the module docstring).
+    """A non-blocking Rerun sink whose Rerun work runs in a logging process of its own (see the module docstring).
 
     Args:
         target: where to send (``save``, ``spawn``, ``connect``).
@@ -347,14 +470,20 @@ class RerunSink:
             time stamps); ``auto`` picks timestamp when the first time is past 1e9 s.
         wall_time: also stamp every row with the wall clock (time line ``wall_time``): it lines up processes that
             run in real time.
-        blueprint: send :func:`default_blueprint` (True), a given blueprint, or none (False/None).
+        blueprint: send :func:`default_blueprint` (True), a given blueprint (pickled to the logging process), or
+            none (False/None).
         max_queue: bounded queue length in items (None: unbounded, for batch recordings that must be complete).
-        flush_interval_s: how often the background thread sends.
+        flush_interval_s: how often the queue is handed to the logging process, and how often that sends.
         probe_interval_s: how often an unreachable viewer is probed again (and a reachable one re-checked).
+        close_timeout_s: the longest :meth:`close` waits for the logging process (then it is killed).
         recording_name: shown in the viewer's recording list.
+        start_timeout_s: the constructor waits up to this long for the logging process to have started Python,
+            Rerun and its target (so its start-up does not compete with the loop that follows); 0: don't wait.
+        logger_niceness: the logging process runs this much nicer than the caller once started (the loop wins
+            the CPU on a busy machine).
     """
 
-    #: scalar signals per record batch: bounds how long one call into Rerun holds the GIL
+    #: scalar signals per record batch (the logging process's calls into Rerun)
     COLUMNS_PER_BATCH = 8
 
     def __init__(
@@ -372,6 +501,8 @@ class RerunSink:
         probe_interval_s: float = 1.0,
         close_timeout_s: float = 10.0,
         recording_name: str | None = None,
+        start_timeout_s: float = 10.0,
+        logger_niceness: int = 10,
     ) -> None:
         if not target.enabled:
             raise ValueError("RerunSink needs a target other than off (use NullSink)")
@@ -389,20 +520,32 @@ class RerunSink:
         self.probe_interval_s = probe_interval_s
         self.close_timeout_s = close_timeout_s
         self.recording_name = recording_name
+        self.logger_niceness = logger_niceness
         self.stats = SinkStats()
-        self._q: deque[tuple[Any, ...]] = deque()
+        self._q: deque[bytes] = deque()
+        self._q_lock = threading.Lock()  # taken for an append and for swapping the queue out (never held longer)
         self._cap = max_queue if max_queue is not None else -1
         self._drop_lock = threading.Lock()
         self._closed = False
         self._stop = threading.Event()
-        self._rec: Any = None
-        self._connected = False
-        self._styled: set[str] = set()
-        self._next_probe = 0.0
-        self._bp: Any = None
-        self._fields: dict[str, Any] = {}
-        self._thread = threading.Thread(target=self._worker, name="tvhil-rerun", daemon=True)
+        self._deadline = math.inf
+        self._local_errors: list[str] = []
+        self._logger_errors: list[str] = []
+        self._stats_in = bytearray()
+        self._stats_eof = False
+        self._ready = False
+        self._final = False
+        self._gone = False  # the logging process cannot take data (never started, exited, pipe broken)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._wfd = -1  # data pipe, our end
+        self._rfd = -1  # counters pipe, our end
+        self._t_start = time.monotonic()
+        self._start_logger()
+        if start_timeout_s > 0:
+            self._wait_ready(start_timeout_s)
+        self._thread = threading.Thread(target=self._feed, name="tvhil-rerun-handoff", daemon=True)
         self._thread.start()
+        _OPEN.add(self)
 
     # ------------------------------------------------------------------------------ producer side (fast)
     def _put(self, item: tuple[Any, ...]) -> None:
@@ -410,17 +553,27 @@ class RerunSink:
             with self._drop_lock:
                 self.stats.dropped_after_close += 1
             return
-        q = self._q
-        if len(q) >= self._cap >= 0:
+        if len(self._q) >= self._cap >= 0:
             with self._drop_lock:
                 self.stats.dropped_queue_full += 1
             return
-        q.append(item)
+        try:
+            rec = pickle.dumps(item, _PICKLE)
+        except Exception as exc:  # noqa: BLE001 - telemetry never raises into the loop
+            with self._drop_lock:
+                self.stats.dropped_unserializable += 1
+                if self.stats.dropped_unserializable == 1:
+                    self._error(f"{item[1]}: cannot be sent ({type(exc).__name__}: {exc})")
+            return
+        with self._q_lock:
+            self._q.append(rec)
         self.stats.accepted += 1
 
     def scalars(self, entity: str, t_s: float, values: Mapping[str, float]) -> None:
-        """Queue ``values`` under ``entity/<name>`` at ``t_s``. The mapping is kept, not copied, until the thread
-        sends it: pass a fresh one each call (as the nodes do), don't mutate it afterwards."""
+        """Queue ``values`` under ``entity/<name>`` at ``t_s`` (serialized right away: the mapping may change
+        afterwards)."""
+        if type(values) is not dict:
+            values = dict(values)
         self._put(("s", entity, t_s, time.time() if self.wall_time else 0.0, values))
 
     def points(self, entity: str, t_s: float | None, xy: Sequence[Point2], *, color: Rgb | None = None,
@@ -445,14 +598,37 @@ class RerunSink:
                    {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}))
 
     def close(self) -> None:
-        """Stop taking data, send what is queued, flush and close (waits at most ``close_timeout_s``)."""
+        """Stop taking data, hand over what is queued, and wait (at most ``close_timeout_s``, then the logging
+        process is killed) until the logging process has sent it, flushed, closed the file and exited: a saved
+        recording is complete when this returns."""
         if self._closed:
             return
         self._closed = True
+        self._deadline = time.monotonic() + self.close_timeout_s
         self._stop.set()
-        self._thread.join(self.close_timeout_s)
+        self._thread.join(max(0.0, self._deadline - time.monotonic()) + 0.5)
+        proc = self._proc
         if self._thread.is_alive():
-            self.stats.errors.append(f"the Rerun thread did not finish within {self.close_timeout_s:g} s")
+            self._error(f"the logging process did not finish within {self.close_timeout_s:g} s (killed)")
+            self._kill()
+            self._thread.join(2.0)
+        if proc is not None:
+            try:
+                proc.wait(timeout=max(0.5, self._deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._error(f"the logging process did not exit within {self.close_timeout_s:g} s (killed)")
+                self._kill()
+            if proc.returncode not in (None, 0) and not self._final:
+                self._error(f"the logging process exited with status {proc.returncode}")
+        with self._q_lock:
+            late = len(self._q)  # appended by a caller racing with close
+            self._q.clear()
+        with self._drop_lock:
+            self.stats.dropped_after_close += late
+        s = self.stats
+        s.dropped_logger_lost += max(0, s.handed_off - s.logger_received)
+        self._close_fds()
+        _OPEN.discard(self)
 
     def summary(self) -> dict[str, Any]:
         """JSON-able counters (target, recording id, accepted, dropped by cause, rows sent)."""
@@ -461,8 +637,11 @@ class RerunSink:
             "target": str(self.target), "recording_id": self.recording_id, "timeline": self.timeline,
             "accepted": s.accepted, "dropped": s.dropped, "dropped_queue_full": s.dropped_queue_full,
             "dropped_viewer_unreachable": s.dropped_unreachable, "dropped_after_close": s.dropped_after_close,
+            "dropped_logger_lost": s.dropped_logger_lost, "dropped_unserializable": s.dropped_unserializable,
             "rows_sent": s.rows_sent, "flushes": s.flushes, "max_queue_seen": s.max_queue_seen,
-            "thread_busy_s": s.busy_s, "longest_rerun_call_ms": s.max_call_s * 1e3,
+            "handed_off": s.handed_off, "handed_off_bytes": s.handed_off_bytes,
+            "thread_busy_s": s.busy_s, "logger_cpu_s": s.logger_cpu_s, "logger_pid": s.logger_pid,
+            "logger_ready_s": s.logger_ready_s, "longest_rerun_call_ms": s.max_call_s * 1e3,
             "viewer_reachable": s.viewer_reachable, "errors": list(s.errors),
         }
 
@@ -476,25 +655,390 @@ class RerunSink:
         return (f"{where}, recording {self.recording_id}: {s.accepted} items logged, {s.rows_sent} rows sent, "
                 f"{s.dropped} dropped{extra}")
 
-    # ------------------------------------------------------------------------------ the background thread
-    def _worker(self) -> None:
-        _lower_thread_priority()
+    @property
+    def logger_pid(self) -> int | None:
+        """The logging process's id (None if it could not be started)."""
+        return self.stats.logger_pid
+
+    # ------------------------------------------------------------------------------ the logging process
+    def _error(self, text: str) -> None:
+        self._local_errors.append(text)
+        self.stats.errors = self._local_errors + self._logger_errors
+
+    def _config(self) -> bytes:
+        bp = self.blueprint if self.blueprint is True else (self.blueprint or None)
+        cfg = {
+            "target": self.target, "recording_id": self.recording_id, "application_id": self.application_id,
+            "timeline": self.timeline, "time_kind": self.time_kind, "wall_time": self.wall_time,
+            "blueprint": bp, "flush_interval_s": self.flush_interval_s, "probe_interval_s": self.probe_interval_s,
+            "close_timeout_s": self.close_timeout_s, "recording_name": self.recording_name,
+            "niceness": self.logger_niceness,
+        }
+        try:
+            return pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # noqa: BLE001 - a blueprint that does not pickle: the default one instead
+            self._error(f"the blueprint could not be passed to the logging process ({exc}); sending the default")
+            cfg["blueprint"] = True
+            return pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def _start_logger(self) -> None:
+        """Start the logging process: a fresh interpreter (fork + exec: none of this process's threads or locks),
+        in a process group of its own (a Ctrl-C on the terminal reaches this process only, which then closes it),
+        reading the data pipe and writing counters on a second pipe."""
+        config = self._config()
+        d_r, d_w = os.pipe()
+        s_r, s_w = os.pipe()
+        _grow_pipe(d_w)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])  # the tvhil package's folder, for the fresh interpreter
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        code = "import sys; from tvhil.telemetry import _logger_main; _logger_main(int(sys.argv[1]), int(sys.argv[2]))"
+        try:
+            # a process group of its own (a Ctrl-C reaches the terminal's foreground group only), in this session:
+            # with Linux autogroup the CPU is shared between sessions first, and its niceness counts only inside
+            # the session it is in, i.e. against the loop's threads
+            self._proc = subprocess.Popen([sys.executable, "-P", "-c", code, str(d_r), str(s_w)],
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, pass_fds=(d_r, s_w),
+                                          process_group=0, env=env)
+        except OSError as exc:
+            self._error(f"could not start the logging process: {exc}")
+            self._gone = True
+            for fd in (d_w, s_r):
+                os.close(fd)
+            return
+        finally:
+            os.close(d_r)
+            os.close(s_w)
+        self._wfd, self._rfd = d_w, s_r
+        os.set_blocking(s_r, False)
+        self.stats.logger_pid = self._proc.pid
+        try:
+            _write_frame(d_w, _F_CONFIG, config)
+        except OSError as exc:
+            self._lost_logger(f"the logging process did not take its settings: {exc}")
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        t_end = time.monotonic() + timeout_s
+        while not self._ready and not self._gone and not self._stats_eof:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                select.select([self._rfd], [], [], min(left, 0.5))
+            except (OSError, ValueError):
+                break
+            self._read_counters()
+            if self._proc is not None and self._proc.poll() is not None:
+                self._read_counters()
+                self._lost_logger(f"the logging process exited at start-up (status {self._proc.returncode})")
+
+    def _read_counters(self) -> None:
+        """Take the logging process's counter messages that have arrived (never waits)."""
+        if self._rfd < 0:
+            return
+        while True:
+            try:
+                chunk = os.read(self._rfd, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                self._stats_eof = True
+                break
+            if not chunk:
+                self._stats_eof = True
+                break
+            self._stats_in += chunk
+        for frame in _parse_frames(self._stats_in):
+            if frame[:1] != _F_STATS:
+                continue
+            try:
+                msg = json.loads(frame[1:])
+            except ValueError:
+                continue
+            s = self.stats
+            s.logger_received = int(msg["received"])
+            s.dropped_unreachable = int(msg["dropped_unreachable"])
+            s.rows_sent = int(msg["rows_sent"])
+            s.flushes = int(msg["flushes"])
+            s.busy_s = float(msg["busy_s"])
+            s.max_call_s = float(msg["max_call_s"])
+            s.viewer_reachable = msg["viewer_reachable"]
+            s.logger_cpu_s = float(msg["cpu_s"])
+            self._logger_errors = [str(e) for e in msg["errors"]]
+            s.errors = self._local_errors + self._logger_errors
+            if msg.get("ready") and not self._ready:
+                self._ready = True
+                s.logger_ready_s = time.monotonic() - self._t_start
+            if msg.get("final"):
+                self._final = True
+
+    def _lost_logger(self, why: str) -> None:
+        if not self._gone:
+            self._gone = True
+            self._error(why)
+
+    def _feed(self) -> None:
+        """The hand-off thread: every ``flush_interval_s`` (and at close) write the queued records to the pipe in
+        frames (the GIL is released while writing; a full pipe only stalls this thread, the queue then bounds what
+        is kept), read the counters; at close: the end frame, then the final counters."""
+        try:
+            while True:
+                stopping = self._stop.wait(self.flush_interval_s)
+                self._read_counters()
+                if not self._gone and self._proc is not None and self._proc.poll() is not None:
+                    self._read_counters()
+                    self._lost_logger(f"the logging process exited during the run (status {self._proc.returncode})")
+                self._hand_off()
+                if stopping:
+                    break
+            self._end()
+        except Exception as exc:  # noqa: BLE001 - telemetry must never take the run down
+            self._error(f"hand-off: {type(exc).__name__}: {exc}")
+
+    def _hand_off(self) -> None:
+        with self._q_lock:  # swap the queue out: the callers append to a fresh one meanwhile
+            q, self._q = self._q, deque()
+        n = len(q)
+        s = self.stats
+        if n > s.max_queue_seen:
+            s.max_queue_seen = n
+        records = iter(q)
+        while n > 0:
+            batch = list(itertools.islice(records, _FRAME_RECORDS))
+            n -= len(batch)
+            if self._gone:
+                s.dropped_logger_lost += len(batch)
+                continue
+            body = marshal.dumps(batch)
+            try:
+                _write_frame(self._wfd, _F_DATA, body)  # the GIL is released while writing
+            except OSError as exc:
+                s.dropped_logger_lost += len(batch)
+                self._lost_logger(f"handing data to the logging process: {exc}")
+                continue
+            s.handed_off += len(batch)
+            s.handed_off_bytes += len(body)
+
+    def _end(self) -> None:
+        if not self._gone and self._wfd >= 0:
+            try:
+                _write_frame(self._wfd, _F_END, b"")
+            except OSError as exc:
+                self._lost_logger(f"closing the logging process: {exc}")
+        if self._wfd >= 0:
+            os.close(self._wfd)
+            self._wfd = -1
+        while not self._final and not self._stats_eof and self._rfd >= 0:
+            left = self._deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                select.select([self._rfd], [], [], min(left, 0.5))
+            except (OSError, ValueError):
+                break
+            self._read_counters()
+
+    def _kill(self) -> None:
+        proc = self._proc
+        if proc is None:
+            return
+        try:
+            proc.kill()
+            proc.wait(timeout=5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+
+    def _close_fds(self) -> None:
+        for name in ("_wfd", "_rfd"):
+            fd = getattr(self, name)
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+                setattr(self, name, -1)
+
+    def _forget(self) -> None:
+        """In a child forked from the process that owns this sink: let go of the pipes (so the logging process
+        still sees its owner exit) and take no more data."""
+        self._closed = True
+        self._gone = True
+        self._proc = None
+        self._close_fds()
+
+
+# ----------------------------------------------------------------------------- the logging process
+def _logger_main(data_fd: int, stats_fd: int) -> None:
+    """Entry point of the logging process started by :class:`RerunSink` (``python -c``; this module is the one
+    that imports rerun, so the process's Rerun code lives here).
+
+    Reads the settings, then data frames, from ``data_fd`` and writes counters to ``stats_fd``. It ends on the end
+    frame, on end of file (the owner exited or was killed), or when its parent is gone; in each case it sends what
+    it has, flushes and closes the recording. A watchdog thread exits the process if that takes longer than the
+    close timeout after the owner is gone.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is for the owner, which then closes us
+    term = threading.Event()
+    signal.signal(signal.SIGTERM, lambda _s, _f: term.set())  # finish early, still flushing
+    parent = os.getppid()
+    os.set_blocking(data_fd, False)
+    buf = bytearray()
+    cfg: dict[str, Any] | None = None
+    t_end = time.monotonic() + 60.0
+    while cfg is None:
+        eof = _read_into(data_fd, buf, 1.0)
+        for frame in _parse_frames(buf):
+            if frame[:1] == _F_CONFIG:
+                cfg = pickle.loads(frame[1:])
+        if cfg is None and (eof or os.getppid() != parent or time.monotonic() > t_end):
+            os._exit(2)
+    assert cfg is not None
+    w = _RerunWriter(cfg, stats_fd)
+    threading.Thread(target=_watchdog, args=(w, parent), name="tvhil-rerun-watchdog", daemon=True).start()
+    try:
+        w.start()
+        w.serve(data_fd, buf, parent, term)
+    except Exception as exc:  # noqa: BLE001 - still close the recording and report
+        w._error(f"logging process: {type(exc).__name__}: {exc}")
+    finally:
+        w.deadline = time.monotonic() + w.close_timeout_s
+        _set_niceness(w._base_nice)  # the loop is over: finish quickly (where raising the priority is allowed)
+        w._finish()
+        w.report(final=True)
+        os._exit(0)
+
+
+def _read_into(fd: int, buf: bytearray, timeout_s: float) -> bool:
+    """Wait up to ``timeout_s`` for data on the non-blocking ``fd``, append what is there to ``buf``; True at end of
+    file."""
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+    except InterruptedError:
+        return False
+    if not ready:
+        return False
+    for _ in range(64):  # at most 64 MiB per call: the data is sent on in between
+        try:
+            chunk = os.read(fd, 1 << 20)
+        except BlockingIOError:
+            return False
+        if not chunk:
+            return True
+        buf += chunk
+    return False
+
+
+def _watchdog(w: "_RerunWriter", parent: int) -> None:
+    """Exit the logging process when its owner is gone (or closing) and finishing takes too long."""
+    grace = w.close_timeout_s + 2.0
+    while True:
+        time.sleep(0.5)
+        now = time.monotonic()
+        if w.deadline is None and os.getppid() != parent:
+            w.deadline = now + grace
+        if w.deadline is not None and now > w.deadline + 1.0:
+            os._exit(3)
+
+
+class _RerunWriter:
+    """The logging process's side: owns the ``RecordingStream``, the blueprint, the viewer probe and reconnects,
+    and turns batches of items into Arrow columns for Rerun."""
+
+    COLUMNS_PER_BATCH = RerunSink.COLUMNS_PER_BATCH
+
+    def __init__(self, cfg: Mapping[str, Any], stats_fd: int) -> None:
+        self.target: RerunTarget = cfg["target"]
+        self.recording_id: str = cfg["recording_id"]
+        self.application_id: str = cfg["application_id"]
+        self.timeline: str = cfg["timeline"]
+        self.time_kind: str = cfg["time_kind"]
+        self.wall_time: bool = cfg["wall_time"]
+        self.blueprint: Any = cfg["blueprint"]
+        self.flush_interval_s: float = cfg["flush_interval_s"]
+        self.probe_interval_s: float = cfg["probe_interval_s"]
+        self.close_timeout_s: float = cfg["close_timeout_s"]
+        self.recording_name: str | None = cfg["recording_name"]
+        self.niceness: int = cfg["niceness"]
+        self.stats = SinkStats()
+        self.received = 0
+        self.deadline: float | None = None
+        self._stats_fd = stats_fd
+        os.set_blocking(stats_fd, False)
+        self._base_nice = os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else 0
+        self._rec: Any = None
+        self._connected = False
+        self._styled: set[str] = set()
+        self._next_probe = 0.0
+        self._bp: Any = None
+        self._fields: dict[str, Any] = {}
+
+    def _error(self, text: str) -> None:
+        if len(self.stats.errors) < 20:
+            self.stats.errors.append(text)
+
+    def report(self, *, ready: bool = False, final: bool = False) -> None:
+        """Send the counters to the owner: non-blocking and atomic (one small write) while running, blocking for
+        the final one."""
+        s = self.stats
+        msg = {
+            "ready": ready, "final": final, "received": self.received, "dropped_unreachable": s.dropped_unreachable,
+            "rows_sent": s.rows_sent, "flushes": s.flushes, "busy_s": s.busy_s, "max_call_s": s.max_call_s,
+            "viewer_reachable": s.viewer_reachable, "cpu_s": time.process_time(),
+            "errors": [e[:300] for e in s.errors[:8]],
+        }
+        body = json.dumps(msg).encode()
+        try:
+            if final:
+                os.set_blocking(self._stats_fd, True)
+                _write_frame(self._stats_fd, _F_STATS, body)
+            elif len(body) + 5 <= _PIPE_BUF:
+                os.write(self._stats_fd, _HDR.pack(len(body) + 1) + _F_STATS + body)
+        except OSError:  # full (the owner reads later) or gone
+            pass
+
+    def start(self) -> None:
+        """Open the recording and its target, then run nicer than the owner and tell it so."""
         try:
             self._open()
         except Exception as exc:  # noqa: BLE001 - telemetry must never take the run down
-            self.stats.errors.append(f"opening {self.target}: {exc}")
+            self._error(f"opening {self.target}: {exc}")
             self._rec = None
-        while True:
-            stopping = self._stop.wait(self.flush_interval_s)
-            try:
-                self._drain()
-            except Exception as exc:  # noqa: BLE001
-                if len(self.stats.errors) < 20:
-                    self.stats.errors.append(f"sending: {type(exc).__name__}: {exc}")
-            if stopping:
-                break
-        self._finish()
+        _set_niceness(self._base_nice + self.niceness)
+        self.report(ready=True)
 
+    def serve(self, fd: int, buf: bytearray, parent: int, term: threading.Event) -> None:
+        """Receive until the end frame (or end of file, or the parent gone, or SIGTERM); send every
+        ``flush_interval_s`` and what is left at the end (the caller then flushes and closes)."""
+        pending: list[bytes] = []  # records, unpickled only when they can be sent
+        next_send = time.monotonic() + self.flush_interval_s
+        end = False
+        while not end:
+            now = time.monotonic()
+            wait = min(0.5, max(0.0, next_send - now)) if pending else 0.5
+            eof = _read_into(fd, buf, wait)
+            for frame in _parse_frames(buf):
+                kind = frame[:1]
+                if kind == _F_DATA:
+                    try:
+                        records = marshal.loads(frame[1:])
+                        self.received += len(records)
+                        pending.extend(records)
+                    except Exception as exc:  # noqa: BLE001 - a bad frame costs its items, not the recording
+                        self._error(f"receiving: {type(exc).__name__}: {exc}")
+                elif kind == _F_END:
+                    end = True
+            if eof or term.is_set() or os.getppid() != parent:
+                end = True
+            now = time.monotonic()
+            if pending and (end or now >= next_send or len(pending) > _MAX_PENDING):
+                self._drain(pending)
+                pending = []
+                next_send = now + self.flush_interval_s
+                self.report()
+
+    # ----------------------------------------------------------------------------------------- the target
     def _open(self) -> None:
         import rerun as rr
 
@@ -534,37 +1078,45 @@ class RerunSink:
             self._connected = True
         return up
 
-    def _drain(self) -> None:
-        q = self._q
-        n = len(q)
-        if n > self.stats.max_queue_seen:
-            self.stats.max_queue_seen = n
-        if n == 0:
-            return
-        items = [q.popleft() for _ in range(n)]
+    def _drain(self, records: list[bytes]) -> None:
         if self._rec is None or not self._probe():
-            with self._drop_lock:
-                self.stats.dropped_unreachable += len(items)
+            self.stats.dropped_unreachable += len(records)
             return
         self.stats.flushes += 1
         t0 = time.perf_counter()
-        self._send(items)
+        try:
+            self._send(self._unpickle(records))
+        except Exception as exc:  # noqa: BLE001
+            self._error(f"sending: {type(exc).__name__}: {exc}")
         self.stats.busy_s += time.perf_counter() - t0
+
+    def _unpickle(self, records: list[bytes]) -> list[tuple[Any, ...]]:
+        try:
+            return [pickle.loads(r) for r in records]
+        except Exception:  # noqa: BLE001 - one by one: a record this process cannot load costs only itself
+            items = []
+            for r in records:
+                try:
+                    items.append(pickle.loads(r))
+                except Exception as exc:  # noqa: BLE001
+                    self._error(f"receiving: {type(exc).__name__}: {exc}")
+            return items
 
     def _finish(self) -> None:
         rec = self._rec
         if rec is None:
             return
+        left = max(1.0, (self.deadline or time.monotonic()) - time.monotonic() - 2.0)
         try:
             if self.target.mode == "save" or self.stats.viewer_reachable:
-                rec.flush(timeout_sec=max(1.0, self.close_timeout_s - 2.0))
+                rec.flush(timeout_sec=left)
         except Exception as exc:  # noqa: BLE001
-            self.stats.errors.append(f"flush: {exc}")
+            self._error(f"flush: {exc}")
         if self.target.mode == "save" or self.stats.viewer_reachable:
             try:
                 rec.disconnect()
             except Exception as exc:  # noqa: BLE001
-                self.stats.errors.append(f"disconnect: {exc}")
+                self._error(f"disconnect: {exc}")
 
     # ----------------------------------------------------------------------------------------- sending
     def _indexes(self, t: Array, wall: Array | None) -> list[Any]:
@@ -643,7 +1195,6 @@ class RerunSink:
             self._rec.send_record_batch(rb)
             self.stats.max_call_s = max(self.stats.max_call_s, time.perf_counter() - t0)
             self.stats.rows_sent += n
-            time.sleep(0)  # let the control loop have the GIL between batches
 
     def _send(self, items: list[tuple[Any, ...]]) -> None:
         scal: dict[str, tuple[list[float], list[float], list[Mapping[str, float]]]] = {}
@@ -741,7 +1292,6 @@ class RerunSink:
             cols = rr.Arrows2D.columns(origins=o, vectors=v).partition(lengths)
         self._rec.send_columns(entity, indexes=self._indexes(t, wall), columns=cols)
         self.stats.rows_sent += len(rows)
-        time.sleep(0)
 
 
 # ------------------------------------------------------------------------------------------- reading back

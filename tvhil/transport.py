@@ -19,6 +19,9 @@ sender) get the same behaviour from the port, which drops the echo of each frame
 
 from __future__ import annotations
 
+import select
+import socket
+import struct
 import time
 from collections import Counter, deque
 from collections.abc import Iterator, Mapping
@@ -170,8 +173,117 @@ def _open_writer(path: Path) -> MessageWriter:
         raise LogFormatError(f"{path}: cannot write CAN log: {_one_line(exc)}") from None
 
 
+#: SO_TIMESTAMPNS (Linux), as python-can's udp_multicast interface requests it
+_SO_TIMESTAMPNS: Final = 35
+_TIMESPEC: Final = struct.Struct("@ll")
+
+
+class _UdpFastPath:
+    """Port's hot path on python-can's ``udp_multicast`` bus: the same datagrams, without ``can.Message`` objects.
+
+    python-can sends one msgpack map per frame (``can.interfaces.udp_multicast.utils.pack_message``) and, per
+    received datagram, selects, unpacks it and builds a checked ``can.Message``. Here a frame is packed into the
+    byte-identical map straight from (identifier, data) and sent on the bus's own socket; received datagrams are
+    drained without a ``select`` while any are queued, and multicast loopback's copies of this port's own frames are
+    recognised by their bytes (each carries its send time stamp, so it is the exact datagram sent) and dropped
+    before anything is unpacked. Only plain classical data frames take this path; any other datagram (CAN FD,
+    remote, error frames, anything malformed) is handed to python-can's own unpacking and checks, as before.
+
+    :meth:`attach` returns None for any other bus (or another python-can version's internals), and
+    :class:`Port` then keeps python-can's path.
+    """
+
+    __slots__ = ("sock", "dest", "channel", "bufsize", "ancsize", "unpack_message", "packb", "unpackb", "own",
+                 "own_order")
+
+    def __init__(self, sock: socket.socket, dest: Any, channel: str | None, bufsize: int, unpack_message: Any,
+                 packb: Any, unpackb: Any) -> None:
+        self.sock = sock
+        self.dest = dest
+        self.channel = channel
+        self.bufsize = bufsize
+        self.ancsize = socket.CMSG_SPACE(_TIMESPEC.size)
+        self.unpack_message = unpack_message
+        self.packb = packb
+        self.unpackb = unpackb
+        #: datagrams sent whose loopback copy has not come back yet (bytes -> copies) and their order
+        self.own: dict[bytes, int] = {}
+        self.own_order: deque[bytes] = deque()
+
+    @classmethod
+    def attach(cls, bus: can.BusABC, channel: str | None) -> _UdpFastPath | None:
+        """The fast path for ``bus`` if it is python-can's UdpMulticastBus as this module knows it, else None."""
+        try:
+            import msgpack
+            from can.interfaces.udp_multicast import UdpMulticastBus
+            from can.interfaces.udp_multicast.utils import unpack_message
+        except ImportError:
+            return None
+        if type(bus) is not UdpMulticastBus or getattr(bus, "_filters", None):
+            return None
+        mc = getattr(bus, "_multicast", None)
+        sock = getattr(mc, "_socket", None)
+        dest = getattr(mc, "_send_destination", None)
+        if not isinstance(sock, socket.socket) or dest is None or not getattr(mc, "timestamp_nanosecond", False) \
+                or getattr(mc, "_last_send_timeout", None) is not None or sock.gettimeout() is not None:
+            return None
+        return cls(sock, dest, channel, int(getattr(mc, "max_buffer", 4096)), unpack_message, msgpack.packb,
+                   msgpack.unpackb)
+
+    def pack(self, arbitration_id: int, data: bytes, is_extended_id: bool, timestamp: float) -> bytes:
+        """The datagram python-can's ``pack_message`` makes of this frame (keys in its order)."""
+        blob: bytes = self.packb({
+            "timestamp": timestamp, "arbitration_id": arbitration_id, "is_extended_id": is_extended_id,
+            "is_remote_frame": False, "is_error_frame": False, "channel": self.channel, "dlc": len(data),
+            "data": data, "is_fd": False, "bitrate_switch": False, "error_state_indicator": False,
+        }, use_bin_type=True)
+        return blob
+
+    def sent(self, blob: bytes) -> None:
+        """Remember ``blob`` until its loopback copy comes back (at most :data:`MAX_PENDING_ECHOES`)."""
+        own = self.own
+        own[blob] = own.get(blob, 0) + 1
+        order = self.own_order
+        order.append(blob)
+        if len(order) > MAX_PENDING_ECHOES:
+            self.forget(order.popleft())
+
+    def forget(self, blob: bytes) -> None:
+        """One copy of ``blob`` is no longer expected."""
+        n = self.own.get(blob, 0) - 1
+        if n > 0:
+            self.own[blob] = n
+        else:
+            self.own.pop(blob, None)
+
+    def recv(self, timeout_s: float | None) -> tuple[bytes, float] | None:
+        """The next datagram and its kernel receive time stamp (s), waiting up to ``timeout_s``; None on timeout.
+        Raises OSError from the socket."""
+        sock = self.sock
+        while True:
+            try:
+                blob, anc, _flags, _addr = sock.recvmsg(self.bufsize, self.ancsize, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout_s is not None and timeout_s <= 0.0:
+                    return None
+                ready, _, _ = select.select([sock], [], [], timeout_s)
+                if not ready:
+                    return None
+                continue
+            ts = time.time()
+            for level, kind, cdata in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(cdata)
+                    ts = sec + nsec * 1.0e-9
+            return blob, ts
+
+
 class Port:
     """A CAN bus port: send and receive :class:`Frame` objects, count them, optionally log them.
+
+    On python-can's ``udp_multicast`` bus without a log, frames skip python-can's ``can.Message`` objects in both
+    directions (the same datagrams on the wire; see :class:`_UdpFastPath`): about a third of a frame's cost there,
+    and the multicast loopback copies of this port's own frames are dropped before they are unpacked.
 
     Reception uses ``bus.recv`` directly in the caller's thread, not a ``can.Notifier`` with a
     ``BufferedReader``: no extra thread, frames come out in exactly the order the interface queued them, and a
@@ -216,6 +328,9 @@ class Port:
         self._pending: deque[tuple[int, bool, bytes]] = deque()
         self._pending_count: Counter[tuple[int, bool, bytes]] = Counter()
         self._closed = False
+        # udp_multicast without a log: python-can's per-frame Message objects skipped (same datagrams, see
+        # _UdpFastPath); with a log every frame goes through can.Message for the writer anyway
+        self._fast = _UdpFastPath.attach(bus, channel) if self._writer is None else None
 
     @property
     def closed(self) -> bool:
@@ -242,6 +357,9 @@ class Port:
         if len(data) > 8 or not 0 <= arbitration_id <= (0x1FFFFFFF if is_extended_id else 0x7FF):
             raise BusError(f"CAN bus {self.description}: invalid frame ID 0x{arbitration_id:X} with "
                            f"{len(data)} bytes (classical CAN: 11/29-bit ID, at most 8 bytes)")
+        fast = self._fast
+        if fast is not None:
+            return self._send_fast(fast, arbitration_id, bytes(data), is_extended_id)
         msg = can.Message(
             timestamp=time.time(), arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
             is_rx=False, channel=self.channel, check=False,
@@ -260,6 +378,65 @@ class Port:
                 self._forget(self._pending.popleft())
         self._log(msg)
         return _to_frame(msg)
+
+    def _send_fast(self, fast: _UdpFastPath, arbitration_id: int, data: bytes, is_extended_id: bool) -> Frame:
+        ts = time.time()
+        blob = fast.pack(arbitration_id, data, is_extended_id, ts)
+        try:
+            if fast.sock.sendto(blob, fast.dest) < len(blob):
+                raise TimeoutError()
+        except OSError as exc:  # TimeoutError included, as python-can maps it
+            what = "CanTimeoutError" if isinstance(exc, TimeoutError) else "failed to send via socket"
+            raise BusError(f"CAN bus {self.description}: send 0x{arbitration_id:X} failed: {what}") from None
+        self.frames_sent[arbitration_id] += 1
+        if self._drop_echoes:
+            fast.sent(blob)
+        return Frame(ts, arbitration_id, data, is_extended_id, False, False, self.channel, False)
+
+    def _recv_fast(self, fast: _UdpFastPath, timeout_s: float | None) -> Frame | None:
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        own = fast.own
+        while True:
+            try:
+                got = fast.recv(timeout_s)
+            except OSError as exc:
+                raise BusError(f"CAN bus {self.description}: receive failed: Failed to wait for IP/UDP socket: "
+                               f"{_one_line(exc)}") from None
+            if got is None:
+                return None
+            blob, ts = got
+            if blob in own and self._drop_echoes:  # multicast loopback's copy of a frame this port sent
+                fast.forget(blob)
+                fast.own_order.remove(blob)
+                self.echoes_dropped += 1
+                if deadline is not None:
+                    timeout_s = max(0.0, deadline - time.monotonic())
+                continue
+            try:
+                d = fast.unpackb(blob, raw=False)
+                data = d["data"]
+                aid = d["arbitration_id"]
+                plain = (type(d) is dict and len(d) == 11 and type(data) is bytes and len(data) == d["dlc"] <= 8
+                         and type(aid) is int and not (d["is_fd"] or d["is_remote_frame"] or d["is_error_frame"]
+                                                       or d["bitrate_switch"] or d["error_state_indicator"])
+                         and 0 <= aid <= (0x1FFFFFFF if d["is_extended_id"] is True else 0x7FF)
+                         and d["is_extended_id"] in (True, False))
+            except Exception:
+                plain = False
+            if not plain:  # anything unusual: python-can's own unpacking and checks, as its recv does
+                try:
+                    msg = fast.unpack_message(blob, replace={"timestamp": ts}, check=True)
+                except Exception:
+                    raise BusError(f"CAN bus {self.description}: receive failed: could not unpack received "
+                                   "message") from None
+                if msg.is_error_frame:
+                    self.error_frames += 1
+                else:
+                    self.frames_received[msg.arbitration_id] += 1
+                return _to_frame(msg)
+            self.frames_received[aid] += 1
+            ch = d["channel"]
+            return Frame(ts, aid, data, d["is_extended_id"], False, False, None if ch is None else str(ch), True)
 
     def _forget(self, key: tuple[int, bool, bytes]) -> None:
         self._pending_count[key] -= 1
@@ -283,6 +460,9 @@ class Port:
         """
         if self._closed:
             raise BusError(f"CAN bus {self.description}: receive on a closed port")
+        fast = self._fast
+        if fast is not None:
+            return self._recv_fast(fast, timeout_s)
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             try:

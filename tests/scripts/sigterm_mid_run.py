@@ -20,7 +20,7 @@ tvc = subprocess.Popen(tvhil + ["run", *bus, "--log", str(out / "tvc.asc"), "--s
 car = subprocess.Popen(tvhil + ["sim", "sine-with-dwell", *bus, "--log", str(out / "car.log"),
                                 "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
                        stderr=open(out / "car.err", "wb"), stdout=subprocess.DEVNULL)
-time.sleep(3.0)
+time.sleep(4.0)
 car.send_signal(sig)
 car.wait(timeout=30)
 tvc.send_signal(sig)

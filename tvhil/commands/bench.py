@@ -1,8 +1,10 @@
 """``tvhil bench [--quick] [--json FILE]``: every benchmark in one run, each figure beside its baseline.
 
 Sections: the plant alone and a batch maneuver (simulated seconds per wall second), the controller step and the
-allocation QP against the exact 2-variable solution, and the codec against cantools. Timing targets live here, not
-in the tests.
+allocation QP against the exact 2-variable solution, and the codec against cantools; the closed loop over the bus
+(``link``: lockstep simulated s per wall s, batch vs one process vs two processes; ``realtime``: 100 Hz and 1 kHz
+between two processes, latency, misses, CPU; both in :mod:`sim.bench_link`). Timing targets live here, not in the
+tests.
 """
 
 from __future__ import annotations
@@ -20,25 +22,29 @@ def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil bench``."""
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, figures noisier)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
-    parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec")
+    parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec, link, realtime, telemetry, replay, sweep")
     parser.set_defaults(func=run)
 
 
 def bench_plant(quick: bool) -> dict[str, Any]:
-    """Plant alone (no recording) and a recorded 10 s sine with dwell at 1 kHz, simulated s per wall s."""
+    """Plant alone (no recording; best and median of repeated runs) and a recorded sine with dwell at 1 kHz,
+    simulated s per wall s."""
     from sim.batch import simulate
     from sim.plant import Environment, Plant
     from tvhil.params import load_vehicle
 
     p = load_vehicle()
-    plant = Plant(p, 0.001)
-    st = plant.initial_state(22.2)
-    env = Environment()
     n = 3000 if quick else 20000
-    t0 = time.perf_counter()
-    for k in range(n):
-        plant.step(st, 0.02 if k % 2000 < 1000 else -0.02, 300.0, 320.0, env)
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(3 if quick else 7):  # repeated: this machine's other load only slows a run down
+        plant = Plant(p, 0.001)
+        st = plant.initial_state(22.2)
+        env = Environment()
+        t0 = time.perf_counter()
+        for k in range(n):
+            plant.step(st, 0.02 if k % 2000 < 1000 else -0.02, 300.0, 320.0, env)
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
     plant_rt = n * 0.001 / wall
     t0 = time.perf_counter()
     res = simulate(p, "sine-with-dwell", 80 / 3.6)
@@ -46,6 +52,7 @@ def bench_plant(quick: bool) -> dict[str, Any]:
     sim_s = res.maneuver.duration_s
     return {
         "plant_alone_x_realtime": plant_rt,
+        "plant_alone_x_realtime_median": n * 0.001 / sorted(walls)[len(walls) // 2],
         "plant_step_us": wall / n * 1e6,
         "batch_sine_with_dwell_sim_s": sim_s,
         "batch_sine_with_dwell_wall_s": sim_wall,
@@ -77,9 +84,12 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     then Rerun saving to a temporary .rrd, streaming to a headless viewer spawned here (stopped afterwards), and
     connecting to a port where nothing listens. Figures per configuration: controller step time p99 and cycle
     p99 (the round-trip latency sensor frame out -> command in, which holds the controller's whole cycle
-    including its logging), the best of ``reps`` interleaved runs (this machine's other load only adds), in
-    lockstep (as fast as it goes: the harshest case for the logging thread) and, in the full run, in real time
-    at 100 Hz; also the cost of one ``scalars`` call. Target: p99 within +10 % of the NullSink's."""
+    including its logging), as the best of ``reps`` interleaved runs (this machine's other load only adds) and
+    pooled over all of them (every cycle of every run: steadier on a shared machine), in lockstep (as fast as it
+    goes: the harshest case for the logging) and, in the full run, in real time at 100 Hz; also the cost of one
+    ``scalars`` call, the CPU time of Rerun's logging process, and the load average before and after. A
+    RerunSink is built before the run (its constructor waits until its logging process is ready, as in every
+    command), so the figures are the loop with the logging running. Target: p99 within +10 % of the NullSink's."""
     import socket
     import subprocess
     import tempfile
@@ -93,6 +103,7 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     from tvhil.telemetry import RerunSink, RerunTarget, spawn_viewer
 
     p = load_vehicle()
+    load_before = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="tvhil-bench-"))
     with socket.socket() as s:  # a free local port: nothing listens there once closed
         s.bind(("127.0.0.1", 0))
@@ -111,13 +122,18 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
         st = percentiles(link.controller.report.step_time_us)
         lat = percentiles(link.vehicle.report.latency_s, 1e6)
         out: dict[str, Any] = {"step_p99_us": st["p99"], "cycle_p99_us": lat["p99"], "cycle_p50_us": lat["p50"],
-                               "close_s": close_s}
+                               "close_s": close_s, "steps_us": list(link.controller.report.step_time_us),
+                               "cycles_us": [x * 1e6 for x in link.vehicle.report.latency_s]}
         summary = getattr(sink, "summary", None)
         if summary is not None:
             sm = summary()
             out.update(rows_sent=sm["rows_sent"], dropped=sm["dropped"], thread_busy_s=sm["thread_busy_s"],
-                       longest_rerun_call_ms=sm["longest_rerun_call_ms"])
+                       longest_rerun_call_ms=sm["longest_rerun_call_ms"], logger_cpu_s=sm.get("logger_cpu_s"))
         return out
+
+    def pooled(rs: list[dict[str, Any]], key: str) -> float:
+        """p99 over every sample of every run."""
+        return float(percentiles([x for r in rs for x in r[key]])["p99"])
 
     configs: dict[str, Callable[[], TelemetrySink]] = {
         "null": NullSink,
@@ -138,6 +154,8 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
                     runs[name].append(one(make, lockstep, duration))
             base_cycle = min(r["cycle_p99_us"] for r in runs["null"])
             base_step = min(r["step_p99_us"] for r in runs["null"])
+            base_cycle_pooled = pooled(runs["null"], "cycles_us")
+            base_step_pooled = pooled(runs["null"], "steps_us")
             section: dict[str, Any] = {}
             for name, rs in runs.items():
                 row: dict[str, Any] = {
@@ -148,11 +166,17 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
                 }
                 row["step_p99_vs_null_pct"] = (row["step_p99_us"] / base_step - 1.0) * 100.0
                 row["cycle_p99_vs_null_pct"] = (row["cycle_p99_us"] / base_cycle - 1.0) * 100.0
+                row["step_p99_pooled_us"] = pooled(rs, "steps_us")
+                row["cycle_p99_pooled_us"] = pooled(rs, "cycles_us")
+                row["step_p99_pooled_vs_null_pct"] = (row["step_p99_pooled_us"] / base_step_pooled - 1.0) * 100.0
+                row["cycle_p99_pooled_vs_null_pct"] = (row["cycle_p99_pooled_us"] / base_cycle_pooled - 1.0) * 100.0
                 if "dropped" in rs[0]:
                     row["rows_sent"] = rs[0]["rows_sent"]
-                    row["dropped"] = rs[0]["dropped"]
+                    row["dropped"] = max(r["dropped"] for r in rs)
                     row["logging_thread_busy_s"] = min(r["thread_busy_s"] for r in rs)
                     row["longest_rerun_call_ms"] = max(r["longest_rerun_call_ms"] for r in rs)
+                    if rs[0].get("logger_cpu_s") is not None:
+                        row["logging_process_cpu_s"] = min(r["logger_cpu_s"] for r in rs)
                 section[name] = row
             result[mode] = section
     finally:
@@ -171,8 +195,23 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     result["scalars_call_25_signals_us"] = (time.perf_counter() - t0) / n * 1e6
     sink.close()
     result["headless_viewer"] = "spawned (and stopped)" if viewer else "could not be started (skipped)"
+    result["load_avg_1m_before_after"] = f"{load_before[0]:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     result["target"] = "step and cycle p99 with Rerun on < +10 % vs NullSink; a missing viewer never blocks (issue 6)"
     return result
+
+
+def _link_section(quick: bool) -> dict[str, Any]:
+    """Lockstep over the bus (issue 10): simulated s per wall s, batch (no bus) vs one process vs two processes."""
+    from sim.bench_link import bench_link_section
+
+    return bench_link_section(quick)
+
+
+def _realtime_section(quick: bool) -> dict[str, Any]:
+    """Real-time loops at 100 Hz and 1 kHz between two processes (issue 10): latency, misses, CPU."""
+    from sim.bench_link import bench_realtime_section
+
+    return bench_realtime_section(quick)
 
 
 def _replay_section(quick: bool) -> dict[str, Any]:
@@ -194,10 +233,23 @@ SECTIONS: dict[str, Callable[[bool], dict[str, Any]]] = {
     "controller": _controller_section,
     "mpc": _mpc_section,
     "codec": _codec_section,
+    "link": _link_section,
+    "realtime": _realtime_section,
     "telemetry": bench_telemetry,
     "replay": _replay_section,
     "sweep": _sweep_section,
 }
+
+
+def _cpu_model() -> str:
+    """The CPU model from /proc/cpuinfo (platform.processor() elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def _fmt(v: Any) -> str:
@@ -215,8 +267,12 @@ def run(args: argparse.Namespace) -> int:
         if n not in SECTIONS:
             raise UsageError(f"unknown section {n!r}; known: {', '.join(SECTIONS)}")
     results: dict[str, Any] = {
-        "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "machine": {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
+                    "platform": platform.platform(), "load_average": list(os.getloadavg())},
     }
+    m = results["machine"]
+    print(f"== machine: {m['cpu_count']} x {m['cpu_model']}, Python {m['python']}, {m['platform']}, "
+          f"load average {' '.join(f'{x:.2f}' for x in m['load_average'])}")
     for name in names:
         try:
             results[name] = SECTIONS[name](args.quick)

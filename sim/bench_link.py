@@ -1,0 +1,317 @@
+"""Benchmarks of the closed loop over the bus (``tvhil bench`` sections ``link`` and ``realtime``).
+
+* **Lockstep** (simulated seconds per wall second, sine with dwell at 80 km/h, LQR, 100 Hz control, 1 kHz plant):
+  the batch simulation (the controller called directly, no bus: the ceiling) as the baseline; both nodes in one
+  process on python-can's ``virtual`` bus (:func:`sim.link.run_in_process`); both nodes as two OS processes over
+  ``udp_multicast`` (``tvhil demo --interface udp_multicast``).
+* **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``): round-trip latency (sensor
+  frames out -> the matching command in, measured by the car) p50/p99/max, deadline misses (the car's ``misses``:
+  no matching command within one period), CPU per process (from the node summaries). Baseline: the bare transport's
+  round trip, one frame each way between two processes through :class:`tvhil.transport.Port` (:func:`ping_pong`).
+
+Two-process runs happen only inside a private network namespace holding only loopback (``unshare --net``, lo up
+with multicast and a 224.0.0.0/4 route; as ``tests/netns.py``), never in the host's: multicast never leaves the
+machine. That needs root; without it those figures are skipped with the reason. Where the kernel allows it, the
+real-time runs are repeated under ``SCHED_FIFO`` (``chrt -f``; both processes inherit it): what a HIL bench on a
+machine shared with other work should use.
+
+Figures are best-of or median-of repeats as named; the machine's load average is recorded beside them (other load
+only adds latency and removes throughput). No figure is asserted anywhere: targets are printed beside them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+#: the namespace set-up of ``tests/netns.py``: loopback up, multicast on, the multicast route on lo
+NETNS_SETUP = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
+               "exec \"$@\"")
+#: SCHED_FIFO priority of the real-time runs under ``chrt`` (below the kernel's threaded IRQs at 50)
+RT_PRIORITY = 20
+
+TARGETS = {
+    "lockstep_two_processes_x_realtime": ">= 20 (100 Hz control, 1 kHz plant)",
+    "realtime_100hz": "no misses",
+    "realtime_1khz": "misses < 0.1 %, round trip p99 < 1 ms, for 60 s",
+}
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages (empty where unknown)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def netns_unavailable() -> str | None:
+    """None when private network namespaces work here, else why not."""
+    if os.name != "posix" or os.geteuid() != 0:
+        return "needs root for unshare --net"
+    if not shutil.which("unshare") or not shutil.which("ip"):
+        return "unshare or ip (iproute2) not installed"
+    probe = subprocess.run(["unshare", "--net", "sh", "-c", NETNS_SETUP, "sh", "true"], capture_output=True,
+                           text=True, check=False)
+    if probe.returncode != 0:
+        return f"unshare --net failed: {probe.stderr.strip()}"
+    return None
+
+
+def fifo_unavailable() -> str | None:
+    """None when ``chrt -f`` can run a process under SCHED_FIFO here, else why not."""
+    if not shutil.which("chrt"):
+        return "chrt (util-linux) not installed"
+    probe = subprocess.run(["chrt", "-f", str(RT_PRIORITY), "true"], capture_output=True, text=True, check=False)
+    if probe.returncode != 0:
+        return f"chrt -f failed: {probe.stderr.strip()}"
+    return None
+
+
+def in_netns(args: list[str], *, fifo: bool = False, timeout_s: float = 600.0) -> subprocess.CompletedProcess[str]:
+    """Run ``args`` in a fresh loopback-only network namespace (under SCHED_FIFO with ``fifo``)."""
+    cmd = (["chrt", "-f", str(RT_PRIORITY)] if fifo else []) + args
+    return subprocess.run(["unshare", "--net", "sh", "-c", NETNS_SETUP, "sh", *cmd], capture_output=True, text=True,
+                          timeout=timeout_s, check=False)
+
+
+def tvhil_cmd(*args: str) -> list[str]:
+    """The command line of ``tvhil ARGS`` with this interpreter."""
+    return [sys.executable, "-m", "tvhil.cli", *args]
+
+
+# ----------------------------------------------------------------------------------------------- lockstep
+def lockstep_batch(duration_s: float, reps: int) -> dict[str, Any]:
+    """The batch simulation (controller called directly, no bus, trace recorded): simulated s per wall s."""
+    from sim.batch import simulate
+    from sim.scenario import Scenario
+    from tvhil.commands.common import make_controller
+    from tvhil.params import load_vehicle
+
+    p = load_vehicle()
+    rates = []
+    for _ in range(reps):
+        sc = Scenario.from_options(p, "sine-with-dwell", 80.0, duration_s=duration_s)
+        ctl = make_controller("lqr", p, mu=1.0)
+        t0 = time.perf_counter()
+        simulate(p, sc.maneuver, sc.speed_mps, ctl, sc.mu, sc.grade, sc.wind)
+        rates.append(duration_s / (time.perf_counter() - t0))
+    return {"x_realtime_best": max(rates), "x_realtime_median": statistics.median(rates), "runs": reps}
+
+
+def lockstep_in_process(duration_s: float, reps: int) -> dict[str, Any]:
+    """Both nodes in one process on the virtual bus (two threads), lockstep: the car's simulated s per wall s."""
+    from sim.link import run_in_process
+    from sim.scenario import Scenario
+    from tvhil.commands.common import make_controller
+    from tvhil.params import load_vehicle
+
+    p = load_vehicle()
+    rates, cpu, lat50 = [], [], []
+    for _ in range(reps):
+        sc = Scenario.from_options(p, "sine-with-dwell", 80.0, duration_s=duration_s)
+        c0 = time.process_time()
+        link = run_in_process(sc, make_controller("lqr", p, mu=1.0))
+        cpu.append(time.process_time() - c0)
+        s = link.vehicle.summary()
+        rates.append(float(s["sim_s_per_wall_s"]))
+        lat50.append(float(s["latency"]["p50_us"]))
+    return {"x_realtime_best": max(rates), "x_realtime_median": statistics.median(rates),
+            "cpu_s_per_sim_s_median": statistics.median(cpu) / duration_s,
+            "round_trip_p50_us_median": statistics.median(lat50), "runs": reps}
+
+
+def demo_two_processes(args: list[str], *, fifo: bool = False, timeout_s: float = 600.0) -> dict[str, Any]:
+    """``tvhil demo ARGS --interface udp_multicast`` in a private namespace; the JSON summary (vehicle, controller)."""
+    with tempfile.TemporaryDirectory(prefix="tvhil-bench-") as tmp:
+        out = Path(tmp) / "summary.json"
+        proc = in_netns(tvhil_cmd("demo", *args, "--interface", "udp_multicast", "--channel", "239.74.10.1",
+                                  "--summary-json", str(out)), fifo=fifo, timeout_s=timeout_s)
+        if proc.returncode != 0:
+            raise RuntimeError(f"tvhil demo failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+        summary: dict[str, Any] = json.loads(out.read_text())
+    return summary
+
+
+def _node_cpu(summary: dict[str, Any]) -> dict[str, float]:
+    """CPU figures of both processes: the car's run loop, the controller's run loop (whole process if older)."""
+    v, c = summary["vehicle"], summary["controller"]
+    wall = float(v["run_wall_s"])
+    out = {"car_run_cpu_s": float(v["run_cpu_s"]), "car_cpu_pct": 100.0 * float(v["run_cpu_s"]) / wall}
+    if "run_cpu_s" in c:
+        out["controller_run_cpu_s"] = float(c["run_cpu_s"])
+        out["controller_cpu_pct"] = 100.0 * float(c["run_cpu_s"]) / max(float(c["run_wall_s"]), 1e-9)
+    else:  # process CPU including start-up, over the car's run
+        out["controller_process_cpu_s"] = float(c["cpu_s"])
+    return out
+
+
+def lockstep_two_processes(duration_s: float, reps: int, *, fifo: bool = False) -> dict[str, Any]:
+    """Lockstep between two processes over udp_multicast: the car's simulated s per wall s (median and best)."""
+    rates, lat50, cpus = [], [], []
+    for _ in range(reps):
+        s = demo_two_processes(["sine-with-dwell", "--duration", f"{duration_s:g}", "--lockstep"], fifo=fifo)
+        v = s["vehicle"]
+        rates.append(float(v["sim_s_per_wall_s"]))
+        lat50.append(float(v["latency"]["p50_us"]))
+        cpus.append(_node_cpu(s))
+    return {"x_realtime_best": max(rates), "x_realtime_median": statistics.median(rates),
+            "round_trip_p50_us_median": statistics.median(lat50),
+            **{f"{k}_median": statistics.median(c[k] for c in cpus) for k in cpus[0]}, "runs": reps}
+
+
+# ---------------------------------------------------------------------------------------------- real time
+def realtime_two_processes(period_s: float, duration_s: float, *, fifo: bool = False) -> dict[str, Any]:
+    """A real-time run between two processes: latency, misses and CPU from the node summaries."""
+    s = demo_two_processes(["sine-with-dwell", "--duration", f"{duration_s:g}", "--realtime",
+                            "--period", f"{period_s:g}"], fifo=fifo, timeout_s=duration_s * 3 + 120)
+    v, c = s["vehicle"], s["controller"]
+    lat = v["latency"]
+    cycles = int(v["cycles"])
+    misses = int(v["misses"])
+    return {
+        "cycles": cycles, "misses": misses, "misses_pct": 100.0 * misses / max(cycles, 1),
+        "round_trip_p50_us": lat["p50_us"], "round_trip_p99_us": lat["p99_us"], "round_trip_max_us": lat["max_us"],
+        "fallback_events": int(v["fallback_events"]), "controller_degraded_events": int(c["degraded_events"]),
+        "controller_step_p99_us": float(c["step_time"]["p99"]), **_node_cpu(s),
+    }
+
+
+def ping_pong(channel: str, n: int, period_s: float) -> dict[str, float]:
+    """Round trip of one 8-byte frame to an echo process and back over udp_multicast through :class:`Port`,
+    ``n`` times every ``period_s`` (call inside a private namespace). Microseconds."""
+    from tvhil.stats import percentiles
+    from tvhil.transport import BusConfig, open_bus
+
+    echo = subprocess.Popen([sys.executable, "-m", "sim.bench_link", "echo", channel], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert echo.stdout is not None
+        echo.stdout.readline()  # "ready": its socket has joined the group
+        port = open_bus(BusConfig("udp_multicast", channel))
+        try:
+            samples: list[float] = []
+            lost = 0
+            for k in range(n + 50):
+                t0 = time.perf_counter()
+                port.send(0x123, k.to_bytes(8, "little"))
+                frame = port.recv(0.1)
+                while frame is not None and frame.arbitration_id != 0x124:
+                    frame = port.recv(0.1)
+                dt = time.perf_counter() - t0
+                if frame is None:
+                    lost += 1
+                elif k >= 50:  # warm-up
+                    samples.append(dt)
+                left = period_s - (time.perf_counter() - t0)
+                if left > 0:
+                    time.sleep(left)
+            port.send(0x7FF, b"")  # tells the echo process to stop
+        finally:
+            port.close()
+        echo.wait(timeout=10)
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+    pc = percentiles(samples, 1e6)
+    return {"p50_us": pc["p50"], "p99_us": pc["p99"], "max_us": pc["max"], "n": float(len(samples)),
+            "lost": float(lost)}
+
+
+def _echo(channel: str) -> None:
+    """Answer every 0x123 frame with 0x124 (same data) until a 0x7FF frame arrives."""
+    from tvhil.transport import BusConfig, open_bus
+
+    port = open_bus(BusConfig("udp_multicast", channel))
+    print("ready", flush=True)
+    try:
+        while True:
+            frame = port.recv(5.0)
+            if frame is None or frame.arbitration_id == 0x7FF:
+                return
+            if frame.arbitration_id == 0x123:
+                port.send(0x124, frame.data)
+    finally:
+        port.close()
+
+
+def transport_round_trip(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
+    """:func:`ping_pong` run inside a private namespace (two processes: this module's ``pingpong`` and ``echo``)."""
+    proc = in_netns([sys.executable, "-m", "sim.bench_link", "pingpong", "239.74.10.2", str(n), f"{period_s:g}"],
+                    fifo=fifo, timeout_s=n * period_s * 3 + 60)
+    if proc.returncode != 0:
+        raise RuntimeError(f"ping-pong failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+    result: dict[str, float] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
+# ------------------------------------------------------------------------------------------ bench sections
+def bench_link_section(quick: bool) -> dict[str, Any]:
+    """``tvhil bench`` section ``link``: lockstep simulated s per wall s, batch vs in process vs two processes."""
+    duration = 5.0 if quick else 10.0
+    reps = 2 if quick else 5
+    out: dict[str, Any] = {"load_average_before": load_average(), "maneuver": f"sine-with-dwell {duration:g} s, lqr"}
+    out["batch_no_bus"] = lockstep_batch(duration, reps)
+    out["in_process_virtual_bus"] = lockstep_in_process(duration, reps)
+    why = netns_unavailable()
+    if why is None:
+        out["two_processes_udp_multicast"] = lockstep_two_processes(duration, reps)
+        fifo_why = fifo_unavailable()
+        if fifo_why is None:
+            out["two_processes_udp_multicast_sched_fifo"] = lockstep_two_processes(duration, reps, fifo=True)
+        else:
+            out["two_processes_udp_multicast_sched_fifo"] = {"skipped": fifo_why}
+    else:
+        out["two_processes_udp_multicast"] = {"skipped": why}
+    out["load_average_after"] = load_average()
+    out["target"] = f"two processes {TARGETS['lockstep_two_processes_x_realtime']}"
+    return out
+
+
+def bench_realtime_section(quick: bool) -> dict[str, Any]:
+    """``tvhil bench`` section ``realtime``: 100 Hz and 1 kHz real-time loops between two processes."""
+    why = netns_unavailable()
+    if why is not None:
+        return {"skipped": why}
+    duration_100 = 5.0 if quick else 60.0
+    duration_1k = 5.0 if quick else 60.0
+    out: dict[str, Any] = {"load_average_before": load_average()}
+    variants = [("normal", False)]
+    fifo_why = fifo_unavailable()
+    if fifo_why is None:
+        variants.append(("sched_fifo", True))
+    else:
+        out["sched_fifo"] = {"skipped": fifo_why}
+    for name, fifo in variants:
+        sec: dict[str, Any] = {}
+        sec["transport_round_trip_1khz"] = transport_round_trip(0.001, 1000 if quick else 5000, fifo=fifo)
+        sec["loop_100hz"] = realtime_two_processes(0.01, duration_100, fifo=fifo)
+        sec["loop_1khz"] = realtime_two_processes(0.001, duration_1k, fifo=fifo)
+        out[name] = sec
+    out["load_average_after"] = load_average()
+    out["target"] = f"100 Hz: {TARGETS['realtime_100hz']}; 1 kHz: {TARGETS['realtime_1khz']}"
+    return out
+
+
+def main(argv: list[str]) -> int:
+    """``python -m sim.bench_link pingpong CHANNEL N PERIOD_S`` | ``echo CHANNEL`` (inside a private namespace)."""
+    if argv[:1] == ["echo"] and len(argv) == 2:
+        _echo(argv[1])
+        return 0
+    if argv[:1] == ["pingpong"] and len(argv) == 4:
+        print(json.dumps(ping_pong(argv[1], int(argv[2]), float(argv[3]))))
+        return 0
+    print("usage: python -m sim.bench_link pingpong CHANNEL N PERIOD_S | echo CHANNEL", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
