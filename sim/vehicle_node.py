@@ -12,8 +12,9 @@ between, the last valid command is held. Every rejected frame, fallback cycle an
 Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
 :class:`~tvhil.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
 what is applied. ``lockstep`` advances only after the command that echoes the latest VEH_IMU counter arrives (or after
-``command_timeout_s``, counted as a miss; after a miss only ``dead_timeout_s`` until the controller answers
-again, and ``status_grace_s`` after the controller's status frame of the cycle when its command does not follow); with a deterministic controller the run is bit-identical from run to
+``command_timeout_s``, counted as a miss; once the inverters have fallen back only ``dead_timeout_s`` until the
+controller answers again, and ``status_grace_s`` after the controller's status frame of the cycle when its command
+does not follow); with a deterministic controller the run is bit-identical from run to
 run. Real time paces cycles by the wall clock; sensors go out on schedule whatever the controller does, and a
 matching command later than one period is a deadline miss; once the cycle's command is in, the plant advances at
 once and the node sleeps to the next period (frames that come after it are read in the next cycle). A lockstep
@@ -98,7 +99,7 @@ class VehicleNode:
         fallback_after_cycles: int = 3,
         command_timeout_s: float = 2.0,
         dead_timeout_s: float = 0.02,
-        status_grace_s: float = 0.02,
+        status_grace_s: float = 0.25,
         spin_s: float | None = None,
         start_timeout_s: float = 15.0,
     ) -> None:
@@ -293,9 +294,10 @@ class VehicleNode:
         if self.lockstep:
             collect_young(self._cycle)  # while the controller works on the frames just sent
         if self.lockstep:
-            # a live controller gets the long timeout; after a miss (dead or cut off) only the short one, until
-            # it answers again, so a lockstep run without a controller still moves at full speed
-            wait = self.command_timeout_s if self._missing == 0 else self.dead_timeout_s
+            # a live controller gets the long timeout; once the inverters have fallen back (the controller is dead
+            # or cut off) only the short one, until it answers again, so a lockstep run without a controller still
+            # moves at full speed while a slow one (an emulated CPU, a loaded machine) is waited for
+            wait = self.command_timeout_s if self._missing < self.fallback_after else self.dead_timeout_s
         else:  # the window closes when the next period starts
             wait = self._t0 + (self._cycle + 1) * self.period_s - self.clock.now()
         cmd = self._collect(echo, t_sent + wait, t_sent)

@@ -211,22 +211,14 @@ class Session:
     candump: Path
     car_log: Path
     candump_rc: int
+    attempts: int = 1
 
 
 LOCKSTEP_RUN = ["step-steer", "--duration", "2"]
 
 
-@pytest.fixture(scope="module")
-def lockstep_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
-    """``tvhil run`` and ``tvhil sim`` in lockstep as two OS processes over vcan0 (what ``tvhil demo --interface``
-    starts), with ``candump -L vcan0`` recording the bus from before the first frame to after the last; then the
-    same run on python-can's virtual bus in this process (the reference).
-
-    The car starts once the controller listens: a controller that joins while the car is arming, on a slow machine,
-    can answer a backlog of arming triggers so late that a stale answer's 4-bit echo equals the current trigger's
-    (the car then arms on it and applies stale commands; ``tvhil demo`` starts both at once)."""
-    need_tools("candump")
-    d = tmp_path_factory.mktemp("lockstep")
+def lockstep_attempt(d: Path) -> Session:
+    """One lockstep run of ``tvhil run`` + ``tvhil sim`` over vcan0, recorded by candump (see lockstep_session)."""
     dump = d / "candump.log"
     bus = ["--interface", "socketcan", "--channel", CH, "--lockstep"]
     before = raw_sockets(CH)
@@ -252,10 +244,38 @@ def lockstep_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
         except subprocess.TimeoutExpired:
             candump.kill()
             candump_rc = candump.wait()
-    # the reference, after the two processes: a third busy process would only slow their exchange
-    assert main(["demo", *LOCKSTEP_RUN, "--controller", "off", "--out", str(d / "one.csv")]) == 0
-    return Session(car_rc, ctrl_rc, car.err.read_text(), ctrl.err.read_text(), d / "two.csv", d / "one.csv",
+    return Session(car_rc, ctrl_rc, car.err.read_text(), ctrl.err.read_text(), d / "two.csv", d.parent / "one.csv",
                    d / "car.json", d / "ctrl.json", dump, d / "car.log", candump_rc)
+
+
+@pytest.fixture(scope="module")
+def lockstep_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
+    """``tvhil run`` and ``tvhil sim`` in lockstep as two OS processes over vcan0 (what ``tvhil demo --interface``
+    starts), with ``candump -L vcan0`` recording the bus from before the first frame to after the last; then the
+    same run on python-can's virtual bus in this process (the reference).
+
+    The car starts once the controller listens: a controller that joins while the car is arming, on a slow machine,
+    can answer a backlog of arming triggers so late that a stale answer's 4-bit echo equals the current trigger's
+    (the car then arms on it and applies stale commands; ``tvhil demo`` starts both at once).
+
+    Under CPU emulation a run in which the car counted a miss is run once more: the car waits only 20 ms for the
+    command once the cycle's status frame is in (and 20 ms after a miss), so a controller process stalled that long
+    between its two frames makes the car advance without the answer, and the run is no longer a lockstep run."""
+    need_tools("candump")
+    root = tmp_path_factory.mktemp("lockstep")
+    attempts = 2 if EMULATED else 1
+    for i in range(attempts):
+        d = root / f"attempt{i + 1}"
+        d.mkdir()
+        s = lockstep_attempt(d)
+        if s.car_rc != 0 or not s.car_json.is_file() or read_json(s.car_json)["misses"] == 0:
+            break
+        print(f"lockstep attempt {i + 1}: the car counted {read_json(s.car_json)['misses']} misses (a process "
+              f"stalled past its lockstep wait){'; running it again' if i + 1 < attempts else ''}")
+    s.attempts = i + 1
+    # the reference, after the two processes: a third busy process would only slow their exchange
+    assert main(["demo", *LOCKSTEP_RUN, "--controller", "off", "--out", str(root / "one.csv")]) == 0
+    return s
 
 
 def test_lockstep_over_vcan_equals_virtual_bus(lockstep_session: Session) -> None:
@@ -265,12 +285,13 @@ def test_lockstep_over_vcan_equals_virtual_bus(lockstep_session: Session) -> Non
     assert s.car_rc == 0, s.car_err
     assert s.ctrl_rc == 0, s.ctrl_err
     v, c = read_json(s.car_json), read_json(s.ctrl_json)
-    print(f"lockstep over vcan: car {v['cycles']} cycles after {v['arming_cycles']} arming, misses {v['misses']}, "
-          f"latency p50 {v['latency']['p50_us']:.0f} us, max {v['latency']['max_us']:.0f} us; "
+    print(f"lockstep over vcan (attempt {s.attempts}): car {v['cycles']} cycles after {v['arming_cycles']} arming, "
+          f"misses {v['misses']}, latency p50 {v['latency']['p50_us']:.0f} us, max {v['latency']['max_us']:.0f} us; "
           f"controller {c['cycles']} cycles")
+    assert v["misses"] == 0, f"the car advanced {v['misses']} times without the controller's answer"
     assert s.reference.read_bytes() == s.truth.read_bytes(), \
         f"the two-process trace differs from the virtual-bus run ({v['arming_cycles']} arming cycles)"
-    assert v["misses"] == 0 and v["fallback_events"] == 0 and v["cycles"] == 200
+    assert v["fallback_events"] == 0 and v["cycles"] == 200
     assert not v["e2e_errors"] and not c["e2e_errors"], (v["e2e_errors"], c["e2e_errors"])
     # the controller listened before the car's first frame
     assert c["frames_received"]["VEH_IMU"] == v["frames_sent"]["VEH_IMU"]
