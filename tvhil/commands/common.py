@@ -6,7 +6,7 @@ import argparse
 import math
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 from typing import TYPE_CHECKING
 
 from tvhil.control.base import Controller, EqualSplit
@@ -213,3 +213,25 @@ def close_telemetry(sink: object) -> dict[str, object] | None:
     if out.get("dropped"):
         print(f"tvhil: telemetry: {sink.summary_line()}", file=sys.stderr)  # type: ignore[attr-defined]
     return out
+
+
+def serve_until_stopped(node: Any, port: Any, sink: Any, args: argparse.Namespace, stop: threading.Event) -> dict[str, Any]:
+    """Run a controller node until SIGINT/SIGTERM or ``--duration``; close the port and the telemetry (flushing
+    both), write ``--summary-json``; returns the node's summary."""
+    import time
+
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+
+    def should_stop() -> bool:
+        return stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
+
+    try:
+        node.run(should_stop)
+    finally:
+        port.close()
+        telemetry = close_telemetry(sink)
+    summary: dict[str, Any] = node.summary()
+    if telemetry is not None:
+        summary["telemetry"] = telemetry
+    write_json(args.summary_json, summary)
+    return summary

@@ -9,9 +9,9 @@ import argparse
 import json
 
 from tvhil.commands.common import (
+    serve_until_stopped,
     add_bus_options,
     add_rerun_options,
-    close_telemetry,
     telemetry_sink_from,
     add_fault_options,
     fault_plan_from,
@@ -24,7 +24,6 @@ from tvhil.commands.common import (
     non_negative,
     stop_on_signals,
     vehicle_from,
-    write_json,
 )
 
 
@@ -50,8 +49,6 @@ def run(args: argparse.Namespace) -> int:
         from tvhil.commands.run_mapped import run_mapped
 
         return run_mapped(args)
-    import time
-
     from tvhil.clock import LogicalClock, WallClock
     from tvhil.codec import Codec
     from tvhil.controller_node import ControllerNode, NodeConfig
@@ -70,19 +67,6 @@ def run(args: argparse.Namespace) -> int:
     sink = telemetry_sink_from(args, wall_time=not args.lockstep)
     node = ControllerNode(wrap_faults(port, plan, codec, clock, args.period), codec, controller, params, clock,
                           sink=sink, config=cfg)
-    t_end = None if args.duration is None else time.monotonic() + args.duration
-
-    def should_stop() -> bool:
-        return stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
-
-    try:
-        node.run(should_stop)
-    finally:
-        port.close()
-        telemetry = close_telemetry(sink)
-    summary = node.summary()
-    if telemetry is not None:
-        summary["telemetry"] = telemetry
-    write_json(args.summary_json, summary)
+    summary = serve_until_stopped(node, port, sink, args, stop)
     print(json.dumps({k: summary[k] for k in ("cycles", "degraded_events", "step_time")}))
     return 0

@@ -14,13 +14,12 @@ import json
 from pathlib import Path
 
 from tvhil.commands.common import (
+    serve_until_stopped,
     bus_config_from,
-    close_telemetry,
     make_controller,
     stop_on_signals,
     telemetry_sink_from,
     vehicle_from,
-    write_json,
 )
 from tvhil.errors import UsageError
 
@@ -35,8 +34,6 @@ def add_map_options(parser: argparse.ArgumentParser) -> None:
 
 def run_mapped(args: argparse.Namespace) -> int:
     """Serve a foreign car's bus until SIGINT/SIGTERM (or ``--duration``); print the counters as one JSON line."""
-    import time
-
     from tvhil.clock import WallClock
     from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
     from tvhil.controller_node import NodeConfig
@@ -65,20 +62,7 @@ def run_mapped(args: argparse.Namespace) -> int:
     port = open_bus(bus_config_from(args), log_path=args.log)
     sink = telemetry_sink_from(args, wall_time=True)
     node = MappedControllerNode(port, codec, controller, params, WallClock(), smap, sink=sink, config=cfg)
-    t_end = None if args.duration is None else time.monotonic() + args.duration
-
-    def should_stop() -> bool:
-        return stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
-
-    try:
-        node.run(should_stop)
-    finally:
-        port.close()
-        telemetry = close_telemetry(sink)
-    summary = node.summary()
-    if telemetry is not None:
-        summary["telemetry"] = telemetry
-    write_json(args.summary_json, summary)
+    summary = serve_until_stopped(node, port, sink, args, stop)
     keys = ("cycles", "triggered_cycles", "missed_triggers", "degraded_events", "step_time")
     print(json.dumps({**{k: summary[k] for k in keys}, "decoded": summary["map"]["decoded"]}))
     return 0
