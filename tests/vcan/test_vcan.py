@@ -10,7 +10,7 @@ slower there) relaxes what only a real-time machine can promise: real-time runs 
 demo must complete and report its latency, not answer most cycles in time; timeouts are longer; the real-time
 variant of the cansend test is skipped (the simulated car cannot keep its deadlines, so it would not read the
 injected frames in time), and so is the check that the lockstep cansend run had no miss (a process stalled past
-the car's 0.5 s command timeout counts as one). Byte-identical lockstep traces, E2E checks, frame counts, the
+the car's lockstep wait counts as one). Byte-identical lockstep traces, E2E checks, frame counts, the
 inverters' rejection of bad frames, the safe state on link loss and the live-equals-replay commands are checked
 the same everywhere.
 """
@@ -258,9 +258,10 @@ def lockstep_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     can answer a backlog of arming triggers so late that a stale answer's 4-bit echo equals the current trigger's
     (the car then arms on it and applies stale commands; ``tvhil demo`` starts both at once).
 
-    Under CPU emulation a run in which the car counted a miss is run once more: the car waits only 20 ms for the
-    command once the cycle's status frame is in (and 20 ms after a miss), so a controller process stalled that long
-    between its two frames makes the car advance without the answer, and the run is no longer a lockstep run."""
+    Under CPU emulation a run in which the car counted a miss is run once more: once the cycle's status frame is
+    in, the car waits only a short grace for the command (``VehicleNode.status_grace_s``), so a controller process
+    stalled longer than that between its two frames makes the car advance without the answer, and the run is no
+    longer a lockstep run."""
     need_tools("candump")
     root = tmp_path_factory.mktemp("lockstep")
     attempts = 2 if EMULATED else 1
@@ -423,7 +424,7 @@ def test_cansend_bad_crc_torque_frames_are_rejected(mode: str, tmp_path: Path) -
     diff = max(abs(a - b) for a, b in zip(tr["t_rl_cmd_nm"], tr["t_rr_cmd_nm"]))
     assert diff < 1e-9, f"an asymmetric torque command was applied (max |T_RL - T_RR| = {diff:g} N m)"
     if mode == "lockstep" and not EMULATED:  # nothing the injection did disturbed the lockstep exchange
-        # (under CPU emulation a process may stall past the car's 0.5 s command timeout: a miss not caused by it)
+        # (under CPU emulation a process may stall past the car's lockstep wait: a miss not caused by it)
         assert v["misses"] == 0 and v["fallback_events"] == 0 and v["commands_applied"] == v["cycles"]
 
 
