@@ -7,7 +7,9 @@
 * **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``): round-trip latency (sensor
   frames out -> the matching command in, measured by the car) p50/p99/max, deadline misses (the car's ``misses``:
   no matching command within one period), CPU per process (from the node summaries). Baseline: the bare transport's
-  round trip, one frame each way between two processes through :class:`tvhil.transport.Port` (:func:`ping_pong`).
+  round trip, one frame each way between two processes through :class:`tvhil.transport.Port` (:func:`ping_pong`),
+  and below it the machine's own floor: how late a bare process wakes from a 1 ms periodic sleep under the same
+  scheduling policy (:func:`timer_wakeup_baseline`; on a virtual machine mostly the hypervisor's doing).
 
 Two-process runs happen only inside a private network namespace holding only loopback (``unshare --net``, lo up
 with multicast and a 224.0.0.0/4 route; as ``tests/netns.py``), never in the host's: multicast never leaves the
@@ -253,6 +255,18 @@ def transport_round_trip(period_s: float, n: int, *, fifo: bool = False) -> dict
     return result
 
 
+def timer_wakeup_baseline(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
+    """The machine's floor for the real-time loops: how late a bare process wakes from a ``period_s`` periodic
+    sleep (:func:`tvhil.machine_probe.timer_wakeup`), in a process of its own under the same policy, us."""
+    cmd = (["chrt", "-f", str(RT_PRIORITY)] if fifo else []) + [
+        sys.executable, "-m", "tvhil.machine_probe", "wakeup", str(n), f"{period_s:g}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=n * period_s * 3 + 60, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"timer wake-up probe failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+    result: dict[str, float] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
 # ------------------------------------------------------------------------------------------ bench sections
 def bench_link_section(quick: bool) -> dict[str, Any]:
     """``tvhil bench`` section ``link``: lockstep simulated s per wall s, batch vs in process vs two processes."""
@@ -292,6 +306,7 @@ def bench_realtime_section(quick: bool) -> dict[str, Any]:
         out["sched_fifo"] = {"skipped": fifo_why}
     for name, fifo in variants:
         sec: dict[str, Any] = {}
+        sec["timer_wakeup_1khz"] = timer_wakeup_baseline(0.001, 2000 if quick else 10000, fifo=fifo)
         sec["transport_round_trip_1khz"] = transport_round_trip(0.001, 1000 if quick else 5000, fifo=fifo)
         sec["loop_100hz"] = realtime_two_processes(0.01, duration_100, fifo=fifo)
         sec["loop_1khz"] = realtime_two_processes(0.001, duration_1k, fifo=fifo)

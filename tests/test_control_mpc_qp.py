@@ -389,3 +389,29 @@ def test_wrapper_maps_osqp_failures_and_never_prints(capfd: pytest.CaptureFixtur
     _closed_loop(load_vehicle(), 20, 250.0, 2.5)
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_direct_calls_give_the_public_wrappers_iterates(params: VehicleParams, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The adapter calls OSQP's compiled solver object directly (speed); the same cycles through osqp.OSQP's public
+    update/warm_start/solve give the same iterates bit for bit (same C calls, same clamping of infinite bounds)."""
+    import tvhil.control.solver as solver_mod
+
+    def run(direct: bool) -> list[tuple[int, int, float, bytes]]:
+        if not direct:
+            monkeypatch.setattr(solver_mod, "_core_of", lambda s: None)
+        ctl = MpcController(params, horizon=10)
+        assert ctl.solver._core.fast is direct
+        car = LinearVehicle(params, 22.0, ctl.dt_s, seed=5)
+        rows = []
+        for k in range(250):
+            sw = sine_with_dwell(k * ctl.dt_s - 0.2, math.radians(180.0))
+            out = ctl.step(car.measure(k * ctl.dt_s, sw, 300.0))
+            car.step(out.torque_rl_nm, out.torque_rr_nm, sw)
+            st = out.status
+            rows.append((int(st.solver_status), st.solver_iterations, out.torque_rl_nm, ctl.solver._x.tobytes()))
+        monkeypatch.undo()
+        return rows
+
+    fast, public = run(True), run(False)
+    assert sum(1 for r in fast if r[1] > 0) > 100     # the MPC really ran
+    assert fast == public

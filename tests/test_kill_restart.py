@@ -32,6 +32,10 @@ def test_kill_and_restart(tmp_path: Path, params: VehicleParams) -> None:
     # one cycle of slew from the applied torques the motor status reported, + its 0.1 N m DBC resolution
     step_limit = params.motor.torque_rate_limit_nmps * 0.01 + 0.1
     assert car["takeover_steps_nm"] and max(car["takeover_steps_nm"]) <= step_limit
+    # the restarted controller controls the car again, to the end of the 9 s run: its takeover comes at most ~5 s
+    # in (kill at 3 s + 1 s gap + its start-up), so more than 300 of the 900 cycles are under its command
+    resumed = kill_fb + car["fallback_cycles"]
+    assert car["cycles"] == 900 and car["cycles"] - resumed > 300
     assert car["commands_applied"] > 300
     # stable: the car never left the linear range during the gap
     tr = Trace.read_csv(tmp_path / "car.csv")

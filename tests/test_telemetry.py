@@ -5,6 +5,7 @@ replay time line, and the default blueprint."""
 from __future__ import annotations
 
 import socket
+from collections.abc import Mapping
 import time
 from pathlib import Path
 
@@ -267,10 +268,11 @@ def test_default_blueprint_builds() -> None:
 
 
 def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
-    """A headless viewer spawned here takes the stream, then is killed mid-run: the loop runs to its end, what
-    could not be sent after the kill is counted as dropped, and closing returns."""
+    """A headless viewer spawned here takes the stream, then is killed at cycle 100 of a lockstep run (the run
+    waits, bounded, until the logging process has seen the viewer go): the loop runs to its end with no inverter
+    fallback, what could not be sent after the kill is counted as dropped, and closing returns. No wall-clock
+    figure: the kill happens at a cycle, not at a time, so the machine's load cannot change the outcome."""
     import subprocess
-    import threading
 
     from tvhil.telemetry import spawn_viewer
 
@@ -280,21 +282,41 @@ def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
         for p in started:
             p.kill()
         pytest.skip("the headless viewer could not be started here")
+
+    class KillViewerAt(RerunSink):
+        """At the car's 100th cycle: waits until the viewer has taken rows, kills it, then waits until the logging
+        process reports it gone."""
+
+        calls = 0
+        seen_gone = False
+
+        def scalars(self, entity: str, t_s: float, values: Mapping[str, float]) -> None:
+            super().scalars(entity, t_s, values)
+            if entity == "vehicle/state":  # once per car cycle
+                KillViewerAt.calls += 1
+                if KillViewerAt.calls == 100:
+                    t_end = time.monotonic() + 20.0  # first the viewer has taken some of the stream
+                    while time.monotonic() < t_end and self.stats.rows_sent == 0:
+                        time.sleep(0.05)
+                    for p in started:
+                        p.kill()
+                        p.wait(timeout=10)
+                    t_end = time.monotonic() + 20.0
+                    while time.monotonic() < t_end and self.stats.viewer_reachable is not False:
+                        super().scalars("probe", t_s, {"x": 0.0})  # traffic the logging process must try to send
+                        time.sleep(0.05)
+                    KillViewerAt.seen_gone = self.stats.viewer_reachable is False
+
     try:
-        sink = RerunSink(RerunTarget("connect", port=port), probe_interval_s=0.2, flush_interval_s=0.05)
+        sink = KillViewerAt(RerunTarget("connect", port=port), probe_interval_s=0.2, flush_interval_s=0.05)
         sc = Scenario.from_options(params, "step-steer", 80.0, duration_s=3.0)
-        killer = threading.Timer(1.0, lambda: [p.kill() for p in started])
-        killer.start()
-        link = run_in_process(sc, make_controller("off", params), sink=sink, lockstep=False)
-        killer.join()
+        link = run_in_process(sc, make_controller("off", params), sink=sink, lockstep=True)
         rep = link.vehicle.report
-        assert rep.cycles == 300  # the loop ran to its end
-        # observed once on a loaded 2-core machine: one inverter fallback of 9 cycles around the kill (a stall of
-        # ~0.1 s, cause not yet isolated: machine load or Rerun's gRPC client on the broken connection); bounded here
-        assert rep.fallback_cycles < 50, rep.fallback_cycles
+        assert KillViewerAt.calls >= 100 and KillViewerAt.seen_gone
+        assert rep.cycles == 300 and rep.misses == 0 and rep.fallback_cycles == 0  # the loop ran to its end
         t0 = time.perf_counter()
         sink.close()
-        assert time.perf_counter() - t0 < 12.0
+        assert time.perf_counter() - t0 < 12.0  # close_timeout_s bounds it (10 s by default)
         s = sink.summary()
         assert s["rows_sent"] > 0 and s["dropped_viewer_unreachable"] > 0 and s["viewer_reachable"] is False
     finally:
@@ -351,6 +373,7 @@ def test_logging_process_is_nicer_in_its_own_process_group_and_exits_on_close(tm
     assert os.getsid(pid) == os.getsid(0)  # same session: its niceness counts against the loop (autogroup)
     own = os.getpriority(os.PRIO_PROCESS, 0)
     assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 10)
+    assert os.sched_getscheduler(pid) == os.SCHED_IDLE  # the loop wins the CPU at once
     sink.scalars("tvc", 0.0, {"x": 1.0})
     sink.close()
     assert _gone(pid)

@@ -2,15 +2,17 @@
 
 :class:`RerunSink` never blocks its caller, and no Rerun code runs in the caller's process. A node's call
 (``scalars``/``points``/``strips``/``arrows``/``columns``) pickles its item (0.4-2 microseconds for the nodes'
-dicts of floats) and appends the bytes to a bounded in-memory queue. A hand-off thread writes the
-queue to a pipe every ``flush_interval_s``, in frames of 256 items (the GIL is released while it writes, so it
-holds the GIL for some tens of microseconds at a time). At the other end of the pipe is a **logging process** of its own
-(a fresh interpreter, started by the sink, running at a lower CPU priority once started): it owns the
+dicts of floats) and appends the bytes to a bounded in-memory queue; every 256 items (or when the oldest is
+``flush_interval_s`` old) the same call encodes the queue into one frame and writes it to a pipe without waiting
+(about 10 microseconds plus the write; what a full pipe does not take stays queued and counts against the bound),
+so no other thread takes the loop's GIL for it. A hand-off thread wakes once a second for what the callers left
+behind. At the other end of the pipe is a **logging process** of its own (a fresh interpreter started by
+the sink, at the lowest CPU priority, ``SCHED_IDLE`` and niceness +10, once started): it owns the
 ``RecordingStream``, the blueprint, the viewer probe and reconnects, and sends what it received in columns: the
 scalar signals of one entity group (e.g. every ``tvc/...`` signal of the flush) as ONE Arrow record batch with one
 time column (``send_record_batch``: one chunk per signal on Rerun's side), geometry with ``send_columns``. Rerun's
-calls (tens of milliseconds each), its encoding and its file or network I/O so never take the loop's GIL nor its
-process's CPU time.
+calls (tens of milliseconds each), its encoding and its file or network I/O so never hold the loop's GIL, and the
+scheduler gives the loop's threads the CPU first.
 
 What gets dropped is counted, never waited for:
 
@@ -24,10 +26,11 @@ What gets dropped is counted, never waited for:
 The logging process lives and dies with its owner: :meth:`RerunSink.close` hands over the rest, and returns once
 the process has sent it, flushed, closed the file and exited (bounded by ``close_timeout_s``, after which it is
 killed), so a saved recording is complete when ``close`` returns. The process runs in a process group of its own
-(a Ctrl-C on the terminal reaches only the owner, whose signal handler stops the loop and closes the sink), in the
-owner's session (with Linux autogroup, niceness only counts within a session); if the owner
-exits without closing, or is killed, the process sees the pipe close (or its parent change), sends what it has,
-closes the recording and exits; a watchdog bounds that too. Open sinks are closed at interpreter exit.
+(a Ctrl-C on the terminal reaches only the owner, whose signal handler stops the loop and closes the sink) but in
+the owner's session (with Linux autogroup the CPU is shared between sessions first, so its priority counts
+against the loop's threads). If the owner exits without closing, or is killed, the process sees the pipe close
+(or its parent change), sends what it has, closes the recording and exits; a watchdog bounds that too. Open sinks
+are closed at interpreter exit.
 
 Targets (``--rerun``): ``spawn[=PORT]`` (start a local viewer unless one already listens on the port, then stream
 to it), ``connect[=HOST:PORT]`` (stream to a running viewer; default ``127.0.0.1:9876``), ``save=FILE.rrd`` (write a
@@ -44,6 +47,7 @@ read a recording back, and the bundled CLI (``python -m rerun_cli``: viewer, ``r
 from __future__ import annotations
 
 import atexit
+import inspect
 import itertools
 import json
 import marshal
@@ -333,9 +337,19 @@ def default_blueprint(window_s: float | None = 10.0, timeline: str = "sim_time")
         rrb.Horizontal(left, right, column_shares=[2, 3]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=timeline, play_state="following"),
+        rrb.TimePanel(state="collapsed", timeline=timeline, **_follow(rrb.TimePanel)),
         collapse_panels=False,
     )
+
+
+def _follow(time_panel: Any) -> dict[str, Any]:
+    """``play_state="following"`` where the SDK's ``TimePanel`` takes it (rerun 0.41-0.45; 0.46 dropped the
+    argument, and its viewer follows a live stream by default)."""
+    try:
+        takes = "play_state" in inspect.signature(time_panel.__init__).parameters
+    except (TypeError, ValueError):
+        takes = False
+    return {"play_state": "following"} if takes else {}
 
 
 # ------------------------------------------------------------------------------------------------ the sink
@@ -381,8 +395,12 @@ _F_CONFIG = b"C"  # parent -> logger, first: pickled settings
 _F_DATA = b"D"  # parent -> logger: marshal list of records (each one item, pickled by the node's call)
 _F_END = b"E"  # parent -> logger: close (send the rest, flush, report, exit)
 _F_STATS = b"S"  # logger -> parent: JSON counters
-#: records per data frame (bounds one GIL hold of the hand-off thread to some 10-30 us; it writes in between)
+#: records per data frame: a caller hands the queue off when it holds this many (some 10 us to encode, a
+#: non-blocking write of some 50 KiB)
 _FRAME_RECORDS = 256
+#: the hand-off thread's period: it only takes what callers left behind (records older than the flush interval,
+#: frames a full pipe did not take) and reads the counters, so it needs the GIL rarely
+_TICK_S = 1.0
 #: asked-for capacity of the data pipe (Linux; the default 64 KiB would not absorb one flush)
 _PIPE_BYTES = 1 << 20
 _PICKLE = pickle.HIGHEST_PROTOCOL
@@ -425,18 +443,26 @@ def _grow_pipe(fd: int) -> None:
         pass
 
 
-def _set_niceness(value: int) -> None:
-    """Set the niceness of every thread of this process (Linux niceness is per thread: Rerun's own threads exist
-    by now). Best effort: lowering the priority always works, raising it back only with the right to."""
+def _set_priority(niceness: int, idle: bool) -> None:
+    """Set the CPU priority of every thread of this process (Linux: per thread, and Rerun's own threads exist by
+    now; threads started later inherit it): the niceness, and the ``SCHED_IDLE`` policy (such a thread runs when
+    no other thread of its session wants that CPU and is preempted at once when one wakes up) or back to the
+    normal policy. Best effort: lowering the priority always works, raising it back only with the right to (root,
+    ``RLIMIT_NICE``)."""
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         tids = [0]
+    policy = getattr(os, "SCHED_IDLE" if idle else "SCHED_OTHER", None)
     for tid in tids:
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, max(-20, min(19, value)))
-        except (AttributeError, OSError):
-            pass
+        for step in ("nice", "policy") if idle else ("policy", "nice"):
+            try:
+                if step == "nice":
+                    os.setpriority(os.PRIO_PROCESS, tid, max(-20, min(19, niceness)))
+                elif policy is not None:
+                    os.sched_setscheduler(tid, policy, os.sched_param(0))
+            except (AttributeError, OSError):
+                pass
 
 
 #: open sinks: closed at interpreter exit (so what is queued still reaches the file), forgotten in a forked child
@@ -479,8 +505,11 @@ class RerunSink:
         recording_name: shown in the viewer's recording list.
         start_timeout_s: the constructor waits up to this long for the logging process to have started Python,
             Rerun and its target (so its start-up does not compete with the loop that follows); 0: don't wait.
-        logger_niceness: the logging process runs this much nicer than the caller once started (the loop wins
-            the CPU on a busy machine).
+        logger_niceness: the logging process runs this much nicer than the caller once started;
+        logger_sched_idle: and with Linux's ``SCHED_IDLE`` policy: the scheduler takes the CPU from it the moment
+            a thread of the loop wakes up (with the niceness alone, a logging process that is running may keep its
+            time slice, a millisecond or more); while the loop keeps every CPU busy it waits, and catches up
+            when the loop idles or closes. Both: the loop wins the CPU on a busy machine.
     """
 
     #: scalar signals per record batch (the logging process's calls into Rerun)
@@ -503,6 +532,7 @@ class RerunSink:
         recording_name: str | None = None,
         start_timeout_s: float = 10.0,
         logger_niceness: int = 10,
+        logger_sched_idle: bool = True,
     ) -> None:
         if not target.enabled:
             raise ValueError("RerunSink needs a target other than off (use NullSink)")
@@ -521,9 +551,15 @@ class RerunSink:
         self.close_timeout_s = close_timeout_s
         self.recording_name = recording_name
         self.logger_niceness = logger_niceness
+        self.logger_sched_idle = logger_sched_idle
         self.stats = SinkStats()
         self._q: deque[bytes] = deque()
         self._q_lock = threading.Lock()  # taken for an append and for swapping the queue out (never held longer)
+        self._q_t0 = 0.0  # when the oldest record in the queue was queued
+        self._w_lock = threading.Lock()  # one writer of the pipe at a time (callers only try it, never wait)
+        self._out: deque[tuple[bytes, int]] = deque()  # encoded frames the pipe has not taken yet, with their records
+        self._out_off = 0  # bytes of the first frame written
+        self._out_records = 0
         self._cap = max_queue if max_queue is not None else -1
         self._drop_lock = threading.Lock()
         self._closed = False
@@ -553,9 +589,14 @@ class RerunSink:
             with self._drop_lock:
                 self.stats.dropped_after_close += 1
             return
-        if len(self._q) >= self._cap >= 0:
+        if len(self._q) + self._out_records >= self._cap >= 0:
             with self._drop_lock:
                 self.stats.dropped_queue_full += 1
+            return
+        if self._gone:
+            with self._drop_lock:
+                self.stats.accepted += 1
+                self.stats.dropped_logger_lost += 1
             return
         try:
             rec = pickle.dumps(item, _PICKLE)
@@ -566,8 +607,14 @@ class RerunSink:
                     self._error(f"{item[1]}: cannot be sent ({type(exc).__name__}: {exc})")
             return
         with self._q_lock:
-            self._q.append(rec)
+            q = self._q
+            q.append(rec)
+            n = len(q)
+            if n == 1:
+                self._q_t0 = time.monotonic()
         self.stats.accepted += 1
+        if n >= _FRAME_RECORDS or time.monotonic() - self._q_t0 >= self.flush_interval_s:
+            self._hand_off(wait=False)  # in the caller's thread: no other thread needs the GIL for it
 
     def scalars(self, entity: str, t_s: float, values: Mapping[str, float]) -> None:
         """Queue ``values`` under ``entity/<name>`` at ``t_s`` (serialized right away: the mapping may change
@@ -672,7 +719,7 @@ class RerunSink:
             "timeline": self.timeline, "time_kind": self.time_kind, "wall_time": self.wall_time,
             "blueprint": bp, "flush_interval_s": self.flush_interval_s, "probe_interval_s": self.probe_interval_s,
             "close_timeout_s": self.close_timeout_s, "recording_name": self.recording_name,
-            "niceness": self.logger_niceness,
+            "niceness": self.logger_niceness, "sched_idle": self.logger_sched_idle,
         }
         try:
             return pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL)
@@ -716,6 +763,7 @@ class RerunSink:
             _write_frame(d_w, _F_CONFIG, config)
         except OSError as exc:
             self._lost_logger(f"the logging process did not take its settings: {exc}")
+        os.set_blocking(d_w, False)  # callers write to it: a full pipe must never make them wait
 
     def _wait_ready(self, timeout_s: float) -> None:
         t_end = time.monotonic() + timeout_s
@@ -778,53 +826,95 @@ class RerunSink:
             self._error(why)
 
     def _feed(self) -> None:
-        """The hand-off thread: every ``flush_interval_s`` (and at close) write the queued records to the pipe in
-        frames (the GIL is released while writing; a full pipe only stalls this thread, the queue then bounds what
-        is kept), read the counters; at close: the end frame, then the final counters."""
+        """The hand-off thread: every ``_TICK_S`` it reads the counters and hands off what the callers left behind;
+        at close the rest, the end frame (waiting for the pipe, up to the close deadline), then the final counters."""
         try:
-            while True:
-                stopping = self._stop.wait(self.flush_interval_s)
+            while not self._stop.wait(_TICK_S):
                 self._read_counters()
                 if not self._gone and self._proc is not None and self._proc.poll() is not None:
                     self._read_counters()
                     self._lost_logger(f"the logging process exited during the run (status {self._proc.returncode})")
-                self._hand_off()
-                if stopping:
-                    break
+                if self._q and time.monotonic() - self._q_t0 >= self.flush_interval_s or self._out:
+                    self._hand_off(wait=True)
             self._end()
         except Exception as exc:  # noqa: BLE001 - telemetry must never take the run down
             self._error(f"hand-off: {type(exc).__name__}: {exc}")
 
-    def _hand_off(self) -> None:
+    def _hand_off(self, *, wait: bool) -> None:
+        """Encode the queue into frames and write what the pipe takes now (never waits for it). A caller only tries
+        the writer's lock (``wait=False``): if another thread is writing, the next call or the tick takes these."""
+        if not self._w_lock.acquire(blocking=wait):
+            return
+        try:
+            self._encode()
+            self._write_out()
+        except Exception as exc:  # noqa: BLE001 - never into the caller
+            self._error(f"hand-off: {type(exc).__name__}: {exc}")
+        finally:
+            self._w_lock.release()
+
+    def _encode(self) -> None:
         with self._q_lock:  # swap the queue out: the callers append to a fresh one meanwhile
             q, self._q = self._q, deque()
         n = len(q)
+        if not n:
+            return
         s = self.stats
-        if n > s.max_queue_seen:
-            s.max_queue_seen = n
+        if n + self._out_records > s.max_queue_seen:
+            s.max_queue_seen = n + self._out_records
+        if self._gone:
+            with self._drop_lock:
+                s.dropped_logger_lost += n
+            return
         records = iter(q)
         while n > 0:
             batch = list(itertools.islice(records, _FRAME_RECORDS))
             n -= len(batch)
-            if self._gone:
-                s.dropped_logger_lost += len(batch)
-                continue
             body = marshal.dumps(batch)
-            try:
-                _write_frame(self._wfd, _F_DATA, body)  # the GIL is released while writing
-            except OSError as exc:
-                s.dropped_logger_lost += len(batch)
-                self._lost_logger(f"handing data to the logging process: {exc}")
-                continue
-            s.handed_off += len(batch)
-            s.handed_off_bytes += len(body)
+            self._out.append((_HDR.pack(len(body) + 1) + _F_DATA + body, len(batch)))
+            self._out_records += len(batch)
+
+    def _write_out(self) -> bool:
+        """Write the encoded frames while the (non-blocking) pipe takes them; True once none is left."""
+        out = self._out
+        s = self.stats
+        while out:
+            frame, n = out[0]
+            if not self._gone:
+                try:
+                    self._out_off += os.write(self._wfd, memoryview(frame)[self._out_off:])
+                except BlockingIOError:  # the pipe is full: the logging process is behind
+                    return False
+                except OSError as exc:
+                    self._lost_logger(f"handing data to the logging process: {exc}")
+            if self._gone:
+                with self._drop_lock:
+                    s.dropped_logger_lost += self._out_records
+                out.clear()
+                self._out_records = self._out_off = 0
+                return True
+            if self._out_off >= len(frame):
+                out.popleft()
+                self._out_off = 0
+                self._out_records -= n
+                s.handed_off += n
+                s.handed_off_bytes += len(frame)
+        return True
 
     def _end(self) -> None:
-        if not self._gone and self._wfd >= 0:
-            try:
-                _write_frame(self._wfd, _F_END, b"")
-            except OSError as exc:
-                self._lost_logger(f"closing the logging process: {exc}")
+        with self._w_lock:  # a caller's hand-off in progress finishes first (it never waits)
+            self._encode()
+            self._out.append((_HDR.pack(1) + _F_END, 0))
+            while not self._write_out():
+                left = self._deadline - time.monotonic()
+                if left <= 0:
+                    self._lost_logger("the logging process did not take the rest before the close timeout")
+                    self._write_out()  # counts what is left as lost
+                    break
+                try:
+                    select.select([], [self._wfd], [], min(left, 0.5))
+                except (OSError, ValueError):
+                    break
         if self._wfd >= 0:
             os.close(self._wfd)
             self._wfd = -1
@@ -904,7 +994,7 @@ def _logger_main(data_fd: int, stats_fd: int) -> None:
         w._error(f"logging process: {type(exc).__name__}: {exc}")
     finally:
         w.deadline = time.monotonic() + w.close_timeout_s
-        _set_niceness(w._base_nice)  # the loop is over: finish quickly (where raising the priority is allowed)
+        _set_priority(w._base_nice, idle=False)  # the loop is over: finish quickly (where that is allowed)
         w._finish()
         w.report(final=True)
         os._exit(0)
@@ -961,6 +1051,7 @@ class _RerunWriter:
         self.close_timeout_s: float = cfg["close_timeout_s"]
         self.recording_name: str | None = cfg["recording_name"]
         self.niceness: int = cfg["niceness"]
+        self.sched_idle: bool = cfg["sched_idle"]
         self.stats = SinkStats()
         self.received = 0
         self.deadline: float | None = None
@@ -1005,7 +1096,7 @@ class _RerunWriter:
         except Exception as exc:  # noqa: BLE001 - telemetry must never take the run down
             self._error(f"opening {self.target}: {exc}")
             self._rec = None
-        _set_niceness(self._base_nice + self.niceness)
+        _set_priority(self._base_nice + self.niceness, idle=self.sched_idle)
         self.report(ready=True)
 
     def serve(self, fd: int, buf: bytearray, parent: int, term: threading.Event) -> None:

@@ -22,10 +22,10 @@ def controller(tag: str) -> subprocess.Popen[bytes]:
 
 
 first = controller("a")
-car = subprocess.Popen(tvhil + ["sim", "constant", "--speed", "80", "--duration", "6", *bus,
+car = subprocess.Popen(tvhil + ["sim", "constant", "--speed", "80", "--duration", "9", *bus,
                                 "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
                        stdout=subprocess.DEVNULL, stderr=open(out / "car.err", "wb"))
-time.sleep(3.0)  # the car arms within a few cycles, then drives ~3 s under control
+time.sleep(3.0)  # the car arms within a few cycles (up to ~2 s of start-up on a slow machine), then drives under control
 os.kill(first.pid, signal.SIGKILL)
 first.wait()
 time.sleep(1.0)

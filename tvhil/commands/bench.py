@@ -266,18 +266,25 @@ def run(args: argparse.Namespace) -> int:
     for n in names:
         if n not in SECTIONS:
             raise UsageError(f"unknown section {n!r}; known: {', '.join(SECTIONS)}")
+    from tvhil.machine_probe import StealMeter, machine_summary
+
     results: dict[str, Any] = {
         "machine": {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
-                    "platform": platform.platform(), "load_average": list(os.getloadavg())},
+                    "platform": platform.platform(), "load_average": list(os.getloadavg()), **machine_summary()},
     }
     m = results["machine"]
     print(f"== machine: {m['cpu_count']} x {m['cpu_model']}, Python {m['python']}, {m['platform']}, "
-          f"load average {' '.join(f'{x:.2f}' for x in m['load_average'])}")
+          f"load average {' '.join(f'{x:.2f}' for x in m['load_average'])}, "
+          f"{m['python_reference']} {m['python_reference_us']:.1f} us (interpreter speed; ~10 us on a 4 GHz core)")
     for name in names:
+        steal = StealMeter()
         try:
             results[name] = SECTIONS[name](args.quick)
         except ImportError as exc:
             results[name] = {"skipped": f"not available: {exc}"}
+        stolen = steal.percent()
+        if stolen is not None and isinstance(results[name], dict):
+            results[name]["cpu_steal_pct"] = stolen  # the hypervisor's share while this section ran
         print(f"== {name}")
         for key, value in _flatten(results[name]):
             print(f"  {key:48s} {_fmt(value)}")

@@ -17,6 +17,16 @@ accuracy target (checked against the exact solver in the tests and the benchmark
 one code path that can print from inside the C library; ``tests/test_control_solver.py`` checks with ``capfd`` that
 nothing reaches stdout/stderr in the loop.
 
+Per cycle the wrappers call the compiled solver object that ``osqp.OSQP`` holds (``OSQP._solver``, the pybind11
+``OSQPSolver`` of the algebra in use) directly: ``update_data_vec``, ``update_data_mat``, ``warm_start``, ``solve``
+and its ``solution``/``info``. ``osqp.OSQP.update``/``solve`` around the same calls cost some 30 + 55 us per cycle on
+the development machine (clamping l/u to OSQP_INFTY into new arrays, a derivative cache, and a ``SimpleNamespace``
+of every ``info`` field built on each solve), as much as 5 ADMM iterations of the MPC's QP. :class:`_Core` does the
+same calls without that work (l/u are clamped to +-OSQP_INFTY into preallocated arrays, as ``OSQP.update`` does:
+the C code needs finite bounds for its infeasibility tests); when an osqp release no longer has that object it
+falls back to the public methods (:func:`_core_of`), so only speed depends on it. ``tests/test_control_solver.py``
+checks that both paths give the same iterates.
+
 ``scipy.sparse`` is imported only because ``OSQP.setup`` takes CSC matrices; scipy is a hard dependency of osqp
 itself (``osqp.interface`` imports it), so this adds nothing to the install.
 """
@@ -25,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import osqp
@@ -70,6 +81,78 @@ def _setup_osqp(
     except Exception as exc:  # osqp raises ValueError/OSQPException/AssertionError on bad data
         raise SolverError(f"OSQP setup failed: {exc!r}") from exc
     return solver
+
+
+#: OSQP's infinity: bounds beyond it are clamped to it before they reach the C code
+_INFTY = 1e30
+
+
+class _Core:
+    """The per-cycle calls of one set-up OSQP instance, on its compiled solver object (see the module docstring).
+
+    ``solve`` returns the raw primal/dual iterates (views into OSQP's own buffers, valid until the next call) and
+    the status, iteration count and objective of ``info``.
+    """
+
+    def __init__(self, solver: osqp.OSQP, m: int) -> None:
+        self._py = solver
+        self._ext: Any = _core_of(solver)
+        self._l = np.zeros(m)
+        self._u = np.zeros(m)
+
+    @property
+    def fast(self) -> bool:
+        """True when the compiled solver object is called directly."""
+        return self._ext is not None
+
+    def update_vectors(self, q: NDArray[np.float64], l: NDArray[np.float64], u: NDArray[np.float64]) -> None:
+        """New q, l, u (same lengths as at setup)."""
+        ext = self._ext
+        if ext is None:
+            self._py.update(q=q, l=l, u=u)
+            return
+        np.maximum(l, -_INFTY, out=self._l)
+        np.minimum(u, _INFTY, out=self._u)
+        if ext.update_data_vec(q, self._l, self._u) != 0:
+            raise SolverError("OSQP update_data_vec failed")
+
+    def update_matrices(self, px: NDArray[np.float64] | None, ax: NDArray[np.float64] | None) -> None:
+        """New values of P (upper triangle) and/or A in the setup's pattern (refactorises the KKT system)."""
+        ext = self._ext
+        if ext is None:
+            self._py.update(Px=px, Ax=ax)
+            return
+        if ext.update_data_mat(px, None, ax, None) != 0:
+            raise SolverError("OSQP update_data_mat failed")
+
+    def warm_start(self, x: NDArray[np.float64] | None, y: NDArray[np.float64] | None) -> None:
+        """Start the next solve from (x, y) (either may be None: kept)."""
+        if self._ext is None:
+            self._py.warm_start(x=x, y=y)
+        else:
+            self._ext.warm_start(x, y)
+
+    def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64], int, int, float]:
+        """(x, y, OSQP status value, iterations, objective)."""
+        ext = self._ext
+        if ext is None:
+            res = self._py.solve(raise_error=False)
+            info = res.info
+            return res.x, res.y, int(info.status_val), int(info.iter), float(info.obj_val)
+        ext.solve()
+        info = ext.info
+        sol = ext.solution
+        return sol.x, sol.y, int(info.status_val), int(info.iter), float(info.obj_val)
+
+
+def _core_of(solver: osqp.OSQP) -> Any:
+    """The compiled solver object of a set-up ``osqp.OSQP`` (osqp 1.x: ``_solver``), or None when it is not there
+    or lacks one of the calls :class:`_Core` makes."""
+    ext = getattr(solver, "_solver", None)
+    needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+    if ext is None or not all(hasattr(ext, n) for n in needed):
+        return None
+    return ext
 
 
 def osqp_status_to_code(status_val: int) -> SolverCode:
@@ -122,6 +205,7 @@ class OsqpBoxQP:
         self._u = np.ones(2)
         self._px = np.zeros(3)
         self._solver = _setup_osqp(p_csc, self._q, a_csc, self._l, self._u, self.settings)
+        self._core = _Core(self._solver, 2)
 
     @property
     def hessian(self) -> tuple[float, float, float]:
@@ -133,7 +217,7 @@ class OsqpBoxQP:
         if (p11, p12, p22) == self._p:
             return
         self._px[0], self._px[1], self._px[2] = p11, p12, p22
-        self._solver.update(Px=self._px)
+        self._core.update_matrices(self._px, None)
         self._p = (p11, p12, p22)
 
     def solve(self, q1: float, q2: float, l1: float, l2: float, u1: float, u2: float) -> BoxQPSolution:
@@ -149,18 +233,17 @@ class OsqpBoxQP:
         q[0], q[1] = q1, q2
         lo[0], lo[1] = l1, l2
         up[0], up[1] = u1, u2
-        self._solver.update(q=q, l=lo, u=up)
-        res = self._solver.solve(raise_error=False)
-        info = res.info
-        code = osqp_status_to_code(info.status_val)
-        x = res.x
+        core = self._core
+        core.update_vectors(q, lo, up)
+        x, _, status, iters, _ = core.solve()
+        code = osqp_status_to_code(status)
         x1, x2 = float(x[0]), float(x[1])
         if code in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE) and not (math.isfinite(x1) and math.isfinite(x2)):
             code = SolverCode.OTHER
         if code not in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE):
-            return BoxQPSolution(math.nan, math.nan, code, int(info.iter), math.nan)
+            return BoxQPSolution(math.nan, math.nan, code, iters, math.nan)
         p11, p12, p22 = self._p
-        return BoxQPSolution(x1, x2, code, int(info.iter), objective(p11, p12, p22, q1, q2, x1, x2))
+        return BoxQPSolution(x1, x2, code, iters, objective(p11, p12, p22, q1, q2, x1, x2))
 
 
 @dataclass(frozen=True)
@@ -236,6 +319,7 @@ class OsqpSparseQP:
         self._setup_args = (p_mat, np.array(q, dtype=np.float64), a_mat, np.array(l, dtype=np.float64),
                             np.array(u, dtype=np.float64))
         self._solver = self._setup()
+        self._core = _Core(self._solver, m)
 
     def _setup(self) -> osqp.OSQP:
         p_mat, q, a_mat, l, u = self._setup_args
@@ -249,6 +333,7 @@ class OsqpSparseQP:
         data carry state from solve to solve, so only a fresh setup makes a replayed problem sequence give the same
         iterates bit for bit. A full setup (~1 ms): not for the hot loop."""
         self._solver = self._setup()
+        self._core = _Core(self._solver, self.m)
         np.copyto(self._p_data, self._setup_args[0].data)
         np.copyto(self._a_data, self._setup_args[2].data)
 
@@ -280,33 +365,30 @@ class OsqpSparseQP:
             self._x.fill(math.nan)
             self._y.fill(math.nan)
             return SparseQPSolution(self._x, self._y, bad, 0, math.nan, False)
-        solver = self._solver
+        core = self._core
         changed = px is not None or ax is not None
+        core.update_vectors(q, l, u)
         if changed:
             if px is not None:
                 np.copyto(self._p_data, px)
             if ax is not None:
                 np.copyto(self._a_data, ax)
-            solver.update(q=q, l=l, u=u, Px=self._p_data if px is not None else None,
-                          Ax=self._a_data if ax is not None else None)
-        else:
-            solver.update(q=q, l=l, u=u)
+            core.update_matrices(self._p_data if px is not None else None, self._a_data if ax is not None else None)
         if x0 is not None or y0 is not None:
-            solver.warm_start(x=x0, y=y0)
-        res = solver.solve(raise_error=False)
-        info = res.info
-        code = osqp_status_to_code(info.status_val)
-        if res.x is None or res.y is None:  # pragma: no cover - OSQP always returns arrays (NaN on failure)
+            core.warm_start(x0, y0)
+        x, y, status, iters, obj = core.solve()
+        code = osqp_status_to_code(status)
+        if x is None or y is None:  # pragma: no cover - OSQP always returns arrays (NaN on failure)
             code = SolverCode.OTHER
         else:
-            np.copyto(self._x, res.x)
-            np.copyto(self._y, res.y)
+            np.copyto(self._x, x)
+            np.copyto(self._y, y)
         if code in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE) and not np.isfinite(self._x, out=self._ok_n).all():
             code = SolverCode.OTHER
         if code not in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE):
             self._x.fill(math.nan)
-            return SparseQPSolution(self._x, self._y, code, int(info.iter), math.nan, changed)
-        return SparseQPSolution(self._x, self._y, code, int(info.iter), float(info.obj_val), changed)
+            return SparseQPSolution(self._x, self._y, code, iters, math.nan, changed)
+        return SparseQPSolution(self._x, self._y, code, iters, obj, changed)
 
     def _check(
         self,

@@ -1,0 +1,40 @@
+"""The machine baselines printed beside the benchmark figures (tvhil/machine_probe.py): their shape and invariants,
+never their values (those are the machine's)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tvhil.machine_probe import StealMeter, cpu_times, python_reference_us, timer_wakeup
+
+
+def test_timer_wakeup_reports_lateness_percentiles_in_order() -> None:
+    r = timer_wakeup(50, 0.001)
+    assert r["n"] == 50
+    # a sleep never returns early, and the percentiles are ordered
+    assert 0.0 <= r["p50_us"] <= r["p99_us"] <= r["p999_us"] <= r["max_us"]
+    assert r["over_5ms"] <= r["over_1ms"] <= r["over_0_5ms"] <= 50
+
+
+def test_steal_share_is_a_percentage_of_cpu_time() -> None:
+    if cpu_times() is None:
+        pytest.skip("no /proc/stat here")
+    total, steal = cpu_times() or (0, 0)
+    assert 0 <= steal <= total
+    meter = StealMeter()
+    sum(range(200_000))  # some CPU time passes
+    pct = meter.percent()
+    assert pct is not None and 0.0 <= pct <= 100.0
+
+
+def test_python_reference_is_positive_and_the_probe_runs_as_a_command() -> None:
+    assert python_reference_us(repeats=2, number=100) > 0.0
+    out = subprocess.run([sys.executable, "-m", "tvhil.machine_probe", "wakeup", "20", "0.001"], capture_output=True,
+                         text=True, check=True)
+    assert json.loads(out.stdout)["n"] == 20
+    bad = subprocess.run([sys.executable, "-m", "tvhil.machine_probe", "nonsense"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.startswith("usage:")
