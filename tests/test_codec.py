@@ -173,10 +173,34 @@ def test_round_trip_at_signal_limits(fast: bool) -> None:
         _assert_close(type(record), record, decoded.record)
 
 
+#: one codec of each kind for the property tests, reset per example (parsing the DBC takes ~30 ms)
+_FAST, _REF = Codec(fast=True), Codec(fast=False)
+
+
+def _fresh() -> tuple[Codec, Codec]:
+    _FAST.reset()
+    _REF.reset()
+    return _FAST, _REF
+
+
+def test_reset_is_a_fresh_codec() -> None:
+    used = Codec()
+    rec = used.decode(*used.encode(ImuFrame(0.1, 0.2, 0.3), 3), 0.0)
+    assert rec is not None and rec.status is E2EStatus.INITIAL
+    used.decode(0x7FF, b"\x00", 0.0)                      # an unknown identifier
+    used.reset()
+    fresh = Codec()
+    assert not used.unknown_ids and used.receivers.keys() == fresh.receivers.keys()
+    for codec in (used, fresh):  # the same counter again is INITIAL for both, not REPEATED
+        d = codec.decode(*codec.encode(ImuFrame(0.1, 0.2, 0.3), 3), 0.0)
+        assert d is not None and d.status is E2EStatus.INITIAL
+    assert used.encode(ImuFrame(0.1, 0.2, 0.3)) == fresh.encode(ImuFrame(0.1, 0.2, 0.3))  # sender counters
+
+
 @settings(max_examples=400, deadline=None)
 @given(ANY_RECORD, st.integers(0, 14))
 def test_round_trip_random_values_and_fast_equals_cantools(record: Any, counter: int) -> None:
-    fast, ref = Codec(fast=True), Codec(fast=False)
+    fast, ref = _fresh()
     frame_id, data = fast.encode(record, counter)
     assert ref.encode(record, counter) == (frame_id, data)
     # cantools' own decode of our bytes is within half an LSB of what was sent
@@ -198,8 +222,9 @@ def test_fast_decode_equals_cantools_on_random_payloads(name: str, data: st.Data
         msg.frame_id, bytes(payload), decode_choices=False)
     # the whole codec, fast vs cantools, on the same frame made E2E-valid
     protect(payload, msg.dbc.attributes["E2EDataId"].value, data.draw(st.integers(0, 14)))
-    a = Codec(fast=True).decode(msg.frame_id, bytes(payload), 1.0)
-    b = Codec(fast=False).decode(msg.frame_id, bytes(payload), 1.0)
+    fast, ref = _fresh()
+    a = fast.decode(msg.frame_id, bytes(payload), 1.0)
+    b = ref.decode(msg.frame_id, bytes(payload), 1.0)
     assert a == b and a is not None and a.record is not None
 
 

@@ -552,6 +552,7 @@ class Codec:
         self.senders: dict[str, E2ESender] = {}
         self.unknown_ids: Counter[int] = Counter()
         self.length_errors: Counter[str] = Counter()
+        self._e2e_settings: dict[str, tuple[int, int, float]] = {}
         data_ids: dict[int, str] = {}
         for record_type, (name, field_specs) in SCHEMA.items():
             plan = self._compile(record_type, name, field_specs)
@@ -564,8 +565,17 @@ class Codec:
             self._by_id[plan.frame_id] = plan
             self._by_name[name] = plan
             t_out = timeout_s if timeout_s is not None else timeout_cycles * plan.cycle_time_ms * 1e-3
-            self.receivers[name] = E2EReceiver(plan.data_id, max_delta_counter=max_delta_counter, timeout_s=t_out)
-            self.senders[name] = E2ESender(plan.data_id)
+            self._e2e_settings[name] = (plan.data_id, max_delta_counter, t_out)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all E2E state (every receiver back to INITIAL, every sender's counter to 0) and the counters of
+        unknown identifiers and length errors: the codec as just constructed, without parsing the DBC again."""
+        for name, (data_id, max_delta, t_out) in self._e2e_settings.items():
+            self.receivers[name] = E2EReceiver(data_id, max_delta_counter=max_delta, timeout_s=t_out)
+            self.senders[name] = E2ESender(data_id)
+        self.unknown_ids.clear()
+        self.length_errors.clear()
 
     # ---------------------------------------------------------------------------------------------- loading
 
