@@ -606,14 +606,15 @@ class RerunSink:
                 if self.stats.dropped_unserializable == 1:
                     self._error(f"{item[1]}: cannot be sent ({type(exc).__name__}: {exc})")
             return
+        now = time.monotonic()
         with self._q_lock:
             q = self._q
             q.append(rec)
             n = len(q)
             if n == 1:
-                self._q_t0 = time.monotonic()
+                self._q_t0 = now
         self.stats.accepted += 1
-        if n >= _FRAME_RECORDS or time.monotonic() - self._q_t0 >= self.flush_interval_s:
+        if n >= _FRAME_RECORDS or now - self._q_t0 >= self.flush_interval_s:
             self._hand_off(wait=False)  # in the caller's thread: no other thread needs the GIL for it
 
     def scalars(self, entity: str, t_s: float, values: Mapping[str, float]) -> None:

@@ -14,7 +14,8 @@ The problem is set up once (``osqp.OSQP().setup(P, q, A=I, l, u, ...)``); each c
 called, and ``update(Px=...)`` only when the weights change. Warm starting is on (the previous solution and
 multipliers start the next solve). ``verbose=False`` and ``polishing=False``: polishing is not needed for the
 accuracy target (checked against the exact solver in the tests and the benchmark) and keeping it off removes the
-one code path that can print from inside the C library; ``tests/test_control_solver.py`` checks with ``capfd`` that
+one code path that can print from inside the C library; ``tests/test_control_allocation.py`` and
+``tests/test_control_mpc_qp.py`` check with ``capfd`` that
 nothing reaches stdout/stderr in the loop.
 
 Per cycle the wrappers call the compiled solver object that ``osqp.OSQP`` holds (``OSQP._solver``, the pybind11
@@ -24,7 +25,7 @@ the development machine (clamping l/u to OSQP_INFTY into new arrays, a derivativ
 of every ``info`` field built on each solve), as much as 5 ADMM iterations of the MPC's QP. :class:`_Core` does the
 same calls without that work (l/u are clamped to +-OSQP_INFTY into preallocated arrays, as ``OSQP.update`` does:
 the C code needs finite bounds for its infeasibility tests); when an osqp release no longer has that object it
-falls back to the public methods (:func:`_core_of`), so only speed depends on it. ``tests/test_control_solver.py``
+falls back to the public methods (:func:`_core_of`), so only speed depends on it. ``tests/test_control_mpc_qp.py``
 checks that both paths give the same iterates.
 
 ``scipy.sparse`` is imported only because ``OSQP.setup`` takes CSC matrices; scipy is a hard dependency of osqp
@@ -83,8 +84,8 @@ def _setup_osqp(
     return solver
 
 
-#: OSQP's infinity: bounds beyond it are clamped to it before they reach the C code
-_INFTY = 1e30
+#: OSQP's infinity (1e30): bounds beyond it are clamped to it before they reach the C code
+_INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
 class _Core:
@@ -318,22 +319,22 @@ class OsqpSparseQP:
         self._ok_n = np.zeros(n, dtype=bool)
         self._setup_args = (p_mat, np.array(q, dtype=np.float64), a_mat, np.array(l, dtype=np.float64),
                             np.array(u, dtype=np.float64))
-        self._solver = self._setup()
-        self._core = _Core(self._solver, m)
+        self._setup()
 
-    def _setup(self) -> osqp.OSQP:
+    def _setup(self) -> None:
+        """A fresh OSQP instance from the constructor's data, and its per-cycle calls."""
         p_mat, q, a_mat, l, u = self._setup_args
         solver = _setup_osqp(p_mat.copy(), q.copy(), a_mat.copy(), l.copy(), u.copy(), self.settings)
         if solver.m != self.m or solver.n != self.n:
             raise SolverError("OSQP setup: the solver changed the problem's shape")
-        return solver
+        self._solver = solver
+        self._core = _Core(solver, self.m)
 
     def reset(self) -> None:
         """Set the solver up again from the constructor's data: adaptive rho, the scaling and the stored (scaled)
         data carry state from solve to solve, so only a fresh setup makes a replayed problem sequence give the same
         iterates bit for bit. A full setup (~1 ms): not for the hot loop."""
-        self._solver = self._setup()
-        self._core = _Core(self._solver, self.m)
+        self._setup()
         np.copyto(self._p_data, self._setup_args[0].data)
         np.copyto(self._a_data, self._setup_args[2].data)
 
