@@ -270,3 +270,49 @@ def test_bench_functions_return_their_figures(params: VehicleParams) -> None:
         assert r["controller_step_p50_us"] >= r["qp_update_solve_p50_us"]    # the solve is inside the step
         assert r["n"] == 5 * r["horizon"] and r["m"] == 10 * r["horizon"] - 2
     assert "N20_over_N10_p50" in res["growth"] and isinstance(res["target_met_N20"], bool)
+
+
+def test_maneuver_stream_replays_the_suites_runs(params: VehicleParams) -> None:
+    """The benchmark's maneuver stream: the suite's runs in order at 80 then 100 km/h, each exactly as
+    ``simulate`` runs it (fresh controller state, the run's mu), and the same outputs after a reset."""
+    from sim.batch import simulate
+    from sim.evaluate import SUITE_MANEUVERS, SUITE_MU
+    from sim.mpc_stream import make_maneuver_stream, stream_runs
+    from sim.scenario import Scenario
+
+    runs = stream_runs()
+    assert runs == [(m, mu, v) for v in (80.0, 100.0) for m in SUITE_MANEUVERS for mu in SUITE_MU]
+    first = Scenario.from_options(params, runs[0][0], runs[0][2], mu=f"{runs[0][1]:g}")
+    n_first = int(round(first.maneuver.duration_s / 0.01))
+    stream = make_maneuver_stream(params)
+    ctl = MpcController(params)
+    times: list[float] = []
+    outs = stream(ctl, n_first + 40, times)
+    assert len(outs) == len(times) == n_first + 40 and all(t > 0 for t in times)
+    assert ctl.mu == runs[1][1]                       # the second run (mu 0.5) has begun
+
+    class Recorder:
+        name = "mpc"
+
+        def __init__(self) -> None:
+            self.inner = MpcController(params, mu=runs[0][1])
+            self.outs: list[ControllerOutput] = []
+
+        def step(self, inputs: VehicleInputs) -> ControllerOutput:
+            out = self.inner.step(inputs)
+            self.outs.append(out)
+            return out
+
+        def reset(self) -> None:
+            self.inner.reset()
+
+    rec = Recorder()
+    simulate(params, first.maneuver, first.speed_mps, rec, mu=first.mu, grade=first.grade, wind=first.wind)
+    assert len(rec.outs) == n_first
+    assert [(o.torque_rl_nm, o.torque_rr_nm) for o in outs[:n_first]] == [
+        (o.torque_rl_nm, o.torque_rr_nm) for o in rec.outs]
+    ctl.reset()
+    again = stream(ctl, n_first + 40, [])
+    assert [(o.torque_rl_nm, o.torque_rr_nm) for o in again] == [(o.torque_rl_nm, o.torque_rr_nm) for o in outs]
+    res = bench_mpc(params, horizons=(20,), n_cycles=200, repeats=2, stream=stream)
+    assert res["N20"]["deterministic"] and res["N20"]["solves"] > 100 and res["N20"]["fallbacks"] == 0

@@ -68,9 +68,11 @@ def _controller_section(quick: bool) -> dict[str, Any]:
 
 
 def _mpc_section(quick: bool) -> dict[str, Any]:
+    """MPC update + solve vs N over the maneuver suite on the plant (the target) and the linear stress stream."""
+    from sim.mpc_stream import make_maneuver_stream
     from tvhil.control import bench_mpc
 
-    return bench_mpc.run_all(quick=quick)
+    return bench_mpc.run_all(quick=quick, maneuvers=make_maneuver_stream)
 
 
 def _codec_section(quick: bool) -> dict[str, Any]:
