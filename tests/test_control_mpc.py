@@ -22,7 +22,7 @@ from tvhil.control.mpc import MpcController
 from tvhil.control.qp import SolverCode
 from tvhil.control.solver import SparseQPSolution
 from tvhil.errors import ConfigError
-from tvhil.params import VehicleParams
+from tvhil.params import VehicleParams, load_vehicle
 from tvhil.signals import ControllerOutput, Fault, Mode, VehicleInputs
 
 pytest.importorskip("sim.evaluate")
@@ -316,3 +316,35 @@ def test_maneuver_stream_replays_the_suites_runs(params: VehicleParams) -> None:
     assert [(o.torque_rl_nm, o.torque_rr_nm) for o in again] == [(o.torque_rl_nm, o.torque_rr_nm) for o in outs]
     res = bench_mpc(params, horizons=(20,), n_cycles=200, repeats=2, stream=stream)
     assert res["N20"]["deterministic"] and res["N20"]["solves"] > 100 and res["N20"]["fallbacks"] == 0
+
+
+def test_bench_command_times_the_mpc_on_both_streams(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``tvhil bench --only mpc`` passes the simulator's maneuver stream in and checks the target on it; the stress
+    stream is reported beside it (short streams here: figures only, no timing asserted)."""
+    import json
+
+    from tvhil.cli import main
+    from tvhil.control import bench_mpc as bm
+
+    import sim.mpc_stream as ms
+
+    made: list[float] = []
+    make = ms.make_maneuver_stream
+
+    def recording_make(p: VehicleParams) -> Any:
+        made.append(p.mass_kg)
+        return make(p)
+
+    monkeypatch.setattr(ms, "make_maneuver_stream", recording_make)
+    params_default_mass = load_vehicle().mass_kg
+    run_all = bm.run_all
+    monkeypatch.setattr(bm, "run_all", lambda quick, maneuvers=None: run_all(quick, n_cycles=150, maneuvers=maneuvers))
+    monkeypatch.setattr(bm, "bench_mpc", lambda *a, **k: bench_mpc(*a, **{**k, "horizons": (20,), "repeats": 1}))
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--only", "mpc", "--json", str(out)]) == 0
+    mpc = json.loads(out.read_text())["mpc"]
+    assert set(mpc) >= {"maneuvers", "stress", "cycles"} and mpc["cycles"] == 150
+    for name in ("maneuvers", "stress"):
+        r = mpc[name]["N20"]
+        assert r["solves"] > 50 and r["deterministic"] and isinstance(mpc[name]["target_met_N20"], bool)
+    assert made == [params_default_mass]                      # the simulator's stream, for the shipped car
