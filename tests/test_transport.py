@@ -279,3 +279,25 @@ def test_open_bus_drops_echoes_for_udp_multicast(monkeypatch: pytest.MonkeyPatch
     with open_bus(BusConfig("virtual", "x")) as port:
         port.send(0x100, b"")
         assert port.recv(0.0) is not None  # other interfaces suppress echoes themselves: nothing is dropped
+
+
+def test_frames_from_other_local_processes_are_received_frames(channel: str, tmp_path: Path) -> None:
+    """python-can's socketcan marks a frame sent by any socket of this host (MSG_DONTROUTE) as ``is_rx=False``,
+    so the simulator's frames on vcan would reach the controller, and its log, as if the controller had sent them.
+    A port never receives its own frames, so it records everything it receives as received."""
+    log = tmp_path / "rx.asc"
+    a, b = _pair(channel, log_b=log)
+    real_recv = b._bus.recv
+
+    def socketcan_like_recv(timeout: float | None = None) -> can.Message | None:
+        msg = real_recv(timeout)
+        if msg is not None:
+            msg.is_rx = False        # what socketcan's capture_message reports for a local sender
+        return msg
+
+    b._bus.recv = socketcan_like_recv  # type: ignore[method-assign]
+    with a, b:
+        a.send(0x123, b"\x01\x02")
+        got = b.recv(0.0)
+        assert got is not None and got.is_rx and got.arbitration_id == 0x123
+    assert [(f.arbitration_id, f.is_rx) for f in read_log(log)] == [(0x123, True)]

@@ -429,6 +429,7 @@ class Port:
                 except Exception:
                     raise BusError(f"CAN bus {self.description}: receive failed: could not unpack received "
                                    "message") from None
+                msg.is_rx = True   # the sender's direction travels in the datagram
                 if msg.is_error_frame:
                     self.error_frames += 1
                 else:
@@ -475,6 +476,10 @@ class Port:
                 break
             if deadline is not None:  # an echo is not a frame: keep waiting for the rest of the timeout
                 timeout_s = max(0.0, deadline - time.monotonic())
+        # A port never receives its own frames (receive_own_messages is off, echoes are dropped), so whatever it
+        # receives was received. python-can's socketcan marks every frame sent from this host (MSG_DONTROUTE) as
+        # not received, also another process's (the simulator's, on vcan): it would be logged as Tx.
+        msg.is_rx = True
         if msg.is_error_frame:
             self.error_frames += 1
         else:
