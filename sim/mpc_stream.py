@@ -5,8 +5,8 @@ slowly increasing steer, double lane change; mu 1.0 and 0.5) on the nonlinear pl
 :func:`sim.batch.simulate` does (the controller is reset and told the run's mu at the start of every run), first at
 80 km/h (the suite's speed) and then at 100 km/h, over and over until ``n_cycles`` controller steps have run.
 So its QPs are the ones of the suite's MPC rows: the car at and beyond the friction limit, but a real car's tyres,
-not the linear car of the stress stream (:func:`tvhil.control.bench.swd_stream`), which keeps its sideslip growing
-to 30 deg.
+not the linear car of the stress stream (:func:`tvhil.control.bench.swd_stream`), whose tyre forces keep growing
+with the steering.
 
 It lives in ``sim`` because it needs the plant; the controller side only sees it as a
 :data:`tvhil.control.bench_mpc.Stream` passed in by ``tvhil bench``.
@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import time
 from itertools import cycle
-from typing import Callable
 
 from sim.evaluate import SUITE_MANEUVERS, SUITE_MU
 from sim.scenario import Scenario
 from sim.vehicle import SimulatedVehicle
+from tvhil.control.bench_mpc import Stream
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.params import VehicleParams
 from tvhil.signals import ControllerOutput
@@ -63,7 +63,7 @@ def maneuver_stream(
     return outs
 
 
-def make_maneuver_stream(params: VehicleParams) -> Callable[[TorqueVectoringController, int, list[float]], list[ControllerOutput]]:
+def make_maneuver_stream(params: VehicleParams) -> Stream:
     """:func:`maneuver_stream` for ``params`` as a :data:`tvhil.control.bench_mpc.Stream`."""
 
     def run(ctl: TorqueVectoringController, n: int, step_times_s: list[float]) -> list[ControllerOutput]:

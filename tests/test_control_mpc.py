@@ -269,6 +269,8 @@ def test_bench_functions_return_their_figures(params: VehicleParams) -> None:
         assert r["qp_update_solve_p99_us"] >= r["qp_update_solve_p50_us"] > 0
         assert r["controller_step_p50_us"] >= r["qp_update_solve_p50_us"]    # the solve is inside the step
         assert r["n"] == 5 * r["horizon"] and r["m"] == 10 * r["horizon"] - 2
+        shares = [r[k] for k in r if k.endswith("_share") or k.endswith("_share_at_p99_iterations")]
+        assert len(shares) == 4 and all(0.0 <= x <= 1.0 for x in shares) and r["r_err_p99_degps"] >= 0.0
     assert "N20_over_N10_p50" in res["growth"] and isinstance(res["target_met_N20"], bool)
 
 

@@ -10,8 +10,10 @@ Two streams of 10,000 closed-loop cycles each (a :data:`Stream` drives the contr
   maneuvers with random amplitudes (0.4..3.4 x the 0.3 g angle) and driver torques on the linear single-track car
   with motor lags and sensor noise, so the reference, the torque bounds and the sideslip soft constraint all
   saturate. It is harsher than any car: the linear "car" keeps its linear tyres far beyond the friction limit, so
-  its sideslip reaches 30 deg and the soft constraint is violated by far more than a real car survives; its QPs
-  need about 4x the iterations at p99. Reported beside the target, not checked against it.
+  its tyre forces, and the yaw moment it would take to hold the reference, keep growing with the steering; the
+  torque bounds and the soft constraint are active together far more often (``bound_active_share``,
+  ``slack_active_share``), and its QPs need about 4x the iterations at p99. Reported beside the target, not
+  checked against it.
 
 Figures per horizon N (microseconds unless named otherwise):
 
@@ -22,7 +24,11 @@ Figures per horizon N (microseconds unless named otherwise):
   cycles in which the MPC ran;
 * ``iterations_*``, ``fallbacks`` (cycles on the LQR command), ``refactorisations`` (cycles with new A/P values),
   the QP's size (``n``, ``m``, ``nnz_p``, ``nnz_a``) and ``us_per_iteration`` / ``us_fixed`` from a least-squares
-  fit of the update + solve time against the iteration count.
+  fit of the update + solve time against the iteration count;
+* what the stream asks of the controller (first run, MPC cycles): ``bound_active_share`` (a wheel's command within
+  1 N m of its torque bound), ``slack_active_share`` (the sideslip slack above 1 mm/s somewhere on the horizon),
+  ``r_err_p99_degps`` (|r - r_ref|, deg/s) and the same two shares over the cycles at or above the p99 iteration
+  count (``*_share_at_p99_iterations``).
 
 The garbage collector is off while timing; 200 warm-up cycles run first. The stream is run ``repeats`` times
 (3 by default, identical iterates after each reset): figures of the first run, and ``*_best_*`` figures of the
@@ -102,6 +108,7 @@ def bench_horizon(
         iters = [s.solver_iterations for s in ran]
         if iters_ref is None:
             iters_ref = iters
+            demand = _demand([o for o in outs if o.status.solver_status != SolverCode.NOT_RUN])
             refac = sum(int(s.extra.get("mpc_kkt_refactored", 0.0)) for s in ran)
             codes = [s.solver_status for s in ran]
             fallbacks = ctl.fallback_count
@@ -139,8 +146,29 @@ def bench_horizon(
         not_solved_codes=sorted({int(c) for c in codes if c not in (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE)}),
         refactorisations=refac,
         gc_disabled=True,
+        **demand,
     )
     return out
+
+
+def _demand(ran: list[ControllerOutput]) -> dict[str, float]:
+    """What the stream asks of the controller (see the module docstring), from the outputs of the MPC cycles."""
+    if not ran:
+        return {}
+    it = np.asarray([o.status.solver_iterations for o in ran], dtype=np.float64)
+    bound = np.asarray([min(o.status.t_max_nm[0] - o.torque_rl_nm, o.torque_rl_nm - o.status.t_min_nm[0],
+                            o.status.t_max_nm[1] - o.torque_rr_nm, o.torque_rr_nm - o.status.t_min_nm[1]) < 1.0
+                        for o in ran])
+    slack = np.asarray([o.status.extra.get("mpc_slack_max_mps", 0.0) > 1e-3 for o in ran])
+    r_err = np.abs(np.asarray([o.status.extra.get("r_err_rps", 0.0) for o in ran]))
+    hard = it >= np.percentile(it, 99)
+    return {
+        "bound_active_share": float(bound.mean()),
+        "slack_active_share": float(slack.mean()),
+        "r_err_p99_degps": math.degrees(float(np.percentile(r_err, 99))),
+        "bound_active_share_at_p99_iterations": float(bound[hard].mean()),
+        "slack_active_share_at_p99_iterations": float(slack[hard].mean()),
+    }
 
 
 def bench_mpc(
