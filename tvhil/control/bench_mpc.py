@@ -205,7 +205,7 @@ def run_all(
 ) -> dict[str, Any]:
     """The MPC benchmark with the shipped vehicle and configuration (``quick``: 2,000 cycles, 1 run; else 10,000
     cycles, 3 runs): ``{"maneuvers": ..., "stress": ...}``, each :func:`bench_mpc`'s figures. ``maneuvers`` makes
-    the maneuver stream for a vehicle (``tvhil bench`` passes :func:`sim.mpc_stream.maneuver_stream`); without it
+    the maneuver stream for a vehicle (``tvhil bench`` passes :func:`sim.mpc_stream.make_maneuver_stream`); without it
     only the stress stream runs."""
     n = n_cycles if n_cycles is not None else (2_000 if quick else 10_000)
     params, config = load_vehicle(), load_controller_config()
