@@ -337,6 +337,17 @@ class Port:
         """The port (and its bus) is closed."""
         return self._closed
 
+    def _count_received(self, msg: can.Message) -> None:
+        """Count a received frame and mark it received. A port never receives its own frames
+        (receive_own_messages is off, echoes are dropped), so whatever it receives was received; python-can's
+        socketcan marks every frame created on this host (MSG_DONTROUTE) as not received, also another process's
+        (the simulator's, on vcan), which would then be logged as Tx."""
+        msg.is_rx = True
+        if msg.is_error_frame:
+            self.error_frames += 1
+        else:
+            self.frames_received[msg.arbitration_id] += 1
+
     def _log(self, msg: can.Message) -> None:
         if self._writer is None:
             return
@@ -429,11 +440,7 @@ class Port:
                 except Exception:
                     raise BusError(f"CAN bus {self.description}: receive failed: could not unpack received "
                                    "message") from None
-                msg.is_rx = True   # the sender's direction travels in the datagram
-                if msg.is_error_frame:
-                    self.error_frames += 1
-                else:
-                    self.frames_received[msg.arbitration_id] += 1
+                self._count_received(msg)   # the sender's direction travels in the datagram: reset there
                 return _to_frame(msg)
             self.frames_received[aid] += 1
             ch = d["channel"]
@@ -476,14 +483,7 @@ class Port:
                 break
             if deadline is not None:  # an echo is not a frame: keep waiting for the rest of the timeout
                 timeout_s = max(0.0, deadline - time.monotonic())
-        # A port never receives its own frames (receive_own_messages is off, echoes are dropped), so whatever it
-        # receives was received. python-can's socketcan marks every frame sent from this host (MSG_DONTROUTE) as
-        # not received, also another process's (the simulator's, on vcan): it would be logged as Tx.
-        msg.is_rx = True
-        if msg.is_error_frame:
-            self.error_frames += 1
-        else:
-            self.frames_received[msg.arbitration_id] += 1
+        self._count_received(msg)
         self._log(msg)
         return _to_frame(msg)
 

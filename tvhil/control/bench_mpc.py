@@ -104,11 +104,13 @@ def bench_horizon(
         finally:
             if gc_was:
                 gc.enable()
-        ran = [o.status for o in outs if o.status.solver_status != SolverCode.NOT_RUN]
+        mpc_ran = [o.status.solver_status != SolverCode.NOT_RUN for o in outs]
+        ran_outs = [o for o, r in zip(outs, mpc_ran) if r]
+        ran = [o.status for o in ran_outs]
         iters = [s.solver_iterations for s in ran]
         if iters_ref is None:
             iters_ref = iters
-            demand = _demand([o for o in outs if o.status.solver_status != SolverCode.NOT_RUN])
+            demand = _demand(ran_outs)
             refac = sum(int(s.extra.get("mpc_kkt_refactored", 0.0)) for s in ran)
             codes = [s.solver_status for s in ran]
             fallbacks = ctl.fallback_count
@@ -117,7 +119,7 @@ def bench_horizon(
         runs.append({
             "solve": [s.solve_time_s for s in ran],
             "build": [s.extra["mpc_build_time_s"] for s in ran],
-            "step": [t for t, o in zip(step, outs) if o.status.solver_status != SolverCode.NOT_RUN],
+            "step": [t for t, r in zip(step, mpc_ran) if r],
         })
     assert iters_ref is not None
     first = runs[0]
