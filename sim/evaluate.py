@@ -1,7 +1,7 @@
 """The maneuver suite: each (maneuver, mu, controller) run in lockstep batch mode, with its KPIs.
 
 Runs are independent and deterministic, so they go to a process pool; the results do not depend on the pool.
-The controller assumes the run's friction coefficient (an idealisation: tvhil's controller does not estimate mu).
+The controller starts from its configuration's prior friction and estimates the road's online, as on a car.
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ SUITE_MU = (1.0, 0.5)
 
 @dataclass(frozen=True)
 class Case:
-    """One run of the suite: the road's ``mu``; ``controller_mu`` the friction the controller assumes (None: it is
-    told the road's, an oracle a car does not have)."""
+    """One run of the suite: the road's ``mu``; ``controller_mu`` the controller's prior friction for the run (None:
+    its configuration's, as on a car; the controller estimates the road's online). A given value is a test option;
+    with the friction estimate switched off it is an oracle."""
 
     maneuver: str
     mu: float
@@ -40,16 +41,12 @@ class Case:
         told = "" if self.controller_mu is None else f"_assumes{self.controller_mu:g}"
         return f"{self.maneuver}_mu{self.mu:g}_{self.controller}{told}"
 
-    @property
-    def assumed_mu(self) -> float:
-        """The friction the controller works with."""
-        return self.mu if self.controller_mu is None else self.controller_mu
 
 
 def suite(maneuvers: Iterable[str] = SUITE_MANEUVERS, mus: Iterable[float] = SUITE_MU,
           controllers: Iterable[str] = ("off", "lqr"), speed_kph: float = 80.0,
           controller_mu: float | None = None) -> list[Case]:
-    """Every combination, in a stable order (``controller_mu``: what every controller assumes; None: the road's)."""
+    """Every combination, in a stable order (``controller_mu``: every controller's prior; None: its configuration's)."""
     return [Case(m, mu, c, speed_kph, controller_mu) for m in maneuvers for mu in mus for c in controllers]
 
 
@@ -59,7 +56,7 @@ def run_case(params: VehicleParams, case: Case, controller_config: Any = None, s
     from tvhil.commands.common import make_controller
 
     sc = Scenario.from_options(params, case.maneuver, case.speed_kph, mu=f"{case.mu:g}")
-    ctrl = make_controller(case.controller, params, controller_config, mu=case.assumed_mu)
+    ctrl = make_controller(case.controller, params, controller_config, mu=case.controller_mu)
     return simulate(params, sc.maneuver, sc.speed_mps, ctrl, mu=sc.mu, grade=sc.grade, wind=sc.wind,
                     sensor_seed=sensor_seed)
 
@@ -81,8 +78,8 @@ def trace_kpis(params: VehicleParams, case: Case, tr: Trace, man: Maneuver) -> d
         "case": case.name,
         "maneuver": case.maneuver,
         "mu": case.mu,
-        "controller_mu": case.assumed_mu,
-        "controller_told_road_mu": case.controller_mu is None,
+        "controller_mu": case.controller_mu,
+        "controller_mu_given": case.controller_mu is not None,
         "controller": case.controller,
         "yaw_rate_rms_error_degps": math.degrees(kpi.rms(r[win] - r_ref[win])),
         "peak_sideslip_deg": math.degrees(float(np.max(np.abs(tr["beta_rad"])))),
@@ -91,6 +88,9 @@ def trace_kpis(params: VehicleParams, case: Case, tr: Trace, man: Maneuver) -> d
         "torque_change_energy_nm2": kpi.torque_smoothness(tr["t_rl_cmd_nm"][::10], tr["t_rr_cmd_nm"][::10], 0.01),
         "solver_fallbacks": int(tr["fallback_count"][-1]),
     }
+    if "mu_est" in tr.columns and np.isfinite(tr["mu_est"]).any():
+        out["mu_estimate"] = kpi.friction_estimate(t, tr["mu_est"], np.minimum(tr["mu_left"], tr["mu_right"]),
+                                                   man.steer_start_s)
     if case.maneuver == "sine-with-dwell":
         direction = math.copysign(1.0, man.info.get("amplitude_deg", 1.0))
         out["fmvss126"] = kpi.fmvss126(t, r, tr["y_m"], man.steer_start_s, man.steer_end_s, direction)

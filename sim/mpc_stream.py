@@ -2,7 +2,7 @@
 
 :func:`maneuver_stream` drives one controller through the suite of ``tvhil eval`` (step steer, sine with dwell,
 slowly increasing steer, double lane change; mu 1.0 and 0.5) on the nonlinear plant in batch lockstep, exactly as
-:func:`sim.batch.simulate` does (the controller is reset and told the run's mu at the start of every run), first at
+:func:`sim.batch.simulate` does (the controller is reset at the start of every run and estimates the road's friction), first at
 80 km/h (the suite's speed) and then at 100 km/h, over and over until ``n_cycles`` controller steps have run.
 So its QPs are the ones of the suite's MPC rows: the car at and beyond the friction limit, but a real car's tyres,
 not the linear car of the stress stream (:func:`tvhil.control.bench.swd_stream`), whose tyre forces keep growing
@@ -48,8 +48,7 @@ def maneuver_stream(
         if len(outs) >= n_cycles:
             break
         sc = Scenario.from_options(params, maneuver, speed_kph, mu=f"{mu:g}")
-        controller.reset()
-        controller.set_mu(mu)
+        controller.reset()      # the prior friction of its configuration: it estimates the road's
         car = SimulatedVehicle(params, sc.maneuver, sc.speed_mps, sc.mu, sc.grade, sc.wind,
                                control_dt_s=controller.dt_s, record_every=1_000_000)
         while not car.done and len(outs) < n_cycles:

@@ -38,7 +38,7 @@ import numpy as np
 from sim.batch import simulate
 from sim.evaluate import Case, trace_kpis
 from sim.scenario import Scenario
-from sim.sweep_spec import AXES, CaseSpec, FaultSpec, NoiseSpec, SweepSpec, canonical_json, parse_spec
+from sim.sweep_spec import AXES, CaseSpec, FaultSpec, NoiseSpec, SweepSpec, canonical_json, mu_min, parse_spec
 from tvhil.control.base import Controller, EqualSplit
 from tvhil.control.config import ControllerConfig, load_controller_config
 from tvhil.errors import ConfigError, TvhilError, UsageError
@@ -148,8 +148,9 @@ def vary_vehicle(base: VehicleParams, mass: float = 1.0, yaw_inertia: float = 1.
     )
 
 
-def make_case_controller(name: str, params: VehicleParams, config: ControllerConfig, mu: float) -> Controller:
-    """A fresh controller ``name`` (off | lqr | mpc) for ``params`` with ``config`` assuming friction ``mu``, run
+def make_case_controller(name: str, params: VehicleParams, config: ControllerConfig, mu: float | None) -> Controller:
+    """A fresh controller ``name`` (off | lqr | mpc) for ``params`` with ``config`` and the prior friction ``mu``
+    (None: the configuration's; the controller estimates the road's), run
     every :data:`CONTROL_DT_S` (as :func:`tvhil.commands.common.make_controller`, but from a configuration object
     so dotted keys can be laid over it)."""
     if name == "off":
@@ -288,7 +289,7 @@ def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> di
                                wind_mps=repr(float(p["wind_mps"])), duration_s=p["duration_s"])
     overrides = {k: v for k, v in p.items() if k not in AXES}
     cfg = ctx.controller_config.with_overrides(overrides) if overrides else ctx.controller_config
-    ctrl_mu = float(p["controller_mu"])
+    ctrl_mu = None if p["controller_mu"] is None else float(p["controller_mu"])
     ctrl: Controller = make_case_controller(p["controller"], ctrl_params, cfg, ctrl_mu)
     wrapper: SensorFaults | None = None
     dropout = float(p["dropout"])
@@ -298,7 +299,8 @@ def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> di
     res = simulate(plant, sc.maneuver, sc.speed_mps, ctrl, mu=sc.mu, grade=sc.grade, wind=sc.wind,
                    control_dt_s=CONTROL_DT_S, sensor_seed=seed)
     tr = res.trace
-    kpis = flatten_kpis(trace_kpis(ctrl_params, Case(p["maneuver"], ctrl_mu, p["controller"], float(p["speed_kph"])),
+    kpis = flatten_kpis(trace_kpis(ctrl_params, Case(p["maneuver"], mu_min(p["mu"]), p["controller"], float(p["speed_kph"]),
+                                                       ctrl_mu),
                                    tr, res.maneuver))
     kpis["peak_yaw_moment_nm"] = float(np.max(np.abs(tr["mz_rear_nm"]))) if len(tr) else math.nan
     kpis["degraded_fraction"] = float(np.mean(tr["mode"] == float(Mode.DEGRADED))) if len(tr) else math.nan

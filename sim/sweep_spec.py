@@ -151,7 +151,8 @@ AXES: dict[str, AxisInfo] = {
     "mu": AxisInfo("mu", 1.0, "-", "road friction as --mu: a number, a schedule 't:mu,...' or 'x:s:mu,...' "
                    "(along the path, m), or LEFT/RIGHT of those (split mu)"),
     "controller": AxisInfo("str", "lqr", "", "off | lqr | mpc"),
-    "controller_mu": AxisInfo("num", None, "-", "friction the controller assumes (default: the road's lowest mu)",
+    "controller_mu": AxisInfo("num", None, "-", "test option: the controller's prior friction (default: its "
+                              "configuration's; it estimates the road's online)",
                               _mu_number),
     "mass": AxisInfo("num", 1.0, "x", "mass factor (yaw inertia scaled with it: same radius of gyration)", _factor),
     "yaw_inertia": AxisInfo("num", 1.0, "x", "further yaw-inertia factor", _factor),
@@ -352,8 +353,6 @@ class SweepSpec:
             params["duration_s"] = self.duration_s
         if params["dropout"] is None:
             params["dropout"] = self.faults.dropout
-        if params["controller_mu"] is None:
-            params["controller_mu"] = mu_min(params["mu"])
         for key in self.controller_keys:
             params[key] = given[key]
         return params

@@ -35,7 +35,7 @@ TRUTH_COLUMNS = [
 CONTROL_COLUMNS = [
     "mode", "faults", "r_ref_rps", "vy_est_mps", "beta_est_rad", "mz_ff_nm", "mz_fb_nm", "mz_demand_nm",
     "mz_achieved_nm", "t_rl_min_nm", "t_rl_max_nm", "t_rr_min_nm", "t_rr_max_nm", "solver_status",
-    "solver_iterations", "solve_time_s", "fallback_count",
+    "solver_iterations", "solve_time_s", "fallback_count", "mu_est",
 ]
 
 
@@ -43,7 +43,7 @@ def _status_row(s: ControllerStatus) -> tuple[float, ...]:
     return (
         float(s.mode), float(s.faults), s.r_ref_rps, s.vy_est_mps, s.beta_est_rad, s.mz_ff_nm, s.mz_fb_nm,
         s.mz_demand_nm, s.mz_achieved_nm, s.t_min_nm[0], s.t_max_nm[0], s.t_min_nm[1], s.t_max_nm[1],
-        float(s.solver_status), float(s.solver_iterations), s.solve_time_s, float(s.fallback_count),
+        float(s.solver_status), float(s.solver_iterations), s.solve_time_s, float(s.fallback_count), s.mu_est,
     )
 
 

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from tests.doubles import ESTIMATES_OFF
 from tvhil.control.config import load_controller_config
 from tvhil.control.estimator import (
     KalmanNoise,
@@ -179,7 +180,8 @@ def _plant_run(params: VehicleParams, maneuver, kmh: float, passive: bool, mu: f
     from sim.schedule import Schedule
     from tvhil.control.controller import TorqueVectoringController
 
-    cfg = load_controller_config(overrides={"estimator.saturating_tyres": saturating})
+    # the Kalman filter alone (estimates and envelope off, the friction given): this module tests the filter
+    cfg = load_controller_config(overrides={"estimator.saturating_tyres": saturating, **ESTIMATES_OFF})
     c = TorqueVectoringController(params, cfg, mu=mu)
     res = simulate(params, maneuver, kmh / 3.6, _Passive(c) if passive else c, mu=Schedule.const(mu), record_every=10)
     tr = res.trace

@@ -298,7 +298,8 @@ def test_horizon_references_follow_the_reused_laws(params: VehicleParams, predic
     assert bounds is not None
     ctl._fill_stage(ctl.data, vx, (0.1, 0.2), delta, 300.0, bounds)
     d = ctl.data
-    ref, mu, dt = ctl.reference, ctl.mu, ctl.dt_s
+    # the law as the LQR applies it this cycle: the friction estimate and the measured-a_y bound while saturated
+    ref, mu, dt = ctl.reference, ctl._mu_eff, ctl.dt_s
     rate = rate_radps / params.steering_ratio if prediction == "extrapolate" else 0.0
     lim = math.radians(params.max_steer_wheel_deg) / params.steering_ratio
     t_ex = ctl.config.mpc.steer_extrapolation_s
@@ -307,9 +308,9 @@ def test_horizon_references_follow_the_reused_laws(params: VehicleParams, predic
         dk = max(-lim, min(lim, delta + rate * min(k * dt, t_ex)))
         dk1 = max(-lim, min(lim, delta + rate * min((k + 1) * dt, t_ex)))
         y += ctl._steer_filter.alpha * (dk1 - y)
-        r, _, _ = ref.reference(vx, y, mu)
+        r, _, _ = ref.reference(vx, y, mu, ctl._r_cap)
         assert d.r_ref[k] == pytest.approx(r, rel=1e-12, abs=1e-15)
-        _, d_ff, _ = ref.reference(vx, dk, mu)
+        _, d_ff, _ = ref.reference(vx, dk, mu, ctl._r_cap)
         assert d.delta[k] == pytest.approx(d_ff, rel=1e-12)
         vy_ss, mz_ss = ref.steady_state(vx, d.r_ref[k], d.delta[k])
         assert d.vy_ss[k] == pytest.approx(vy_ss, rel=1e-6, abs=1e-9)

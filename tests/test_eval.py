@@ -1,5 +1,6 @@
 """``tvhil eval``: a two-run suite writes both reports with the expected fields, a plot and a recording per run,
-in suite order from a process pool; the exit status gates FMVSS 126 with the controller on at high friction only."""
+in suite order from a process pool; the exit status gates every run with the controller on (FMVSS 126's ratios at
+every mu, its lateral displacement at high friction only, peak sideslip)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ def test_two_run_suite_writes_both_reports(tmp_path: Path, capsys: pytest.Captur
     # not a terminal: one line per finished run on stderr
     assert sorted(line.split()[-2] for line in cap.err.strip().splitlines() if line.startswith("eval: ")) == [
         "sine-with-dwell_mu1_lqr", "sine-with-dwell_mu1_off"]
-    assert "gate (FMVSS 126, controller on, mu >= 0.9): PASS (1 gated, 0 failed)" in cap.out
+    assert "gate (controller on: FMVSS 126 ratios at every mu, displacement at mu >= 0.9, peak sideslip < 6 deg" in cap.out
+    assert "PASS (1 gated, 0 failed)" in cap.out
     report = json.loads((out / "report.json").read_text())
     assert [r["kpis"]["case"] for r in report["runs"]] == ["sine-with-dwell_mu1_off", "sine-with-dwell_mu1_lqr"]
     assert report["gate"]["gated_runs"] == ["sine-with-dwell_mu1_lqr"] and report["gate"]["passed"] is True
@@ -43,8 +45,10 @@ def test_two_run_suite_writes_both_reports(tmp_path: Path, capsys: pytest.Captur
     assert off["fmvss126"]["pass_stability"] is False and lqr["fmvss126"]["pass_stability"] is True
     md = (out / "report.md").read_text()
     assert "**Gate: PASS**" in md and "| run | yaw-rate RMS error" in md
-    assert "| sine-with-dwell_mu1_lqr |" in md and "gated: pass" in md and "reported (passive)" in md
-    assert "high-friction surface" in md
+    assert "| sine-with-dwell_mu1_lqr |" in md and "| pass |" in md and "reported (passive)" in md
+    assert "high-friction surface" in md and "no oracle" in md
+    assert lqr["mu_estimate"]["convergence_s"] == 0.0 and lqr["mu_estimate"]["final"] == pytest.approx(1.0)
+    assert lqr["controller_mu"] is None and lqr["controller_mu_given"] is False
 
 
 def test_gate_fails_when_a_gated_run_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -55,22 +59,25 @@ def test_gate_fails_when_a_gated_run_fails(tmp_path: Path, monkeypatch: pytest.M
     rc = main(["eval", "--maneuvers", "sine-with-dwell", "--mu", "1.0", "--controllers", "lqr", "--jobs", "1",
                "--no-plots", "--no-recordings", "--out", str(out)])
     assert rc == 1
-    assert "FMVSS 126 failed: sine-with-dwell_mu1_lqr" in capsys.readouterr().err
+    assert "gate failed: sine-with-dwell_mu1_lqr" in capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert report["gate"]["passed"] is False and report["gate"]["failed"] == ["sine-with-dwell_mu1_lqr"]
     assert "**Gate: FAIL**" in (out / "report.md").read_text()
 
 
-def test_low_friction_runs_are_reported_not_gated(tmp_path: Path) -> None:
-    """On mu 0.5 the controlled car misses FMVSS 126's lateral displacement: reported, exit status 0."""
+def test_low_friction_gates_the_ratios_not_the_displacement(tmp_path: Path) -> None:
+    """On mu 0.5 the controlled car cannot reach FMVSS 126's lateral displacement (1.83 m needs ~0.6 g): its ratios
+    and its sideslip are gated, the displacement is not; exit status 0. The friction estimate converges on the
+    road's 0.5 and is reported."""
     out = tmp_path / "ev"
     assert main(["eval", "--maneuvers", "sine-with-dwell", "--mu", "0.5", "--controllers", "lqr", "--jobs", "1",
                  "--no-plots", "--no-recordings", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
     run = report["runs"][0]["kpis"]
-    assert run["fmvss126"]["pass_responsiveness"] is False
-    assert report["gate"]["gated_runs"] == [] and report["gate"]["passed"] is True
-    assert "reported (mu < 0.9)" in (out / "report.md").read_text()
+    assert run["fmvss126"]["pass_responsiveness"] is False and run["fmvss126"]["pass_stability"] is True
+    assert report["gate"]["gated_runs"] == ["sine-with-dwell_mu0.5_lqr"] and report["gate"]["passed"] is True
+    est = run["mu_estimate"]
+    assert est["convergence_s"] is not None and est["convergence_s"] < 2.0 and abs(est["final"] - 0.5) < 0.1
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -1,10 +1,12 @@
 """Online friction estimation (tvhil/control/friction.py) against the simulated car's truth (issue 17, item 2).
 
 The car: the default vehicle (Magic Formula tyres, wheel spin, production sensor errors), driven by the passive car
-(``EqualSplit``) and by the LQR controller assuming mu 1.0. A recorder wraps the controller, keeps each 10 ms
-cycle's measured inputs and the command it sent; the estimator then replays them (it does not act on the car, so
-replaying is the same as running it inside the loop), fed with the previous cycle's command (the torque applied
-over the period the measurement describes).
+(``EqualSplit``) and by the LQR controller with its prior mu 1.0 and its default online estimates (friction,
+sideslip observer, stability envelope: they change how it drives the car). A recorder wraps the controller, keeps
+each 10 ms cycle's measured inputs and the command it sent; a separate estimator then replays them (it does not act
+on the car, so replaying is the same as running it inside the loop), fed with the previous cycle's command (the
+torque applied over the period the measurement describes) and without the envelope's ``limit_evidence``: these
+figures are the estimator's own evidence (the slip-curve candidates count after their 0.2 s persistence).
 
 Measures per case (truth: ``min(mu_left, mu_right)``, the lower side, what a safe controller needs):
 
@@ -210,33 +212,38 @@ def test_module_does_not_import_the_simulator() -> None:
 # ------------------------------------------------------------------------------------------- against the car
 #: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target
 CONVERGE_MISSES = {
-    ("off", "sine-with-dwell", "step"): "converges at once, but the mean error after is 0.106: the spinning car's "
-                                        "sliding |a| pulls the estimate to ~0.15 (below the truth, the safe side)",
-    ("lqr", "sine-with-dwell", "step"): "mean error after convergence 0.175 (estimate ~0.15 against 0.3, low side)",
-    ("lqr", "double-lane-change", "step"): "mean error after convergence 0.157 (estimate ~0.16 against 0.3, low)",
-    ("lqr", "ramp-steer", "step"): "converges in 0.90 s (both axles saturate together under the LQR's yaw moment)",
-    ("lqr", "step-steer", "step"): "converges in 1.49 s",
-    ("off", "sine-with-dwell", "split"): "converges in 3.16 s: the car's |a| averages the two sides (~0.6)",
-    ("off", "ramp-steer", "split"): "converges in 9.75 s: the car's |a| averages the two sides",
-    ("off", "double-lane-change", "split"): "converges in 1.02 s, mean error 0.12 after",
-    ("off", "step-steer", "split"): "never converges: 4 m/s^2 is below both sides' limits but the low one; "
-                                    "no wheel spins, final estimate 0.77",
-    ("lqr", "sine-with-dwell", "split"): "converges in 1.66 s",
-    ("lqr", "ramp-steer", "split"): "converges in 5.69 s",
-    ("lqr", "double-lane-change", "split"): "converges in 1.02 s, mean error 0.17 after",
-    ("lqr", "step-steer", "split"): "never converges (final 0.57 against 0.3)",
+    ("off", "sine-with-dwell", "split"): "never converges (final 0.46 against 0.3)",
+    ("off", "ramp-steer", "step"): "converges in 0.69 s (0.38 s without the 0.2 s persistence)",
+    ("off", "ramp-steer", "split"): "converges in 9.80 s: the car's |a| averages the two sides",
+    ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
+    ("off", "step-steer", "step"): "converges in 0.75 s (0.22 s without the 0.2 s persistence)",
+    ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
+    ("lqr", "sine-with-dwell", "split"): "never converges (final 0.51 against 0.3)",
+    ("lqr", "ramp-steer", "step"): "converges in 1.04 s",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.73 against 0.3)",
+    ("lqr", "double-lane-change", "split"): "never converges (final 0.79 against 0.3)",
+    ("lqr", "step-steer", "step"): "converges in 0.73 s",
+    ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
 }
 UNSAFE_MISSES = {
-    ("off", "sine-with-dwell", "split"): "2.45 s above the low side + 0.15 while saturated",
-    ("off", "ramp-steer", "split"): "8.50 s above the low side + 0.15",
-    ("lqr", "sine-with-dwell", "split"): "0.99 s above",
-    ("lqr", "ramp-steer", "0.5"): "1.39 s above: neutral saturation under the LQR hides the axle test",
-    ("lqr", "ramp-steer", "0.3"): "0.84 s above",
-    ("lqr", "ramp-steer", "step"): "0.78 s above",
-    ("lqr", "ramp-steer", "split"): "4.78 s above",
-    ("lqr", "double-lane-change", "split"): "0.52 s above",
-    ("lqr", "step-steer", "step"): "1.60 s above",
-    ("lqr", "step-steer", "split"): "4.50 s above",
+    ("off", "sine-with-dwell", "0.3"): "0.32 s above the low side + 0.15 while saturated "
+                                       "(0.10 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "step"): "0.31 s above (0.00 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "split"): "3.90 s above",
+    ("off", "ramp-steer", "split"): "8.61 s above",
+    ("off", "double-lane-change", "split"): "0.52 s above (0.00 s without the 0.2 s persistence)",
+    ("off", "step-steer", "0.3"): "0.69 s above (0.00 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "0.51 s above (0.06 s without the 0.2 s persistence)",
+    ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
+    ("lqr", "sine-with-dwell", "split"): "3.90 s above",
+    ("lqr", "ramp-steer", "0.5"): "1.11 s above",
+    ("lqr", "ramp-steer", "0.3"): "1.01 s above",
+    ("lqr", "ramp-steer", "step"): "0.93 s above",
+    ("lqr", "ramp-steer", "split"): "12.23 s above",
+    ("lqr", "double-lane-change", "split"): "0.86 s above",
+    ("lqr", "step-steer", "0.5"): "2.96 s above",
+    ("lqr", "step-steer", "step"): "1.07 s above",
+    ("lqr", "step-steer", "split"): "4.22 s above",
 }
 
 _ALL = [(c, m, r) for c in ("off", "lqr") for m in MANEUVERS for r in ROADS]

@@ -162,7 +162,8 @@ def test_sweep_mu_axis_takes_split_and_steps() -> None:
     values = ["0.2/1.0", "0:1.0,3:0.3/1.0", "x:0:1.0,50:0.4"]
     spec = parse_spec({"axes": {"mu": [0.9, *values], "maneuver": "step-steer"}}, "<t>")
     assert spec.axis("mu").values == (0.9, *values)  # type: ignore[union-attr]
-    lows = sorted(c.params["controller_mu"] for c in spec.cases())
+    assert all(c.params["controller_mu"] is None for c in spec.cases())  # no oracle: the controller estimates it
+    lows = sorted(mu_min(c.params["mu"]) for c in spec.cases())
     assert lows == [0.2, 0.3, 0.4, 0.9]  # each road's lowest mu, either side
 
 

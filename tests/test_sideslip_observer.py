@@ -2,6 +2,12 @@
 item 3): fed each 10 ms cycle from the same measured inputs as the controller that drives the car, compared with the
 plant's true sideslip at the time the inputs are sampled.
 
+The driving controller runs with its online estimates off (``[estimation]``: friction, sideslip observer, envelope;
+on by default since issue 17): it keeps assuming mu 1.0, so on a low-mu road it slides as the issue's case asks,
+and its status vy is the lateral Kalman filter's alone, the observer's model input and the figure it is compared
+with (with the estimates on, the status vy is the controller's own observer and the LQR no longer slides: sine with
+dwell on mu 0.3 peaks at 0.8 deg).
+
 Alignment: ``sim.batch.simulate`` records a trace row at the *end* of each control cycle (row k: t = (k + 1) dt), the
 controller's inputs of cycle i are sampled at t_i = i dt; so the truth for cycle i is row i - 1 (checked below).
 Errors are counted over the cycles with a true vx > 3 m/s (as the issue's target). Deterministic: the sensor noise
@@ -16,6 +22,7 @@ import math
 import numpy as np
 import pytest
 
+from tvhil.control.config import load_controller_config
 from tvhil.control.sideslip import SideslipObserver, SideslipObserverConfig
 from tvhil.params import VehicleParams
 from tvhil.signals import ControllerOutput, VehicleInputs
@@ -23,6 +30,8 @@ from tvhil.signals import ControllerOutput, VehicleInputs
 pytest.importorskip("sim.batch", reason="the simulated car (sim/) is not available")
 
 DT = 0.01
+#: the controller that does not know the road: no online estimates, its vy the Kalman filter's
+ESTIMATES_OFF = {"estimation.friction": False, "estimation.sideslip_observer": False, "estimation.envelope": False}
 
 
 class _Observed:
@@ -58,7 +67,8 @@ def _errors(params: VehicleParams, maneuver: str, kmh: float, mu: str, ctrl: str
     from sim.schedule import RoadFriction
     from tvhil.control.controller import TorqueVectoringController
 
-    w = _Observed(params, TorqueVectoringController(params, mu=1.0), passive=(ctrl == "off"))
+    cfg = load_controller_config(overrides=ESTIMATES_OFF)
+    w = _Observed(params, TorqueVectoringController(params, cfg, mu=1.0), passive=(ctrl == "off"))
     res = simulate(params, maneuver, kmh / 3.6, w, mu=RoadFriction.parse(mu, "mu"), record_every=10)
     tr = res.trace
     rows = np.array(w.rows)

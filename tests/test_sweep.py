@@ -123,7 +123,7 @@ def test_ranges_scalars_and_defaults() -> None:
     assert [c.index for c in cases] == list(range(spec.n_cases))
     p = cases[-1].params
     assert p["maneuver"] == "sine-with-dwell" and p["controller"] == "lqr" and p["tyre_stiffness"] == 1.0
-    assert p["controller_mu"] == 0.3  # the schedule's lowest friction
+    assert p["controller_mu"] is None  # no oracle: the controller's own prior, it estimates the road's
     assert p["lqr.int_err_rad"] == 0.004
     assert set(spec.param_columns) >= {"speed_kph", "mass", "lqr.r_err_rps", "lqr.int_err_rad"}
     # the default KPI set follows the swept maneuvers

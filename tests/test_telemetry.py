@@ -26,7 +26,7 @@ from tvhil.telemetry import RerunSink, RerunTarget, parse_rerun_target, read_rrd
 
 #: every entity the default blueprint plots (its contents) plus the top-down view's
 BLUEPRINT_ENTITIES = sorted(set(
-    tm.YAW_PLOT + tm.TORQUE_PLOT + tm.BOUNDS_PLOT + tm.BETA_PLOT + tm.VY_PLOT + tm.MZ_PLOT + tm.SOLVER_PLOT
+    tm.YAW_PLOT + tm.TORQUE_PLOT + tm.BOUNDS_PLOT + tm.BETA_PLOT + tm.VY_PLOT + tm.MU_PLOT + tm.MZ_PLOT + tm.SOLVER_PLOT
     + tm.TIMING_PLOT + tm.STEER_PLOT + tm.VX_PLOT + tm.TSUM_PLOT + tm.CAN_PLOT + tm.CAN_ERR_PLOT + tm.TYRE_FZ_PLOT
     + tm.TYRE_ALPHA_PLOT + tm.TYRE_KAPPA_PLOT
 ))

@@ -236,7 +236,7 @@ class ControllerNode:
         s = out.status
         self.sink.scalars("tvc", t, {
             "mode": float(s.mode), "faults": float(s.faults), "r_ref_rps": s.r_ref_rps, "yaw_rate_rps": inputs.yaw_rate_rps,
-            "vy_est_mps": s.vy_est_mps, "beta_est_rad": s.beta_est_rad, "mz_demand_nm": s.mz_demand_nm,
+            "vy_est_mps": s.vy_est_mps, "beta_est_rad": s.beta_est_rad, "mu_est": s.mu_est, "mz_demand_nm": s.mz_demand_nm,
             "mz_achieved_nm": s.mz_achieved_nm, "t_rl_cmd_nm": out.torque_rl_nm, "t_rr_cmd_nm": out.torque_rr_nm,
             "solver_status": float(s.solver_status), "solver_iterations": float(s.solver_iterations),
             "step_time_s": s.step_time_s,

@@ -118,3 +118,36 @@ def torque_smoothness(t_cmd_rl: Array, t_cmd_rr: Array, dt_s: float) -> float:
     d1 = np.diff(t_cmd_rl)
     d2 = np.diff(t_cmd_rr)
     return float(np.sum(d1 * d1 + d2 * d2))
+
+
+#: |mu_est - mu| below which the friction estimate counts as converged
+MU_CONVERGED = 0.1
+
+
+def friction_estimate(t_s: Array, mu_est: Array, mu_true: Array, start_s: float) -> dict[str, Any]:
+    """How the controller's friction estimate followed the road's (the lower side's on split mu), dimensionless.
+
+    From ``start_s`` (the maneuver's steer start) or the last change of the true mu after it: ``convergence_s``,
+    the time to the first cycle with |mu_est - mu| < MU_CONVERGED (None if never); ``mean_error``, the mean
+    |mu_est - mu| after that; ``max_over``, the largest mu_est - mu after ``start_s`` (an estimate above the road's
+    is the unsafe side); ``final``, the last estimate. NaN samples (the controller did not estimate) are ignored.
+    """
+    ok = np.isfinite(mu_est) & (t_s >= start_s)
+    if not ok.any():
+        return {"convergence_s": None, "mean_error": None, "max_over": None, "final": None}
+    changes = np.nonzero(np.abs(np.diff(mu_true)) > 1e-9)[0]
+    t0 = start_s
+    for i in changes:
+        if t_s[i + 1] > t0:
+            t0 = float(t_s[i + 1])
+    err = mu_est - mu_true
+    after = ok & (t_s >= t0)
+    hit = np.nonzero(after & (np.abs(err) < MU_CONVERGED))[0]
+    conv = round(float(t_s[hit[0]]) - t0, 6) if len(hit) else None  # to the microsecond (the trace step is 1 ms)
+    mean = float(np.mean(np.abs(err[hit[0]:][ok[hit[0]:]]))) if len(hit) else None
+    return {
+        "convergence_s": conv,
+        "mean_error": mean,
+        "max_over": float(np.max(err[ok])),
+        "final": float(mu_est[ok][-1]),
+    }

@@ -52,7 +52,7 @@ CSV_COLUMNS = (
     "ws_fr_mps", "ws_rl_mps", "ws_rr_mps", "yaw_rate_rps", "ax_mps2", "ay_mps2", "torque_sum_nm", "tv_enable",
     "mode", "mode_name", "faults", "delta_rad", "r_ref_rps", "vy_est_mps", "beta_est_rad", "mz_ff_nm", "mz_fb_nm",
     "mz_demand_nm", "mz_achieved_nm", "t_rl_nm", "t_rr_nm", "t_min_rl_nm", "t_max_rl_nm", "t_min_rr_nm",
-    "t_max_rr_nm", "solver_status", "solver_iterations", "step_time_s",
+    "t_max_rr_nm", "solver_status", "solver_iterations", "step_time_s", "mu_est",
 )
 
 #: input -> (VehicleInputs value getter name, SI unit) for the summary's ranges
@@ -274,6 +274,7 @@ class _CsvOut:
             int(s.mode), s.mode.name, s.faults, s.delta_rad, s.r_ref_rps, s.vy_est_mps, s.beta_est_rad, s.mz_ff_nm,
             s.mz_fb_nm, s.mz_demand_nm, s.mz_achieved_nm, out.torque_rl_nm, out.torque_rr_nm, s.t_min_nm[0],
             s.t_max_nm[0], s.t_min_nm[1], s.t_max_nm[1], s.solver_status, s.solver_iterations, s.step_time_s,
+            s.mu_est,
         ))
         self.rows += 1
 
@@ -371,7 +372,7 @@ def run_replay(
             "mz_demand_nm": st.mz_demand_nm, "mz_achieved_nm": st.mz_achieved_nm, "t_rl_nm": out.torque_rl_nm,
             "t_rr_nm": out.torque_rr_nm, "t_min_rl_nm": st.t_min_nm[0], "t_max_rl_nm": st.t_max_nm[0],
             "t_min_rr_nm": st.t_min_nm[1], "t_max_rr_nm": st.t_max_nm[1], "beta_est_rad": st.beta_est_rad,
-            "solver_iterations": float(st.solver_iterations),
+            "mu_est": st.mu_est, "solver_iterations": float(st.solver_iterations),
         })
 
     last_trigger: float | None = None

@@ -6,6 +6,8 @@ consumes; the control code never sees frames.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -75,6 +77,7 @@ class ControllerStatus:
     r_ref_rps: float = 0.0
     vy_est_mps: float = 0.0
     beta_est_rad: float = 0.0
+    mu_est: float = math.nan
     mz_ff_nm: float = 0.0
     mz_fb_nm: float = 0.0
     mz_demand_nm: float = 0.0

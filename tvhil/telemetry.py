@@ -255,6 +255,9 @@ STYLE: dict[str, tuple[str, Rgb]] = {
     "tvc/beta_est_rad": ("beta (estimate)", (233, 30, 99)),
     "vehicle/state/vy_mps": ("vy (truth)", (66, 133, 244)),
     "tvc/vy_est_mps": ("vy (estimate)", (233, 30, 99)),
+    "vehicle/road/mu_left": ("mu left (truth)", (66, 133, 244)),
+    "vehicle/road/mu_right": ("mu right (truth)", (120, 190, 255)),
+    "tvc/mu_est": ("mu (estimate)", (233, 30, 99)),
     "tvc/t_rl_cmd_nm": ("T_RL cmd", (0, 188, 212)),
     "tvc/t_rr_cmd_nm": ("T_RR cmd", (255, 87, 34)),
     "vehicle/motor/t_rl_nm": ("T_RL applied", (0, 120, 140)),
@@ -279,6 +282,7 @@ BOUNDS_PLOT = ["tvc/motor_bound_rl_nm", "tvc/motor_bound_rr_nm", "tvc/power_boun
                "tvc/friction_bound_rl_nm", "tvc/friction_bound_rr_nm"]
 BETA_PLOT = ["vehicle/state/beta_rad", "tvc/beta_est_rad"]
 VY_PLOT = ["vehicle/state/vy_mps", "tvc/vy_est_mps"]
+MU_PLOT = ["vehicle/road/mu_left", "vehicle/road/mu_right", "tvc/mu_est"]
 MZ_PLOT = ["tvc/mz_demand_nm", "tvc/mz_achieved_nm", "vehicle/motor/mz_rear_nm"]
 SOLVER_PLOT = ["tvc/solver_status", "tvc/solver_iterations", "tvc/mode", "tvc/faults"]
 TIMING_PLOT = ["tvc/solve_time_us", "tvc/step_time_us"]
@@ -328,7 +332,8 @@ def default_blueprint(window_s: float | None = 10.0, timeline: str = "sim_time")
     right = rrb.Grid(
         plot("Yaw rate r vs r_ref", YAW_PLOT),
         rrb.Tabs(plot("Rear torques and bounds", TORQUE_PLOT), plot("Bounds: motor, power, friction", BOUNDS_PLOT)),
-        rrb.Tabs(plot("Sideslip beta: truth vs estimate", BETA_PLOT), plot("vy: truth vs estimate", VY_PLOT)),
+        rrb.Tabs(plot("Sideslip beta: truth vs estimate", BETA_PLOT), plot("vy: truth vs estimate", VY_PLOT),
+                 plot("Friction mu: truth vs estimate", MU_PLOT)),
         plot("Yaw moment M_z", MZ_PLOT),
         rrb.Tabs(plot("Solver, mode, faults", SOLVER_PLOT), plot("Solve and step time", TIMING_PLOT)),
         rrb.Tabs(plot("Tyre F_z", TYRE_FZ_PLOT), plot("Slip angles", TYRE_ALPHA_PLOT),

@@ -7,7 +7,6 @@ import math
 import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from typing import TYPE_CHECKING
 
 from tvhil.control.base import Controller, EqualSplit
 from tvhil.errors import UsageError
@@ -16,6 +15,7 @@ from tvhil.params import VehicleParams, load_vehicle
 if TYPE_CHECKING:
     from tvhil.clock import Clock
     from tvhil.codec import Codec
+    from tvhil.control.config import ControllerConfig
     from tvhil.faults import FaultPlan, FaultyPort
     from tvhil.transport import BusConfig, Port
 
@@ -57,7 +57,8 @@ def add_controller_options(parser: argparse.ArgumentParser, default: str = "lqr"
     parser.add_argument("--controller", default=default, metavar="NAME", help=f"{' | '.join(CONTROLLERS)} (default {default})")
     parser.add_argument("--controller-config", type=Path, default=None, metavar="FILE", help="controller TOML (default: shipped)")
     parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
-                        help="friction the controller assumes (default: the simulated road's lowest mu; for `run`: its config)")
+                        help="test option: the controller's prior friction for this run (default: its config's, 1.0; "
+                             "it estimates the road's online). Results made with it are labelled so")
 
 
 def vehicle_from(args: argparse.Namespace) -> VehicleParams:
@@ -81,25 +82,29 @@ def vehicle_from(args: argparse.Namespace) -> VehicleParams:
     return params
 
 
+def _controller_config(config: Path | ControllerConfig | None) -> ControllerConfig:
+    from tvhil.control.config import ControllerConfig, load_controller_config
+
+    return config if isinstance(config, ControllerConfig) else load_controller_config(config)
+
+
 def make_controller(
-    name: str, params: VehicleParams, config_path: Path | None = None, dt_s: float = 0.01, mu: float | None = None
+    name: str, params: VehicleParams, config_path: Path | ControllerConfig | None = None, dt_s: float = 0.01,
+    mu: float | None = None,
 ) -> Controller:
-    """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds; ``mu`` overrides the
-    friction coefficient the controller assumes (default: its configuration's)."""
+    """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds, configured by the TOML
+    file ``config_path`` (or a loaded configuration; default: the shipped one); ``mu`` overrides its prior friction
+    (default: its configuration's)."""
     if name == "off":
         return EqualSplit(params)
     if name == "lqr":
-        from tvhil.control.config import load_controller_config
         from tvhil.control.controller import TorqueVectoringController
 
-        cfg = load_controller_config(config_path)
-        return TorqueVectoringController(params, cfg, dt_s=dt_s, mu=mu)
+        return TorqueVectoringController(params, _controller_config(config_path), dt_s=dt_s, mu=mu)
     if name == "mpc":
-        from tvhil.control.config import load_controller_config
         from tvhil.control.mpc import MpcController
 
-        cfg = load_controller_config(config_path)
-        return MpcController(params, cfg, dt_s=dt_s, mu=mu)
+        return MpcController(params, _controller_config(config_path), dt_s=dt_s, mu=mu)
     raise UsageError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 

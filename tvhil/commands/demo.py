@@ -53,7 +53,7 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period,
-                                 mu=args.controller_mu or sc.mu.min())
+                                 mu=args.controller_mu)
     stop = stop_on_signals()
     from tvhil.faults import for_node
 
@@ -90,10 +90,10 @@ def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
     vehicle += ["--tyre", str(args.tyre)] if args.tyre else []
     from sim.scenario import Scenario
 
-    sc = Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
-    ctrl_mu = args.controller_mu or sc.mu.min()
-    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--controller-mu", str(ctrl_mu),
-                      "--summary-json", str(tmp / "tvc.json")]
+    Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--summary-json", str(tmp / "tvc.json")]
+    if args.controller_mu is not None:
+        ctrl_cmd += ["--controller-mu", str(args.controller_mu)]
     if args.controller_config:
         ctrl_cmd += ["--controller-config", str(args.controller_config)]
     trace = args.out or tmp / "truth.csv"

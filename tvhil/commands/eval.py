@@ -7,10 +7,14 @@ it); ``--quick`` runs step steer and sine with dwell only (CI). Each run is simu
 called every 10 ms on the plant's sensor values, :func:`sim.evaluate.evaluate_case`) in a process pool; results are
 put in suite order, whatever order the pool finishes them in.
 
-Gate: FMVSS 126 (stability ratios and lateral displacement) for every sine-with-dwell run with the controller on
-(not ``off``) on a high-friction surface (mu >= 0.9; the standard's test surface is dry pavement with a peak
-friction coefficient of 0.9). Runs on mu 0.5 and the passive car are reported but not gated. Exit status 1 when a
-gated run fails, 0 otherwise.
+The controllers start from their configuration's prior friction and estimate the road's online (no oracle);
+``--controller-mu`` is a test option, labelled so in the report.
+
+Gate (:func:`gate_failures`), every run with the controller on (not ``off``): FMVSS 126's stability ratios on every
+sine with dwell at every mu and its lateral displacement on a high-friction surface only (mu >= 0.9; the standard's
+test surface is dry pavement with a peak friction coefficient of 0.9); in every maneuver a peak sideslip under 6 deg
+and no larger than the passive car's wherever that exceeds 3 deg (issue 17's acceptance). The passive car is
+reported, not gated. Exit status 1 when a gated run fails, 0 otherwise.
 
 Output in ``--out DIR``: ``report.md`` (the KPI table and the gate), ``report.json`` (everything), and per run
 ``runs/<run>.png`` (matplotlib, Agg) and ``runs/<run>.rrd`` (the whole trace sent with ``send_columns``).
@@ -47,8 +51,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated uniform friction values (default 1.0,0.5); split (LEFT/RIGHT) and "
                              "changing mu: `tvhil simulate --mu` or a sweep's mu axis")
     parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
-                        help="the friction every controller assumes (a car's controller does not know the road's); "
-                             "default: told the road's mu, an oracle, labelled so in the report")
+                        help="test option: every controller's prior friction (default: its configuration's; the "
+                             "controllers estimate the road's online); labelled so in the report")
     parser.add_argument("--speed", type=positive, default=80.0, metavar="KPH", help="speed, km/h (default 80)")
     parser.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPU count)")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the PNG per run")
@@ -185,10 +189,39 @@ def available_controllers(params: Any) -> list[str]:
     return out
 
 
+#: the acceptance limits of issue 17: peak sideslip with the controller on, deg; and the passive car's sideslip
+#: beyond which the controlled car must do no worse than it, deg
+MAX_SIDESLIP_DEG = 6.0
+PASSIVE_SIDESLIP_DEG = 3.0
+
+
 def gated(run: dict[str, Any]) -> bool:
-    """Whether a run counts for the exit status: FMVSS 126, controller on, high friction."""
+    """Whether a run counts for the exit status: every run with the controller on."""
+    return bool(run["kpis"]["controller"] != "off")
+
+
+def gate_failures(run: dict[str, Any], runs: Sequence[dict[str, Any]]) -> list[str]:
+    """Why a gated run fails (empty: it passes): FMVSS 126's yaw-rate ratios at every mu, its lateral displacement
+    at mu >= GATE_MIN_MU (the standard's high-friction surface); peak sideslip under MAX_SIDESLIP_DEG, and no larger
+    than the passive car's in the same maneuver and friction wherever that exceeds PASSIVE_SIDESLIP_DEG."""
     k = run["kpis"]
-    return bool(k["maneuver"] == "sine-with-dwell" and k["controller"] != "off" and k["mu"] >= GATE_MIN_MU)
+    why: list[str] = []
+    f = k.get("fmvss126")
+    if f:
+        if not f["pass_stability"]:
+            why.append("FMVSS 126 yaw-rate ratios")
+        if k["mu"] >= GATE_MIN_MU and not f["pass_responsiveness"]:
+            why.append("FMVSS 126 lateral displacement")
+    beta = float(k["peak_sideslip_deg"])
+    if not beta < MAX_SIDESLIP_DEG:
+        why.append(f"peak sideslip {beta:.2f} deg >= {MAX_SIDESLIP_DEG:g}")
+    for other in runs:
+        o = other["kpis"]
+        if o["controller"] == "off" and o["maneuver"] == k["maneuver"] and o["mu"] == k["mu"]:
+            pb = float(o["peak_sideslip_deg"])
+            if pb > PASSIVE_SIDESLIP_DEG and beta > pb:
+                why.append(f"peak sideslip {beta:.2f} deg above the passive car's {pb:.2f}")
+    return why
 
 
 def fmvss_pass(k: dict[str, Any]) -> bool | None:
@@ -260,7 +293,8 @@ def _f(v: Any, fmt: str = ".2f") -> str:
 
 TABLE_HEADER = ("| run | yaw-rate RMS error, deg/s | peak sideslip, deg | step: response time, s | step: overshoot, % "
                 "| FMVSS 126: ratio 1.0 s | ratio 1.75 s | lateral displacement, m | FMVSS 126 | understeer "
-                "gradient, deg/g | torque smoothness, (N m)^2 | gate |")
+                "gradient, deg/g | torque smoothness, (N m)^2 | mu estimate: converged after, s | mean error after | "
+                "gate |")
 
 
 def table_lines(runs: Sequence[dict[str, Any]]) -> list[str]:
@@ -272,21 +306,22 @@ def table_lines(runs: Sequence[dict[str, Any]]) -> list[str]:
         step = k.get("step") or {}
         fm = k.get("fmvss126") or {}
         ramp = k.get("ramp") or {}
+        est = k.get("mu_estimate") or {}
         verdict = fmvss_pass(k)
         fm_text = "-" if verdict is None else ("pass" if verdict else "**FAIL**")
         if gated(run):
-            gate = "gated: pass" if verdict else "**gated: FAIL**"
-        elif k["maneuver"] == "sine-with-dwell":
-            gate = "reported" + (" (mu < 0.9)" if k["mu"] < GATE_MIN_MU else " (passive)")
+            why = gate_failures(run, runs)
+            gate = "pass" if not why else "**FAIL**: " + "; ".join(why)
         else:
-            gate = "-"
+            gate = "reported (passive)"
         lines.append(
             f"| {k['case']} | {_f(k['yaw_rate_rms_error_degps'])} | {_f(k['peak_sideslip_deg'])} "
             f"| {_f(step.get('response_time_s'), '.3f')} | {_f(step.get('overshoot_pct'), '.1f')} "
             f"| {_f(fm.get('ratio_1s'), '.3f')} | {_f(fm.get('ratio_1_75s'), '.3f')} "
             f"| {_f(fm.get('lateral_displacement_m'))} | {fm_text} "
             f"| {_f(ramp.get('understeer_gradient_deg_per_g'), '.3f')} "
-            f"| {_f(k['torque_change_energy_nm2'], '.4g')} | {gate} |"
+            f"| {_f(k['torque_change_energy_nm2'], '.4g')} "
+            f"| {_f(est.get('convergence_s'))} | {_f(est.get('mean_error'), '.3f')} | {gate} |"
         )
     return lines
 
@@ -294,10 +329,12 @@ def table_lines(runs: Sequence[dict[str, Any]]) -> list[str]:
 def gate_summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The gate's rule, the gated runs and the failures."""
     g = [r for r in runs if gated(r)]
-    failed = [r["kpis"]["case"] for r in g if not fmvss_pass(r["kpis"])]
+    failed = [r["kpis"]["case"] for r in g if gate_failures(r, runs)]
     return {
-        "rule": "FMVSS 126 (ratios 1.0 s <= 0.35 and 1.75 s <= 0.20 after completion of steer, lateral displacement "
-                f">= 1.83 m at 1.07 s) for every sine-with-dwell run with the controller on and mu >= {GATE_MIN_MU:g}",
+        "rule": "every run with the controller on: FMVSS 126 yaw-rate ratios (1.0 s <= 0.35 and 1.75 s <= 0.20 after "
+                f"completion of steer) at every mu and its lateral displacement (>= 1.83 m at 1.07 s) at mu >= "
+                f"{GATE_MIN_MU:g}; peak sideslip < {MAX_SIDESLIP_DEG:g} deg and no larger than the passive car's where "
+                f"that exceeds {PASSIVE_SIDESLIP_DEG:g} deg",
         "min_mu": GATE_MIN_MU,
         "gated_runs": [r["kpis"]["case"] for r in g],
         "failed": failed,
@@ -318,18 +355,20 @@ def write_reports(out: Path, runs: Sequence[dict[str, Any]], meta: dict[str, Any
         f"{meta['speed_kph']:g} km/h; controllers {', '.join(meta['controllers'])}; batch lockstep (controller every "
         f"10 ms, plant at 1 kHz){' (--quick)' if meta['quick'] else ''}; {meta.get('sensors', '')}.",
         "",
-        ("**Oracle:** every controller was told the road's mu, which a car's controller does not know "
-         "(`--controller-mu MU` runs them as a car would)." if meta.get("controller_mu") is None else
-         f"Every controller assumes mu = {meta['controller_mu']:g}, whatever the road's (as on a car)."),
+        ("Every controller starts from its configuration's prior friction and estimates the road's online, as on a "
+         "car (no oracle)." if meta.get("controller_mu") is None else
+         f"**Test option:** every controller was given the prior friction mu = {meta['controller_mu']:g} "
+         "(`--controller-mu`); with the friction estimate switched off in its configuration that is an oracle."),
         "",
         f"**Gate: {verdict}** ({len(gate['gated_runs'])} gated runs, {len(gate['failed'])} failed"
         + (f": {', '.join(gate['failed'])}" if gate["failed"] else "") + ").",
         "",
-        f"The gate is FMVSS 126 (S5.2 stability: yaw rate 1.0 s after completion of steer at most 35 % and 1.75 s after "
-        f"at most 20 % of the first peak; S5.3 responsiveness: lateral displacement at least 1.83 m 1.07 s after the "
-        f"beginning of steer) on every sine-with-dwell run with the controller on. FMVSS 126 is defined on a "
-        f"high-friction surface (dry pavement, peak friction coefficient 0.9), so only runs with mu >= "
-        f"{GATE_MIN_MU:g} are gated; runs on lower friction and the passive car (`off`) are reported without gating.",
+        f"The gate covers every run with the controller on: FMVSS 126 (S5.2 stability: yaw rate 1.0 s after "
+        f"completion of steer at most 35 % and 1.75 s after at most 20 % of the first peak) on every sine with dwell "
+        f"at every mu, and its S5.3 responsiveness (lateral displacement at least 1.83 m 1.07 s after the beginning "
+        f"of steer) at mu >= {GATE_MIN_MU:g} only (the standard's high-friction surface); in every maneuver a peak "
+        f"sideslip under {MAX_SIDESLIP_DEG:g} deg and no larger than the passive car's wherever the passive car's "
+        f"exceeds {PASSIVE_SIDESLIP_DEG:g} deg. The passive car (`off`) is reported, not gated.",
         "",
         *table_lines(runs),
         "",
@@ -388,10 +427,11 @@ def run(args: argparse.Namespace) -> int:
             "sensors": "ideal" if params.sensors is None or params.sensors.is_ideal else "production sensor errors"}
     gate = write_reports(out, runs, meta)
     print(f"tvhil eval: {len(runs)} runs in {time.monotonic() - t0:.1f} s -> {out / 'report.md'}, {out / 'report.json'}")
-    print(f"  gate (FMVSS 126, controller on, mu >= {GATE_MIN_MU:g}): "
+    print("  gate (controller on: FMVSS 126 ratios at every mu, displacement at mu >= "
+          f"{GATE_MIN_MU:g}, peak sideslip < {MAX_SIDESLIP_DEG:g} deg and not above the passive car's): "
           f"{'PASS' if gate['passed'] else 'FAIL'} ({len(gate['gated_runs'])} gated, {len(gate['failed'])} failed"
           + (f": {', '.join(gate['failed'])}" if gate["failed"] else "") + ")")
     if not gate["passed"]:
-        print(f"tvhil: error: FMVSS 126 failed: {', '.join(gate['failed'])}", file=sys.stderr)
+        print(f"tvhil: error: gate failed: {', '.join(gate['failed'])}", file=sys.stderr)
         return 1
     return 0

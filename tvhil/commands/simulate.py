@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     man = sc.maneuver
-    ctrl = make_controller(args.controller, params, args.controller_config, mu=args.controller_mu or sc.mu.min())
+    ctrl = make_controller(args.controller, params, args.controller_config, mu=args.controller_mu)
     res = simulate(params, man, sc.speed_mps, ctrl, mu=sc.mu, grade=sc.grade, wind=sc.wind, record_every=max(1, args.record_every))
     tr = res.trace
     if args.out is not None:

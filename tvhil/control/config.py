@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from tvhil.control.engagement import EngagementConfig
+from tvhil.control.envelope import EnvelopeConfig
 from tvhil.control.offsets import OffsetConfig
 from tvhil.errors import ConfigError
 from tvhil.tomlconf import Section, load_toml
@@ -33,24 +34,27 @@ class ActivationConfig:
 
 @dataclass(frozen=True)
 class EstimationConfig:
-    """Which online estimates the controller uses (issue 17, being built): ``friction``: the assumed mu lowered by
-    :class:`~tvhil.control.friction.FrictionEstimator`; ``sideslip_observer``: vy and beta from
-    :class:`~tvhil.control.sideslip.SideslipObserver` instead of the Kalman filter alone. Both off by default until
-    the rest of issue 17 lands (its acceptance tests and the dry-road behaviour)."""
+    """Which online estimates and safety nets the controller uses (all on by default; off only to compare):
+    ``friction``: the assumed mu lowered by :class:`~tvhil.control.friction.FrictionEstimator`;
+    ``sideslip_observer``: vy and beta from :class:`~tvhil.control.sideslip.SideslipObserver` instead of the Kalman
+    filter alone; ``envelope``: the phase-plane stability envelope (:mod:`tvhil.control.envelope`)."""
 
-    friction: bool = False
-    sideslip_observer: bool = False
+    friction: bool = True
+    sideslip_observer: bool = True
+    envelope: bool = True
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx;
-    first-order steering filter with time constant steer_filter_tau_s; mu is the controller's assumed friction."""
+    """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx, and while the
+    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx; first-order steering filter with time
+    constant steer_filter_tau_s; mu is the controller's prior friction (lowered by the online estimate)."""
 
     target_understeer_ratio: float
     friction_fraction: float
     mu: float
     steer_filter_tau_s: float
+    measured_ay_margin_mps2: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,7 @@ class ControllerConfig:
     mpc: MpcConfig
     offsets: OffsetConfig = field(default_factory=OffsetConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     source: str = field(default="", compare=False)
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -277,8 +282,21 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
     )
     est_t = root.table("estimation", required=False)
     estimation = EstimationConfig(
-        friction=est_t.boolean("friction", default=False),
-        sideslip_observer=est_t.boolean("sideslip_observer", default=False),
+        friction=est_t.boolean("friction", default=True),
+        sideslip_observer=est_t.boolean("sideslip_observer", default=True),
+        envelope=est_t.boolean("envelope", default=True),
+    )
+    env_t = root.table("envelope", required=False)
+    envelope = EnvelopeConfig(
+        beta_bound_deg=env_t.number("beta_bound_deg", default=4.5, gt=0.0, lt=45.0),
+        slope_s=env_t.number("slope_s", default=0.26, ge=0.0, lt=5.0),
+        ramp_width=env_t.number("ramp_width", default=0.25, gt=0.0, lt=10.0),
+        gain_nm=env_t.number("gain_nm", default=4000.0, ge=0.0, lt=1e5),
+        release_index=env_t.number("release_index", default=0.7, gt=0.0, le=1.0),
+        hold_s=env_t.number("hold_s", default=0.3, ge=0.0, lt=10.0),
+        release_rate_per_s=env_t.number("release_rate_per_s", default=2.0, gt=0.0, lt=1000.0),
+        rate_filter_tau_s=env_t.number("rate_filter_tau_s", default=0.03, ge=0.0, lt=1.0),
+        min_speed_mps=env_t.number("min_speed_mps", default=5.0, gt=0.0, lt=100.0),
     )
     offsets_t = root.table("offsets", required=False)
     offsets = OffsetConfig(
@@ -305,6 +323,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         friction_fraction=ref.number("friction_fraction", gt=0.0, le=1.0),
         mu=ref.number("mu", gt=0.0, le=2.0),
         steer_filter_tau_s=ref.number("steer_filter_tau_s", ge=0.0, lt=1.0),
+        measured_ay_margin_mps2=ref.number("measured_ay_margin_mps2", default=0.5, ge=0.0, lt=10.0),
     )
     estimator = EstimatorConfig(
         min_speed_mps=est.number("min_speed_mps", gt=0.0),
@@ -349,7 +368,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
     )
     degraded = DegradedConfig(mz_ramp_nmps=deg.number("mz_ramp_nmps", gt=0.0))
     mpc_c = _parse_mpc(mpc_t, mpc_osq)
-    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, mpc_osq, mpc_t, offsets_t, est_t, root):
+    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, mpc_osq, mpc_t, offsets_t, est_t, env_t, root):
         sec.finish()
     # cross-key checks
     if activation.off_speed_mps >= activation.on_speed_mps:
@@ -369,7 +388,8 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         raise _fail(where, "dt_s", dt, "must be finite")
     return ControllerConfig(
         dt_s=dt, activation=activation, reference=reference, estimator=estimator, lqr=lqr_c, yaw_moment=yaw,
-        allocation=allocation, degraded=degraded, mpc=mpc_c, offsets=offsets, estimation=estimation, source=where,
+        allocation=allocation, degraded=degraded, mpc=mpc_c, offsets=offsets, estimation=estimation, envelope=envelope,
+        source=where,
         raw=data,
     )
 

@@ -37,13 +37,14 @@ import time
 from tvhil.control.allocation import AllocationResult, AllocationWeights, TorqueAllocator
 from tvhil.control.config import ControllerConfig, load_controller_config
 from tvhil.control.engagement import FeedbackEngagement
+from tvhil.control.envelope import StabilityEnvelope
 from tvhil.control.estimator import KalmanNoise, LateralKalmanFilter, estimate_speed
 from tvhil.control.friction import FrictionEstimator
 from tvhil.control.loads import WheelBounds, lateral_forces, normal_loads, slip_angles, torque_bounds
 from tvhil.control.lqr import LqrSchedule, LqrWeights, build_schedule, speed_grid
 from tvhil.control.offsets import SensorOffsets
 from tvhil.control.qp import SolverCode
-from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference
+from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap
 from tvhil.control.sideslip import SideslipObserver
 from tvhil.control.solver import OsqpSettings
 from tvhil.errors import ConfigError
@@ -139,9 +140,11 @@ class TorqueVectoringController:
         )
         self.offsets = SensorOffsets(params, self.dt_s, cfg.offsets)
         self.engagement = FeedbackEngagement(cfg.activation.feedback, self.dt_s)
-        #: online estimates ([estimation] in the configuration; off by default while issue 17 is built)
+        #: online estimates and the stability envelope ([estimation] in the configuration; all on by default)
         self.friction = FrictionEstimator(params, mu0=cfg.reference.mu) if cfg.estimation.friction else None
         self.sideslip = SideslipObserver(params) if cfg.estimation.sideslip_observer else None
+        self.envelope = StabilityEnvelope(cfg.envelope) if cfg.estimation.envelope else None
+        self._ay_filter = FirstOrderLowPass(0.05, self.dt_s)
         self._fault_cycles = max(1, int(math.ceil(al.fault_after_s / self.dt_s - 1e-9)))
         self._steer_max_rad = math.radians(params.max_steer_wheel_deg)
         self._kin_beta = params.lr_m / params.wheelbase_m
@@ -159,6 +162,10 @@ class TorqueVectoringController:
             self.friction.reset(self.mu)
         if self.sideslip is not None:
             self.sideslip.reset()
+        if self.envelope is not None:
+            self.envelope.reset()
+        self._ay_filter.reset()
+        self._r_cap = math.inf
         self.allocator.set_mz_weight_gain(1.0)
         self._integ = 0.0
         self._t_last = (0.0, 0.0)
@@ -171,10 +178,13 @@ class TorqueVectoringController:
         self._mu_eff = self.mu
 
     def set_mu(self, mu: float) -> None:
-        """Change the assumed friction coefficient from the next step on (0 < mu <= 2)."""
+        """Change the prior friction coefficient from the next step on (0 < mu <= 2); the friction estimate starts
+        again from it."""
         if not (0.0 < mu <= 2.0):
             raise ConfigError(f"assumed friction mu = {mu!r} is not physical (must be > 0 and <= 2)")
         self.mu = mu
+        if self.friction is not None:
+            self.friction.reset(mu)
 
     def sync_command(self, t_rl_nm: float, t_rr_nm: float) -> None:
         """The command actually sent (after the node's output safety layer), N m: the next step's rate limit
@@ -274,10 +284,12 @@ class TorqueVectoringController:
 
         if usable:
             # ---- estimation (runs in every usable mode)
-            if self.friction is not None:  # the assumed friction, lowered by what the car is measured to get
+            env = self.envelope
+            if self.friction is not None:  # the prior friction, lowered by what the car is measured to get
                 mu = min(self.mu, self.friction.step(vx, r_meas, inputs.ax_mps2, inputs.ay_mps2, delta, ws,
-                                                     self._t_last[0], self._t_last[1], dt))
-                extra["mu_est"] = mu
+                                                     self._t_last[0], self._t_last[1], dt,
+                                                     limit_evidence=env is not None and env.left))
+            st.mu_est = mu
             self._mu_eff = mu
             fz = normal_loads(p, vx, inputs.ax_mps2, inputs.ay_mps2)
             re = p.rolling_radius_m
@@ -299,6 +311,16 @@ class TorqueVectoringController:
                 st.beta_est_rad = self.sideslip.beta_rad
             else:
                 st.beta_est_rad = math.atan2(vy, vx) if vx > 0.0 else 0.0
+            # the stability envelope on (beta, beta_dot); while the tyres are saturated the reference is bounded by
+            # the yaw rate the measured lateral acceleration supports
+            ay_f = self._ay_filter.step(inputs.ay_mps2)
+            if env is not None:
+                env.step(vx, st.beta_est_rad, inputs.ay_mps2, r_meas, dt)
+                extra["envelope_index"] = env.index
+                extra["envelope_weight"] = env.weight
+            saturated = (env is not None and env.left) or (self.friction is not None and self.friction.saturated_recently)
+            self._r_cap = measured_yaw_cap(vx, ay_f, cfg.reference.measured_ay_margin_mps2) if saturated else math.inf
+            extra["tyres_saturated"] = float(saturated)
             st.fz_est_n = fz
             st.fy_est_n = fy
             motor_side = bounds.motor_hi if tsum >= 0.0 else bounds.motor_lo
@@ -314,9 +336,9 @@ class TorqueVectoringController:
             delta_f = self._steer_filter.step(delta)
             extra["delta_filtered_rad"] = delta_f
             if vx > 0.0:
-                r_ref, delta_ff, saturated = self.reference.reference(vx, delta_f, mu)
+                r_ref, delta_ff, ref_sat = self.reference.reference(vx, delta_f, mu, self._r_cap)
                 st.r_ref_rps = r_ref
-                extra["r_ref_saturated"] = float(saturated)
+                extra["r_ref_saturated"] = float(ref_sat)
 
         if mode is Mode.ACTIVE and bounds is not None:
             t_rl, t_rr, mode, faults = self._active(st, vx, r_meas, r_ref, delta_ff, tsum, bounds, faults)
@@ -403,17 +425,21 @@ class TorqueVectoringController:
         # torque vectoring acts while the driver turns or the car deviates beyond the deadband (hysteresis, ramped):
         # sensor errors and a gently curving road on a straight drive make no yaw moment, neither by the feedback
         # nor by the feed-forward of a steering offset not yet learned
-        weight = self.engagement.step(e_r, r_ref, limiter)
-        if not self.engagement.engaged:
+        env = self.envelope
+        stabilising = env is not None and env.weight > 0.0
+        weight = self.engagement.step(e_r, r_ref, limiter or stabilising)
+        if not self.engagement.engaged or stabilising:
             self._integ = self.engagement.leak(self._integ)
         mz_ff *= weight
         mz_fb = -weight * (k_vy * e_vy + k_r * e_r + k_i * self._integ)
         mz_beta = math.copysign(ym.beta_gain_nm_per_rad * excess, beta) if limiter else 0.0
         mz_raw = mz_ff + mz_fb + mz_beta
+        if env is not None:  # outside the stability envelope: stabilisation instead of tracking
+            mz_raw = env.blend(mz_raw)
         mz_dem = _clip(mz_raw, -ym.mz_max_nm, ym.mz_max_nm)
         if mz_dem != mz_raw:
             faults |= 1 << Fault.SAFETY_CLIP
-        self.allocator.set_mz_weight_gain(ym.limiter_weight_gain if limiter else 1.0)
+        self.allocator.set_mz_weight_gain(ym.limiter_weight_gain if limiter or stabilising else 1.0)
         res: AllocationResult = self.allocator.allocate(mz_dem, tsum, self._t_last, bounds.t_min, bounds.t_max)
         mode = Mode.ACTIVE
         if res.fallback:
@@ -428,7 +454,7 @@ class TorqueVectoringController:
         mz_ach = self.c * (t_rr - t_rl)
         if abs(mz_ach - mz_dem) > cfg.allocation.saturation_tol_nm:
             faults |= 1 << Fault.ALLOCATOR_SATURATED
-        if not res.fallback and k_i > 0.0 and self.engagement.engaged:
+        if not res.fallback and k_i > 0.0 and self.engagement.engaged and not stabilising:
             self._integ = self._anti_windup(self._integ, e_r, mz_raw - mz_ach, k_i)
         st.mz_ff_nm = mz_ff
         st.mz_fb_nm = mz_fb

@@ -114,6 +114,24 @@ class FrictionEstimatorConfig:
         rate_filter_tau_s: low-pass of the differentiated yaw rate and wheel speeds, 0.05 s (derivative noise of
             the 0.01 deg/s yaw quantum and the 0.1 km/h wheel noise becomes < 0.3 rad/s^2 / < 1 m/s^2).
         confidence_tau_s: decay time of the confidence after the last saturation, 3 s (as ``hold_s``).
+        lateral_persist_s: the lateral (axle and car) and the wheels' slip-curve candidates count only after it has been found in every cycle
+            for this long, and then as the highest value of that run, 0.2 s. A transient fakes a slip deficit: the
+            tyres' forces lag their slip by the relaxation length over the speed (0.6 m / 22 m/s = 27 ms) and the
+            yaw inertia's share of the axle forces comes from a differentiated, filtered yaw rate; on a dry road
+            such a deficit lasts < 0.15 s in the step steer, the sine with dwell and the lane change and pulled the
+            estimate to 0.4-0.5. A real saturation lasts as long as the driver asks for more than the road gives
+            (>= 0.3 s in every maneuver of the suite on mu 0.3-0.5), and the stability envelope
+            (``limit_evidence``) covers a slide that starts faster.
+        limit_fraction: the share of the peak the tyres deliver when the car has left the stability envelope
+            (``limit_evidence``): 0.9. The envelope's boundary lies at 4.5 deg of steady sideslip, a rear slip angle
+            of 6-8 deg, at or just past the Magic Formula's peak (6-9 deg; the force 5-10 % below it beyond); so the
+            utilisation then is 90-100 % of mu and mu ~ utilisation / (peak per mu x 0.9), at most 10 % high.
+        q_strong: a slip-curve reading this far below linear (the force half the linear force at its slip: 97 % of
+            the peak on the Magic Formula shape) says at once that the tyres are at their limit
+            (:attr:`FrictionEstimator.saturated_recently`), before it is persistent: a transient on a dry road or
+            a linear car reads 0.63-0.75 at worst (relaxation and the filtered yaw acceleration).
+        saturated_window_s: :attr:`FrictionEstimator.saturated_recently` holds this long after the last strong
+            reading or spin, or the last persistent candidate, s (0.5: the reference's measured-a_y bound stays on through a sine with dwell's reversal).
     """
 
     mu_min: float = 0.1
@@ -141,6 +159,10 @@ class FrictionEstimatorConfig:
     filter_tau_s: float = 0.03
     rate_filter_tau_s: float = 0.05
     confidence_tau_s: float = 3.0
+    lateral_persist_s: float = 0.2
+    limit_fraction: float = 0.9
+    q_strong: float = 0.5
+    saturated_window_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -241,6 +263,27 @@ class _Derivative:
         return self.lp.step(d, dt_s)
 
 
+class _Persistent:
+    """A candidate that counts only after it has been found in every cycle for ``hold_s``; then the highest value
+    of that run (the least severe reading of the evidence). NaN = not found this cycle."""
+
+    def __init__(self, hold_s: float) -> None:
+        self.hold_s = hold_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.run_s = 0.0
+        self.run_max = math.nan
+
+    def step(self, cand: float, dt_s: float) -> float:
+        if not math.isfinite(cand):
+            self.reset()
+            return math.nan
+        self.run_s += dt_s
+        self.run_max = cand if not math.isfinite(self.run_max) else max(self.run_max, cand)
+        return self.run_max if self.run_s >= self.hold_s - 1e-9 else math.nan
+
+
 class FrictionEstimator:
     """Tyre-road friction estimate from the measured motion (see the module docstring).
 
@@ -260,6 +303,8 @@ class FrictionEstimator:
         self._delta = _LowPass(c.steer_response_tau_s)
         self._rdot = _Derivative(c.rate_filter_tau_s)
         self._wdot = (_Derivative(c.rate_filter_tau_s), _Derivative(c.rate_filter_tau_s))
+        self._lat_persist = _Persistent(c.lateral_persist_s)
+        self._wheel_persist = (_Persistent(c.lateral_persist_s), _Persistent(c.lateral_persist_s))
         self.reset(mu0)
 
     # ------------------------------------------------------------------ state
@@ -278,8 +323,12 @@ class FrictionEstimator:
         self._mu_car = self._mu_left = self._mu_right = self.mu0
         self._t_applied = (0.0, 0.0)
         self._since_sat_s = math.inf
+        self._since_raw_s = math.inf
         self._util = 0.0
         self._lb = 0.0
+        self._lat_persist.reset()
+        for q in self._wheel_persist:
+            q.reset()
         self._diag = FrictionDiagnostics(mu_car=self.mu0, mu_left=self.mu0, mu_right=self.mu0)
 
     # ------------------------------------------------------------------ outputs
@@ -297,6 +346,12 @@ class FrictionEstimator:
     def mu_right(self) -> float:
         """Right side's estimate (the car's estimate capped by the right rear wheel's own), -."""
         return min(self._mu_car, self._mu_right)
+
+    @property
+    def saturated_recently(self) -> bool:
+        """A persistent candidate, a strong slip-curve reading (``q_strong``) or a spinning wheel within the last
+        ``saturated_window_s``: the tyres are at or near their limit."""
+        return self._since_raw_s <= self.config.saturated_window_s
 
     @property
     def utilisation(self) -> float:
@@ -330,6 +385,7 @@ class FrictionEstimator:
         t_rl_nm: float,
         t_rr_nm: float,
         dt_s: float,
+        limit_evidence: bool = False,
     ) -> float:
         """One cycle; returns ``mu_est`` (-).
 
@@ -342,6 +398,8 @@ class FrictionEstimator:
             t_rl_nm / t_rr_nm: the rear torques commanded last cycle (applied over the period just measured),
                 N m at the wheel.
             dt_s: time since the previous call, s (> 0).
+            limit_evidence: the car is outside its stability envelope (:mod:`tvhil.control.envelope`): the tyres
+                are at their limit, so the utilisation is a candidate (``limit_fraction``).
 
         A non-finite input skips the cycle (the estimate holds; the hold timer runs).
         """
@@ -349,6 +407,7 @@ class FrictionEstimator:
         if not (dt_s > 0.0) or not all(math.isfinite(v) for v in vals):
             if dt_s > 0.0:
                 self._since_sat_s += dt_s
+                self._since_raw_s += dt_s
             return self.mu_est
         c = self.config
         p = self.params
@@ -415,9 +474,10 @@ class FrictionEstimator:
                 spins[i] = True
                 f_comb = math.hypot(f, fy_rear_per_load)
                 cands[i] = f_comb / (c.peak_long_per_mu * c.sliding_ratio)
-            elif abs(ay) < c.min_ay_mps2:
+            elif abs(ay) < c.min_ay_mps2 and abs(r * vx) < c.min_ay_mps2:
                 # the slip-curve inversion holds for pure longitudinal slip only (side slip lowers the slip
-                # stiffness through the combined-slip weighting)
+                # stiffness through the combined-slip weighting): no lateral acceleration and no yaw (a_y passes
+                # through zero in a steering reversal while the tyres still slip sideways)
                 q = f / (c.slip_stiffness_per_load * kappa)
                 if q < c.q_use:
                     frac = peak_fraction(max(q, 0.0), c.shape_long)
@@ -426,6 +486,7 @@ class FrictionEstimator:
 
         # ---- 2. (second) lateral: axle saturation from the beta-free slip-angle difference
         excess = q_lat = mu_lat = math.nan
+        q_min = math.inf
         if vx >= c.min_speed_lat_mps and abs(ay) >= c.min_ay_mps2:
             L = p.wheelbase_m
             iz = p.yaw_inertia_kgm2
@@ -452,6 +513,8 @@ class FrictionEstimator:
                 q_lat = s * fyr / lin if lin > 0.0 else 0.0
                 fxr = (t_app[0] + t_app[1]) / p.rolling_radius_m
                 f_ax = math.hypot(fyr, fxr) / max(fzr, 1.0)
+            if math.isfinite(q_lat):
+                q_min = q_lat
             if math.isfinite(q_lat) and q_lat < c.q_use:
                 frac = peak_fraction(max(q_lat, 0.0), c.shape_lat)
                 if frac > 0.0:
@@ -461,14 +524,27 @@ class FrictionEstimator:
             ay_lin = vx * steady_state_yaw_gain(p, vx) * delta_f
             q_ss = ay / ay_lin if ay * ay_lin > 0.0 else math.nan
             if math.isfinite(q_ss) and q_ss < c.q_use_car:
+                q_min = min(q_min, q_ss)
                 frac = peak_fraction(q_ss, c.shape_lat)
                 if frac > 0.0:
                     cand_ss = util / (c.peak_lat_per_mu * frac)
                     mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
 
+        # persistence: a slip-curve candidate counts only after it held for its time, as the run's highest value;
+        # the raw evidence says at once that the tyres are near their limit (saturated_recently)
+        raw = (math.isfinite(mu_lat) and q_min < c.q_strong) or spins[0] or spins[1]
+        mu_lat = self._lat_persist.step(mu_lat, dt_s)
+        for i in range(2):
+            if not spins[i]:
+                cands[i] = self._wheel_persist[i].step(cands[i], dt_s)
+        # the envelope: outside it the tyres deliver about their peak
+        if limit_evidence and vx >= c.min_speed_lat_mps:
+            cand_env = util / (c_dir * c.limit_fraction)
+            mu_lat = cand_env if not math.isfinite(mu_lat) else min(mu_lat, cand_env)
         # ---- 4./5. update
         saturated = math.isfinite(mu_lat) or math.isfinite(cands[0]) or math.isfinite(cands[1])
         self._since_sat_s = 0.0 if saturated else self._since_sat_s + dt_s
+        self._since_raw_s = 0.0 if (raw or saturated) else self._since_raw_s + dt_s
         k_fall = 1.0 - math.exp(-dt_s / c.fall_tau_s)
         rise = c.rise_rate_per_s * dt_s
 

@@ -64,6 +64,10 @@ _OK = (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE)
 _ON_BOUND_NM = 1.0
 
 
+def _clip_nm(x: float, lim: float) -> float:
+    return -lim if x < -lim else lim if x > lim else x
+
+
 def discrete_model(p: VehicleParams, vx_mps: float, dt_s: float) -> tuple[tuple[float, float, float, float], tuple[float, float], tuple[float, float]]:
     """Exact ZOH of the linear model at ``vx_mps``: (Ad row-major, Bd, Ed) as floats (Bd per N m, Ed per rad).
 
@@ -241,7 +245,7 @@ class MpcController(TorqueVectoringController):
             np.clip(dp, -lim, lim, out=dp)
         ref = self.reference
         g = ref.gain(vx)
-        rmax = ref.r_max(vx, mu)
+        rmax = min(ref.r_max(vx, mu), self._r_cap)   # the friction bound, and the measured a_y's while saturated
         d_sat = rmax / g if g > 0.0 else 0.0
         np.clip(dp[:n_h], -d_sat, d_sat, out=d.delta)
         # disturbance: low-passed one-step residual of the model (same delta convention as the prediction)
@@ -402,10 +406,21 @@ class MpcController(TorqueVectoringController):
         # torque vectoring engaged as the LQR's (deadband, hysteresis, ramp): on a straight drive the planned torque
         # difference is not applied, so sensor errors make no yaw moment; the sideslip slack engages it too
         slack_max = float(np.max(sol.x[qp.is_:])) * S_VY
-        weight = self.engagement.step(r_meas - r_ref, r_ref, slack_max > 1e-3)
+        env = self.envelope
+        stabilising = env is not None and env.weight > 0.0
+        weight = self.engagement.step(r_meas - r_ref, r_ref, slack_max > 1e-3 or stabilising)
         if weight < 1.0:
             mean, half = 0.5 * (t_rl + t_rr), 0.5 * weight * (t_rr - t_rl)
             t_rl, t_rr = mean - half, mean + half
+        if env is not None and stabilising:
+            # outside the stability envelope: the planned moment gives way to the stabilising one (same T_sum)
+            c = self.c
+            mz_lim = self.config.yaw_moment.mz_max_nm
+            mz = _clip_nm(env.blend(c * (t_rr - t_rl)), mz_lim)
+            mean, half = 0.5 * (t_rl + t_rr), 0.5 * mz / c
+            t_rl = min(max(mean - half, lo[0]), hi[0])
+            t_rr = min(max(mean + half, lo[1]), hi[1])
+            self._warm = False  # the plan was not applied: its shift is no warm start for the next cycle
         extra["feedback_weight"] = weight
         t_rl, t_rr = self._rate_limited(t_rl, t_rr)
         c = self.c

@@ -7,7 +7,9 @@ Reference (rad/s)::
 with delta_f the road-wheel angle after a first-order low-pass (time constant ``tau``), K_ref = ratio * K (the
 car's own understeer gradient, NOTES.md erratum 4), and the bound the yaw rate at which the steady-state lateral
 acceleration vx r reaches the fraction k of the friction limit mu g. mu is the controller's *assumed* friction
-(``[reference] mu`` in the controller TOML, overridable per run); it is not estimated.
+(``[reference] mu`` in the controller TOML, overridable per run), lowered by the online friction estimate
+(:mod:`tvhil.control.friction`); while the tyres are saturated the bound is also what the measured lateral
+acceleration supports (:func:`measured_yaw_cap`).
 
 Feedforward: the linear model's steady state with yaw rate r_ref (0 = A x + B M_z + E delta, x = [vy_ss, r_ref])::
 
@@ -76,11 +78,12 @@ class YawReference:
             return math.inf
         return self.friction_fraction * mu * self.params.gravity_mps2 / vx_mps
 
-    def reference(self, vx_mps: float, delta_f_rad: float, mu: float) -> tuple[float, float, bool]:
-        """(r_ref rad/s, the delta the feedforward uses rad, saturated?)."""
+    def reference(self, vx_mps: float, delta_f_rad: float, mu: float, r_cap_rps: float = math.inf) -> tuple[float, float, bool]:
+        """(r_ref rad/s, the delta the feedforward uses rad, saturated?); ``r_cap_rps`` a further bound on |r_ref|
+        (what the car is measured to achieve, see :func:`measured_yaw_cap`)."""
         g = self.gain(vx_mps)
         r = g * delta_f_rad
-        rmax = self.r_max(vx_mps, mu)
+        rmax = min(self.r_max(vx_mps, mu), r_cap_rps)
         if abs(r) <= rmax:
             return r, delta_f_rad, False
         d_sat = rmax / g if g > 0.0 else 0.0
@@ -92,6 +95,17 @@ class YawReference:
         vy = -(a12 * r_ref_rps + e1 * delta_rad) / a11
         mz = -self.params.yaw_inertia_kgm2 * (a21 * vy + a22 * r_ref_rps + e2 * delta_rad)
         return vy, mz
+
+
+def measured_yaw_cap(vx_mps: float, ay_mps2: float, margin_mps2: float) -> float:
+    """The yaw rate the measured lateral acceleration supports, (|a_y| + margin) / vx, rad/s (inf at vx <= 0).
+
+    In a steady turn r = a_y / vx; a yaw rate above it is a growing sideslip (beta_dot = a_y / vx - r < 0 in the
+    turn's sense). While the tyres are saturated the road gives no more a_y than is measured, so a reference above
+    this asks the car to slide; the margin leaves room for the transient and the a_y signal's noise."""
+    if vx_mps <= 0.0:
+        return math.inf
+    return (abs(ay_mps2) + margin_mps2) / vx_mps
 
 
 class ActivationHysteresis:
