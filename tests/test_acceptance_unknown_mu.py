@@ -29,13 +29,9 @@ ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "spl
 
 #: (maneuver, road, controller) -> the figure measured, for the cases that miss a gate
 MISSES: dict[tuple[str, str, str], str] = {
-    ("step-steer", "0.3", "mpc"): "peak sideslip 6.92 deg >= 6 (passive 1.9 deg)",
-    ("step-steer", "step", "mpc"): "peak sideslip 15.29 deg >= 6 (passive 1.7 deg)",
-    ("sine-with-dwell", "split", "lqr"): "FMVSS 126 yaw-rate ratios 0.828/1.010; peak sideslip 28.06 deg >= 6 "
-                                         "(passive 86.4 deg)",
-    ("sine-with-dwell", "split", "mpc"): "peak sideslip 6.95 deg >= 6 (passive 86.4 deg)",
-    ("ramp-steer", "split", "lqr"): "peak sideslip 13.92 deg >= 6 (passive 87.2 deg)",
-    ("ramp-steer", "split", "mpc"): "peak sideslip 8.22 deg >= 6 (passive 87.2 deg)",
+    ("step-steer", "0.3", "mpc"): "peak sideslip 6.74 deg >= 6 (passive 1.9 deg)",
+    ("ramp-steer", "split", "lqr"): "peak sideslip 7.97 deg >= 6 (passive 87.2 deg)",
+    ("ramp-steer", "split", "mpc"): "peak sideslip 8.11 deg >= 6 (passive 87.2 deg)",
 }
 
 
@@ -70,3 +66,53 @@ def test_the_passive_car_needs_it() -> None:
     """What the gates are against: the passive car spins in the sine with dwell at every mu and on the mu step."""
     for road in ("1.0", "0.5", "0.3", "step", "split"):
         assert _kpis("sine-with-dwell", road, "off")["peak_sideslip_deg"] > 20.0
+
+
+# ------------------------------------------------------------------------------------------- launch (item 5)
+LAUNCH_S = 0.5      # the launch maneuver's torque step
+SPIN_SLIP = 0.3     # |kappa| beyond this: a spinning wheel (about twice the dry-road peak slip, six times ice's)
+
+
+@lru_cache(maxsize=None)
+def _launch(road: str, controller: str) -> dict[str, float]:
+    import math
+
+    import numpy as np
+
+    params = load_vehicle()
+    sc = Scenario.from_options(params, "launch", 100.0, mu=road, duration_s=LAUNCH_S + 5.0)
+    tr = simulate(params, sc.maneuver, sc.speed_mps, make_controller(controller, params), mu=sc.mu).trace
+    t = tr["t_s"]
+    kappa = np.maximum(np.abs(tr["kappa_rl"]), np.abs(tr["kappa_rr"]))
+    settled = t >= LAUNCH_S + 1.5
+    return {
+        "spin_after_s": float(np.sum(kappa[settled] > SPIN_SLIP)) * float(t[1] - t[0]),
+        "kappa_p95": float(np.percentile(kappa[settled], 95)),
+        "heading_deg": math.degrees(float(tr["psi_rad"][-1])),
+        "speed_kph": float(tr["vx_mps"][-1]) * 3.6,
+    }
+
+
+@pytest.mark.parametrize("controller", ["lqr", "mpc"])
+@pytest.mark.parametrize("road", ["0.3", "0.3/1.0", "1.0/0.3"])
+def test_launch_on_low_and_split_mu_without_sustained_spin(road: str, controller: str) -> None:
+    """Full torque from standstill, steering straight, 5 s: the passive car's rear wheels spin at kappa 2 for the
+    whole run; with traction control no wheel spins (|kappa| > 0.3) from 1.5 s after the launch on (the first
+    second is the spin-up the motor's 20 kN m/s slew cannot prevent), and the speed reached is at least 85 % of the
+    passive car's on uniform mu (measured 93 %: 17.8 against 19.2 km/h; the spinning wheels' sliding force is
+    close to the peak on the Magic Formula tyre)."""
+    tc, off = _launch(road, controller), _launch(road, "off")
+    assert off["spin_after_s"] > 3.0 and tc["spin_after_s"] == 0.0 and tc["kappa_p95"] < SPIN_SLIP
+    if "/" not in road:
+        assert tc["speed_kph"] >= 0.85 * off["speed_kph"]
+
+
+@pytest.mark.parametrize("controller", ["lqr", "mpc"])
+@pytest.mark.parametrize("road", ["0.3/1.0", "1.0/0.3"])
+def test_split_mu_launch_stays_straight(road: str, controller: str) -> None:
+    """Split mu, no steering: 5 s after the launch the passive car has turned 18.6 deg towards the low-mu side; with
+    traction control (select-low below the activation speed, the allocation's yaw moment above it) the heading has
+    changed by less than 0.5 deg (issue: well under 2 deg), and the other way round on the mirrored road."""
+    tc, off = _launch(road, controller), _launch(road, "off")
+    assert abs(off["heading_deg"]) > 10.0
+    assert abs(tc["heading_deg"]) < 0.5

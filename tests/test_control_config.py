@@ -103,4 +103,4 @@ def test_shipped_file_is_plain_toml() -> None:
     with open(default_controller_path(), "rb") as fh:
         data = tomllib.load(fh)
     assert set(data) == {"dt_s", "activation", "reference", "estimator", "lqr", "yaw_moment", "allocation", "degraded", "mpc",
-                         "offsets", "estimation", "envelope"}
+                         "offsets", "estimation", "envelope", "traction"}

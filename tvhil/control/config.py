@@ -18,6 +18,7 @@ from typing import Any, Mapping
 from tvhil.control.engagement import EngagementConfig
 from tvhil.control.envelope import EnvelopeConfig
 from tvhil.control.offsets import OffsetConfig
+from tvhil.control.traction import TractionConfig
 from tvhil.errors import ConfigError
 from tvhil.tomlconf import Section, load_toml
 
@@ -37,11 +38,13 @@ class EstimationConfig:
     """Which online estimates and safety nets the controller uses (all on by default; off only to compare):
     ``friction``: the assumed mu lowered by :class:`~tvhil.control.friction.FrictionEstimator`;
     ``sideslip_observer``: vy and beta from :class:`~tvhil.control.sideslip.SideslipObserver` instead of the Kalman
-    filter alone; ``envelope``: the phase-plane stability envelope (:mod:`tvhil.control.envelope`)."""
+    filter alone; ``envelope``: the phase-plane stability envelope (:mod:`tvhil.control.envelope`);
+    ``traction``: traction control's slip bounds on the rear motors (:mod:`tvhil.control.traction`)."""
 
     friction: bool = True
     sideslip_observer: bool = True
     envelope: bool = True
+    traction: bool = True
 
 
 @dataclass(frozen=True)
@@ -175,6 +178,7 @@ class ControllerConfig:
     offsets: OffsetConfig = field(default_factory=OffsetConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    traction: TractionConfig = field(default_factory=TractionConfig)
     source: str = field(default="", compare=False)
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -285,7 +289,22 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         friction=est_t.boolean("friction", default=True),
         sideslip_observer=est_t.boolean("sideslip_observer", default=True),
         envelope=est_t.boolean("envelope", default=True),
+        traction=est_t.boolean("traction", default=True),
     )
+    tc_t = root.table("traction", required=False)
+    traction = TractionConfig(
+        peak_slip_per_mu=tc_t.number("peak_slip_per_mu", default=0.155, gt=0.0, lt=1.0),
+        kappa_min=tc_t.number("kappa_min", default=0.04, gt=0.0, lt=1.0),
+        kappa_max=tc_t.number("kappa_max", default=0.15, gt=0.0, lt=1.0),
+        tau_s=tc_t.number("tau_s", default=0.05, gt=0.0, lt=5.0),
+        recover_nmps=tc_t.number("recover_nmps", default=4000.0, gt=0.0, lt=1e6),
+        slip_speed_floor_mps=tc_t.number("slip_speed_floor_mps", default=2.0, gt=0.0, lt=50.0),
+        rate_filter_tau_s=tc_t.number("rate_filter_tau_s", default=0.05, ge=0.0, lt=1.0),
+        engage_margin=tc_t.number("engage_margin", default=0.2, ge=0.0, lt=1.0),
+    )
+    if traction.kappa_min > traction.kappa_max:
+        raise _fail(where, "traction.kappa_min", traction.kappa_min,
+                    f"must not exceed traction.kappa_max = {traction.kappa_max:g}")
     env_t = root.table("envelope", required=False)
     envelope = EnvelopeConfig(
         beta_bound_deg=env_t.number("beta_bound_deg", default=4.5, gt=0.0, lt=45.0),
@@ -368,7 +387,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
     )
     degraded = DegradedConfig(mz_ramp_nmps=deg.number("mz_ramp_nmps", gt=0.0))
     mpc_c = _parse_mpc(mpc_t, mpc_osq)
-    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, mpc_osq, mpc_t, offsets_t, est_t, env_t, root):
+    for sec in (act, ref, est, lqr, ym, osq, alloc, deg, mpc_osq, mpc_t, offsets_t, est_t, env_t, tc_t, root):
         sec.finish()
     # cross-key checks
     if activation.off_speed_mps >= activation.on_speed_mps:
@@ -388,7 +407,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         raise _fail(where, "dt_s", dt, "must be finite")
     return ControllerConfig(
         dt_s=dt, activation=activation, reference=reference, estimator=estimator, lqr=lqr_c, yaw_moment=yaw,
-        allocation=allocation, degraded=degraded, mpc=mpc_c, offsets=offsets, estimation=estimation, envelope=envelope,
+        allocation=allocation, degraded=degraded, mpc=mpc_c, offsets=offsets, estimation=estimation, envelope=envelope, traction=traction,
         source=where,
         raw=data,
     )

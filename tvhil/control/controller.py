@@ -2,15 +2,21 @@
 
 One :meth:`TorqueVectoringController.step` per control period (``config.dt_s``)::
 
-    inputs --> delta = steering-wheel angle / steering ratio
+    inputs --> gyro bias and steering offset removed (learned at standstill and on straight driving)
+           --> delta = steering-wheel angle / steering ratio
            --> vx (speed signal, cross-checked with the undriven front wheels)
-           --> Kalman filter [vy, r] on the linear model at vx (exact ZOH), measurements r, a_y
+           --> mu = min(prior, online friction estimate)                       (tvhil.control.friction)
+           --> Kalman filter [vy, r] on the linear model at vx (exact ZOH), measurements r, a_y; the sideslip
+               observer blends it with kinematic integration near the limit     (tvhil.control.sideslip)
+           --> stability envelope on (beta, beta_dot)                          (tvhil.control.envelope)
            --> normal loads from a_x, a_y; lateral tyre forces from the estimated slip angles
-           --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed)
+           --> traction control: a slip bound per rear wheel                   (tvhil.control.traction)
+           --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed), and while
+               the tyres are saturated |r_ref| <= (|a_y| + margin) / vx
            --> M_z = M_ff (steady state of the linear model at r_ref)
                    - K(vx) [vy - vy_ss, r - r_ref, integral(r - r_ref)]     (gain-scheduled LQR)
-                   + sideslip limiter, clipped to +-mz_max
-           --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/rate bounds
+                   + sideslip limiter; outside the envelope blended into the stabilising moment; clipped to +-mz_max
+           --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/traction/rate bounds
            --> anti-windup: conditional integration + back-calculation of the integral part
 
 Modes (:class:`~tvhil.signals.Mode`), first match wins:
@@ -20,7 +26,8 @@ Modes (:class:`~tvhil.signals.Mode`), first match wins:
   with the front wheels (also INPUT_RANGE). The last torque difference ramps to zero at ``degraded.mz_ramp_nmps``;
   T_sum is the input's if finite, else the last command's. ``valid`` = false alone sets no fault bit here: the node
   that decoded the frames knows whether it was a timeout or an E2E failure and sets INPUT_TIMEOUT / INPUT_E2E.
-* INACTIVE: below the speed hysteresis (on >= 5 m/s, off < 3 m/s by default). Equal split.
+* INACTIVE: below the speed hysteresis (on >= 5 m/s, off < 3 m/s by default). Equal split within traction
+  control's bounds, select-low (both wheels at the lower wheel's bound: a split-mu launch stays straight).
 * FAULT: ACTIVE, but the solver has fallen back for ``allocation.fault_after_s`` in a row. Fallback output.
 * ACTIVE: torque vectoring.
 
@@ -46,6 +53,8 @@ from tvhil.control.offsets import SensorOffsets
 from tvhil.control.qp import SolverCode
 from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap
 from tvhil.control.sideslip import SideslipObserver
+from tvhil.control.traction import TractionControl
+from tvhil.control.wheels import RearWheelObserver
 from tvhil.control.solver import OsqpSettings
 from tvhil.errors import ConfigError
 from tvhil.params import VehicleParams
@@ -144,6 +153,9 @@ class TorqueVectoringController:
         self.friction = FrictionEstimator(params, mu0=cfg.reference.mu) if cfg.estimation.friction else None
         self.sideslip = SideslipObserver(params) if cfg.estimation.sideslip_observer else None
         self.envelope = StabilityEnvelope(cfg.envelope) if cfg.estimation.envelope else None
+        tc = cfg.traction
+        self.rear_wheels = RearWheelObserver(params, tc.rate_filter_tau_s, tc.slip_speed_floor_mps)
+        self.traction = TractionControl(params, tc, enabled=cfg.estimation.traction)
         self._ay_filter = FirstOrderLowPass(0.05, self.dt_s)
         self._fault_cycles = max(1, int(math.ceil(al.fault_after_s / self.dt_s - 1e-9)))
         self._steer_max_rad = math.radians(params.max_steer_wheel_deg)
@@ -164,6 +176,8 @@ class TorqueVectoringController:
             self.sideslip.reset()
         if self.envelope is not None:
             self.envelope.reset()
+        self.rear_wheels.reset()
+        self.traction.reset()
         self._ay_filter.reset()
         self._r_cap = math.inf
         self.allocator.set_mz_weight_gain(1.0)
@@ -303,8 +317,18 @@ class TorqueVectoringController:
                                         1.0 if self.kf.running else 0.0, dt, mu if self.friction is not None else None)
             alphas = slip_angles(p, vx, vy, r_meas, delta)
             fy = lateral_forces(p, alphas, fz, mu)
+            # traction control: each rear wheel's slip held near its side's peak (a bound of the allocation's box)
+            wheels = self.rear_wheels.step(vx, r_meas, ws, self._t_last, dt)
+            sides = (self.friction.mu_left, self.friction.mu_right) if self.friction is not None else (mu, mu)
+            self.traction.step(wheels, inputs.ax_mps2, sides, dt)
+            tc = self.traction
             bounds = torque_bounds(p, (ws[2], ws[3]), (fz[2], fz[3]), (fy[2], fy[3]), mu, self._t_last, dt,
-                                   cfg.allocation.omega_min_radps, cfg.allocation.lateral_budget_fraction)
+                                   cfg.allocation.omega_min_radps, cfg.allocation.lateral_budget_fraction,
+                                   tc.lo_nm, tc.hi_nm)
+            extra["slip_rl"], extra["slip_rr"] = wheels.kappa
+            extra["slip_target_rl"], extra["slip_target_rr"] = tc.target
+            extra["traction_hi_rl_nm"], extra["traction_hi_rr_nm"] = tc.hi_nm
+            extra["traction_lo_rl_nm"], extra["traction_lo_rr_nm"] = tc.lo_nm
             self._last_bounds = bounds
             st.vy_est_mps = vy
             if self.sideslip is not None:
@@ -354,6 +378,12 @@ class TorqueVectoringController:
                 dstep = cfg.degraded.mz_ramp_nmps * dt / (2.0 * self.c)
                 half_diff = _clip(0.0, half_diff - dstep, half_diff + dstep)
                 t_rl, t_rr = 0.5 * tsum - half_diff, 0.5 * tsum + half_diff
+            elif mode is Mode.INACTIVE and bounds is not None:
+                # below the activation speed: the equal split within traction control's bounds, select-low (both
+                # wheels at the lower bound, so a split-mu launch makes no yaw moment)
+                lo = max(bounds.traction_lo[0], bounds.traction_lo[1])
+                hi = min(bounds.traction_hi[0], bounds.traction_hi[1])
+                t_rl = t_rr = _clip(0.5 * tsum, lo, hi)
             else:
                 t_rl = t_rr = 0.5 * tsum
             t_rl, t_rr = self._rate_limited(t_rl, t_rr)

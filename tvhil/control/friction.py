@@ -55,7 +55,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tvhil.control.loads import normal_loads, power_bound
+from tvhil.control.filters import Derivative, LowPass
+from tvhil.control.loads import normal_loads
+from tvhil.control.wheels import RearWheelObserver
 from tvhil.linear import steady_state_yaw_gain
 from tvhil.params import VehicleParams
 
@@ -225,44 +227,6 @@ def peak_fraction(q: float, shape: float) -> float:
     return math.sin(shape * math.atan(0.5 * (lo + hi)))
 
 
-class _LowPass:
-    """y += (1 - exp(-dt/tau)) (u - y); the first sample initialises."""
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = tau_s
-        self.y = 0.0
-        self.init = False
-
-    def reset(self) -> None:
-        self.y = 0.0
-        self.init = False
-
-    def step(self, u: float, dt_s: float) -> float:
-        if not self.init:
-            self.y = u
-            self.init = True
-        else:
-            self.y += (1.0 - math.exp(-dt_s / self.tau_s)) * (u - self.y) if self.tau_s > 0.0 else u - self.y
-        return self.y
-
-
-class _Derivative:
-    """Low-passed backward difference of a signal, units of the signal per second."""
-
-    def __init__(self, tau_s: float) -> None:
-        self.lp = _LowPass(tau_s)
-        self.prev = math.nan
-
-    def reset(self) -> None:
-        self.lp.reset()
-        self.prev = math.nan
-
-    def step(self, u: float, dt_s: float) -> float:
-        d = 0.0 if not math.isfinite(self.prev) else (u - self.prev) / dt_s
-        self.prev = u
-        return self.lp.step(d, dt_s)
-
-
 class _Persistent:
     """A candidate that counts only after it has been found in every cycle for ``hold_s``; then the highest value
     of that run (the least severe reading of the evidence). NaN = not found this cycle."""
@@ -297,12 +261,12 @@ class FrictionEstimator:
         self.params = params
         self.config = config if config is not None else FrictionEstimatorConfig()
         c = self.config
-        self._ax = _LowPass(c.filter_tau_s)
-        self._ay = _LowPass(c.filter_tau_s)
-        self._r = _LowPass(c.filter_tau_s)
-        self._delta = _LowPass(c.steer_response_tau_s)
-        self._rdot = _Derivative(c.rate_filter_tau_s)
-        self._wdot = (_Derivative(c.rate_filter_tau_s), _Derivative(c.rate_filter_tau_s))
+        self._ax = LowPass(c.filter_tau_s)
+        self._ay = LowPass(c.filter_tau_s)
+        self._r = LowPass(c.filter_tau_s)
+        self._delta = LowPass(c.steer_response_tau_s)
+        self._rdot = Derivative(c.rate_filter_tau_s)
+        self._wheels = RearWheelObserver(params, c.rate_filter_tau_s, c.slip_speed_floor_mps)
         self._lat_persist = _Persistent(c.lateral_persist_s)
         self._wheel_persist = (_Persistent(c.lateral_persist_s), _Persistent(c.lateral_persist_s))
         self.reset(mu0)
@@ -318,10 +282,8 @@ class FrictionEstimator:
         for f in (self._ax, self._ay, self._r, self._delta):
             f.reset()
         self._rdot.reset()
-        for d in self._wdot:
-            d.reset()
+        self._wheels.reset()
         self._mu_car = self._mu_left = self._mu_right = self.mu0
-        self._t_applied = (0.0, 0.0)
         self._since_sat_s = math.inf
         self._since_raw_s = math.inf
         self._util = 0.0
@@ -419,18 +381,10 @@ class FrictionEstimator:
         r = self._r.step(r_rps, dt_s)
         rdot = self._rdot.step(r_rps, dt_s)
         delta_f = self._delta.step(delta_rad, dt_s)
-        tau_m = p.motor.response_time_constant_s
-        k_m = 1.0 - math.exp(-dt_s / tau_m) if tau_m > 0.0 else 1.0
-        mot = p.motor
-        t_app_l: list[float] = []
-        for i, cmd in enumerate((t_rl_nm, t_rr_nm)):
-            # the motor's own limits: torque, and power P / |omega| (omega floored at 1 rad/s), then its lag
-            pw = power_bound(p, wheel_speeds_mps[2 + i], 1.0)
-            cmd = min(max(cmd, max(-mot.peak_regen_torque_nm, -pw)), min(mot.peak_traction_torque_nm, pw))
-            t_app_l.append(self._t_applied[i] + k_m * (cmd - self._t_applied[i]))
-        t_app = (t_app_l[0], t_app_l[1])
-        self._t_applied = t_app
         vx = vx_mps
+        # the rear wheels: slip against the filtered yaw rate's hub speeds, the applied and the road's torque
+        wheels = self._wheels.step(vx, r, wheel_speeds_mps, (t_rl_nm, t_rr_nm), dt_s)
+        t_app = wheels.t_applied_nm
         f_aero = 0.5 * p.air_density_kgpm3 * p.drag_coefficient * p.frontal_area_m2 * vx * abs(vx)
         ax_tyre = ax + f_aero / m
         fz = normal_loads(p, max(vx, 0.0), ax, ay)
@@ -450,7 +404,6 @@ class FrictionEstimator:
 
         # ---- 3. (first) rear wheels: slip against the driven torque
         re = p.rolling_radius_m
-        j = p.wheels.driven_inertia_kgm2
         fy_rear_per_load = abs(m * ay * p.lf_m / p.wheelbase_m) / max(fz[2] + fz[3], 1.0)
         half_t = 0.5 * p.track_rear_m
         slips = [0.0, 0.0]
@@ -458,12 +411,9 @@ class FrictionEstimator:
         cands = [math.nan, math.nan]
         spins = [False, False]
         for i in range(2):
-            w = wheel_speeds_mps[2 + i]
-            v_i = vx - r * half_t if i == 0 else vx + r * half_t
-            wdot = self._wdot[i].step(w, dt_s)
-            slip_speed = w - v_i
-            kappa = slip_speed / max(abs(v_i), c.slip_speed_floor_mps)
-            fx = (t_app[i] - j * wdot / re) / re
+            slip_speed = wheels.slip_speed_mps[i]
+            kappa = wheels.kappa[i]
+            fx = wheels.t_road_nm[i] / re
             f = fx / max(fz[2 + i], 1.0)
             slips[i] = kappa
             fs[i] = f

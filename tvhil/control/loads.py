@@ -90,6 +90,8 @@ class WheelBounds:
         rate_lo / rate_hi: T_last -+ rate dt.
         t_min / t_max: the final box (intersection; see :func:`torque_bounds` for the empty case).
         rate_reconciled: per wheel, True where the static box and the rate box did not intersect.
+        traction_lo / traction_hi: traction control's slip bounds (:mod:`tvhil.control.traction`; +-inf when
+            released), part of the static box.
     """
 
     motor_lo: tuple[float, float]
@@ -101,6 +103,16 @@ class WheelBounds:
     t_min: tuple[float, float]
     t_max: tuple[float, float]
     rate_reconciled: tuple[bool, bool]
+    traction_lo: tuple[float, float] = (-math.inf, -math.inf)
+    traction_hi: tuple[float, float] = (math.inf, math.inf)
+
+    def static_lo(self, i: int) -> float:
+        """Wheel ``i``'s static lower bound (motor, power, friction, traction), N m: the box without the rate."""
+        return max(self.motor_lo[i], -self.power[i], -self.friction[i], self.traction_lo[i])
+
+    def static_hi(self, i: int) -> float:
+        """Wheel ``i``'s static upper bound (motor, power, friction, traction), N m."""
+        return min(self.motor_hi[i], self.power[i], self.friction[i], self.traction_hi[i])
 
 
 def power_bound(p: VehicleParams, wheel_speed_mps: float, omega_min_radps: float) -> float:
@@ -133,10 +145,13 @@ def torque_bounds(
     dt_s: float,
     omega_min_radps: float,
     lateral_budget: float = 1.0,
+    traction_lo_nm: tuple[float, float] = (-math.inf, -math.inf),
+    traction_hi_nm: tuple[float, float] = (math.inf, math.inf),
 ) -> WheelBounds:
     """The allocator's box per rear wheel: [max(lower bounds), min(upper bounds)].
 
-    The static box (motor, power, friction) always contains 0. If the rate box around the last command does not
+    The static box (motor, power, friction, traction control's slip bounds ``traction_lo_nm`` / ``traction_hi_nm``,
+    which contain 0 by construction) always contains 0. If the rate box around the last command does not
     reach it (the friction bound fell faster than the motor can follow), the rate limit wins: the box collapses to
     the reachable point nearest the static box (T_last -+ rate dt), flagged in ``rate_reconciled``. The motor cannot
     move faster anyway, and a command it cannot follow would make the achieved-moment bookkeeping wrong.
@@ -153,8 +168,8 @@ def torque_bounds(
     for i in range(2):
         pb = power_bound(p, rear_wheel_speeds_mps[i], omega_min_radps)
         fb = friction_bound(p, fz_rear_n[i], fy_rear_n[i], mu, lateral_budget)
-        lo_s = max(-mot.peak_regen_torque_nm, -pb, -fb)
-        hi_s = min(mot.peak_traction_torque_nm, pb, fb)
+        lo_s = max(-mot.peak_regen_torque_nm, -pb, -fb, traction_lo_nm[i])
+        hi_s = min(mot.peak_traction_torque_nm, pb, fb, traction_hi_nm[i])
         lo_r, hi_r = t_last_nm[i] - step, t_last_nm[i] + step
         lo, hi = max(lo_s, lo_r), min(hi_s, hi_r)
         reconciled = False
@@ -178,4 +193,6 @@ def torque_bounds(
         t_min=(tmin[0], tmin[1]),
         t_max=(tmax[0], tmax[1]),
         rate_reconciled=(rec[0], rec[1]),
+        traction_lo=traction_lo_nm,
+        traction_hi=traction_hi_nm,
     )

@@ -310,8 +310,8 @@ class MpcController(TorqueVectoringController):
         lo, hi = d.box_lo, d.box_hi
         reach = self._reach
         for i in range(2):
-            lo_s = max(bounds.motor_lo[i], -bounds.power[i], -bounds.friction[i])
-            hi_s = min(bounds.motor_hi[i], bounds.power[i], bounds.friction[i])
+            lo_s = bounds.static_lo(i)   # motor, power, friction, traction control: held over the horizon
+            hi_s = bounds.static_hi(i)
             np.minimum(lo_s, tl[i] + reach, out=lo[:, i])
             np.maximum(hi_s, tl[i] - reach, out=hi[:, i])
             lo[0, i] = bounds.t_min[i]

@@ -1,0 +1,147 @@
+"""Traction control on the rear motors: a torque bound per wheel that keeps its slip ratio near the tyre's peak
+(issue 17, item 5).
+
+The bound is a constraint of the allocation (the OSQP box of :class:`~tvhil.control.allocation.TorqueAllocator`)
+and of the MPC (its step-0 box and the static box held over the horizon), like the motor, power and friction
+bounds (:func:`tvhil.control.loads.torque_bounds`), never a clip of their result: the allocator then meets the
+yaw-moment demand with what the wheels can transmit. On a split-mu launch this is what keeps the car straight: the
+low-mu wheel is held at its grip, and with the yaw moment first, the high-mu wheel is not given more torque than
+the moment allows.
+
+Law, per rear wheel (driving; braking the same with the signs turned), from :class:`RearWheelState`:
+
+    kappa_t = clip(peak_slip_per_mu x mu_side, kappa_min, kappa_max)          the target slip
+    T_hi    = T_road + (J / r_e) (a_x - (kappa - kappa_t) max(|v|, v_floor) / tau)
+
+the torque that makes the wheel accelerate with the car (a_x, the IMU's) while pulling its slip back to the target
+with the time constant ``tau`` (the wheel's own dynamics: J dw/dt = T - T_road). kappa is the contact patch's
+slip, not the wheel's: the kinematic slip through the tyre's relaxation, d kappa/dt = (v / sigma_x)(kappa_wheel -
+kappa) with the relaxation length of the vehicle file's ``[tyre]``. Below ~5 m/s the wheel and rotor (J = 3.5
+kg m^2) wind the carcass up and down at 5 Hz with +-0.2 of kinematic slip while the patch's slip stays within
++-0.02; a law on the wheel's slip fights that oscillation and cut the launch torque to a quarter. For the same
+reason ``tau`` is never shorter than sigma_x / v. It holds while the wheel is at or
+beyond the target (``engaged``); below it the bound rises at ``recover_nmps`` and is released once above the motor's
+peak. The bound never goes below 0 (a bound that asked for braking on a spinning driven wheel would lock it next):
+0 N m stops any spin in ``J v kappa / (r_e T_road)`` seconds.
+
+Target: the Magic Formula tyre's slip at the peak force scales with mu (its slip stiffness does not: the peak
+moves in), 0.155 mu at the rear loads of the controller's tyre data (0.151-0.166 at 3-6 kN on mu 1, 0.046-0.051 on
+mu 0.3), and the curve is flat there (93 % of the peak at twice its slip, 88 % at half), so a target from the
+side's friction estimate holds the wheel within a few per cent of its peak even when the estimate is 2x off.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tvhil.control.wheels import RearWheelState
+from tvhil.params import VehicleParams
+
+
+@dataclass(frozen=True)
+class TractionConfig:
+    """Tuning of :class:`TractionControl` (SI units).
+
+    Attributes:
+        peak_slip_per_mu: the tyre's peak slip ratio per unit mu, 0.155 (above).
+        kappa_min / kappa_max: bounds of the target slip, 0.04 (the peak on mu 0.25; below it the wheel-speed noise
+            of 0.028 m/s at the 2 m/s floor is 1.4 % of slip) and 0.15 (the dry-road peak).
+        tau_s: time constant of the slip's return to the target, 0.05 s (five control periods; the motor's 15 ms
+            lag and the 10 ms period keep the loop stable below ~1/3 of it).
+        recover_nmps: rise rate of the bound below the target, 4000 N m/s (a fifth of the motor's slew rate: the
+            torque comes back in 0.25 s per 1000 N m, so a wheel on a patch of ice does not spin up again at once).
+        slip_speed_floor_mps: the slip ratio's denominator floor, 2 m/s (as the friction estimator's).
+        rate_filter_tau_s: low-pass of the wheel acceleration, 0.05 s (as the friction estimator's).
+        engage_margin: the bound engages once kappa > kappa_t (1 - engage_margin): 0.2, so it takes the wheel
+            before it reaches the target.
+        relax_speed_min_mps: speed floor of the slip's relaxation time sigma_x / v, 0.5 m/s (the plant's tyre
+            switches to its low-speed damping below 1 m/s; 0.5 s of relaxation at most).
+    """
+
+    peak_slip_per_mu: float = 0.155
+    kappa_min: float = 0.04
+    kappa_max: float = 0.15
+    tau_s: float = 0.05
+    recover_nmps: float = 4000.0
+    slip_speed_floor_mps: float = 2.0
+    rate_filter_tau_s: float = 0.05
+    engage_margin: float = 0.2
+    relax_speed_min_mps: float = 0.5
+
+
+class TractionControl:
+    """One :meth:`step` per control cycle; :attr:`lo_nm` / :attr:`hi_nm` the bounds (N m at the wheel, +-inf when
+    released). ``enabled`` False: never bounds (the bounds stay infinite)."""
+
+    def __init__(self, params: VehicleParams, config: TractionConfig | None = None, enabled: bool = True) -> None:
+        self.params = params
+        self.config = config if config is not None else TractionConfig()
+        self.enabled = enabled
+        self.reset()
+
+    def reset(self) -> None:
+        """Released, no bound, no slip."""
+        self.kappa_relaxed = (0.0, 0.0)
+        self.lo_nm = (-math.inf, -math.inf)
+        self.hi_nm = (math.inf, math.inf)
+        self.target = (self.config.kappa_max, self.config.kappa_max)
+        self.engaged = (False, False)
+
+    def step(self, wheels: RearWheelState, ax_mps2: float, mu_side: tuple[float, float], dt_s: float) -> None:
+        """Update the bounds from this cycle's wheel state, the measured a_x (m/s^2) and each side's friction
+        estimate (-)."""
+        if not self.enabled:
+            return
+        c = self.config
+        p = self.params
+        mot = p.motor
+        k_inertia = p.wheels.driven_inertia_kgm2 / p.rolling_radius_m
+        sigma = p.tyre.relaxation_length_long_m
+        krel: list[float] = []
+        lo: list[float] = []
+        hi: list[float] = []
+        tgt: list[float] = []
+        eng: list[bool] = []
+        for i in range(2):
+            kt = min(max(c.peak_slip_per_mu * mu_side[i], c.kappa_min), c.kappa_max)
+            v = max(abs(wheels.v_ref_mps[i]), c.slip_speed_floor_mps)
+            # the contact patch's slip: the wheel's kinematic slip through the tyre's own relaxation (sigma / v);
+            # at walking pace the wheel winds the carcass up and down without the patch sliding
+            v_rel = max(abs(wheels.v_ref_mps[i]), c.relax_speed_min_mps)
+            k_prev = self.kappa_relaxed[i]
+            kap = k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (wheels.kappa[i] - k_prev) if sigma > 0.0 else wheels.kappa[i]
+            krel.append(kap)
+            tau = max(c.tau_s, sigma / v_rel)   # no faster than the patch follows the wheel
+            # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
+            t_drive = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
+            t_brake = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
+            h_prev, l_prev = self.hi_nm[i], self.lo_nm[i]
+            engaged = False
+            if kap > kt * (1.0 - c.engage_margin) and math.isfinite(t_drive):
+                h = max(min(t_drive, h_prev + c.recover_nmps * dt_s), 0.0) if math.isfinite(h_prev) else max(t_drive, 0.0)
+                engaged = True
+            elif math.isfinite(h_prev):
+                h = h_prev + c.recover_nmps * dt_s
+                if h >= mot.peak_traction_torque_nm:
+                    h = math.inf
+            else:
+                h = math.inf
+            if kap < -kt * (1.0 - c.engage_margin) and math.isfinite(t_brake):
+                lo_v = min(max(t_brake, l_prev - c.recover_nmps * dt_s), 0.0) if math.isfinite(l_prev) else min(t_brake, 0.0)
+                engaged = True
+            elif math.isfinite(l_prev):
+                lo_v = l_prev - c.recover_nmps * dt_s
+                if lo_v <= -mot.peak_regen_torque_nm:
+                    lo_v = -math.inf
+            else:
+                lo_v = -math.inf
+            lo.append(lo_v)
+            hi.append(h)
+            tgt.append(kt)
+            eng.append(engaged)
+        self.lo_nm = (lo[0], lo[1])
+        self.hi_nm = (hi[0], hi[1])
+        self.target = (tgt[0], tgt[1])
+        self.engaged = (eng[0], eng[1])
+        self.kappa_relaxed = (krel[0], krel[1])
