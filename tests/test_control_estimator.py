@@ -242,13 +242,15 @@ def test_low_friction_with_the_right_mu(seed_params: VehicleParams) -> None:
         assert np.max(np.abs(err)) <= 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: without the road's mu (the shipped assumed 1.0 on a 0.3 road), the "
-                   "sideslip estimate stays small at the limit on the Magic Formula car with production sensor errors")
 def test_sideslip_estimate_on_the_real_car_at_the_limit(params: VehicleParams) -> None:
     """Issue 17's target, on the car as it lives (Magic Formula tyres, wheel spin, the default sensor errors, and a
     controller NOT told the road's mu: its configured 1.0 on a mu 0.3 road): sine with dwell at 80 km/h, sideslip
-    estimate error below 1.5 deg RMS and 3 deg peak. The shipped estimator does not meet it (with the oracle mu it
-    does); the seed-model tests above show what it was designed for."""
+    estimate error below 1.5 deg RMS and 3 deg peak. The default controller with its estimates (friction, sideslip
+    observer, envelope, traction control) meets it: 0.05 deg RMS, 0.12 deg peak (measured), and it keeps the car
+    at 0.8 deg of sideslip, so this shows the estimate of a car held near the linear range, not of a slide
+    (tests/test_sideslip_observer.py measures the observer in a slide)."""
+    from sim.batch import simulate
+    from sim.schedule import Schedule
     from tvhil.control.controller import TorqueVectoringController
 
     c = TorqueVectoringController(params, mu=1.0)

@@ -1,12 +1,13 @@
 """Online friction estimation (tvhil/control/friction.py) against the simulated car's truth (issue 17, item 2).
 
 The car: the default vehicle (Magic Formula tyres, wheel spin, production sensor errors), driven by the passive car
-(``EqualSplit``) and by the LQR controller with its prior mu 1.0 and its default online estimates (friction,
-sideslip observer, stability envelope: they change how it drives the car). A recorder wraps the controller, keeps
-each 10 ms cycle's measured inputs and the command it sent; a separate estimator then replays them (it does not act
-on the car, so replaying is the same as running it inside the loop), fed with the previous cycle's command (the
-torque applied over the period the measurement describes) and without the envelope's ``limit_evidence``: these
-figures are the estimator's own evidence (the slip-curve candidates count after their 0.2 s persistence).
+(``EqualSplit``) and by the LQR controller with its prior mu 1.0, its default online estimates and traction control
+(friction, sideslip observer, stability envelope, the rear motors' slip bounds: they change how it drives the car).
+A recorder wraps the controller, keeps each 10 ms cycle's measured inputs and the command it sent; a separate
+estimator then replays them (it does not act on the car, so replaying is the same as running it inside the loop),
+fed with the previous cycle's command (the torque applied over the period the measurement describes) and without
+the envelope's ``limit_evidence``: these figures are the estimator's own evidence (the slip-curve candidates count
+after their 0.2 s persistence).
 
 Measures per case (truth: ``min(mu_left, mu_right)``, the lower side, what a safe controller needs):
 
@@ -19,6 +20,14 @@ Measures per case (truth: ``min(mu_left, mu_right)``, the lower side, what a saf
 Targets: converge within 0.5 s (the fall time constant's 95 % is 0.3 s, plus detection) and a mean error below 0.1
 on a mu step and on split mu (to the lower side); never unsafe. Cases that miss a target are strict xfails with the
 measured figure.
+
+Not a target here: an underestimate. On the launch under traction control the estimate falls well below the road
+(LQR, mu 0.3: to 0.11 at 3.3 s, 0.13 at the end, mean error 0.15; mu 0.5: 0.28 from 2 s on; split mu: the low side
+to 0.16 at 3.1 s, back to 0.30 at the end). At crawling speed (1.4-2.6 m/s) traction control's torque pulses at
+~5 Hz; the wheel-speed slip then reads spin (|kappa| 0.3-0.7 at a true 0.1-0.25) in the cycles where the force from
+the torque and the wheel's acceleration reads low (0.05-0.10 F_z at a true 0.26), so the spin candidate (not held
+by the persistence) pulls the estimate down, and a rear-driven car's |a| is too small a lower bound to hold it up.
+The passive car's steady spin reads 0.21 on mu 0.3 and 0.40 on mu 0.5.
 """
 
 from __future__ import annotations
@@ -210,39 +219,40 @@ def test_module_does_not_import_the_simulator() -> None:
 
 
 # ------------------------------------------------------------------------------------------- against the car
-#: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target
+#: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target ("without the 0.2 s
+#: persistence": the same replay with ``lateral_persist_s = 0``)
 CONVERGE_MISSES = {
     ("off", "sine-with-dwell", "split"): "never converges (final 0.46 against 0.3)",
-    ("off", "ramp-steer", "step"): "converges in 0.69 s (0.38 s without the 0.2 s persistence)",
+    ("off", "ramp-steer", "step"): "converges in 0.69 s (0.41 s without the 0.2 s persistence)",
     ("off", "ramp-steer", "split"): "converges in 9.80 s: the car's |a| averages the two sides",
     ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
-    ("off", "step-steer", "step"): "converges in 0.75 s (0.22 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "converges in 0.75 s (0.32 s without the 0.2 s persistence)",
     ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
-    ("lqr", "sine-with-dwell", "split"): "never converges (final 0.51 against 0.3)",
+    ("lqr", "sine-with-dwell", "split"): "never converges (final 0.53 against 0.3)",
     ("lqr", "ramp-steer", "step"): "converges in 1.04 s",
-    ("lqr", "ramp-steer", "split"): "never converges (final 0.73 against 0.3)",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.87 against 0.3)",
     ("lqr", "double-lane-change", "split"): "never converges (final 0.79 against 0.3)",
-    ("lqr", "step-steer", "step"): "converges in 0.73 s",
+    ("lqr", "step-steer", "step"): "converges in 0.94 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
 }
 UNSAFE_MISSES = {
     ("off", "sine-with-dwell", "0.3"): "0.32 s above the low side + 0.15 while saturated "
                                        "(0.10 s without the 0.2 s persistence)",
-    ("off", "sine-with-dwell", "step"): "0.31 s above (0.00 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "step"): "0.31 s above (0.10 s without the 0.2 s persistence)",
     ("off", "sine-with-dwell", "split"): "3.90 s above",
     ("off", "ramp-steer", "split"): "8.61 s above",
     ("off", "double-lane-change", "split"): "0.52 s above (0.00 s without the 0.2 s persistence)",
     ("off", "step-steer", "0.3"): "0.69 s above (0.00 s without the 0.2 s persistence)",
-    ("off", "step-steer", "step"): "0.51 s above (0.06 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "0.51 s above (0.09 s without the 0.2 s persistence)",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
-    ("lqr", "sine-with-dwell", "split"): "3.90 s above",
+    ("lqr", "sine-with-dwell", "split"): "1.25 s above",
     ("lqr", "ramp-steer", "0.5"): "1.11 s above",
     ("lqr", "ramp-steer", "0.3"): "1.01 s above",
     ("lqr", "ramp-steer", "step"): "0.93 s above",
     ("lqr", "ramp-steer", "split"): "12.23 s above",
     ("lqr", "double-lane-change", "split"): "0.86 s above",
     ("lqr", "step-steer", "0.5"): "2.96 s above",
-    ("lqr", "step-steer", "step"): "1.07 s above",
+    ("lqr", "step-steer", "step"): "1.22 s above",
     ("lqr", "step-steer", "split"): "4.22 s above",
 }
 

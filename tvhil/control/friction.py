@@ -53,6 +53,7 @@ own tyre data (``tvhil/data/tyre_mf52.tir``, the set the car is fitted with) and
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 from tvhil.control.filters import Derivative, LowPass
@@ -229,7 +230,9 @@ def peak_fraction(q: float, shape: float) -> float:
 
 class _Persistent:
     """A candidate that counts only after it has been found in every cycle for ``hold_s``; then the highest value
-    of that run (the least severe reading of the evidence). NaN = not found this cycle."""
+    of the last ``hold_s`` (the least severe reading of the recent evidence; a window, not the whole run, so a
+    spin-up's first readings, inflated by the wheel's inertia, do not hold for the rest of the spin). NaN = not
+    found this cycle."""
 
     def __init__(self, hold_s: float) -> None:
         self.hold_s = hold_s
@@ -237,15 +240,18 @@ class _Persistent:
 
     def reset(self) -> None:
         self.run_s = 0.0
-        self.run_max = math.nan
+        self.window: deque[tuple[float, float]] = deque()   # (run time at the sample, value)
 
     def step(self, cand: float, dt_s: float) -> float:
         if not math.isfinite(cand):
             self.reset()
             return math.nan
         self.run_s += dt_s
-        self.run_max = cand if not math.isfinite(self.run_max) else max(self.run_max, cand)
-        return self.run_max if self.run_s >= self.hold_s - 1e-9 else math.nan
+        w = self.window
+        w.append((self.run_s, cand))
+        while w[0][0] < self.run_s - self.hold_s - 1e-9:
+            w.popleft()
+        return max(v for _, v in w) if self.run_s >= self.hold_s - 1e-9 else math.nan
 
 
 class FrictionEstimator:
@@ -485,8 +491,9 @@ class FrictionEstimator:
         raw = (math.isfinite(mu_lat) and q_min < c.q_strong) or spins[0] or spins[1]
         mu_lat = self._lat_persist.step(mu_lat, dt_s)
         for i in range(2):
-            if not spins[i]:
-                cands[i] = self._wheel_persist[i].step(cands[i], dt_s)
+            # a spin too: traction control's torque pulses at walking pace wind the carcass up to a kinematic slip
+            # of 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
+            cands[i] = self._wheel_persist[i].step(cands[i], dt_s)
         # the envelope: outside it the tyres deliver about their peak
         if limit_evidence and vx >= c.min_speed_lat_mps:
             cand_env = util / (c_dir * c.limit_fraction)

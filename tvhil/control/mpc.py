@@ -228,7 +228,14 @@ class MpcController(TorqueVectoringController):
         n_h = self.horizon
         mu = self._mu_eff  # the assumed friction (lowered by the online estimate when [estimation] friction is on)
         if self._vx_model is None or abs(vx - self._vx_model) > self.config.mpc.model_update_mps:
+            before = self._one_step(d) if self._x_prev is not None else None
             self._set_model(d, vx)
+            if before is not None:
+                # bumpless refresh: the disturbance takes up what the new model predicts differently for the last
+                # step, so model + disturbance predict the same as before and the command does not jump
+                after = self._one_step(d)
+                self._w[0] += before[0] - after[0]
+                self._w[1] += before[1] - after[1]
         a = d.ad
         ad = (float(a[0, 0]), float(a[0, 1]), float(a[1, 0]), float(a[1, 1]))
         bd = (float(d.bd[0]), float(d.bd[1]))
@@ -316,6 +323,15 @@ class MpcController(TorqueVectoringController):
             np.maximum(hi_s, tl[i] - reach, out=hi[:, i])
             lo[0, i] = bounds.t_min[i]
             hi[0, i] = bounds.t_max[i]
+
+    def _one_step(self, d: MpcStageData) -> tuple[float, float]:
+        """The model's prediction of the current state from the last cycle's (x, M_z, delta), without w."""
+        assert self._x_prev is not None
+        xp0, xp1 = self._x_prev
+        a = d.ad
+        mz, de = self._mz_prev, self._delta_eff_prev
+        return (float(a[0, 0]) * xp0 + float(a[0, 1]) * xp1 + float(d.bd[0]) * mz + float(d.ed[0]) * de,
+                float(a[1, 0]) * xp0 + float(a[1, 1]) * xp1 + float(d.bd[1]) * mz + float(d.ed[1]) * de)
 
     def _set_model(self, d: MpcStageData, vx: float) -> None:
         """The model at ``vx`` into ``d`` and the QP's matrices (A and P values: the next solve refactorises)."""
