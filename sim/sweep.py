@@ -38,7 +38,9 @@ import numpy as np
 from sim.batch import simulate
 from sim.evaluate import Case, trace_kpis
 from sim.scenario import Scenario
-from sim.sweep_spec import AXES, CaseSpec, FaultSpec, NoiseSpec, SweepSpec, canonical_json, mu_min, parse_spec
+from sim.sweep_spec import (
+    AXES, PASSIVE_SIDESLIP_DEG, CaseSpec, FaultSpec, NoiseSpec, SweepSpec, canonical_json, mu_min, parse_spec,
+)
 from tvhil.control.base import Controller, EqualSplit
 from tvhil.control.config import ControllerConfig, load_controller_config
 from tvhil.errors import ConfigError, TvhilError, UsageError
@@ -49,7 +51,7 @@ from tvhil.signals import ControllerOutput, Mode, VehicleInputs
 CONTROL_DT_S = 0.01
 RESULTS_LOG = "results.jsonl"
 #: KPI keys of :func:`sim.evaluate.trace_kpis` that are case labels, not KPIs
-_LABEL_KEYS = {"case", "maneuver", "mu", "controller"}
+_LABEL_KEYS = {"case", "maneuver", "mu", "controller", "controller_mu", "controller_mu_given"}
 
 
 # ------------------------------------------------------------------------------------------------- context
@@ -64,6 +66,7 @@ class SweepContext:
     faults: FaultSpec
     knows_vehicle: bool
     fingerprint: str
+    compare_passive: bool = False
 
 
 @dataclass(frozen=True)
@@ -85,9 +88,10 @@ def build_context(spec: SweepSpec) -> SweepContext:
     text = canonical_json({
         "vehicle": vehicle.to_dict(), "controller": cfg.raw, "noise": asdict(spec.noise), "faults": faults,
         "knows_vehicle": spec.controller_knows_vehicle, "control_dt_s": CONTROL_DT_S,
+        **({"compare_passive": True} if spec.compare_passive else {}),
     })
     fp = hashlib.sha256(text.encode()).hexdigest()[:16]
-    return SweepContext(vehicle, cfg, spec.noise, spec.faults, spec.controller_knows_vehicle, fp)
+    return SweepContext(vehicle, cfg, spec.noise, spec.faults, spec.controller_knows_vehicle, fp, spec.compare_passive)
 
 
 def check_controllers(spec: SweepSpec, ctx: SweepContext, cases: Sequence[CaseSpec], limit: int = 32) -> None:
@@ -305,6 +309,16 @@ def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> di
     kpis["peak_yaw_moment_nm"] = float(np.max(np.abs(tr["mz_rear_nm"]))) if len(tr) else math.nan
     kpis["degraded_fraction"] = float(np.mean(tr["mode"] == float(Mode.DEGRADED))) if len(tr) else math.nan
     kpis["dropout_fraction"] = wrapper.dropped / wrapper.cycles if wrapper is not None and wrapper.cycles else 0.0
+    if ctx.compare_passive:
+        beta = kpis["peak_sideslip_deg"]
+        if p["controller"] == "off":
+            passive = beta
+        else:  # the same car, road and sensor seed with the equal split
+            ptr = simulate(plant, sc.maneuver, sc.speed_mps, EqualSplit(plant), mu=sc.mu, grade=sc.grade,
+                           wind=sc.wind, control_dt_s=CONTROL_DT_S, sensor_seed=seed).trace
+            passive = math.degrees(float(np.max(np.abs(ptr["beta_rad"])))) if len(ptr) else math.nan
+        kpis["passive.peak_sideslip_deg"] = passive
+        kpis["sideslip_vs_passive_ok"] = bool(not passive > PASSIVE_SIDESLIP_DEG or beta <= passive)
     return kpis
 
 

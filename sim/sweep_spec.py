@@ -13,6 +13,8 @@ A spec (every table optional except that a sweep needs at least one case)::
     controller_config = "c.toml"  # base controller configuration (default: shipped)
     controller_knows_vehicle = false  # true: the controller is given the varied vehicle (default: the base one)
     common_random_numbers = true      # draw d uses the same noise in every grid point (false: per case)
+    compare_passive = false     # true: the passive car (equal split) also runs each case: KPIs passive.* and
+                                # sideslip_vs_passive_ok (no more sideslip than the passive car where it has > 3 deg)
 
     [axes]                      # a list, a scalar, or an inclusive range {start, stop, step} / {start, stop, num}
     maneuver = ["sine-with-dwell", "step-steer"]
@@ -109,7 +111,20 @@ KPIS: dict[str, KpiInfo] = {
     "ramp.understeer_gradient_rad_per_mps2": KpiInfo("rad/(m/s^2)", "ramp-steer", None),
     "ramp.understeer_gradient_deg_per_g": KpiInfo("deg/g", "ramp-steer", None),
     "ramp.max_lateral_accel_mps2": KpiInfo("m/s^2", "ramp-steer", "low"),
+    "mu_estimate.convergence_s": KpiInfo("s", doc="the friction estimate within 0.1 of the road's (after the steer "
+                                                  "start or the last change of mu)"),
+    "mu_estimate.mean_error": KpiInfo("-", doc="mean |mu_est - mu| after convergence"),
+    "mu_estimate.max_over": KpiInfo("-", doc="largest mu_est - mu (the unsafe side)"),
+    "passive.peak_sideslip_deg": KpiInfo("deg", worse=None, doc="the passive car's (equal split) largest |beta| in "
+                                                                "the same case ([sweep] compare_passive)"),
+    "sideslip_vs_passive_ok": KpiInfo("-", None, "low", "bool", "peak sideslip no larger than the passive car's "
+                                                                "wherever that exceeds 3 deg ([sweep] compare_passive)"),
 }
+
+#: KPIs that exist only with ``[sweep] compare_passive = true`` (the passive car run beside each case)
+PASSIVE_KPIS = ("passive.peak_sideslip_deg", "sideslip_vs_passive_ok")
+#: the passive car's sideslip beyond which the controlled car must do no worse, deg (issue 17's acceptance)
+PASSIVE_SIDESLIP_DEG = 3.0
 
 
 def kpi_applies(kpi: str, maneuver: str) -> bool:
@@ -310,6 +325,7 @@ class SweepSpec:
     controller_config_path: Path | None = None
     controller_knows_vehicle: bool = False
     common_random_numbers: bool = True
+    compare_passive: bool = False
 
     @property
     def controller_keys(self) -> tuple[str, ...]:
@@ -423,6 +439,7 @@ def parse_spec(data: Mapping[str, Any], where: str, base_dir: Path | None = None
     ctrl_cfg = _path(sw, "controller_config", base, where)
     knows = sw.boolean("controller_knows_vehicle", default=False)
     crn = sw.boolean("common_random_numbers", default=True)
+    compare = sw.boolean("compare_passive", default=False)
     sw.finish()
 
     noise = _parse_noise(root.table("noise", required=False))
@@ -449,7 +466,8 @@ def parse_spec(data: Mapping[str, Any], where: str, base_dir: Path | None = None
     if collect_raw is None:  # every KPI that exists for a swept maneuver
         man_ax = next((a for a in axes if a.name == "maneuver"), None)
         mans = set(man_ax.values) if man_ax is not None else {AXES["maneuver"].default}
-        collect = [k for k, info in KPIS.items() if info.maneuver is None or info.maneuver in mans]
+        collect = [k for k, info in KPIS.items() if (info.maneuver is None or info.maneuver in mans)
+                   and (compare or k not in PASSIVE_KPIS)]
     else:
         if not isinstance(collect_raw, list) or not all(isinstance(k, str) for k in collect_raw):
             raise ConfigError(f"{where}: key 'kpis.collect' must be a list of KPI names")
@@ -460,11 +478,16 @@ def parse_spec(data: Mapping[str, Any], where: str, base_dir: Path | None = None
     for g in gates:  # a gated KPI is always collected
         if g.kpi not in collect:
             collect.append(g.kpi)
+    if not compare:
+        for k in collect:
+            if k in PASSIVE_KPIS:
+                raise ConfigError(f"{where}: KPI '{k}' needs the passive car beside each case: set "
+                                  "[sweep] compare_passive = true")
 
     spec = SweepSpec(
         name=name, source=where, seed=seed, draws=draws, duration_s=duration, axes=tuple(axes), noise=noise,
         faults=faults, kpis=tuple(collect), gates=tuple(gates), vehicle_path=vehicle, controller_config_path=ctrl_cfg,
-        controller_knows_vehicle=knows, common_random_numbers=crn,
+        controller_knows_vehicle=knows, common_random_numbers=crn, compare_passive=compare,
     )
     if spec.n_cases > MAX_CASES:
         raise ConfigError(f"{where}: {spec.n_cases} cases (grid {spec.grid_size} x {draws} draws) exceed {MAX_CASES}")

@@ -29,9 +29,9 @@ ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "spl
 
 #: (maneuver, road, controller) -> the figure measured, for the cases that miss a gate
 MISSES: dict[tuple[str, str, str], str] = {
-    ("ramp-steer", "split", "lqr"): "peak sideslip 6.67 deg >= 6 (passive 87.2 deg): the sideslip observer reads "
+    ("ramp-steer", "split", "lqr"): "peak sideslip 7.97 deg >= 6 (passive 87.2 deg): the sideslip observer reads "
                                     "2.6 deg low on split mu (3.6 against 6.3 deg at 5 s), the envelope trips late",
-    ("ramp-steer", "split", "mpc"): "peak sideslip 6.73 deg >= 6 (passive 87.2 deg), as the LQR's",
+    ("ramp-steer", "split", "mpc"): "peak sideslip 9.31 deg >= 6 (passive 87.2 deg), as the LQR's",
 }
 
 

@@ -21,13 +21,16 @@ Targets: converge within 0.5 s (the fall time constant's 95 % is 0.3 s, plus det
 on a mu step and on split mu (to the lower side); never unsafe. Cases that miss a target are strict xfails with the
 measured figure.
 
-Not a target here: an underestimate. On the launch under traction control the estimate falls well below the road
-(LQR, mu 0.3: to 0.11 at 3.3 s, 0.13 at the end, mean error 0.15; mu 0.5: 0.28 from 2 s on; split mu: the low side
-to 0.16 at 3.1 s, back to 0.30 at the end). At crawling speed (1.4-2.6 m/s) traction control's torque pulses at
-~5 Hz; the wheel-speed slip then reads spin (|kappa| 0.3-0.7 at a true 0.1-0.25) in the cycles where the force from
-the torque and the wheel's acceleration reads low (0.05-0.10 F_z at a true 0.26), so the spin candidate (not held
-by the persistence) pulls the estimate down, and a rear-driven car's |a| is too small a lower bound to hold it up.
-The passive car's steady spin reads 0.21 on mu 0.3 and 0.40 on mu 0.5.
+Not a target here: an underestimate. The launch: a spin candidate now counts after the 0.2 s persistence too, as
+the highest of the last 0.2 s (counted at once, traction control's torque pulses at crawling speed read as spin and
+pulled the LQR's estimate to 0.11 on mu 0.3). The estimate ends near the road for the passive car (0.25 from 1.3 s
+on mu 0.3, 0.43 on mu 0.5, 0.26 after the mu step, the low side 0.25 on split mu) and for the LQR on mu 0.3 (0.33
+from 1.5 s, 0.36 at the end; split mu: the low side 0.34, 0.37 at the end), but the readings held over the window
+keep it above the road + 0.15 while saturated for 0.41-0.48 s (passive, at the spin-up or after the step) and
+0.60 s (LQR, mu 0.3 and split; 0.08-0.26 s without the persistence). Where traction control holds the rear slip
+the LQR's estimate stays high: on mu 0.5 0.69-0.70 from 1.1 s on (the car saturated 44-68 % of the time after
+1.5 s, rear |kappa| 0.09-0.16 on average), after the mu step 0.73 at 3 s and 0.63 from 3.6 s on against 0.3; the
+same replay without the persistence ends at 0.25 and 0.19.
 """
 
 from __future__ import annotations
@@ -222,38 +225,51 @@ def test_module_does_not_import_the_simulator() -> None:
 #: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target ("without the 0.2 s
 #: persistence": the same replay with ``lateral_persist_s = 0``)
 CONVERGE_MISSES = {
-    ("off", "sine-with-dwell", "split"): "never converges (final 0.46 against 0.3)",
-    ("off", "ramp-steer", "step"): "converges in 0.69 s (0.41 s without the 0.2 s persistence)",
-    ("off", "ramp-steer", "split"): "converges in 9.80 s: the car's |a| averages the two sides",
+    ("off", "sine-with-dwell", "split"): "never converges (final 0.42 against 0.3)",
+    ("off", "ramp-steer", "step"): "converges in 0.67 s (0.38 s without the 0.2 s persistence)",
+    ("off", "ramp-steer", "split"): "converges in 10.00 s: the car's |a| averages the two sides",
     ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
-    ("off", "step-steer", "step"): "converges in 0.75 s (0.32 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "converges in 0.68 s (0.22 s without the 0.2 s persistence)",
     ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
     ("lqr", "sine-with-dwell", "split"): "never converges (final 0.53 against 0.3)",
-    ("lqr", "ramp-steer", "step"): "converges in 1.04 s",
-    ("lqr", "ramp-steer", "split"): "never converges (final 0.87 against 0.3)",
+    ("lqr", "ramp-steer", "step"): "converges in 1.03 s",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.59 against 0.3)",
     ("lqr", "double-lane-change", "split"): "never converges (final 0.79 against 0.3)",
-    ("lqr", "step-steer", "step"): "converges in 0.94 s",
+    ("lqr", "step-steer", "step"): "converges in 0.82 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
+    ("lqr", "launch", "step"): "never converges: 0.63 from 3.6 s on against 0.3 (without the 0.2 s persistence: "
+                               "at once, but a mean error of 0.10, final 0.19)",
+    ("lqr", "launch", "split"): "converges in 0.69 s (0.38 s without the 0.2 s persistence)",
 }
 UNSAFE_MISSES = {
     ("off", "sine-with-dwell", "0.3"): "0.32 s above the low side + 0.15 while saturated "
                                        "(0.10 s without the 0.2 s persistence)",
-    ("off", "sine-with-dwell", "step"): "0.31 s above (0.10 s without the 0.2 s persistence)",
-    ("off", "sine-with-dwell", "split"): "3.90 s above",
-    ("off", "ramp-steer", "split"): "8.61 s above",
+    ("off", "sine-with-dwell", "step"): "0.31 s above (0.00 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "split"): "2.70 s above",
+    ("off", "ramp-steer", "split"): "8.70 s above",
     ("off", "double-lane-change", "split"): "0.52 s above (0.00 s without the 0.2 s persistence)",
     ("off", "step-steer", "0.3"): "0.69 s above (0.00 s without the 0.2 s persistence)",
-    ("off", "step-steer", "step"): "0.51 s above (0.09 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "0.50 s above (0.06 s without the 0.2 s persistence)",
+    ("off", "launch", "0.5"): "0.41 s above at the spin-up (0.20 s without the 0.2 s persistence)",
+    ("off", "launch", "0.3"): "0.43 s above at the spin-up (0.23 s without the 0.2 s persistence)",
+    ("off", "launch", "step"): "0.48 s above after the step (0.08 s without the 0.2 s persistence)",
+    ("off", "launch", "split"): "0.43 s above at the spin-up (0.23 s without the 0.2 s persistence)",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
     ("lqr", "sine-with-dwell", "split"): "1.25 s above",
-    ("lqr", "ramp-steer", "0.5"): "1.11 s above",
+    ("lqr", "ramp-steer", "0.5"): "1.04 s above",
     ("lqr", "ramp-steer", "0.3"): "1.01 s above",
     ("lqr", "ramp-steer", "step"): "0.93 s above",
     ("lqr", "ramp-steer", "split"): "12.23 s above",
     ("lqr", "double-lane-change", "split"): "0.86 s above",
     ("lqr", "step-steer", "0.5"): "2.96 s above",
-    ("lqr", "step-steer", "step"): "1.22 s above",
+    ("lqr", "step-steer", "step"): "1.17 s above",
     ("lqr", "step-steer", "split"): "4.22 s above",
+    ("lqr", "launch", "0.5"): "0.76 s above: the estimate holds 0.69-0.70 from 1.1 s on "
+                              "(0.12 s without the 0.2 s persistence)",
+    ("lqr", "launch", "0.3"): "0.60 s above at the spin-up (0.26 s without the 0.2 s persistence)",
+    ("lqr", "launch", "step"): "0.34 s above: the estimate holds 0.63 against 0.3 "
+                               "(0.03 s without the 0.2 s persistence)",
+    ("lqr", "launch", "split"): "0.60 s above at the spin-up (0.26 s without the 0.2 s persistence)",
 }
 
 _ALL = [(c, m, r) for c in ("off", "lqr") for m in MANEUVERS for r in ROADS]

@@ -230,12 +230,16 @@ def peak_fraction(q: float, shape: float) -> float:
 
 class _Persistent:
     """A candidate that counts only after it has been found in every cycle for ``hold_s``; then the highest value
-    of the last ``hold_s`` (the least severe reading of the recent evidence; a window, not the whole run, so a
-    spin-up's first readings, inflated by the wheel's inertia, do not hold for the rest of the spin). NaN = not
-    found this cycle."""
+    of the run (the least severe reading of the evidence), or with ``windowed`` of its last ``hold_s`` only. NaN =
+    not found this cycle.
 
-    def __init__(self, hold_s: float) -> None:
+    The lateral candidates keep the run's highest: at a dry road's limit (ramp steer mu 1) the axle test reads for
+    seconds, and a window followed its low readings to 0.86. The wheels' are windowed: a spin-up's first readings
+    are inflated by the wheel's inertia (1.1 on a 0.3 road) and would hold for the rest of the spin."""
+
+    def __init__(self, hold_s: float, windowed: bool = False) -> None:
         self.hold_s = hold_s
+        self.windowed = windowed
         self.reset()
 
     def reset(self) -> None:
@@ -249,8 +253,12 @@ class _Persistent:
         self.run_s += dt_s
         w = self.window
         w.append((self.run_s, cand))
-        while w[0][0] < self.run_s - self.hold_s - 1e-9:
+        while self.windowed and w[0][0] < self.run_s - self.hold_s - 1e-9:
             w.popleft()
+        if not self.windowed and len(w) > 1:   # the run's highest: one entry is enough
+            keep = max(w, key=lambda e: e[1])
+            w.clear()
+            w.append(keep)
         return max(v for _, v in w) if self.run_s >= self.hold_s - 1e-9 else math.nan
 
 
@@ -274,7 +282,8 @@ class FrictionEstimator:
         self._rdot = Derivative(c.rate_filter_tau_s)
         self._wheels = RearWheelObserver(params, c.rate_filter_tau_s, c.slip_speed_floor_mps)
         self._lat_persist = _Persistent(c.lateral_persist_s)
-        self._wheel_persist = (_Persistent(c.lateral_persist_s), _Persistent(c.lateral_persist_s))
+        self._wheel_persist = (_Persistent(c.lateral_persist_s, windowed=True),
+                               _Persistent(c.lateral_persist_s, windowed=True))
         self.reset(mu0)
 
     # ------------------------------------------------------------------ state
@@ -486,7 +495,7 @@ class FrictionEstimator:
                     cand_ss = util / (c.peak_lat_per_mu * frac)
                     mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
 
-        # persistence: a slip-curve candidate counts only after it held for its time, as the run's highest value;
+        # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the run's for the lateral ones, the last 0.2 s for a wheel's);
         # the raw evidence says at once that the tyres are near their limit (saturated_recently)
         raw = (math.isfinite(mu_lat) and q_min < c.q_strong) or spins[0] or spins[1]
         mu_lat = self._lat_persist.step(mu_lat, dt_s)
