@@ -66,6 +66,17 @@ def case_kpis(params: VehicleParams, case: Case, res: SimResult) -> dict[str, An
     return trace_kpis(params, case, res.trace, res.maneuver)
 
 
+#: below this speed |(vx, vy)| the sideslip angle is not a measure of stability (a launch's first metre, a stop)
+SIDESLIP_MIN_SPEED_MPS = 3.0
+
+
+def peak_sideslip_deg(tr: Trace) -> float:
+    """Largest |beta| where the car moves at SIDESLIP_MIN_SPEED_MPS or faster, deg (0 if it never does): at walking
+    pace atan(vy / vx) of a car rolling on with a few mm/s of vy reads tens of degrees."""
+    fast = np.hypot(tr["vx_mps"], tr["vy_mps"]) >= SIDESLIP_MIN_SPEED_MPS
+    return math.degrees(float(np.max(np.abs(tr["beta_rad"][fast])))) if fast.any() else 0.0
+
+
 def trace_kpis(params: VehicleParams, case: Case, tr: Trace, man: Maneuver) -> dict[str, Any]:
     """KPIs of a finished run's trace (batch or over CAN)."""
     t = tr["t_s"]
@@ -82,7 +93,7 @@ def trace_kpis(params: VehicleParams, case: Case, tr: Trace, man: Maneuver) -> d
         "controller_mu_given": case.controller_mu is not None,
         "controller": case.controller,
         "yaw_rate_rms_error_degps": math.degrees(kpi.rms(r[win] - r_ref[win])),
-        "peak_sideslip_deg": math.degrees(float(np.max(np.abs(tr["beta_rad"])))),
+        "peak_sideslip_deg": peak_sideslip_deg(tr),
         "peak_lateral_accel_mps2": float(np.max(np.abs(tr["ay_mps2"]))),
         "final_speed_kph": float(tr["vx_mps"][-1]) * 3.6,
         "torque_change_energy_nm2": kpi.torque_smoothness(tr["t_rl_cmd_nm"][::10], tr["t_rr_cmd_nm"][::10], 0.01),

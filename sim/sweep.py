@@ -36,7 +36,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
 import numpy as np
 
 from sim.batch import simulate
-from sim.evaluate import Case, trace_kpis
+from sim.evaluate import Case, peak_sideslip_deg, trace_kpis
 from sim.scenario import Scenario
 from sim.sweep_spec import (
     AXES, PASSIVE_SIDESLIP_DEG, CaseSpec, FaultSpec, NoiseSpec, SweepSpec, canonical_json, mu_min, parse_spec,
@@ -316,7 +316,7 @@ def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> di
         else:  # the same car, road and sensor seed with the equal split
             ptr = simulate(plant, sc.maneuver, sc.speed_mps, EqualSplit(plant), mu=sc.mu, grade=sc.grade,
                            wind=sc.wind, control_dt_s=CONTROL_DT_S, sensor_seed=seed).trace
-            passive = math.degrees(float(np.max(np.abs(ptr["beta_rad"])))) if len(ptr) else math.nan
+            passive = peak_sideslip_deg(ptr) if len(ptr) else math.nan
         kpis["passive.peak_sideslip_deg"] = passive
         kpis["sideslip_vs_passive_ok"] = bool(not passive > PASSIVE_SIDESLIP_DEG or beta <= passive)
     return kpis

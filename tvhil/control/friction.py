@@ -495,8 +495,9 @@ class FrictionEstimator:
                     cand_ss = util / (c.peak_lat_per_mu * frac)
                     mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
 
-        # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the run's for the lateral ones, the last 0.2 s for a wheel's);
-        # the raw evidence says at once that the tyres are near their limit (saturated_recently)
+        # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the
+        # run's for the lateral ones, the last 0.2 s for a wheel's); the raw evidence says at once that the tyres
+        # are near their limit (saturated_recently)
         raw = (math.isfinite(mu_lat) and q_min < c.q_strong) or spins[0] or spins[1]
         mu_lat = self._lat_persist.step(mu_lat, dt_s)
         for i in range(2):
