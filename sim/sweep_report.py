@@ -239,7 +239,9 @@ def _plots(spec: SweepSpec, cases: Sequence[CaseSpec], columns: dict[str, list[A
                 if not xs:
                     continue
                 m = np.asarray(mean)
-                pl.errorbar(xs, m, yerr=[m - np.asarray(lo), np.asarray(hi) - m], fmt="o-" if numeric else "o",
+                # clipped at 0: the mean of equal values can exceed their max by one ulp
+                yerr = [np.maximum(m - np.asarray(lo), 0.0), np.maximum(np.asarray(hi) - m, 0.0)]
+                pl.errorbar(xs, m, yerr=yerr, fmt="o-" if numeric else "o",
                             capsize=3, label=man)
                 drawn = True
             if not drawn:
