@@ -53,9 +53,9 @@ from tvhil.control.offsets import SensorOffsets
 from tvhil.control.qp import SolverCode
 from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap
 from tvhil.control.sideslip import SideslipObserver
+from tvhil.control.solver import OsqpSettings
 from tvhil.control.traction import TractionControl
 from tvhil.control.wheels import RearWheelObserver
-from tvhil.control.solver import OsqpSettings
 from tvhil.errors import ConfigError
 from tvhil.params import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
