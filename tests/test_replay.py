@@ -734,3 +734,79 @@ def test_a_straight_real_drive_gets_no_yaw_moment(rav4: Path, replayed: dict[str
     assert max(mz) < 0.99 * mz_max
     assert mz[len(mz) // 2] < 300.0
     assert max(abs(float(r["mz_demand_nm"])) for r in straight) < 0.99 * mz_max
+
+
+# ------------------------------------------------------------------------------------------------ bad files
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith("tvhil: error: ") and "Traceback" not in err[0], err
+    return err[0]
+
+
+@pytest.mark.parametrize("damage, needle", [
+    ("truncated", "truncated: the compressed stream ends early"),
+    ("not-gzip", "not a gzip file"),
+    ("corrupt-end", "truncated"),
+])
+def test_a_damaged_compressed_log_is_one_line_and_keeps_what_it_read(
+        mini: dict[str, Path], capsys: pytest.CaptureFixture[str], damage: str, needle: str) -> None:
+    """A .log.gz cut in half, one that is not gzip at all, and one whose stream end is overwritten: exit 2, one line
+    naming the file, the problem and how far it got; the CSV and the command log are complete up to there."""
+    import gzip
+
+    raw = mini["log"].read_bytes()
+    gz = gzip.compress(raw)
+    data = {"truncated": gz[: len(gz) // 2], "not-gzip": raw[:2000],
+            "corrupt-end": gz[:-20] + b"\x00" * 12 + gz[-8:]}[damage]
+    log = mini["dir"] / f"{damage}.log.gz"
+    log.write_bytes(data)
+    rc, out, table = _replay(mini, log, tag=damage)
+    line = _one_error_line(capsys)
+    assert rc == 2 and str(log) in line and needle in line and "frames read" in line
+    rows = _rows(table)          # the CSV was completed and closed: it parses to the last row written
+    if damage != "not-gzip":
+        assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
+
+
+@pytest.mark.parametrize("content, needle", [
+    ("", "no CAN frame in it (an empty file)"),
+    ("hello\nnot a frame at all\n12345\n", "no CAN frame in it: 3 malformed entries"),
+])
+def test_a_log_without_frames_is_an_error(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                          content: str, needle: str) -> None:
+    log = mini["dir"] / "nothing.log"
+    log.write_text(content)
+    rc, _, _ = _replay(mini, log)
+    assert rc == 2 and needle in _one_error_line(capsys)
+
+
+def test_a_log_without_its_trigger_frame_is_an_error(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """Every frame but the map's trigger (MOTION): nothing can be replayed; the line says which trigger and how many
+    frames were read."""
+    log = mini["dir"] / "no_motion.log"
+    write_log(log, [f for f in _mini_frames(mini["dbc"]) if f.arbitration_id != 257])
+    rc, _, _ = _replay(mini, log)
+    line = _one_error_line(capsys)
+    assert rc == 2 and "no trigger frame: MOTION never appeared in its 600 frames" in line
+    assert "replayed and written" not in line
+
+
+def test_fuzzed_compressed_logs_never_raise(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """40 seeded damages of a .log.gz (a cut anywhere, a run of flipped bytes anywhere): every replay ends with exit
+    status 0 or 2, and at most one error line, never a traceback."""
+    import gzip
+
+    gz = gzip.compress(mini["log"].read_bytes())
+    rng = np.random.default_rng(18)
+    for k in range(40):
+        data = bytearray(gz)
+        if k % 2:
+            data = data[: int(rng.integers(1, len(data)))]
+        else:
+            at = int(rng.integers(0, len(data) - 8))
+            data[at:at + 8] = bytes(rng.integers(0, 256, 8, dtype=np.uint8))
+        log = mini["dir"] / f"fuzz{k}.log.gz"
+        log.write_bytes(bytes(data))
+        rc, _, _ = _replay(mini, log, tag=f"fuzz{k}")
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert rc in (0, 2) and len(err) <= 1 and not any("Traceback" in e for e in err), (k, rc, err)

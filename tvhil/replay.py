@@ -451,7 +451,24 @@ def run_replay(
         res.outputs[str(out_log)] = f"{sent:,} frames: TVC_TORQUE_CMD + TVC_STATUS"
     if csv_out is not None:
         res.outputs[str(out_csv)] = f"{csv_out.rows:,} rows"
+    if res.error is None:
+        res.error = _nothing_replayed(res, source_log, prepared.trigger_timeout_s is not None)
     return res
+
+
+def _nothing_replayed(res: ReplayResult, source_log: LogSource, has_trigger: bool) -> str | None:
+    """The error of a log that gave nothing to replay (None when it did): empty, no frame, or no trigger frame."""
+    log = res.log
+    if res.frames == 0:
+        if source_log.skipped:
+            example = f"; e.g. {source_log.examples[0]}" if source_log.examples else ""
+            return f"{log}: no CAN frame in it: {source_log.skipped} malformed entries{example}"
+        return f"{log}: no CAN frame in it ({'an empty file' if source_log.size_bytes == 0 else 'no frame entries'})"
+    if has_trigger and res.triggered == 0:
+        chan = f" on the map's channel {res.source.get('channel')}" if res.source.get("channel") else ""
+        return (f"{log}: no trigger frame: {res.trigger} never appeared in its {res.frames:,} frames{chan} "
+                "(check [control] trigger and the channel filter)")
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------- benchmark

@@ -730,11 +730,17 @@ class LogSource:
         import gzip
         import io
 
+        import zlib
+
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
         if self.suffix == ".log":
-            yield from self._iter_candump(lines)
+            try:
+                yield from self._iter_candump(lines)
+            except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
+                raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {lines.line_no} "
+                                     f"({self.frames} frames read)") from None
             return
         reader_type: Any = MESSAGE_READERS[self.suffix]
         last_failure = -1
@@ -749,9 +755,9 @@ class LogSource:
                     self.frames += 1
                     yield _to_frame(msg)
                 return
-            except (OSError, EOFError) as exc:  # gzip: truncated or corrupt stream
-                raise LogFormatError(f"{self.path}: cannot read past line {lines.line_no} "
-                                     f"({self.frames} frames read): {_one_line(exc)}") from None
+            except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
+                raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {lines.line_no} "
+                                     f"({self.frames} frames read)") from None
             except Exception as exc:  # python-can's readers raise ValueError, IndexError, TypeError, ...
                 if lines.line_no == last_failure:
                     raise LogFormatError(f"{self.path}: malformed CAN log at line {lines.line_no}: "
@@ -845,6 +851,17 @@ class LogSource:
         raw, self._raw = self._raw, None
         if raw is not None:
             raw.close()
+
+
+def _gzip_problem(exc: BaseException) -> str:
+    """What a failure of reading a (compressed) log's stream means, in words."""
+    import gzip
+
+    if isinstance(exc, gzip.BadGzipFile):
+        return f"not a gzip file ({_one_line(exc)})"
+    if isinstance(exc, EOFError):
+        return "truncated: the compressed stream ends early"
+    return f"corrupt or unreadable stream ({_one_line(exc) or type(exc).__name__})"
 
 
 #: candump's error-frame flag in the identifier (python-can's CAN_ERR_FLAG)

@@ -100,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         summary["telemetry"] = telemetry
     write_json(args.summary_json, summary)
     if result.error is not None:
-        kept = f"; the {result.frames:,} frames before it were replayed and written" if result.frames else ""
+        kept = (f"; the {result.frames:,} frames before it were replayed and written"
+                if result.frames and result.triggered else "")
         raise LogFormatError(result.error + kept)
     return 0
