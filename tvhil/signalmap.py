@@ -20,11 +20,19 @@ A map is a TOML file (the worked example ships as ``tvhil/maps/toyota_rav4_2017.
     [inputs.steer_wheel_angle]
     message = "STEER_ANGLE_SENSOR"     # DBC name, or the integer identifier (0x25); `extended = true` for 29 bit
     signals = ["STEER_ANGLE", "STEER_FRACTION"]   # summed; or `signal = "NAME"`
-    unit = "deg"                       # what the DBC value is in (default: the DBC's unit when tvhil knows it)
+    unit = "deg"                       # the signal's unit as the car sends it (default: the DBC's, when tvhil knows
+                                       # it); one that disagrees with a known DBC unit is an error unless
+    override_dbc_unit = false          # true: the DBC's unit is known to be wrong, 'unit' is right
     scale = 1.0                        # value = sign * (scale * sum(signals) + offset), in `unit`, then SI
     offset = 0.0
     sign = 1                           # +1 or -1: tvhil's convention is positive LEFT (counter-clockwise)
     channel = "can0"                   # optional channel filter
+
+    [inputs.wheel_speed_rl]
+    message = "WHEEL_SPEEDS"
+    signal = "WHEEL_SPEED_RL"
+    unit = "rad/s"                     # wheel speeds may be angular (rad/s, rpm): times the rolling radius,
+    radius_m = 0.35                    # this input's or [vehicle] rolling_radius_m
 
     [inputs.torque_sum]
     constant = 0.0                     # an input the car does not send: a constant in `unit` (default SI)
@@ -58,6 +66,7 @@ MAP_UNITS: Final[dict[str, tuple[str, float]]] = {
     "rad": ("angle", 1.0),
     "deg/s": ("angular rate", math.pi / 180.0),
     "rad/s": ("angular rate", 1.0),
+    "rpm": ("angular rate", 2.0 * math.pi / 60.0),
     "km/h": ("speed", 1.0 / 3.6),
     "kph": ("speed", 1.0 / 3.6),
     "m/s": ("speed", 1.0),
@@ -71,6 +80,34 @@ MAP_UNITS: Final[dict[str, tuple[str, float]]] = {
     "": ("dimensionless", 1.0),
     "-": ("dimensionless", 1.0),
 }
+
+#: other spellings DBCs use, after :func:`_norm` (lower case, no spaces) -> the MAP_UNITS key
+UNIT_ALIASES: Final[dict[str, str]] = {
+    "degree": "deg", "degrees": "deg", "°": "deg", "grad": "deg",
+    "radian": "rad", "radians": "rad",
+    "°/s": "deg/s", "deg/sec": "deg/s", "degree/s": "deg/s", "degrees/s": "deg/s", "dps": "deg/s",
+    "rad/sec": "rad/s", "1/min": "rpm", "u/min": "rpm", "rev/min": "rpm",
+    "kmh": "km/h", "km/hr": "km/h", "kmph": "km/h", "kph": "km/h",
+    "m/sec": "m/s", "m/s²": "m/s^2", "m/s/s": "m/s^2", "m/sec^2": "m/s^2", "m/s**2": "m/s^2",
+    "nm": "N m", "n.m": "N m", "n*m": "N m",
+}
+
+
+def _norm(unit: str) -> str:
+    return unit.strip().lower().replace(" ", "")
+
+
+def lookup_unit(text: str) -> tuple[str, tuple[str, float]] | None:
+    """The known unit a text (a map's or a DBC's) means: (its MAP_UNITS key, (quantity, SI per unit)), or None."""
+    if text in MAP_UNITS:
+        return text, MAP_UNITS[text]
+    key = _norm(text)
+    for k, v in MAP_UNITS.items():
+        if _norm(k) == key:
+            return k, v
+    alias = UNIT_ALIASES.get(key)
+    return (alias, MAP_UNITS[alias]) if alias is not None else None
+
 
 #: SI unit of each quantity (for messages)
 SI_UNIT: Final[dict[str, str]] = {
@@ -305,18 +342,40 @@ def _signal_list(sec: Section, where: str) -> list[str] | None:
     return None
 
 
-def _unit(name: str, text: str, quantity: str, where: str, what: str) -> float:
-    entry = MAP_UNITS.get(text)
-    if entry is None:
-        known = ", ".join(repr(u) for u, (q, _) in MAP_UNITS.items() if q == quantity)
-        raise ConfigError(f"{where}: {what} {text!r} is not a unit tvhil knows for {name} (a {quantity}: {known})")
-    if entry[0] != quantity:
-        known = ", ".join(repr(u) for u, (q, _) in MAP_UNITS.items() if q == quantity)
-        raise ConfigError(f"{where}: {what} {text!r} is a {entry[0]}, but {name} is a {quantity} ({known})")
-    return entry[1]
+def _angular_ok(name: str) -> bool:
+    """Inputs that may come as an angular rate: wheel speeds (times the rolling radius)."""
+    return name.startswith("wheel_speed_")
 
 
-def _input(name: str, sec: Section, where: str, decoder: ForeignDecoder, default_channel: str | None) -> InputSpec:
+def _known_units(name: str, quantity: str) -> str:
+    units = [u for u, (q, _) in MAP_UNITS.items() if q == quantity]
+    if _angular_ok(name):
+        units += [u for u, (q, _) in MAP_UNITS.items() if q == "angular rate"]
+    return ", ".join(repr(u) for u in units)
+
+
+def _unit(name: str, text: str, quantity: str, where: str, what: str, radius_m: float | None = None) -> float:
+    """SI value of one ``text`` for input ``name``; an angular rate for a wheel speed times ``radius_m``."""
+    found = lookup_unit(text)
+    if found is None:
+        raise ConfigError(f"{where}: {what} {text!r} is not a unit tvhil knows for {name} (a {quantity}: "
+                          f"{_known_units(name, quantity)})")
+    q, si = found[1]
+    if q == quantity:
+        return si
+    if quantity == "speed" and q == "angular rate" and _angular_ok(name):
+        if radius_m is None:
+            raise ConfigError(f"{where}: {what} {text!r} is an angular rate: a wheel speed in it needs the rolling "
+                              "radius; set [vehicle] rolling_radius_m or this input's radius_m")
+        return si * radius_m
+    hint = (" (a wheel speed may be angular: rad/s, rpm, converted with the rolling radius)"
+            if _angular_ok(name) else "")
+    raise ConfigError(f"{where}: {what} {text!r} is a {q}, but {name} is a {quantity} "
+                      f"({_known_units(name, quantity)}){hint}")
+
+
+def _input(name: str, sec: Section, where: str, decoder: ForeignDecoder, default_channel: str | None,
+           vehicle_radius_m: float | None = None) -> InputSpec:
     d = INPUTS[name]
     constant_raw = sec.raw("constant")
     signals = _signal_list(sec, where)
@@ -352,16 +411,39 @@ def _input(name: str, sec: Section, where: str, decoder: ForeignDecoder, default
                               f"(closest: {_close(s, list(infos))}{hint})")
     if len(set(signals)) != len(signals):
         raise ConfigError(f"{where}: a signal is listed twice in 'signals'")
+    radius = vehicle_radius_m
+    if sec.raw("radius_m") is not None:
+        if not _angular_ok(name):
+            raise ConfigError(f"{where}: key 'radius_m' is for wheel speeds sent as angular rates only")
+        radius = sec.number("radius_m", gt=0.05, le=2.0)
+    override = sec.boolean("override_dbc_unit", default=False)
+    dbc_unit = infos[signals[0]].unit
+    dbc_known = lookup_unit(dbc_unit) if dbc_unit else None
+    dbc_fits = dbc_known is not None and (dbc_known[1][0] == d.quantity
+                                          or (_angular_ok(name) and dbc_known[1][0] == "angular rate"))
     if unit_raw is None:
-        dbc_unit = infos[signals[0]].unit
-        if dbc_unit not in MAP_UNITS or MAP_UNITS[dbc_unit][0] != d.quantity:
+        if override:
+            raise ConfigError(f"{where}: 'override_dbc_unit' needs the 'unit' the signal really has")
+        if not dbc_fits:
             raise ConfigError(f"{where}: missing key 'unit': the DBC gives {message}.{signals[0]} the unit "
                               f"{dbc_unit!r}, not a {d.quantity} tvhil knows; say what the value is in "
                               f"(e.g. unit = \"{SI_UNIT[d.quantity] or '-'}\")")
         unit = dbc_unit
     else:
         unit = unit_raw
-    si = _unit(name, unit, d.quantity, where, "unit")
+    si = _unit(name, unit, d.quantity, where, "unit", radius)
+    if unit_raw is not None and dbc_known is not None and not override:
+        # the map's unit is the signal's as the car sends it: it must agree with the DBC's where that is known
+        try:
+            si_dbc = _unit(name, dbc_unit, d.quantity, where, "the DBC's unit", radius)
+        except ConfigError:
+            si_dbc = math.nan
+        if not (math.isfinite(si_dbc) and math.isclose(si_dbc, si, rel_tol=1e-9)):
+            ratio = f": {si / si_dbc:.4g} x the DBC's" if math.isfinite(si_dbc) and si_dbc else ""
+            raise ConfigError(f"{where}: key 'unit' = {unit_raw!r} disagrees with the DBC, which gives "
+                              f"{message}.{signals[0]} the unit {dbc_unit!r}{ratio}; 'unit' is the unit of the "
+                              "signal as the car sends it: leave it out to use the DBC's, or set "
+                              "override_dbc_unit = true if the DBC is wrong")
     scale = sec.number("scale", default=1.0)
     if scale == 0.0:
         raise ConfigError(f"{where}: key 'scale' must not be 0")
@@ -429,7 +511,8 @@ def load_signal_map(map_ref: str | Path, dbc: Path | None = None) -> SignalMap:
         if ins.raw(key) is None:
             continue
         sub = ins.table(key)
-        inputs[key] = _input(key, sub, f"{path} [inputs.{key}]", decoder, default_channel)
+        inputs[key] = _input(key, sub, f"{path} [inputs.{key}]", decoder, default_channel,
+                             vehicle.get("rolling_radius_m"))
     ins.finish()
     root.finish()
     missing = [k for k, d in INPUTS.items() if d.required and k not in inputs]
