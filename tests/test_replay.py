@@ -810,3 +810,38 @@ def test_fuzzed_compressed_logs_never_raise(mini: dict[str, Path], capsys: pytes
         rc, _, _ = _replay(mini, log, tag=f"fuzz{k}")
         err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert rc in (0, 2) and len(err) <= 1 and not any("Traceback" in e for e in err), (k, rc, err)
+
+
+# ------------------------------------------------------------------------------------------------ per-input timing
+def _steer_hole_log(mini: dict[str, Path]) -> Path:
+    """The mini drive with no STEER frame for 0.3 s (t 101.0 .. 101.3 s)."""
+    log = mini["dir"] / "steer_hole.log"
+    write_log(log, [f for f in _mini_frames(mini["dbc"])
+                    if not (f.arbitration_id == 256 and 101.0 <= f.timestamp_s < 101.3)])
+    return log
+
+
+def test_the_summary_says_which_input_went_stale_and_its_longest_gap(
+        mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    log = _steer_hole_log(mini)
+    summary = mini["dir"] / "s.json"
+    rc, _, table = _replay(mini, log, "--summary-json", str(summary))
+    assert rc == 0
+    timing = json.loads(summary.read_text())["source"]["inputs"]
+    steer, yaw = timing["steer_wheel_angle"], timing["yaw_rate"]
+    assert steer["longest_gap_s"] == pytest.approx(0.31, abs=0.002) and steer["frames"] == N_MINI - 30
+    # [control] stale_after_s 0.05 s = 5 cycles: the 31 cycles of the hole past the 5th are stale
+    assert steer["stale_cycles"] == 26 and yaw["stale_cycles"] == 0 and yaw["longest_gap_s"] == pytest.approx(0.01)
+    assert sum(r["valid"] == "0" for r in _rows(table)) >= 26
+    assert "steer_wheel_angle 270 frames, longest gap 0.310 s, STALE in 26 cycles (limit 0.05 s)" in capsys.readouterr().out
+
+
+def test_an_inputs_own_stale_limit_overrides_the_maps(mini: dict[str, Path]) -> None:
+    """A message the car sends slowly (here a 0.3 s hole) gets its own stale_after_s: no cycle is stale."""
+    mini["map"].write_text(MINI_MAP.replace('signal = "ANGLE"\n', 'signal = "ANGLE"\nstale_after_s = 0.5\n'))
+    summary = mini["dir"] / "s2.json"
+    rc, _, table = _replay(mini, _steer_hole_log(mini), "--summary-json", str(summary))
+    assert rc == 0
+    timing = json.loads(summary.read_text())["source"]["inputs"]
+    assert timing["steer_wheel_angle"]["stale_cycles"] == 0 and timing["steer_wheel_angle"]["stale_after_s"] == 0.5
+    assert all(r["valid"] == "1" for r in _rows(table)[1:])

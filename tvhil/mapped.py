@@ -17,9 +17,11 @@ Cycles (what :meth:`CycleSource.take` and :meth:`CycleSource.cycles_due` report)
   (``t0 + k period_s``, k >= 1); the cycle at ``t_k`` sees every frame stamped ``<= t_k``. A silence of the log longer
   than ``max_gap_s`` re-anchors the grid instead of running the cycles inside it.
 
-Freshness is counted in cycles, like :class:`~tvhil.carstate.CarState`: a message is missing (fault bit
+Freshness is counted in cycles, like :class:`~tvhil.carstate.CarState`: an input is missing (fault bit
 INPUT_TIMEOUT, inputs not ``valid``) once ``max(1, round(stale_after_s / period_s))`` cycles have passed without
-a frame of it. A frame shorter than the DBC's length for its message is counted (``short_frames``) and not used.
+a frame of its message, with the input's own ``stale_after_s`` where the map gives one, else ``[control]``'s. Per
+input, :meth:`MappedCarState.counters` reports the frames used, the cycles it was stale and the longest time
+between two of its frames. A frame shorter than the DBC's length for its message is counted (``short_frames``) and not used.
 Foreign checksums and counters are not checked.
 
 :class:`MappedControllerNode` runs a :class:`~tvhil.controller_node.ControllerNode` (same safe state, same
@@ -31,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Final, Protocol
 
 from tvhil.carstate import CarState
 from tvhil.codec import Codec, MessageDecoder
@@ -83,25 +85,31 @@ class CycleSource(Protocol):
         ...
 
 
+#: the inputs in the plan's order
+_INPUT_NAMES: Final = tuple(INPUTS)
+
+
 class _Slot:
-    """One decoded message (per channel filter): its latest values and its age in cycles."""
+    """One decoded message (per channel filter): its latest values, its age in cycles, and the longest time between
+    two of its frames, s."""
 
-    __slots__ = ("name", "decoder", "channel", "is_extended_id", "length", "allowance", "age", "values", "frames",
-                 "short", "is_trigger", "required")
+    __slots__ = ("name", "decoder", "channel", "is_extended_id", "length", "age", "values", "frames",
+                 "short", "is_trigger", "required", "last_t_s", "longest_gap_s")
 
-    def __init__(self, decoder: MessageDecoder, channel: str | None, allowance: int) -> None:
+    def __init__(self, decoder: MessageDecoder, channel: str | None) -> None:
         self.name = decoder.name
         self.decoder = decoder
         self.channel = channel
         self.is_extended_id = decoder.is_extended_id
         self.length = decoder.length
-        self.allowance = allowance
         self.age = 1_000_000
         self.values: list[float] | None = None
         self.frames = 0
         self.short = 0
         self.is_trigger = False
         self.required = False
+        self.last_t_s = math.nan
+        self.longest_gap_s = 0.0
 
 
 class MappedCarState(CarState):
@@ -127,7 +135,6 @@ class MappedCarState(CarState):
     def __init__(self, codec: Codec, smap: SignalMap) -> None:
         super().__init__(codec)
         self.smap = smap
-        allowance = smap.stale_cycles()
         wanted: dict[tuple[str, str | None], list[str]] = {}
         for spec in smap.inputs.values():
             if spec.message is None:
@@ -139,7 +146,7 @@ class MappedCarState(CarState):
         self._mslots: list[_Slot] = []
         by_key: dict[tuple[str, str | None], _Slot] = {}
         for (message, channel), sigs in sorted(wanted.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
-            slot = _Slot(smap.decoder.decoder(message, tuple(sigs)), channel, allowance)
+            slot = _Slot(smap.decoder.decoder(message, tuple(sigs)), channel)
             by_key[(message, channel)] = slot
             self._mslots.append(slot)
         self._by_id: dict[int, list[_Slot]] = {}
@@ -147,10 +154,14 @@ class MappedCarState(CarState):
             self._by_id.setdefault(slot.decoder.frame_id, []).append(slot)
         if smap.trigger is not None:
             by_key[(smap.trigger, smap.trigger_channel)].is_trigger = True
-        # compiled inputs, in INPUTS order: (slot or None, signal indices, factor, bias, constant)
+        # compiled inputs, in INPUTS order: (slot or None, signal indices, factor, bias, constant); per input its
+        # staleness allowance in cycles and its stale-cycle count
         plan: list[tuple[_Slot | None, tuple[int, ...], float, float, float]] = []
+        self._allow: list[int] = []
+        self.stale_cycles_by_input: Counter[str] = Counter()
         for name in INPUTS:
             given = smap.inputs.get(name)
+            self._allow.append(smap.stale_cycles(name))
             if given is None:
                 plan.append((None, (), 0.0, 0.0, _DEFAULTS.get(name, math.nan)))
             elif given.message is None:
@@ -221,6 +232,10 @@ class MappedCarState(CarState):
             slot.values = slot.decoder.decode(data)
             slot.age = 0
             slot.frames += 1
+            gap = frame.timestamp_s - slot.last_t_s
+            if gap > slot.longest_gap_s:
+                slot.longest_gap_s = gap
+            slot.last_t_s = frame.timestamp_s
             if slot.is_trigger:
                 trig = True
         if trig:
@@ -236,16 +251,15 @@ class MappedCarState(CarState):
     def cycle(self, t_s: float) -> tuple[VehicleInputs, int]:
         """Close one control cycle stamped ``t_s`` (s): the inputs in SI and the fault bits."""
         faults = 0
-        for slot in self._mslots:
-            if slot.age >= slot.allowance and slot.required:
-                faults = _TIMEOUT_BIT
-            slot.age += 1
         v: list[float] = []
         nan = math.nan
-        for src, idx, factor, bias, const in self._plan:
+        for k, (src, idx, factor, bias, const) in enumerate(self._plan):
             if src is None:
                 v.append(const)
                 continue
+            if src.age >= self._allow[k]:   # this input's own staleness limit
+                faults = _TIMEOUT_BIT
+                self.stale_cycles_by_input[_INPUT_NAMES[k]] += 1
             vals = src.values
             if vals is None:
                 v.append(nan)
@@ -256,6 +270,8 @@ class MappedCarState(CarState):
                 for i in idx:
                     acc += vals[i]
                 v.append(factor * acc + bias)
+        for slot in self._mslots:
+            slot.age += 1
         # v: INPUTS order = steer, steer rate, vx, ws fl, fr, rl, rr, yaw rate, ax, ay, torque_sum, tv_enable
         vx = v[2]
         d = self._ws_default
@@ -277,10 +293,20 @@ class MappedCarState(CarState):
             decoded[s.name] += s.frames
             if s.short:
                 short[s.name] += s.short
+        per_input: dict[str, dict[str, Any]] = {}
+        for k, (src, _idx, _f, _b, _c) in enumerate(self._plan):
+            if src is None:
+                continue
+            name = _INPUT_NAMES[k]
+            per_input[name] = {
+                "message": src.name, "frames": src.frames, "stale_cycles": self.stale_cycles_by_input[name],
+                "stale_after_s": self._allow[k] * self._period,
+                "longest_gap_s": src.longest_gap_s if src.frames > 1 else None,
+            }
         return {
             "decoded": dict(decoded), "short_frames": dict(short), "skipped_by_id": self.skipped_by_id,
             "filtered": self.filtered, "remote_frames": self.remote_frames, "triggers": self.triggers,
-            "gaps": self.gaps, "input_faults": dict(self.faults_count),
+            "gaps": self.gaps, "input_faults": dict(self.faults_count), "inputs": per_input,
         }
 
 

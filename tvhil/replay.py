@@ -216,6 +216,15 @@ class ReplayResult:
         rng = ", ".join(f"{k} {v[0]:.4g}..{v[1]:.4g} {u}" for k, u in _RANGE_INPUTS if (v := self.ranges.get(k)))
         if rng:
             out.append(f"  inputs: {rng}")
+        timing = src.get("inputs", {})
+        if timing:
+            parts = []
+            for name, d in timing.items():
+                gap = "-" if d["longest_gap_s"] is None else f"{d['longest_gap_s']:.3f} s"
+                stale = (f", STALE in {d['stale_cycles']:,} cycles (limit {d['stale_after_s']:g} s)"
+                         if d["stale_cycles"] else "")
+                parts.append(f"{name} {d['frames']:,} frames, longest gap {gap}{stale}")
+            out.append("  timing: " + "; ".join(parts))
         if self.outputs:
             out.append("  wrote: " + ", ".join(f"{p} ({d})" for p, d in self.outputs.items()))
         skipped = []

@@ -11,7 +11,8 @@ A map is a TOML file (the worked example ships as ``tvhil/maps/toyota_rav4_2017.
     period_s = 0.012                   # ... whose nominal period is this (the controller's dt); without a
                                        #     trigger: one cycle every period_s of log time (default 0.01 s)
     trigger_timeout_s = 0.05           # no trigger for this long: the cycle runs anyway (default 3 periods)
-    stale_after_s = 0.1                # an input older than this is missing (default 0.1 s)
+    stale_after_s = 0.1                # an input older than this is missing (default 0.1 s; an input's own
+                                       # stale_after_s overrides it, e.g. a wheel-speed frame at 1 Hz at rest)
     max_gap_s = 1.0                    # offline: no cycles are run inside longer silences of the log
 
     [vehicle]                          # overrides of the vehicle parameters for the recorded car
@@ -27,6 +28,7 @@ A map is a TOML file (the worked example ships as ``tvhil/maps/toyota_rav4_2017.
     offset = 0.0
     sign = 1                           # +1 or -1: tvhil's convention is positive LEFT (counter-clockwise)
     channel = "can0"                   # optional channel filter
+    stale_after_s = 0.1                # optional: this input's staleness limit over [control] stale_after_s
 
     [inputs.wheel_speed_rl]
     message = "WHEEL_SPEEDS"
@@ -181,6 +183,7 @@ class InputSpec:
         scale, offset, sign: the map's correction (offset in ``unit``).
         channel: only frames seen on this channel count (None: any).
         constant: the SI value of a constant input, else None.
+        stale_after_s: this input's staleness limit, s (None: the map's ``[control] stale_after_s``).
     """
 
     name: str
@@ -193,6 +196,7 @@ class InputSpec:
     sign: float = 1.0
     channel: str | None = None
     constant: float | None = None
+    stale_after_s: float | None = None
 
     @property
     def factor(self) -> float:
@@ -243,9 +247,12 @@ class SignalMap:
             names.add(self.trigger)
         return sorted(names)
 
-    def stale_cycles(self) -> int:
-        """How many control cycles an input may go without a new frame before it counts as missing."""
-        return max(1, int(round(self.stale_after_s / self.period_s)))
+    def stale_cycles(self, input_name: str | None = None) -> int:
+        """How many control cycles an input (default: any without its own limit) may go without a new frame before
+        it counts as missing."""
+        spec = self.inputs.get(input_name) if input_name is not None else None
+        limit = spec.stale_after_s if spec is not None and spec.stale_after_s is not None else self.stale_after_s
+        return max(1, int(round(limit / self.period_s)))
 
     def vehicle_params(self, base: VehicleParams) -> VehicleParams:
         """``base`` with this map's [vehicle] overrides. A new wheelbase without ``cg_to_front_axle_m`` keeps the
@@ -454,9 +461,10 @@ def _input(name: str, sec: Section, where: str, decoder: ForeignDecoder, default
     channel = sec.raw("channel")
     if channel is not None and not isinstance(channel, str):
         raise ConfigError(f"{where}: key 'channel' must be a string, got {channel!r}")
+    stale = sec.number("stale_after_s", gt=0.0, le=60.0) if sec.raw("stale_after_s") is not None else None
     sec.finish()
     return InputSpec(name, message, tuple(signals), unit, si, scale, offset, sign,
-                     channel if channel is not None else default_channel)
+                     channel if channel is not None else default_channel, stale_after_s=stale)
 
 
 def load_signal_map(map_ref: str | Path, dbc: Path | None = None) -> SignalMap:
