@@ -845,3 +845,39 @@ def test_an_inputs_own_stale_limit_overrides_the_maps(mini: dict[str, Path]) -> 
     timing = json.loads(summary.read_text())["source"]["inputs"]
     assert timing["steer_wheel_angle"]["stale_cycles"] == 0 and timing["steer_wheel_angle"]["stale_after_s"] == 0.5
     assert all(r["valid"] == "1" for r in _rows(table)[1:])
+
+
+# ------------------------------------------------------------------------------------------------ channels
+def test_channel_names_and_numbers_match_across_formats() -> None:
+    from tvhil.mapped import channel_matches
+
+    assert channel_matches("can1", "can1") and channel_matches("can1", 1) and channel_matches("1", "can1")
+    assert channel_matches("can0", 0) and not channel_matches("can1", 0) and not channel_matches("can1", "vcan1")
+    assert not channel_matches("can1", "can") and not channel_matches("can1", None)
+
+
+def test_channel_option_overrides_the_maps_and_the_summary_counts_the_dropped(
+        mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """A map for channel can1 on a log recorded on can0 replays nothing and says why; --channel can0 (or any, or the
+    number 0) replays it."""
+    mini["map"].write_text('channel = "can1"\n' + MINI_MAP)
+    rc, _, _ = _replay(mini, mini["log"], tag="wrong")
+    out = capsys.readouterr()
+    assert rc == 2 and "no trigger frame" in out.err
+    assert "channel filter dropped: 600 frames on can0" in out.out    # STEER and MOTION (OTHER is not used)
+    assert "the channel filter dropped 600 frames (600 on can0): try --channel" in out.err
+    for ch in ("can0", "any", "0"):
+        rc, _, table = _replay(mini, mini["log"], "--channel", ch, tag=f"ch{ch}")
+        assert rc == 0 and len(_rows(table)) == N_MINI, ch
+    capsys.readouterr()
+
+
+def test_integer_channels_of_a_binary_log_match_the_maps_name(mini: dict[str, Path]) -> None:
+    """The same drive as BLF (python-can's integer channels, 0-based) with a map that says can0."""
+    mini["map"].write_text('channel = "can0"\n' + MINI_MAP)
+    frames = [Frame(f.timestamp_s, f.arbitration_id, f.data, channel=0) for f in _mini_frames(mini["dbc"])]
+    blf = mini["dir"] / "drive.blf"
+    write_log(blf, frames)
+    assert {str(f.channel) for f in LogSource(blf)} == {"0"}
+    rc, _, table = _replay(mini, blf, tag="blf")
+    assert rc == 0 and len(_rows(table)) == N_MINI

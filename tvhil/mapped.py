@@ -85,6 +85,19 @@ class CycleSource(Protocol):
         ...
 
 
+def channel_matches(want: str, got: object) -> bool:
+    """A map's channel filter against a frame's channel, across log formats: the same text, or an integer channel
+    (BLF, python-can's 0-based numbers, or "1") against a name ending in that number ("can1", "vcan1")."""
+    text = str(got)
+    if text == want:
+        return True
+    for num, name in ((text, want), (want, text)):
+        if num.isdigit():
+            digits = len(name) - len(name.rstrip("0123456789"))
+            return digits > 0 and int(name[len(name) - digits:]) == int(num)
+    return False
+
+
 #: the inputs in the plan's order
 _INPUT_NAMES: Final = tuple(INPUTS)
 
@@ -185,6 +198,8 @@ class MappedCarState(CarState):
         self.last_inputs: VehicleInputs | None = None
         self.skipped_by_id = 0
         self.filtered = 0
+        self.filtered_by_channel: Counter[str] = Counter()
+        self._channel_cache: dict[tuple[str, object], bool] = {}
         self.remote_frames = 0
         self.gaps = 0
 
@@ -219,8 +234,10 @@ class MappedCarState(CarState):
             return False
         trig = False
         for slot in slots:
-            if slot.is_extended_id != frame.is_extended_id or (slot.channel is not None and slot.channel != frame.channel):
+            if slot.is_extended_id != frame.is_extended_id or (
+                    slot.channel is not None and not self._channel_ok(slot.channel, frame.channel)):
                 self.filtered += 1
+                self.filtered_by_channel[str(frame.channel)] += 1
                 continue
             if frame.is_remote_frame:
                 self.remote_frames += 1
@@ -242,6 +259,13 @@ class MappedCarState(CarState):
             self.triggers += 1
             self.last_echo = self.triggers % ECHO_MODULO
         return trig
+
+    def _channel_ok(self, want: str, got: object) -> bool:
+        key = (want, got)
+        ok = self._channel_cache.get(key)
+        if ok is None:
+            ok = self._channel_cache[key] = channel_matches(want, got)
+        return ok
 
     def resync(self) -> None:
         """See :meth:`CycleSource.resync`."""
@@ -305,7 +329,8 @@ class MappedCarState(CarState):
             }
         return {
             "decoded": dict(decoded), "short_frames": dict(short), "skipped_by_id": self.skipped_by_id,
-            "filtered": self.filtered, "remote_frames": self.remote_frames, "triggers": self.triggers,
+            "filtered": self.filtered, "filtered_by_channel": dict(self.filtered_by_channel),
+            "remote_frames": self.remote_frames, "triggers": self.triggers,
             "gaps": self.gaps, "input_faults": dict(self.faults_count), "inputs": per_input,
         }
 

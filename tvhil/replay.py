@@ -123,8 +123,10 @@ def prepare(
     controller: str = "lqr",
     controller_config: Path | None = None,
     controller_mu: float | None = None,
+    channel: str | None = None,
 ) -> Prepared:
-    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle and the controller.
+    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle and the controller; ``channel``
+    filters every input to that channel over the map's ("any": no filter).
 
     Raises:
         UsageError: ``dbc`` without a map; ConfigError, DbcError: a bad map, vehicle or DBC.
@@ -142,6 +144,8 @@ def prepare(
         ctrl = make_controller(controller, base, controller_config, dt_s=period, mu=controller_mu)
         return Prepared(OwnCarState(codec, period), codec, base, ctrl, period, None, 1.0, "VEH_IMU")
     smap = load_signal_map(map_ref, dbc)
+    if channel is not None:
+        smap = smap.with_channel(channel)
     params = smap.vehicle_params(base)
     ctrl = make_controller(controller, params, controller_config, dt_s=smap.period_s, mu=controller_mu)
     trigger = smap.trigger if smap.trigger is not None else f"every {smap.period_s:g} s of log time"
@@ -211,6 +215,10 @@ class ReplayResult:
                    f"missing trigger); wall {self.wall_s:.2f} s ({rt:.0f}x real time)")
         dec = ", ".join(f"{k} {v:,}" for k, v in sorted(src.get("decoded", {}).items()))
         out.append(f"  decoded: {dec or 'nothing'}; {src.get('skipped_by_id', 0):,} frames of other IDs skipped unread")
+        by_ch = src.get("filtered_by_channel", {})
+        if by_ch:
+            out.append("  channel filter dropped: " + ", ".join(f"{v:,} frames on {k}" for k, v in sorted(by_ch.items()))
+                       + " (the map's channel; --channel CH or any to change it)")
         modes = ", ".join(f"{k} {v:,}" for k, v in self.modes.most_common())
         out.append(f"  modes: {modes or '-'}; safe-state entries {self.degraded_events}, held cycles {self.held_cycles}")
         rng = ", ".join(f"{k} {v[0]:.4g}..{v[1]:.4g} {u}" for k, u in _RANGE_INPUTS if (v := self.ranges.get(k)))
@@ -474,9 +482,13 @@ def _nothing_replayed(res: ReplayResult, source_log: LogSource, has_trigger: boo
             return f"{log}: no CAN frame in it: {source_log.skipped} malformed entries{example}"
         return f"{log}: no CAN frame in it ({'an empty file' if source_log.size_bytes == 0 else 'no frame entries'})"
     if has_trigger and res.triggered == 0:
-        chan = f" on the map's channel {res.source.get('channel')}" if res.source.get("channel") else ""
-        return (f"{log}: no trigger frame: {res.trigger} never appeared in its {res.frames:,} frames{chan} "
-                "(check [control] trigger and the channel filter)")
+        by_ch = res.source.get("filtered_by_channel", {})
+        if by_ch:
+            where = ", ".join(f"{v:,} on {k}" for k, v in sorted(by_ch.items()))
+            hint = f"; the channel filter dropped {sum(by_ch.values()):,} frames ({where}): try --channel"
+        else:
+            hint = " (check [control] trigger)"
+        return f"{log}: no trigger frame: {res.trigger} never appeared in its {res.frames:,} frames{hint}"
     return None
 
 

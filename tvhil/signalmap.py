@@ -247,6 +247,15 @@ class SignalMap:
             names.add(self.trigger)
         return sorted(names)
 
+    def with_channel(self, channel: str | None) -> "SignalMap":
+        """A copy whose every input and trigger is filtered to ``channel`` (None or "any": no filter): the CLI's
+        ``--channel`` over the map's."""
+        ch = None if channel in (None, "", "any") else channel
+        from dataclasses import replace
+
+        return replace(self, trigger_channel=ch,
+                       inputs={k: replace(v, channel=ch) for k, v in self.inputs.items()})
+
     def stale_cycles(self, input_name: str | None = None) -> int:
         """How many control cycles an input (default: any without its own limit) may go without a new frame before
         it counts as missing."""

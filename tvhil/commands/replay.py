@@ -42,6 +42,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="pace the replay by the wall clock at the log's speed")
     parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the summary as JSON")
+    parser.add_argument("--channel", default=None, metavar="CH",
+                        help="use frames of this channel only, over the map's (a name or a number: 1 matches can1; "
+                             "'any': every channel)")
     add_rerun_options(parser)  # replay/inputs and replay/outputs on the `log_time` time line
     add_controller_options(parser)
     add_vehicle_option(parser)
@@ -85,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         if path is not None and path.resolve() == args.log.resolve():
             raise UsageError(f"{option} {path} is the log being replayed: it would be overwritten")
     prepared = prepare(args.dbc, args.map, vehicle=args.vehicle, controller=args.controller,
-                       controller_config=args.controller_config, controller_mu=args.controller_mu)
+                       controller_config=args.controller_config, controller_mu=args.controller_mu,
+                       channel=args.channel)
     sink = telemetry_sink_from(args, timeline="log_time", time_kind="auto", wall_time=args.realtime)
     progress = _ProgressBar(sys.stderr) if sys.stderr.isatty() else None
     try:

@@ -47,6 +47,10 @@ def run_mapped(args: argparse.Namespace) -> int:
     if getattr(args, "faults", None) or getattr(args, "fault", None):
         raise UsageError("fault injection (--faults/--fault) is not available with --map yet")
     smap = load_signal_map(args.map, args.dbc)
+    if args.channel is not None:
+        # the bus opened on --channel receives that channel's frames only: the map's channel filter (written for a
+        # log's channel names) would only drop them (interfaces name their frames' channels differently)
+        smap = smap.with_channel(None)
     codec = Codec()
     for record in (TorqueCmdFrame, TvStatusFrame):
         fid = codec.frame_id(record)
