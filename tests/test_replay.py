@@ -881,3 +881,39 @@ def test_integer_channels_of_a_binary_log_match_the_maps_name(mini: dict[str, Pa
     assert {str(f.channel) for f in LogSource(blf)} == {"0"}
     rc, _, table = _replay(mini, blf, tag="blf")
     assert rc == 0 and len(_rows(table)) == N_MINI
+
+
+# ------------------------------------------------------------------------------------------------ why not ACTIVE
+def test_the_summary_says_why_cycles_were_not_active(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """A drive at 3 km/h stays below the activation speed: the summary says so, with the thresholds; a trigger
+    given as a hexadecimal string ("0x101", MOTION) is found."""
+    db = ForeignDecoder(mini["dbc"]).db
+    slow = []
+    for f in _mini_frames(mini["dbc"]):
+        if f.arbitration_id == 257:
+            vals = db.decode_message("MOTION", f.data)
+            vals["SPEED"] = 3.0
+            f = Frame(f.timestamp_s, 257, bytes(db.encode_message("MOTION", vals)), channel=f.channel)
+        slow.append(f)
+    log = mini["dir"] / "slow.log"
+    write_log(log, slow)
+    mini["map"].write_text(MINI_MAP.replace('trigger = "MOTION"', 'trigger = "0x101"'))
+    summary = mini["dir"] / "slow.json"
+    rc, _, _ = _replay(mini, log, "--controller", "lqr", "--summary-json", str(summary))
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert f"not ACTIVE: {N_MINI} below the activation speed (on at 5 m/s, off below 3 m/s)" in text
+    assert json.loads(summary.read_text())["not_active"] == {"below the activation speed": N_MINI}
+
+
+def test_a_controller_at_its_limit_on_a_log_is_warned_about(mini: dict[str, Path],
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """Open loop, a yaw rate with the wrong sign (a map error) drives the controller to its yaw-moment limit in most
+    cycles; the summary warns and names the likely causes."""
+    mini["map"].write_text(MINI_MAP.replace('signal = "YAW"\n', 'signal = "YAW"\nsign = -1\n'))
+    summary = mini["dir"] / "lim.json"
+    rc, _, _ = _replay(mini, mini["log"], "--controller", "lqr", "--summary-json", str(summary))
+    assert rc == 0
+    s = json.loads(summary.read_text())
+    assert s["at_mz_limit"] > 0.2 * s["modes"]["ACTIVE"]
+    assert "sat at its yaw-moment limit" in capsys.readouterr().out

@@ -32,7 +32,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, Callable, Final, TextIO
 
 from tvhil.codec import Codec
 from tvhil.control.base import Controller
@@ -41,7 +41,7 @@ from tvhil.errors import LogFormatError, TvhilError, UsageError
 from tvhil.mapped import MappedCarState, OwnCarState
 from tvhil.params import VehicleParams, load_vehicle
 from tvhil.signalmap import SignalMap, load_signal_map
-from tvhil.signals import ControllerOutput, VehicleInputs
+from tvhil.signals import ControllerOutput, Fault, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
 from tvhil.transport import LogPort, LogSource
 
@@ -185,6 +185,10 @@ class ReplayResult:
     error: str | None = None
     map_name: str | None = None
     dbc: str | None = None
+    not_active: Counter[str] = field(default_factory=Counter)
+    activation: str = ""
+    at_mz_limit: int = 0
+    at_torque_limit: int = 0
 
     @property
     def log_s(self) -> float:
@@ -192,8 +196,15 @@ class ReplayResult:
         return self.last_t_s - self.first_t_s if self.frames else 0.0
 
     def warnings(self) -> list[str]:
-        """Things that look wrong (a trigger never seen, an input that never changed)."""
+        """Things that look wrong (a trigger never seen, an input that never changed, a controller at its limits)."""
         out = []
+        active = self.modes.get("ACTIVE", 0)
+        for what, n in (("yaw-moment limit", self.at_mz_limit), ("torque limits", self.at_torque_limit)):
+            if active and n / active > LIMIT_WARN_FRACTION:
+                out.append(f"the controller sat at its {what} in {100.0 * n / active:.0f} % of its ACTIVE cycles: "
+                           "open loop on a log, that points at sensor offsets (a yaw rate off the reference on a "
+                           "straight road) or a [vehicle] section that does not fit the car (steering_ratio, "
+                           "wheelbase_m, cornering stiffnesses)")
         if self.frames and not self.triggered:
             out.append(f"no cycle was triggered: {self.trigger} never appeared (check [control] trigger and the "
                        "channel filter)")
@@ -221,6 +232,19 @@ class ReplayResult:
                        + " (the map's channel; --channel CH or any to change it)")
         modes = ", ".join(f"{k} {v:,}" for k, v in self.modes.most_common())
         out.append(f"  modes: {modes or '-'}; safe-state entries {self.degraded_events}, held cycles {self.held_cycles}")
+        if self.not_active:
+            why = []
+            for reason, n in self.not_active.most_common():
+                extra = ""
+                if reason == "below the activation speed" and self.activation:
+                    extra = f" ({self.activation})"
+                elif reason == "inputs stale":
+                    by_input = {k: d["stale_cycles"] for k, d in self.source.get("inputs", {}).items()
+                                if d["stale_cycles"]}
+                    extra = (" (" + ", ".join(f"{k} {v:,} cycles" for k, v in by_input.items()) + ")"
+                             if by_input else "")
+                why.append(f"{n:,} {reason}{extra}")
+            out.append("  not ACTIVE: " + "; ".join(why))
         rng = ", ".join(f"{k} {v[0]:.4g}..{v[1]:.4g} {u}" for k, u in _RANGE_INPUTS if (v := self.ranges.get(k)))
         if rng:
             out.append(f"  inputs: {rng}")
@@ -262,6 +286,8 @@ class ReplayResult:
             "first_t_s": self.first_t_s, "last_t_s": self.last_t_s, "cycles": self.cycles,
             "triggered": self.triggered, "missed": self.missed, "trigger": self.trigger, "modes": dict(self.modes),
             "degraded_events": self.degraded_events, "held_cycles": self.held_cycles, "source": self.source,
+            "not_active": dict(self.not_active), "activation": self.activation,
+            "at_mz_limit": self.at_mz_limit, "at_torque_limit": self.at_torque_limit,
             "malformed": self.malformed, "malformed_examples": self.malformed_examples,
             "error_frames": self.error_frames, "backwards_steps": self.backwards_steps, "gaps": self.gaps,
             "ranges": self.ranges, "outputs": self.outputs, "wall_s": self.wall_s,
@@ -322,6 +348,9 @@ def run_replay(
     telemetry_off = isinstance(sink, NullSink)
     res = ReplayResult(log=Path(log), log_format=source_log.suffix + (".gz" if source_log.compressed else ""),
                        trigger=prepared.trigger)
+    act = getattr(getattr(prepared.controller, "config", None), "activation", None)
+    if act is not None:
+        res.activation = f"on at {act.on_speed_mps:g} m/s, off below {act.off_speed_mps:g} m/s"
     if prepared.smap is not None:
         res.map_name = prepared.smap.path.stem
         res.dbc = prepared.smap.decoder.path.name
@@ -356,6 +385,13 @@ def run_replay(
             res.missed += 1
         st = out.status
         res.modes[st.mode.name] += 1
+        if st.mode is Mode.ACTIVE:
+            if st.faults & _MZ_LIMIT_BITS:
+                res.at_mz_limit += 1
+            if st.faults & _ALLOC_SAT_BIT:
+                res.at_torque_limit += 1
+        else:
+            res.not_active[_why_not_active(st.mode, st.faults)] += 1
         u = src.last_inputs
         if u is None:
             return
@@ -471,6 +507,27 @@ def run_replay(
     if res.error is None:
         res.error = _nothing_replayed(res, source_log, prepared.trigger_timeout_s is not None)
     return res
+
+
+_MZ_LIMIT_BITS: Final = 1 << Fault.SAFETY_CLIP
+_ALLOC_SAT_BIT: Final = 1 << Fault.ALLOCATOR_SATURATED
+#: share of the ACTIVE cycles at a limit above which the summary warns
+LIMIT_WARN_FRACTION: Final = 0.2
+
+
+def _why_not_active(mode: Mode, faults: int) -> str:
+    """A cycle's reason for not torque vectoring, in words (a key of :attr:`ReplayResult.not_active`)."""
+    if mode is Mode.OFF:
+        return "TV switch off"
+    if mode is Mode.INACTIVE:
+        return "below the activation speed"
+    if faults & (1 << Fault.INPUT_TIMEOUT):
+        return "inputs stale"
+    if faults & (1 << Fault.INPUT_RANGE):
+        return "an input implausible (range, or the speed against the wheel speeds)"
+    if mode is Mode.FAULT:
+        return "solver fallback"
+    return "inputs not valid"
 
 
 def _nothing_replayed(res: ReplayResult, source_log: LogSource, has_trigger: bool) -> str | None:

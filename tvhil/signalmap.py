@@ -332,6 +332,11 @@ def _message_ref(sec: Section, where: str, decoder: ForeignDecoder, key: str = "
     extended = sec.boolean("extended", default=False) if key == "message" else False
     if isinstance(raw, bool) or not isinstance(raw, (str, int)):
         raise ConfigError(f"{where}: key '{key}' must be a message name or an integer CAN identifier, got {raw!r}")
+    if isinstance(raw, str) and raw.lower().startswith("0x"):
+        try:  # "0x0AA": a hexadecimal identifier written as a string (TOML also takes 0x0AA unquoted)
+            raw = int(raw, 16)
+        except ValueError:
+            raise ConfigError(f"{where}: key '{key}' = {raw!r} is not a hexadecimal identifier") from None
     name = decoder.find_message(raw, extended)
     if name is not None:
         return name
