@@ -917,3 +917,49 @@ def test_a_controller_at_its_limit_on_a_log_is_warned_about(mini: dict[str, Path
     s = json.loads(summary.read_text())
     assert s["at_mz_limit"] > 0.2 * s["modes"]["ACTIVE"]
     assert "sat at its yaw-moment limit" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------------ steering offset
+def _offset_drive(dbc: Path, offset_deg: float, n_straight: int = 200, n_turn: int = 100) -> list[Frame]:
+    """A car whose steering sensor reads ``offset_deg`` when straight (relative to its power-up angle): 2 s straight
+    at 72 km/h, then 1 s of a 20 deg left turn."""
+    db = ForeignDecoder(dbc).db
+    L = load_vehicle().wheelbase_m
+    out: list[Frame] = []
+    for k in range(n_straight + n_turn):
+        t = 100.0 + 0.01 * k
+        swa = 0.0 if k < n_straight else 20.0
+        v = 20.0
+        r = v * math.radians(swa) / 15.0 / L
+        out.append(Frame(t, 256, bytes(db.encode_message("STEER", {"ANGLE": round(swa + offset_deg, 1), "RATE": 0})),
+                         channel="can0"))
+        out.append(Frame(t + 0.001, 257, bytes(db.encode_message(
+            "MOTION", {"SPEED": v * 3.6, "YAW": round(math.degrees(r), 2), "AY": round(v * r, 3)})), channel="can0"))
+    return out
+
+
+def test_steering_offset_calibrated_from_straight_driving_and_learned_online(
+        mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """A steering sensor 4.5 deg off (the issue's fitted figure for one drive): calibrate_offset finds it from the
+    straight part before the replay, so the CSV's steering angle reads 0 when straight and 20 deg in the turn; the
+    online estimate and the calibration are in the summary and the CSV."""
+    log = mini["dir"] / "offset.log"
+    write_log(log, _offset_drive(mini["dbc"], 4.5))
+    mini["map"].write_text(MINI_MAP.replace('unit = "deg"\n', 'unit = "deg"\ncalibrate_offset = true\n', 1))
+    summary = mini["dir"] / "off.json"
+    rc, _, table = _replay(mini, log, "--controller", "lqr", "--summary-json", str(summary))
+    assert rc == 0
+    s = json.loads(summary.read_text())
+    assert math.degrees(s["steer_calibration_rad"]) == pytest.approx(4.5, abs=0.05)
+    rows = _rows(table)
+    assert abs(float(rows[100]["steer_wheel_rad"])) < math.radians(0.06)
+    assert float(rows[-1]["steer_wheel_rad"]) == pytest.approx(math.radians(20.0), abs=math.radians(0.06))
+    assert "steer_offset_rad" in rows[0] and math.isfinite(float(rows[-1]["steer_offset_rad"]))
+    assert "calibrated from the log's straight driving before the replay: +4.50 deg" in capsys.readouterr().out
+
+
+def test_calibration_without_straight_driving_is_one_error_line(mini: dict[str, Path],
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    mini["map"].write_text(MINI_MAP.replace('unit = "deg"\n', 'unit = "deg"\ncalibrate_offset = true\n', 1))
+    rc, _, _ = _replay(mini, mini["log"])    # the mini drive steers a sine all the time
+    assert rc == 2 and "cannot calibrate the steering offset" in _one_error_line(capsys)

@@ -30,7 +30,7 @@ import csv
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Final, TextIO
 
@@ -52,7 +52,8 @@ CSV_COLUMNS = (
     "ws_fr_mps", "ws_rl_mps", "ws_rr_mps", "yaw_rate_rps", "ax_mps2", "ay_mps2", "torque_sum_nm", "tv_enable",
     "mode", "mode_name", "faults", "delta_rad", "r_ref_rps", "vy_est_mps", "beta_est_rad", "mz_ff_nm", "mz_fb_nm",
     "mz_demand_nm", "mz_achieved_nm", "t_rl_nm", "t_rr_nm", "t_min_rl_nm", "t_max_rl_nm", "t_min_rr_nm",
-    "t_max_rr_nm", "solver_status", "solver_iterations", "step_time_s", "mu_est",
+    "t_max_rr_nm", "solver_status", "solver_iterations", "step_time_s", "mu_est", "steer_offset_rad",
+    "yaw_rate_bias_rps",
 )
 
 #: input -> (VehicleInputs value getter name, SI unit) for the summary's ranges
@@ -186,6 +187,9 @@ class ReplayResult:
     map_name: str | None = None
     dbc: str | None = None
     not_active: Counter[str] = field(default_factory=Counter)
+    steer_offset_rad: float = math.nan
+    yaw_rate_bias_rps: float = math.nan
+    steer_calibration_rad: float | None = None
     activation: str = ""
     at_mz_limit: int = 0
     at_torque_limit: int = 0
@@ -232,6 +236,15 @@ class ReplayResult:
                        + " (the map's channel; --channel CH or any to change it)")
         modes = ", ".join(f"{k} {v:,}" for k, v in self.modes.most_common())
         out.append(f"  modes: {modes or '-'}; safe-state entries {self.degraded_events}, held cycles {self.held_cycles}")
+        if math.isfinite(self.steer_offset_rad):
+            cal = ("" if self.steer_calibration_rad is None else
+                   f"; calibrated from the log's straight driving before the replay: "
+                   f"{math.degrees(self.steer_calibration_rad):+.2f} deg (applied as the input's offset)")
+            out.append(f"  offsets learned online: steering wheel {math.degrees(self.steer_offset_rad):+.2f} deg, "
+                       f"gyro {math.degrees(self.yaw_rate_bias_rps):+.3f} deg/s{cal}")
+        elif self.steer_calibration_rad is not None:
+            out.append(f"  steering offset calibrated from the log's straight driving: "
+                       f"{math.degrees(self.steer_calibration_rad):+.2f} deg")
         if self.not_active:
             why = []
             for reason, n in self.not_active.most_common():
@@ -287,6 +300,9 @@ class ReplayResult:
             "triggered": self.triggered, "missed": self.missed, "trigger": self.trigger, "modes": dict(self.modes),
             "degraded_events": self.degraded_events, "held_cycles": self.held_cycles, "source": self.source,
             "not_active": dict(self.not_active), "activation": self.activation,
+            "steer_offset_rad": _finite_or_none(self.steer_offset_rad),
+            "yaw_rate_bias_rps": _finite_or_none(self.yaw_rate_bias_rps),
+            "steer_calibration_rad": self.steer_calibration_rad,
             "at_mz_limit": self.at_mz_limit, "at_torque_limit": self.at_torque_limit,
             "malformed": self.malformed, "malformed_examples": self.malformed_examples,
             "error_frames": self.error_frames, "backwards_steps": self.backwards_steps, "gaps": self.gaps,
@@ -317,7 +333,7 @@ class _CsvOut:
             int(s.mode), s.mode.name, s.faults, s.delta_rad, s.r_ref_rps, s.vy_est_mps, s.beta_est_rad, s.mz_ff_nm,
             s.mz_fb_nm, s.mz_demand_nm, s.mz_achieved_nm, out.torque_rl_nm, out.torque_rr_nm, s.t_min_nm[0],
             s.t_max_nm[0], s.t_min_nm[1], s.t_max_nm[1], s.solver_status, s.solver_iterations, s.step_time_s,
-            s.mu_est,
+            s.mu_est, s.extra.get("steer_offset_rad", math.nan), s.extra.get("yaw_rate_bias_rps", math.nan),
         ))
         self.rows += 1
 
@@ -343,11 +359,24 @@ def run_replay(
             does not raise: it ends the replay with :attr:`ReplayResult.error` set.
     """
     source_log = LogSource(log)  # unknown suffix or missing file: before any output exists
+    calibration: float | None = None
+    smap = prepared.smap
+    if smap is not None and smap.inputs["steer_wheel_angle"].calibrate_offset:
+        calibration, n_straight = calibrate_steer_offset(Path(log), smap)
+        if calibration is None:
+            raise LogFormatError(f"{log}: cannot calibrate the steering offset: only {n_straight} cycles of straight "
+                                 f"driving (> {CAL_MIN_SPEED_MPS:g} m/s, |yaw rate| < 0.5 deg/s, |a_y| < "
+                                 f"{CAL_MAX_AY_MPS2:g} m/s^2; {CAL_MIN_CYCLES} needed): remove calibrate_offset")
+        spec = smap.inputs["steer_wheel_angle"]
+        adjusted = replace(spec, offset=spec.offset - calibration / (spec.sign * spec.si_per_unit))
+        smap = replace(smap, inputs={**smap.inputs, "steer_wheel_angle": adjusted})
+        prepared = replace(prepared, source=MappedCarState(Codec(), smap), smap=smap)
     src = prepared.source
     sink = sink or NullSink()
     telemetry_off = isinstance(sink, NullSink)
     res = ReplayResult(log=Path(log), log_format=source_log.suffix + (".gz" if source_log.compressed else ""),
                        trigger=prepared.trigger)
+    res.steer_calibration_rad = calibration
     act = getattr(getattr(prepared.controller, "config", None), "activation", None)
     if act is not None:
         res.activation = f"on at {act.on_speed_mps:g} m/s, off below {act.off_speed_mps:g} m/s"
@@ -385,6 +414,8 @@ def run_replay(
             res.missed += 1
         st = out.status
         res.modes[st.mode.name] += 1
+        res.steer_offset_rad = st.extra.get("steer_offset_rad", res.steer_offset_rad)
+        res.yaw_rate_bias_rps = st.extra.get("yaw_rate_bias_rps", res.yaw_rate_bias_rps)
         if st.mode is Mode.ACTIVE:
             if st.faults & _MZ_LIMIT_BITS:
                 res.at_mz_limit += 1
@@ -507,6 +538,43 @@ def run_replay(
     if res.error is None:
         res.error = _nothing_replayed(res, source_log, prepared.trigger_timeout_s is not None)
     return res
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+#: straight driving for the steering-offset calibration: faster than this, yaw rate and a_y under these (SI)
+CAL_MIN_SPEED_MPS: Final = 8.0
+CAL_MAX_YAW_RATE_RPS: Final = math.radians(0.5)
+CAL_MAX_AY_MPS2: Final = 0.3
+#: fewest straight-driving cycles the calibration needs
+CAL_MIN_CYCLES: Final = 100
+
+
+def calibrate_steer_offset(log: Path, smap: SignalMap) -> tuple[float | None, int]:
+    """The steering-wheel angle the car reads while it drives straight, rad (the median over the cycles faster than
+    CAL_MIN_SPEED_MPS with |yaw rate| and |a_y| under CAL_MAX_*), and how many such cycles there were; None with
+    fewer than CAL_MIN_CYCLES. A pre-pass over the log with the map's decoding (no controller)."""
+    import statistics
+
+    src = MappedCarState(Codec(), smap)
+    samples: list[float] = []
+
+    def sample(t: float) -> None:
+        u, faults = src.cycle(t)
+        if (not faults and u.valid and u.vx_mps > CAL_MIN_SPEED_MPS and abs(u.yaw_rate_rps) < CAL_MAX_YAW_RATE_RPS
+                and abs(u.ay_mps2) < CAL_MAX_AY_MPS2):
+            samples.append(u.steer_wheel_rad)
+
+    for frame in LogSource(log):
+        for tc in src.cycles_due(frame.timestamp_s):
+            sample(tc)
+        if src.take(frame):
+            sample(frame.timestamp_s)
+    if len(samples) < CAL_MIN_CYCLES:
+        return None, len(samples)
+    return statistics.median(samples), len(samples)
 
 
 _MZ_LIMIT_BITS: Final = 1 << Fault.SAFETY_CLIP

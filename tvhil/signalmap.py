@@ -184,6 +184,8 @@ class InputSpec:
         channel: only frames seen on this channel count (None: any).
         constant: the SI value of a constant input, else None.
         stale_after_s: this input's staleness limit, s (None: the map's ``[control] stale_after_s``).
+        calibrate_offset: (steering-wheel angle only) replay first finds the angle the log reads while the car
+            drives straight and takes it off (:func:`tvhil.replay.calibrate_steer_offset`).
     """
 
     name: str
@@ -197,6 +199,7 @@ class InputSpec:
     channel: str | None = None
     constant: float | None = None
     stale_after_s: float | None = None
+    calibrate_offset: bool = False
 
     @property
     def factor(self) -> float:
@@ -476,9 +479,13 @@ def _input(name: str, sec: Section, where: str, decoder: ForeignDecoder, default
     if channel is not None and not isinstance(channel, str):
         raise ConfigError(f"{where}: key 'channel' must be a string, got {channel!r}")
     stale = sec.number("stale_after_s", gt=0.0, le=60.0) if sec.raw("stale_after_s") is not None else None
+    calibrate = sec.boolean("calibrate_offset", default=False)
+    if calibrate and name != "steer_wheel_angle":
+        raise ConfigError(f"{where}: key 'calibrate_offset' is for steer_wheel_angle only")
     sec.finish()
     return InputSpec(name, message, tuple(signals), unit, si, scale, offset, sign,
-                     channel if channel is not None else default_channel, stale_after_s=stale)
+                     channel if channel is not None else default_channel, stale_after_s=stale,
+                     calibrate_offset=calibrate)
 
 
 def load_signal_map(map_ref: str | Path, dbc: Path | None = None) -> SignalMap:
