@@ -98,10 +98,10 @@ def _launch(road: str, controller: str) -> dict[str, float]:
 def test_launch_on_low_and_split_mu_without_sustained_spin(road: str, controller: str) -> None:
     """Full torque from standstill, steering straight, 5 s: the passive car's rear wheels spin at kappa 2 for the
     whole run; with traction control no sustained spin from 1.5 s after the launch on (the first second is the
-    spin-up the motor's 20 kN m/s slew cannot prevent): |kappa| > 0.3 for less than 0.2 s in all (measured 0.06-0.09
-    s, single peaks of the low-speed torque pulsing), the 95th percentile of the slip below 0.3 (measured 0.26-0.27:
+    spin-up the motor's 20 kN m/s slew cannot prevent): |kappa| > 0.3 for less than 0.2 s in all (measured 0-0.06
+    s, single peaks of the low-speed torque pulsing), the 95th percentile of the slip below 0.3 (measured 0.22-0.25:
     the slip is held above its target of ~0.06 at walking pace, a gap left open), and the speed reached at least 85 %
-    of the passive car's on uniform mu (measured 93 %: 17.9 against 19.2 km/h; the spinning wheels' sliding force is
+    of the passive car's on uniform mu (measured 94 %: 18.0 against 19.2 km/h; the spinning wheels' sliding force is
     close to the peak on the Magic Formula tyre)."""
     tc, off = _launch(road, controller), _launch(road, "off")
     assert off["spin_after_s"] > 3.0 and tc["spin_after_s"] < 0.2 and tc["kappa_p95"] < SPIN_SLIP

@@ -70,6 +70,18 @@ class TractionConfig:
     relax_speed_min_mps: float = 0.5
 
 
+def _bound(prev_nm: float, law_nm: float, engaged: bool, step_nm: float, release_nm: float) -> float:
+    """One side's bound, driving sense (the braking bound is the same on negated torques), N m: while engaged the
+    law's torque, rising at most ``step_nm`` per cycle and never below 0; released, the bound rises by ``step_nm``
+    per cycle and lets go (inf) once past ``release_nm``, the motor's peak."""
+    if engaged:
+        return max(min(law_nm, prev_nm + step_nm), 0.0) if math.isfinite(prev_nm) else max(law_nm, 0.0)
+    if math.isfinite(prev_nm):
+        rising = prev_nm + step_nm
+        return math.inf if rising >= release_nm else rising
+    return math.inf
+
+
 class TractionControl:
     """One :meth:`step` per control cycle; :attr:`lo_nm` / :attr:`hi_nm` the bounds (N m at the wheel, +-inf when
     released). ``enabled`` False: never bounds (the bounds stay infinite)."""
@@ -110,36 +122,22 @@ class TractionControl:
             # at walking pace the wheel winds the carcass up and down without the patch sliding
             v_rel = max(abs(wheels.v_ref_mps[i]), c.relax_speed_min_mps)
             k_prev = self.kappa_relaxed[i]
-            kap = k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (wheels.kappa[i] - k_prev) if sigma > 0.0 else wheels.kappa[i]
+            kap = (k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (wheels.kappa[i] - k_prev) if sigma > 0.0
+                   else wheels.kappa[i])
             krel.append(kap)
             tau = max(c.tau_s, sigma / v_rel)   # no faster than the patch follows the wheel
             # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
             t_drive = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
             t_brake = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
-            h_prev, l_prev = self.hi_nm[i], self.lo_nm[i]
-            engaged = False
-            if kap > kt * (1.0 - c.engage_margin) and math.isfinite(t_drive):
-                h = max(min(t_drive, h_prev + c.recover_nmps * dt_s), 0.0) if math.isfinite(h_prev) else max(t_drive, 0.0)
-                engaged = True
-            elif math.isfinite(h_prev):
-                h = h_prev + c.recover_nmps * dt_s
-                if h >= mot.peak_traction_torque_nm:
-                    h = math.inf
-            else:
-                h = math.inf
-            if kap < -kt * (1.0 - c.engage_margin) and math.isfinite(t_brake):
-                lo_v = min(max(t_brake, l_prev - c.recover_nmps * dt_s), 0.0) if math.isfinite(l_prev) else min(t_brake, 0.0)
-                engaged = True
-            elif math.isfinite(l_prev):
-                lo_v = l_prev - c.recover_nmps * dt_s
-                if lo_v <= -mot.peak_regen_torque_nm:
-                    lo_v = -math.inf
-            else:
-                lo_v = -math.inf
-            lo.append(lo_v)
-            hi.append(h)
+            step = c.recover_nmps * dt_s
+            beyond = kt * (1.0 - c.engage_margin)
+            drive = kap > beyond and math.isfinite(t_drive)
+            brake = kap < -beyond and math.isfinite(t_brake)
+            hi.append(_bound(self.hi_nm[i], t_drive, drive, step, mot.peak_traction_torque_nm))
+            # braking is driving mirrored: the same law on the negated torques
+            lo.append(-_bound(-self.lo_nm[i], -t_brake, brake, step, mot.peak_regen_torque_nm))
             tgt.append(kt)
-            eng.append(engaged)
+            eng.append(drive or brake)
         self.lo_nm = (lo[0], lo[1])
         self.hi_nm = (hi[0], hi[1])
         self.target = (tgt[0], tgt[1])
