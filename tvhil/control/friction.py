@@ -240,26 +240,29 @@ class _Persistent:
     def __init__(self, hold_s: float, windowed: bool = False) -> None:
         self.hold_s = hold_s
         self.windowed = windowed
+        self.window: deque[tuple[float, float]] = deque()   # windowed: (run time at the sample, value)
         self.reset()
 
     def reset(self) -> None:
         self.run_s = 0.0
-        self.window: deque[tuple[float, float]] = deque()   # (run time at the sample, value)
+        self.run_max = -math.inf
+        self.window.clear()
 
     def step(self, cand: float, dt_s: float) -> float:
         if not math.isfinite(cand):
-            self.reset()
+            if self.run_s:
+                self.reset()
             return math.nan
         self.run_s += dt_s
-        w = self.window
-        w.append((self.run_s, cand))
-        while self.windowed and w[0][0] < self.run_s - self.hold_s - 1e-9:
-            w.popleft()
-        if not self.windowed and len(w) > 1:   # the run's highest: one entry is enough
-            keep = max(w, key=lambda e: e[1])
-            w.clear()
-            w.append(keep)
-        return max(v for _, v in w) if self.run_s >= self.hold_s - 1e-9 else math.nan
+        if self.windowed:
+            w = self.window
+            w.append((self.run_s, cand))
+            while w[0][0] < self.run_s - self.hold_s - 1e-9:
+                w.popleft()
+            best = max(v for _, v in w)
+        else:
+            self.run_max = best = max(self.run_max, cand)
+        return best if self.run_s >= self.hold_s - 1e-9 else math.nan
 
 
 class FrictionEstimator:

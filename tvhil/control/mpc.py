@@ -47,7 +47,7 @@ import time
 import numpy as np
 
 from tvhil.control.config import ControllerConfig, load_controller_config
-from tvhil.control.controller import TorqueVectoringController
+from tvhil.control.controller import TorqueVectoringController, _clip
 from tvhil.control.estimator import model_coefficients, zoh_2x2
 from tvhil.control.loads import WheelBounds
 from tvhil.control.lqr import LqrSchedule, solve_dare, speed_grid
@@ -62,10 +62,6 @@ from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, Vehic
 _OK = (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE)
 #: a first-step torque within this of its box counts as on the bound (Fault.ALLOCATOR_SATURATED), N m
 _ON_BOUND_NM = 1.0
-
-
-def _clip_nm(x: float, lim: float) -> float:
-    return -lim if x < -lim else lim if x > lim else x
 
 
 def discrete_model(p: VehicleParams, vx_mps: float, dt_s: float) -> tuple[tuple[float, float, float, float], tuple[float, float], tuple[float, float]]:
@@ -258,11 +254,9 @@ class MpcController(TorqueVectoringController):
         # disturbance: low-passed one-step residual of the model (same delta convention as the prediction)
         w = self._w
         if self._x_prev is not None and self._alpha_w > 0.0:
-            xp0, xp1 = self._x_prev
-            mz = self._mz_prev
-            de = self._delta_eff_prev
-            w0 = x0[0] - (ad[0] * xp0 + ad[1] * xp1 + bd[0] * mz + ed[0] * de)
-            w1 = x0[1] - (ad[2] * xp0 + ad[3] * xp1 + bd[1] * mz + ed[1] * de)
+            pred = self._one_step(d)
+            w0 = x0[0] - pred[0]
+            w1 = x0[1] - pred[1]
             al = self._alpha_w
             w[0] += al * (w0 - w[0])
             w[1] += al * (w1 - w[1])
@@ -428,18 +422,17 @@ class MpcController(TorqueVectoringController):
         if weight < 1.0:
             mean, half = 0.5 * (t_rl + t_rr), 0.5 * weight * (t_rr - t_rl)
             t_rl, t_rr = mean - half, mean + half
+        c = self.c
         if env is not None and stabilising:
             # outside the stability envelope: the planned moment gives way to the stabilising one (same T_sum)
-            c = self.c
             mz_lim = self.config.yaw_moment.mz_max_nm
-            mz = _clip_nm(env.blend(c * (t_rr - t_rl)), mz_lim)
+            mz = _clip(env.blend(c * (t_rr - t_rl)), -mz_lim, mz_lim)
             mean, half = 0.5 * (t_rl + t_rr), 0.5 * mz / c
             t_rl = min(max(mean - half, lo[0]), hi[0])
             t_rr = min(max(mean + half, lo[1]), hi[1])
             self._warm = False  # the plan was not applied: its shift is no warm start for the next cycle
         extra["feedback_weight"] = weight
         t_rl, t_rr = self._rate_limited(t_rl, t_rr)
-        c = self.c
         mz_plan = c * (u0_rr - u0_rl) * weight
         mz_ach = c * (t_rr - t_rl)
         ym = self.config.yaw_moment
