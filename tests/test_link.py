@@ -140,8 +140,8 @@ def test_inverters_fall_back_when_the_controller_goes_silent(params: VehiclePara
 
 
 def test_unknown_interface_is_one_line_error(params: VehicleParams) -> None:
-    from tvhil.errors import BusError
+    from tvhil.errors import UsageError
 
-    with pytest.raises(BusError) as ei:
+    with pytest.raises(UsageError) as ei:  # bad input (exit status 2), not a bus that failed to open
         open_bus(BusConfig("no_such_interface", "x"))
     assert "no_such_interface" in str(ei.value) and "\n" not in str(ei.value)

@@ -459,8 +459,8 @@ def test_dead_logging_process_never_stops_the_caller() -> None:
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_signal_mid_run_leaves_a_complete_recording(tmp_path: Path, sig: str) -> None:
     """``tvhil demo --realtime --rerun save=...`` stopped by SIGINT to its whole process group (a Ctrl-C) or by
-    SIGTERM: the demo closes the sink, the recording holds every cycle the car ran, and no logging process is
-    left behind."""
+    SIGTERM: the demo closes the sink, the recording holds every cycle the car ran, no logging process is left
+    behind, and the exit status says which signal stopped it."""
     import json
     import os
     import signal
@@ -485,7 +485,7 @@ def test_signal_mid_run_leaves_a_complete_recording(tmp_path: Path, sig: str) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
+    assert proc.returncode == 128 + getattr(signal, sig), err  # 130 / 143, as for the two-process demo
     vs = json.loads(summary.read_text())["vehicle"]
     tel = vs["telemetry"]
     assert 20 < vs["cycles"] < 2000 and tel["dropped"] == 0 and not tel["errors"]

@@ -12,7 +12,7 @@ import pytest
 from tvhil import transport
 from tvhil.codec import Codec, ImuFrame, SteeringFrame, TorqueCmdFrame
 from tvhil.e2e import E2EStatus
-from tvhil.errors import BusError, LogFormatError
+from tvhil.errors import BusError, LogFormatError, UsageError
 from tvhil.transport import BusConfig, Frame, Port, open_bus, read_log, resolve_config
 
 _names = itertools.count()
@@ -111,8 +111,10 @@ def test_log_contains_exactly_the_frames_sent_and_received(channel: str, tmp_pat
     frames = list(read_log(log))
     assert sorted((f.arbitration_id, f.data, f.is_rx) for f in frames) == sorted(expected)
     assert len(frames) == 11
-    # logged in the order the port handled them: the 5 sends, then the 6 receptions
-    assert [f.is_rx for f in frames] == [False] * 5 + [True] * 6
+    # logged in time order, not in the order the port handled them (the 5 sends, then the 6 receptions): each of
+    # the peer's frames was sent after a's frame of the same round and before the next (issue 19 item 10)
+    assert [f.is_rx for f in frames] == [False, True] * 5 + [True]
+    assert all(x.timestamp_s <= y.timestamp_s for x, y in zip(frames, frames[1:]))
 
 
 def test_unknown_log_suffix(channel: str, tmp_path: Path) -> None:
@@ -136,11 +138,13 @@ def test_malformed_log(tmp_path: Path) -> None:
     assert str(info.value).startswith(f"{bad}: malformed CAN log:") and "\n" not in str(info.value)
 
 
-def test_unknown_interface_is_one_line_bus_error() -> None:
-    with pytest.raises(BusError) as info:
+def test_unknown_interface_is_one_line_usage_error() -> None:
+    """A name python-can does not know is bad input (exit status 2, as the README says), not a bus that failed."""
+    with pytest.raises(UsageError) as info:
         open_bus(BusConfig("no_such_interface", "chan7"))
     text = str(info.value)
-    assert "interface 'no_such_interface'" in text and "channel 'chan7'" in text and "\n" not in text
+    assert text.startswith("unknown CAN interface 'no_such_interface' (python-can's: ") and "\n" not in text
+    assert "socketcan" in text and "udp_multicast" in text and info.value.exit_code == 2
 
 
 @pytest.mark.parametrize("exc", [OSError(19, "No such device"), ImportError("no module named vendorlib"),

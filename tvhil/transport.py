@@ -19,6 +19,10 @@ sender) get the same behaviour from the port, which drops the echo of each frame
 
 from __future__ import annotations
 
+import errno
+import ipaddress
+import logging
+import math
 import select
 import socket
 import struct
@@ -35,7 +39,7 @@ from can.io.generic import MessageWriter
 from can.io.logger import MESSAGE_WRITERS
 from can.io.player import MESSAGE_READERS
 
-from tvhil.errors import BusError, LogFormatError
+from tvhil.errors import BusError, LogFormatError, UsageError
 
 DEFAULT_INTERFACE: Final = "socketcan"
 DEFAULT_CHANNEL: Final = "vcan0"
@@ -43,6 +47,14 @@ DEFAULT_CHANNEL: Final = "vcan0"
 ECHOING_INTERFACES: Final = frozenset({"udp_multicast"})
 #: most sent frames whose echo a port waits for at once (older ones are forgotten)
 MAX_PENDING_ECHOES: Final = 4096
+#: interfaces whose receive time stamps are this host's wall clock (``time.time()``), like a sent frame's: a port
+#: on them writes its log in time order (see :class:`Port`)
+HOST_CLOCK_INTERFACES: Final = frozenset({"socketcan", "virtual", "udp_multicast"})
+#: most sent frames a port holds back to write them in time order (older ones are written at once)
+MAX_HELD_FRAMES: Final = 4096
+#: where to go on a kernel without SocketCAN or vcan (errors of open_bus and ``tvhil vcan up --run``)
+NO_KERNEL_CAN_HINT: Final = ("use --interface virtual, or bring vcan up in a VM with tests/vcan/run-in-vm.sh from "
+                             "the tvhil source tree")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -77,11 +89,48 @@ def _describe(cfg: Mapping[str, Any]) -> str:
     return f"interface {cfg.get('interface')!r}, channel {cfg.get('channel')!r}"
 
 
+def _with_cause(exc: BaseException) -> str:
+    """``exc`` in one line, followed by the error it was raised from when that says more (python-can wraps the
+    OSError that names the cause in a generic CanInitializationError)."""
+    text = _one_line(exc)
+    cause = exc.__cause__
+    if cause is not None and _one_line(cause) not in text:
+        text += f": {_one_line(cause)}"
+    return text
+
+
+def _check_channel(cfg: Mapping[str, Any]) -> None:
+    """A channel tvhil can tell is wrong before opening anything: udp_multicast takes an IP multicast group.
+
+    Raises:
+        UsageError: naming what is wrong with it.
+    """
+    channel = cfg.get("channel")
+    if cfg.get("interface") != "udp_multicast" or channel is None:
+        return
+    try:
+        ok = ipaddress.ip_address(str(channel)).is_multicast
+    except ValueError:
+        ok = False
+    if not ok:
+        raise UsageError(f"udp_multicast channel {str(channel)!r} is not an IP multicast group (IPv4 224.0.0.0/4, "
+                         "e.g. 239.74.0.1, or IPv6 ff00::/8)")
+
+
+class _NoUnclosedBusWarning(logging.Filter):
+    """Drops python-can's "... was not properly shut down" for a bus whose constructor failed half-way (it could
+    never be shut down): the error tvhil raises is the one line about it."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "was not properly shut down" not in record.getMessage()
+
+
 def resolve_config(cfg: BusConfig | None = None) -> dict[str, Any]:
     """The keyword arguments tvhil passes to the python-can bus: ``cfg`` merged over python-can's configuration.
 
     Raises:
-        BusError: the configuration names an unknown interface or is otherwise invalid.
+        UsageError: the configuration names an unknown interface, or a channel the interface cannot take.
+        BusError: the configuration is otherwise invalid.
     """
     cfg = cfg or BusConfig()
     given: dict[str, Any] = dict(cfg.extra)
@@ -95,8 +144,12 @@ def resolve_config(cfg: BusConfig | None = None) -> dict[str, Any]:
         given["interface"] = DEFAULT_INTERFACE
     try:
         resolved = dict(can.util.load_config(config=given))
-    except Exception as exc:  # python-can raises NotImplementedError, ValueError, TypeError, JSON errors, ...
+    except can.CanInterfaceNotImplementedError:  # load_config's only one: a name it does not know
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise UsageError(f"unknown CAN interface {given.get('interface')!r} (python-can's: {known})") from None
+    except Exception as exc:  # python-can raises ValueError, TypeError, JSON errors, ...
         raise BusError(f"cannot open CAN bus ({_describe(given)}): {_one_line(exc)}") from None
+    _check_channel(resolved)
     if resolved.get("channel") is None and resolved.get("interface") == DEFAULT_INTERFACE:
         resolved["channel"] = DEFAULT_CHANNEL
     resolved["receive_own_messages"] = False
@@ -107,23 +160,39 @@ def open_bus(cfg: BusConfig | None = None, *, log_path: Path | None = None) -> P
     """Open a CAN bus and wrap it in a :class:`Port` (optionally logging every frame to ``log_path``).
 
     Raises:
-        BusError: unknown interface, missing channel or device, missing driver or library (vendor DLL, msgpack for
-            ``udp_multicast``, ...), or any other failure of the interface; one line naming interface and channel.
+        UsageError: unknown interface, or a channel the interface cannot take (see :func:`resolve_config`).
+        BusError: missing channel or device, no SocketCAN in the kernel, missing driver or library (vendor DLL,
+            msgpack for ``udp_multicast``, ...), or any other failure of the interface; one line naming interface
+            and channel, and the cause.
         LogFormatError: ``log_path`` has a suffix python-can cannot write, or cannot be created.
     """
     resolved = resolve_config(cfg)
+    failure: BusError | None = None
+    quiet = _NoUnclosedBusWarning()
+    logging.getLogger("can.bus").addFilter(quiet)
     try:
         bus = can.Bus(ignore_config=True, **resolved)
     except Exception as exc:  # vendor back ends raise anything from OSError to NameError when a driver is missing
         hint = ""
         if resolved.get("interface") == "socketcan":
             hint = " (the kernel needs SocketCAN and the interface must exist and be up: see `tvhil vcan up`)"
-        raise BusError(f"cannot open CAN bus ({_describe(resolved)}): {_one_line(exc)}{hint}") from None
+            if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
+                hint = f" (this kernel has no SocketCAN: {NO_KERNEL_CAN_HINT})"
+        failure = BusError(f"cannot open CAN bus ({_describe(resolved)}): {_with_cause(exc)}{hint}")
+    finally:  # leaving the except clause freed the half-made bus (if any); a cycle may still hold it
+        if failure is not None:
+            import gc
+
+            gc.collect()
+        logging.getLogger("can.bus").removeFilter(quiet)
+    if failure is not None:
+        raise failure
     try:
         channel = resolved.get("channel")
+        interface = resolved.get("interface")
         return Port(bus, log_path=log_path, channel=None if channel is None else str(channel),
-                    description=f"{resolved.get('interface')}:{channel}",
-                    drop_echoes=resolved.get("interface") in ECHOING_INTERFACES)
+                    description=f"{interface}:{channel}", drop_echoes=interface in ECHOING_INTERFACES,
+                    time_ordered_log=interface in HOST_CLOCK_INTERFACES)
     except BaseException:
         bus.shutdown()
         raise
@@ -294,15 +363,20 @@ class Port:
         bus: the opened python-can bus (see :func:`open_bus`); the port owns it and shuts it down on close.
         log_path: if given, every frame sent and received is written with ``can.Logger`` (the format follows the
             suffix: ``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...), flushed and closed on
-            :meth:`close`. Frames are logged in the order the port handles them (``send`` / ``recv`` calls); a
-            received frame keeps the interface's receive time stamp, so time stamps in the log can be slightly out
-            of order when frames queued up before ``recv`` was called.
+            :meth:`close`. A received frame keeps the interface's receive time stamp, a sent one the time it was
+            sent. With ``time_ordered_log`` the log is written in time-stamp order: a frame that arrived before
+            this port sent one, but was read after, is written before it (sent frames are held back until a
+            received frame or an empty receive queue shows that nothing older can come, at most
+            :data:`MAX_HELD_FRAMES` of them); without, in the order the port handles them.
         channel: the channel name, recorded with sent frames (received frames carry the interface's).
         description: ``interface:channel``, for messages.
         drop_echoes: the interface hands this bus's own frames back (:data:`ECHOING_INTERFACES`); the port then
             drops, for every frame it sent, the first received frame with the same identifier, format and data.
             That cannot swallow another node's frame as long as each identifier has a single sender (as in any CAN
             design); :func:`open_bus` sets it.
+        time_ordered_log: the interface's receive stamps are this host's wall clock
+            (:data:`HOST_CLOCK_INTERFACES`), so sent and received frames can be put in time order; :func:`open_bus`
+            sets it.
 
     Attributes:
         frames_sent: frames sent, per identifier.
@@ -313,7 +387,7 @@ class Port:
 
     def __init__(
         self, bus: can.BusABC, *, log_path: Path | None = None, channel: str | None = None, description: str = "",
-        drop_echoes: bool = False,
+        drop_echoes: bool = False, time_ordered_log: bool = False,
     ) -> None:
         self._bus = bus
         self.channel = channel
@@ -328,6 +402,8 @@ class Port:
         self._pending: deque[tuple[int, bool, bytes]] = deque()
         self._pending_count: Counter[tuple[int, bool, bytes]] = Counter()
         self._closed = False
+        self._time_ordered = time_ordered_log
+        self._held: deque[can.Message] = deque()  # sent frames not written yet (time_ordered_log)
         # udp_multicast without a log: python-can's per-frame Message objects skipped (same datagrams, see
         # _UdpFastPath); with a log every frame goes through can.Message for the writer anyway
         self._fast = _UdpFastPath.attach(bus, channel) if self._writer is None else None
@@ -348,13 +424,34 @@ class Port:
         else:
             self.frames_received[msg.arbitration_id] += 1
 
-    def _log(self, msg: can.Message) -> None:
-        if self._writer is None:
-            return
+    def _write(self, msg: can.Message) -> None:
+        assert self._writer is not None
         try:
             self._writer.on_message_received(msg)
         except Exception as exc:
             raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+
+    def _log_sent(self, msg: can.Message) -> None:
+        if self._writer is None:
+            return
+        if not self._time_ordered:
+            self._write(msg)
+            return
+        self._held.append(msg)
+        if len(self._held) > MAX_HELD_FRAMES:
+            self._write(self._held.popleft())
+
+    def _write_held(self, up_to_s: float) -> None:
+        """Write the held sent frames stamped at or before ``up_to_s`` (s, ``time.time()``)."""
+        held = self._held
+        while held and held[0].timestamp <= up_to_s:
+            self._write(held.popleft())
+
+    def _log_received(self, msg: can.Message) -> None:
+        if self._writer is None:
+            return
+        self._write_held(msg.timestamp)
+        self._write(msg)
 
     def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> Frame:
         """Send one classical CAN data frame; returns it as sent (time stamp: ``time.time()``, s).
@@ -387,7 +484,7 @@ class Port:
             self._pending_count[key] += 1
             if len(self._pending) > MAX_PENDING_ECHOES:
                 self._forget(self._pending.popleft())
-        self._log(msg)
+        self._log_sent(msg)
         return _to_frame(msg)
 
     def _send_fast(self, fast: _UdpFastPath, arbitration_id: int, data: bytes, is_extended_id: bool) -> Frame:
@@ -471,20 +568,23 @@ class Port:
         fast = self._fast
         if fast is not None:
             return self._recv_fast(fast, timeout_s)
+        called_s = time.time()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             try:
                 msg = self._bus.recv(timeout_s)
             except can.CanError as exc:
                 raise BusError(f"CAN bus {self.description}: receive failed: {_one_line(exc)}") from None
-            if msg is None:
+            if msg is None:  # nothing stamped before the call is still to come
+                if self._held:
+                    self._write_held(called_s)
                 return None
             if not (self._pending_count and not msg.is_error_frame and self._is_echo(msg)):
                 break
             if deadline is not None:  # an echo is not a frame: keep waiting for the rest of the timeout
                 timeout_s = max(0.0, deadline - time.monotonic())
         self._count_received(msg)
-        self._log(msg)
+        self._log_received(msg)
         return _to_frame(msg)
 
     def close(self) -> None:
@@ -494,7 +594,10 @@ class Port:
         self._closed = True
         try:
             if self._writer is not None:
+                self._write_held(math.inf)
                 self._writer.stop()
+        except LogFormatError:
+            raise
         except Exception as exc:
             raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
         finally:

@@ -135,19 +135,58 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the run's counters as JSON")
 
 
-def stop_on_signals() -> threading.Event:
-    """A ``threading.Event`` set by SIGINT or SIGTERM (so loops stop cleanly and flush their logs)."""
+class StopEvent(threading.Event):
+    """Set when a run must stop: by SIGINT or SIGTERM (:attr:`signum` says which, the first one), or with
+    ``--stdin-control`` by a line on stdin or its end (:attr:`stdin_closed` is set at the end)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signum: int | None = None
+        self.stdin_closed = threading.Event()
+
+    @property
+    def signal_name(self) -> str | None:
+        """``"SIGINT"``, ``"SIGTERM"`` or None (not stopped by a signal)."""
+        import signal
+
+        return None if self.signum is None else signal.Signals(self.signum).name
+
+
+def stop_on_signals(stdin: bool = False) -> StopEvent:
+    """A :class:`StopEvent` set by SIGINT or SIGTERM (so loops stop cleanly and flush their logs) and, with
+    ``stdin``, by every line on stdin and its end (a parent process such as ``tvhil demo`` stops the run that way:
+    nothing is lost to a signal that arrives while the child is still starting, and a parent that dies closes the
+    pipe, so the child never outlives it)."""
     import signal
 
-    ev = threading.Event()
+    ev = StopEvent()
 
     def handler(signum: int, _frame: object) -> None:
+        if ev.signum is None:
+            ev.signum = signum
         ev.set()
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+    if stdin:
+        import sys
+
+        def watch() -> None:
+            for _line in sys.stdin:
+                ev.set()
+            ev.stdin_closed.set()
+            ev.set()
+
+        threading.Thread(target=watch, name="tvhil-stdin-control", daemon=True).start()
     return ev
+
+
+def add_stdin_control_option(parser: argparse.ArgumentParser, what: str = "") -> None:
+    """``--stdin-control``: the run stops at a line on stdin or at its end (how ``tvhil demo`` drives its
+    children); ``what`` adds to the help text."""
+    parser.add_argument("--stdin-control", action="store_true",
+                        help="for a parent process: stop at a line on stdin or at its end" + what)
 
 
 def write_json(path: Path | None, data: object) -> None:

@@ -2,7 +2,8 @@
 
 By default both nodes run in this process (two threads) on python-can's ``virtual`` bus, so it works with no
 set-up at all. With ``--interface`` (e.g. ``socketcan --channel vcan0``, or ``udp_multicast``) they run as two OS
-processes, ``tvhil run`` and ``tvhil sim``, that share nothing but the bus.
+processes, ``tvhil run`` and ``tvhil sim``, that share nothing but the bus (see :func:`_run_children` for how they
+are started and stopped). SIGINT or SIGTERM cuts the maneuver short in both modes; everything is still written.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import math
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +25,13 @@ from tvhil.commands.common import (
     close_telemetry,
     fault_plan_from,
     make_controller,
+    StopEvent,
     stop_on_signals,
     vehicle_from,
     write_json,
 )
 from tvhil.commands.sim import add_scenario_options
-from tvhil.errors import BusError, UsageError
+from tvhil.errors import BusError, TvhilError, UsageError
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -46,7 +49,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=run)
 
 
-def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
+def _in_process(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str, Any], dict[str, Any], Any]:
     from sim.link import run_in_process
     from sim.scenario import Scenario
 
@@ -54,7 +57,6 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period,
                                  mu=args.controller_mu)
-    stop = stop_on_signals()
     from tvhil.faults import for_node
 
     plan = fault_plan_from(args)
@@ -78,62 +80,164 @@ def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any
     return vs, link.controller.summary(), car.trace
 
 
-def _two_processes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], Any]:
-    from tvhil.trace import Trace
+#: how long a child may take to stop once told (its stdin closed), s; then it is killed
+STOP_TIMEOUT_S = 20.0
 
-    tmp = Path(tempfile.mkdtemp(prefix="tvhil-demo-"))
-    bus = ["--interface", args.interface] + (["--channel", args.channel] if args.channel else [])
-    bus += ["--bitrate", str(args.bitrate)] if args.bitrate else []
-    mode = ["--lockstep" if args.lockstep else "--realtime", "--period", str(args.period)]
-    exe = [sys.executable, "-m", "tvhil.cli"]
-    vehicle = ["--vehicle", str(args.vehicle)] if args.vehicle else []
-    vehicle += ["--tyre", str(args.tyre)] if args.tyre else []
-    from sim.scenario import Scenario
 
-    Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
-    ctrl_cmd = exe + ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--summary-json", str(tmp / "tvc.json")]
-    if args.controller_mu is not None:
-        ctrl_cmd += ["--controller-mu", str(args.controller_mu)]
-    if args.controller_config:
-        ctrl_cmd += ["--controller-config", str(args.controller_config)]
-    trace = args.out or tmp / "truth.csv"
-    sim_cmd = exe + [
-        "sim", args.maneuver, "--speed", str(args.speed), "--mu", args.mu, "--grade", args.grade, "--wind", args.wind,
-        *bus, *mode, *vehicle, "--sensors", args.sensors, "--summary-json", str(tmp / "vehicle.json"),
-        "--out", str(trace),
-    ]
-    if args.duration is not None:
-        sim_cmd += ["--duration", str(args.duration)]
-    if args.log:
-        sim_cmd += ["--log", str(args.log)]
-    faults = (["--faults", str(args.faults)] if args.faults else []) + [a for f in args.fault or [] for a in ("--fault", f)]
-    faults += ["--fault-seed", str(args.fault_seed)] if args.fault_seed is not None else []
-    sim_cmd += faults
-    ctrl_cmd += faults
-    merge = _rerun_children(args, tmp, sim_cmd, ctrl_cmd)
-    ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def _child_python() -> tuple[list[str], dict[str, str]]:
+    """The command prefix and environment that start a ``tvhil`` child on this very copy of tvhil: ``python -P``,
+    so the current folder cannot shadow it (a folder named ``tvhil`` there: the folder above a clone, an old
+    checkout), and the folder holding this tvhil first on PYTHONPATH unless that is an installed site folder."""
+    import os
+    import site
+
+    import tvhil
+
+    root = Path(tvhil.__file__).resolve().parents[1]
+    env = dict(os.environ)
+    sites = {Path(p).resolve() for p in [*site.getsitepackages(), site.getusersitepackages()]}
+    if root not in sites:
+        env["PYTHONPATH"] = os.pathsep.join([str(root), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    return [sys.executable, "-P", "-m", "tvhil.cli"], env
+
+
+def _end(proc: subprocess.Popen[str]) -> int:
+    """Close the child's stdin (with ``--stdin-control`` it stops), wait for it (killed after
+    :data:`STOP_TIMEOUT_S`); its exit status."""
+    assert proc.stdin is not None
     try:
-        sim = subprocess.run(sim_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc.stdin.close()
+    except OSError:  # it is gone already (broken pipe)
+        pass
+    try:
+        return proc.wait(timeout=STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def _child_error(who: str, rc: int, stderr: Path) -> TvhilError:
+    """The error of a child that failed: its own error line (one ``tvhil: error:`` prefix, added by the CLI) and
+    its exit status (2 for bad input, 3 for a bus, ...)."""
+    import signal
+
+    lines = [ln for ln in stderr.read_text(errors="replace").splitlines() if ln.strip()]
+    errors = [ln.removeprefix("tvhil: error: ") for ln in lines if ln.startswith("tvhil: error: ")]
+    if errors:
+        detail = errors[-1]
+    elif rc < 0:
+        detail = f"killed by {signal.Signals(-rc).name}"
+    else:
+        detail = lines[-1] if lines else f"exit status {rc}"
+    err: TvhilError = (UsageError if rc == 2 else BusError)(f"{who} failed: {detail}")
+    if rc > 0:
+        err.exit_code = rc
+    return err
+
+
+def _run_children(sim_cmd: list[str], ctrl_cmd: list[str], tmp: Path, stop: StopEvent) -> None:
+    """Run the controller and the car (each in its own process group, so a terminal's Ctrl-C reaches only this
+    process) until the car's maneuver ends, then stop them in the order that loses nothing: on a signal the car is
+    told to stop first (a line on its stdin: it ends the maneuver and writes its trace); then the controller's stdin
+    is closed (it sends its last frames, writes its summary, exits), then the car's (its log has those frames, it
+    writes its summary). Both read stdin to its end, so neither outlives this process, even killed.
+
+    Raises:
+        TvhilError: a child failed (the controller's error first when it died on its own).
+    """
+    prefix, env = _child_python()
+
+    def start(cmd: list[str], who: str, stdout: int) -> subprocess.Popen[str]:
+        with open(tmp / f"{who}.err", "wb") as err:
+            return subprocess.Popen(prefix + cmd, stdin=subprocess.PIPE, stdout=stdout, stderr=err, env=env,
+                                    text=True, process_group=0)
+
+    ctrl = start(ctrl_cmd, "tvc", subprocess.DEVNULL)
+    ctrl_quit: int | None = None
+    try:
+        car = start(sim_cmd, "car", subprocess.PIPE)
+    except BaseException:
+        _end(ctrl)
+        raise
+    try:
+        cue = threading.Event()  # the car's results line (its maneuver is over) or the end of its stdout
+
+        def read_cue() -> None:
+            assert car.stdout is not None
+            for _line in car.stdout:
+                cue.set()
+            cue.set()
+
+        threading.Thread(target=read_cue, name="tvhil-demo-car-stdout", daemon=True).start()
+        told = False
+        while not cue.wait(0.05) and ctrl_quit is None:
+            ctrl_quit = ctrl.poll()
+            if stop.is_set() and not told:
+                told = True
+                try:
+                    assert car.stdin is not None
+                    car.stdin.write("stop\n")
+                    car.stdin.flush()
+                except OSError:
+                    pass
     finally:
-        ctrl.terminate()
-        try:
-            _, ctrl_err = ctrl.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            ctrl.kill()
-            _, ctrl_err = ctrl.communicate()
-    if sim.returncode != 0:
-        raise BusError(f"simulated car failed: {sim.stderr.strip().splitlines()[-1] if sim.stderr.strip() else sim.returncode}")
-    if ctrl.returncode not in (0, -15):
-        raise BusError(f"controller failed: {ctrl_err.strip().splitlines()[-1] if ctrl_err.strip() else ctrl.returncode}")
+        ctrl_rc = _end(ctrl)
+        car_rc = _end(car)
+    if ctrl_quit is not None:  # the controller died (or quit) before the car had finished
+        raise _child_error("controller", ctrl_rc, tmp / "tvc.err") if ctrl_rc else \
+            BusError("controller exited before the end of the maneuver")
+    if car_rc:
+        raise _child_error("simulated car", car_rc, tmp / "car.err")
+    if ctrl_rc:
+        raise _child_error("controller", ctrl_rc, tmp / "tvc.err")
+
+
+def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """The car and the controller as ``tvhil sim`` and ``tvhil run`` children over the bus; their files in a
+    temporary folder removed on every way out (success, failure, signal; not SIGKILL of this process)."""
     import json
 
-    vs = json.loads((tmp / "vehicle.json").read_text())
-    cs = json.loads((tmp / "tvc.json").read_text())
-    if merge is not None:
-        from tvhil.telemetry import merge_rrd
+    from sim.scenario import Scenario
+    from tvhil.trace import Trace
+    from tvhil.transport import BusConfig, resolve_config
 
-        merge_rrd(merge[0], merge[1])
-    return vs, cs, Trace.read_csv(trace)
+    resolve_config(BusConfig(args.interface, args.channel, args.bitrate))  # an unknown interface, a bad channel
+    Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    bus = ["--interface", args.interface] + (["--channel", args.channel] if args.channel else [])
+    bus += ["--bitrate", str(args.bitrate)] if args.bitrate else []
+    mode = ["--lockstep" if args.lockstep else "--realtime", "--period", str(args.period), "--stdin-control"]
+    vehicle = ["--vehicle", str(args.vehicle)] if args.vehicle else []
+    vehicle += ["--tyre", str(args.tyre)] if args.tyre else []
+    with tempfile.TemporaryDirectory(prefix="tvhil-demo-") as folder:
+        tmp = Path(folder)
+        ctrl_cmd = ["run", *bus, *mode, *vehicle, "--controller", args.controller, "--summary-json", str(tmp / "tvc.json")]
+        if args.controller_mu is not None:
+            ctrl_cmd += ["--controller-mu", str(args.controller_mu)]
+        if args.controller_config:
+            ctrl_cmd += ["--controller-config", str(args.controller_config)]
+        trace = args.out or tmp / "truth.csv"
+        sim_cmd = [
+            "sim", args.maneuver, "--speed", str(args.speed), "--mu", args.mu, "--grade", args.grade, "--wind", args.wind,
+            *bus, *mode, *vehicle, "--sensors", args.sensors, "--summary-json", str(tmp / "vehicle.json"),
+            "--out", str(trace),
+        ]
+        if args.duration is not None:
+            sim_cmd += ["--duration", str(args.duration)]
+        if args.log:
+            sim_cmd += ["--log", str(args.log)]
+        faults = (["--faults", str(args.faults)] if args.faults else []) + [a for f in args.fault or [] for a in ("--fault", f)]
+        faults += ["--fault-seed", str(args.fault_seed)] if args.fault_seed is not None else []
+        sim_cmd += faults
+        ctrl_cmd += faults
+        merge = _rerun_children(args, tmp, sim_cmd, ctrl_cmd)
+        _run_children(sim_cmd, ctrl_cmd, tmp, stop)
+        vs = json.loads((tmp / "vehicle.json").read_text())
+        cs = json.loads((tmp / "tvc.json").read_text())
+        if merge is not None:
+            from tvhil.telemetry import merge_rrd
+
+            merge_rrd(merge[0], merge[1])
+        return vs, cs, Trace.read_csv(trace)
 
 
 def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctrl_cmd: list[str]
@@ -190,17 +294,20 @@ def _kpi_line(k: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the demo and print the summary."""
+    """Run the demo and print the summary. SIGINT or SIGTERM cuts the maneuver short: everything is still written
+    (no KPIs for a cut-short maneuver) and the exit status is 128 + the signal's number (130, 143)."""
+    stop = stop_on_signals()
     if args.interface in (None, "virtual"):
         where = "both nodes in one process on python-can's virtual bus (no set-up needed; " \
                 "--interface socketcan --channel vcan0 runs two OS processes over vcan)"
-        vs, cs, car = _in_process(args)
+        vs, cs, car = _in_process(args, stop)
     else:
         if args.interface == "socketcan" and not args.channel:
             args.channel = "vcan0"
         where = f"two OS processes over {args.interface}" + (f" channel {args.channel}" if args.channel else "")
-        vs, cs, car = _two_processes(args)
-    kpis = _kpis(args, car)
+        vs, cs, car = _two_processes(args, stop)
+    cut_by, signum = stop.signal_name, stop.signum
+    kpis = None if cut_by else _kpis(args, car)
     from tvhil.linkreport import format_frames_table
 
     mode = "lockstep" if args.lockstep else "real time"
@@ -218,14 +325,20 @@ def run(args: argparse.Namespace) -> int:
           f"controller safe-state entries {cs['degraded_events']}")
     st = cs["step_time"]
     print(f"  controller step time p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
-    print("  KPIs: " + _kpi_line(kpis))
+    if kpis is None:
+        print(f"  KPIs: none, the maneuver was cut short by {cut_by} at {vs.get('sim_time_s', float('nan')):.2f} s")
+    else:
+        print("  KPIs: " + _kpi_line(kpis))
     for who, tel in (("car", vs.get("telemetry")), ("controller", cs.get("telemetry"))):
         if tel:
             print(f"  telemetry ({who}): rerun {tel['target']}, recording {tel['recording_id']}, {tel['rows_sent']} rows "
                   f"sent, {tel['dropped']} dropped" + (" (viewer not reachable)" if tel.get("viewer_reachable") is False else ""))
     if args.rerun.mode == "save" and args.interface not in (None, "virtual"):
         print(f"  recording: {args.rerun.path} (both processes' recordings merged, recording id {args.recording_id})")
-    write_json(args.summary_json, {"vehicle": vs, "controller": cs, "kpis": kpis})
+    write_json(args.summary_json, {"vehicle": vs, "controller": cs, "kpis": kpis, "stopped_by": cut_by})
+    if signum is not None:
+        print(f"tvhil: stopped by {cut_by}", file=sys.stderr)
+        return 128 + signum
     if vs["fallback_events"] and args.lockstep and not (args.faults or args.fault):
         raise UsageError("the inverters fell back during a lockstep run: the controller did not answer")
     return 0

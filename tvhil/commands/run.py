@@ -12,6 +12,7 @@ from tvhil.commands.common import (
     serve_until_stopped,
     add_bus_options,
     add_rerun_options,
+    add_stdin_control_option,
     telemetry_sink_from,
     add_fault_options,
     fault_plan_from,
@@ -35,6 +36,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_vehicle_option(parser)
     add_fault_options(parser)
     add_rerun_options(parser)
+    add_stdin_control_option(parser)
     parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="stop after S seconds of wall time")
     parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
     from tvhil.commands.run_mapped import add_map_options
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     params = vehicle_from(args)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period, mu=args.controller_mu)
     codec = Codec()
-    stop = stop_on_signals()
+    stop = stop_on_signals(stdin=args.stdin_control)
     cfg = NodeConfig(period_s=args.period, lockstep=args.lockstep, recover_after_cycles=args.recover_after)
     from tvhil.faults import for_node
 

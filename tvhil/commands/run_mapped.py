@@ -61,7 +61,7 @@ def run_mapped(args: argparse.Namespace) -> int:
     params = smap.vehicle_params(vehicle_from(args))
     controller = make_controller(args.controller, params, args.controller_config, dt_s=smap.period_s,
                                  mu=args.controller_mu)
-    stop = stop_on_signals()
+    stop = stop_on_signals(stdin=args.stdin_control)
     cfg = NodeConfig(period_s=smap.period_s, lockstep=False, recover_after_cycles=args.recover_after)
     port = open_bus(bus_config_from(args), log_path=args.log)
     sink = telemetry_sink_from(args, wall_time=True)

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tvhil.commands.common import (
     add_bus_options,
     add_rerun_options,
+    add_stdin_control_option,
     close_telemetry,
     telemetry_sink_from,
     add_fault_options,
@@ -18,10 +20,14 @@ from tvhil.commands.common import (
     add_vehicle_option,
     bus_config_from,
     non_negative,
+    StopEvent,
     stop_on_signals,
     vehicle_from,
     write_json,
 )
+
+if TYPE_CHECKING:
+    from tvhil.transport import Port
 
 
 def add_scenario_options(parser: argparse.ArgumentParser) -> None:
@@ -49,7 +55,24 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
     parser.add_argument("--start-timeout", type=non_negative, default=15.0, metavar="S",
                         help="how long to wait for the controller's first answer, s")
+    add_stdin_control_option(parser, "; after the maneuver (its results line printed, --out written) the car keeps "
+                                     "receiving and logging (--log) until stdin ends, so the log gets the "
+                                     "controller's last frames")
     parser.set_defaults(func=run)
+
+
+def _receive_until_stdin_ends(port: Port, stop: StopEvent) -> None:
+    """After the maneuver: keep receiving (each frame logged by the port) until stdin ends or a signal arrives,
+    then take what is still queued. ``tvhil demo`` ends stdin once the controller has exited, so the car's log
+    holds the controller's last frames too (its zero-yaw-moment command on stopping)."""
+    while not stop.stdin_closed.is_set() and stop.signum is None:
+        port.recv(0.05)
+    while port.recv(0.0) is not None:
+        pass
+
+
+def _results_line(summary: dict[str, object]) -> str:
+    return json.dumps({k: summary[k] for k in ("cycles", "misses", "fallback_events", "latency")})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     codec = Codec()
-    stop = stop_on_signals()
+    stop = stop_on_signals(stdin=args.stdin_control)
     from tvhil.faults import for_node
 
     plan = for_node(fault_plan_from(args), "car")
@@ -74,16 +97,22 @@ def run(args: argparse.Namespace) -> int:
     sink = telemetry_sink_from(args, wall_time=not args.lockstep)
     node = VehicleNode(bus, codec, car, clock, lockstep=args.lockstep, start_timeout_s=args.start_timeout, sink=sink)
     try:
-        node.run(stop.is_set)
+        try:
+            node.run(stop.is_set)
+        finally:
+            telemetry = close_telemetry(sink)
+            if args.out is not None:
+                car.trace.write(args.out)
+        if args.stdin_control:
+            print(_results_line(node.summary()), flush=True)  # the parent's cue: the maneuver is over
+            _receive_until_stdin_ends(port, stop)
     finally:
         port.close()
-        telemetry = close_telemetry(sink)
-        if args.out is not None:
-            car.trace.write(args.out)
-    summary = node.summary()
+    summary = node.summary()  # counts every frame in the log, the ones received after the maneuver included
     if telemetry is not None:
         summary["telemetry"] = telemetry
     summary["sim_time_s"] = car.t_s
     write_json(args.summary_json, summary)
-    print(json.dumps({k: summary[k] for k in ("cycles", "misses", "fallback_events", "latency")}))
+    if not args.stdin_control:
+        print(_results_line(summary))
     return 0

@@ -1,7 +1,8 @@
 """``tvhil vcan up|down``: print (or, with ``--run``, run) the commands that create or delete a vcan interface.
 
 A vcan interface needs a Linux kernel with SocketCAN and the ``vcan`` module; without them ``--run`` fails with one
-error line (exit status 3). Without a kernel CAN stack, use ``--interface virtual`` (in-process bus) instead.
+error line (exit status 3) that points to ``tests/vcan/run-in-vm.sh`` (vcan in a throw-away VM). Without a kernel CAN
+stack, use ``--interface virtual`` (in-process bus) instead.
 """
 
 from __future__ import annotations
@@ -64,5 +65,10 @@ def run(args: argparse.Namespace, runner: Runner = _default_runner) -> int:
             raise BusError(f"vcan {args.action}: `{text}` could not run: {exc.strerror or exc}") from None
         if done.returncode != 0:
             detail = " ".join((done.stderr or done.stdout or "").split()) or "no output"
-            raise BusError(f"vcan {args.action}: `{text}` failed (exit {done.returncode}): {detail}")
+            hint = ""
+            if cmd[0] == "modprobe" or cmd[:3] == ["ip", "link", "add"]:  # what fails on a kernel without vcan
+                from tvhil.transport import NO_KERNEL_CAN_HINT
+
+                hint = f" (if this kernel has no vcan: {NO_KERNEL_CAN_HINT})"
+            raise BusError(f"vcan {args.action}: `{text}` failed (exit {done.returncode}): {detail}{hint}")
     return 0
