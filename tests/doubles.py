@@ -24,6 +24,18 @@ class FixedMz:
         pass
 
 
+class CapturePort:
+    """A port double for a controller node: records what the node sends (no receive side)."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.frames_sent: dict[int, int] = {}
+        self.frames_received: dict[int, int] = {}
+
+    def send(self, fid: int, data: bytes, *, is_extended_id: bool = False) -> None:
+        self.sent.append((fid, data))
+
+
 #: controller overrides that switch the online estimates and the stability envelope off: the control law, the
 #: Kalman filter or the MPC's QP alone, with the friction given. For unit tests of a mechanism only; a result made
 #: this way is an oracle result (the README labels its rows so), never the product's.

@@ -149,14 +149,20 @@ def test_babbling_node_is_ignored(params: VehicleParams) -> None:
 
 def test_trigger_lost_inverters_hold_then_fall_back(params: VehicleParams) -> None:
     """The car's VEH_IMU (the cycle trigger) lost for 5 cycles: no answer, the inverters hold 2 cycles and fall
-    back to the equal split at the 3rd; after the fault the first command is INITIAL (the inverters' E2E timed
-    out) and only resynchronises, the next one is applied."""
+    back to the equal split at the 3rd. In lockstep each lost trigger costs the car its 2 s command timeout, so the
+    controller hears no trigger for longer than car_lost_s (3 s) and forgets the car (its next trigger's counter
+    jumped by 6, beyond what E2E can tell, too): after the fault it answers in its safe state, M_z = 0 (the first
+    command is INITIAL at the inverters, whose E2E timed out, and only resynchronises), and is ACTIVE again after
+    10 good cycles, as a real-time controller after 5 missed triggers."""
     run, cy = _run(params, "sensor", _window(FaultKind.DROP, "VEH_IMU", 5))
     fb = _first(np.abs(cy.mz_applied) < 1e-9, after=C0)
     assert fb == C0 + 2
     assert np.all(np.abs(cy.mz_applied[C0:C0 + 2] - MZ) < 1)
     assert run.vehicle.report.fallback_events == 1
-    assert abs(cy.mz_applied[C0 + 5]) < 1e-9 and abs(cy.mz_applied[C0 + 6] - MZ) < 1
+    assert run.controller.report.car_lost_events == 1
+    back = C0 + 5 + RECOVER - 1
+    assert np.all(cy.mode[C0 + 6:back] == Mode.DEGRADED) and np.all(np.abs(cy.mz_applied[C0 + 2:back]) < 1e-9)
+    assert cy.mode[back] == Mode.ACTIVE and abs(cy.mz_applied[back + 1] - MZ) < 1
 
 
 # --------------------------------------------------------------------------- command path: controller -> car

@@ -5,7 +5,10 @@ Validity per message and cycle, as opendbc's ``CANParser`` does it (counter, che
 *fresh* when a frame with a usable E2E status (OK, OK_SOME_LOST, INITIAL) and in-range signals arrived within its
 allowance of cycles (its DBC cycle time over the trigger's, at least 1). Freshness is counted in control cycles,
 not wall time, so a lockstep run is deterministic whatever the machine load. The cycle trigger is ``VEH_IMU``, the
-last frame the car sends each cycle; its alive counter is echoed in the torque command.
+last frame the car sends each cycle; its alive counter is echoed in the torque command. Only a ``VEH_IMU`` with a
+usable E2E status triggers a cycle: OK, OK_SOME_LOST, or INITIAL (a car's first frame, or the first after a loss
+of synchronisation: a new car starts so). One with a wrong CRC, a repeated counter (a copy, a frozen sender) or a
+broken sequence triggers nothing (:class:`~tvhil.controller_node.ControllerNode` counts it).
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ class CarState:
 
     Attributes:
         faults_count: cycles with each fault bit set.
-        last_echo: the alive counter of the last trigger frame (echoed in the command).
+        last_echo: the alive counter of the last trigger (echoed in the command).
         motor_torques_nm: last achieved (RL, RR) wheel torques from VEH_MOTOR_STATUS, or None.
     """
 
@@ -75,8 +78,24 @@ class CarState:
         self.faults_count: Counter[str] = Counter()
         self.frames_by_status: Counter[str] = Counter()
 
+    def reset(self) -> None:
+        """Forget the car: every message missing, no inputs and no motor torques, and every E2E receiver of the codec
+        unsynchronised (the next frame of each message is INITIAL, whatever its counter). The counters are kept."""
+        for slot in self._slot_list:
+            slot.age = 1_000_000
+            slot.bad_e2e = False
+            slot.bad_range = False
+        self._inputs = VehicleInputs(valid=False)
+        self._steer = None
+        self.last_echo = 0
+        self.motor_torques_nm = None
+        self.motor_fallback = False
+        for rx in self.codec.receivers.values():
+            rx.reset()
+
     def on_frame(self, d: DecodedFrame) -> bool:
-        """Take one decoded frame; True when it is the cycle trigger (time to run a control step)."""
+        """Take one decoded frame; True when it is a cycle trigger: a VEH_IMU frame with a usable E2E status (module
+        docstring). Its data may still be out of range (then the cycle runs with INPUT_RANGE)."""
         self.frames_by_status[_STATUS_NAME[d.status]] += 1
         slot = self._slots.get(d.name)
         good = d.status in _USABLE and d.record is not None
@@ -91,7 +110,7 @@ class CarState:
         elif good and isinstance(d.record, MotorStatusFrame):
             self.motor_torques_nm = (d.record.torque_rl_nm, d.record.torque_rr_nm)
             self.motor_fallback = d.record.fallback
-        if d.name == TRIGGER:
+        if good and d.name == TRIGGER:
             self.last_echo = d.counter
             return True
         return False

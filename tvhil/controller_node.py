@@ -4,12 +4,25 @@ Split as opendbc splits a car port: :class:`~tvhil.carstate.CarState` parses and
 the control law (any :class:`~tvhil.control.base.Controller`) computes torques, and this node encodes and sends
 them. It takes its bus port, clock and telemetry sink as arguments and never imports the simulator.
 
-Cycle: each ``VEH_IMU`` frame (the car's last frame of a cycle) triggers one control step whose torque command
-echoes the IMU frame's alive counter. In real time a trigger that does not come within 1.5 periods runs the cycle
-anyway, with the inputs missing. Safe state: inputs missing or invalid for ``degrade_after_cycles`` cycles in a row
--> mode DEGRADED, M_z ramped to zero at ``mz_ramp_nmps`` on top of an equal split of the last known T_sum; the
-controller returns to normal after ``recover_after_cycles`` good cycles in a row (and is reset then). Shorter gaps
-hold the last command.
+Cycle: each valid ``VEH_IMU`` frame (the car's last frame of a cycle) triggers one control step whose torque
+command echoes the IMU frame's alive counter. Valid: its E2E status is OK, OK_SOME_LOST or INITIAL (the first frame
+of a car, see :mod:`tvhil.carstate`); a trigger with a wrong CRC, a repeated counter (a copy) or a broken sequence
+runs no cycle, and neither does, in real time, one received less than half a period after the last cycle's
+trigger (by the frames' receive time stamps, so a backlog of genuine triggers handled at once keeps its spacing):
+at most one cycle per period, whatever extra frames are on the bus. In lockstep the E2E sequence alone decides
+(wall time says nothing there), so lockstep at full speed is never throttled. Every trigger not taken is counted
+per reason (``ignored_triggers``). In real time a trigger that does not come within 1.5 periods runs the cycle
+anyway, with the inputs missing. Safe state: inputs missing or invalid for ``degrade_after_cycles`` cycles in a row -> mode
+DEGRADED, M_z ramped to zero at ``mz_ramp_nmps`` on top of an equal split of the last known T_sum; the controller
+returns to normal after ``recover_after_cycles`` good cycles in a row (and is reset then). Shorter gaps hold the
+last command.
+
+Lost car: no valid trigger for ``car_lost_s`` (real time: by the node's clock; lockstep: by wall time, the only
+clock that moves without the car), or, in lockstep, a trigger whose alive counter jumped by more than the E2E
+receiver accepts (the car restarted, or lost more triggers than the counter can tell). The node then forgets the
+car (:meth:`ControllerNode.lose_car`, counted in ``car_lost_events``): the safe state with M_z = 0 and T_sum = 0,
+the control law reset (filters, integrators, estimators), the E2E receivers unsynchronised. The next car's first
+trigger is INITIAL and meets a reset controller, in the safe state until ``recover_after_cycles`` good cycles.
 """
 
 from __future__ import annotations
@@ -17,13 +30,15 @@ from __future__ import annotations
 from array import array
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from tvhil.carstate import CarState
+from tvhil.carstate import TRIGGER, CarState
 from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
 from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
-from tvhil.control.base import Controller
+from tvhil.control.base import Controller, equal_split
+from tvhil.e2e import E2EStatus
 from tvhil.errors import BusError, TvhilError
 from tvhil.linkreport import node_summary
 from tvhil.params import VehicleParams
@@ -32,6 +47,9 @@ from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, Vehic
 from tvhil.sink import NullSink, TelemetrySink
 from tvhil.stats import percentiles
 from tvhil.transport import PortLike
+
+#: in real time, a valid trigger received less than this many periods after the last cycle's trigger runs no cycle
+MIN_TRIGGER_SPACING = 0.5
 
 
 @dataclass(frozen=True)
@@ -44,7 +62,12 @@ class NodeConfig:
         degrade_after_cycles: consecutive bad input cycles before the safe state.
         recover_after_cycles: consecutive good cycles before leaving the safe state.
         mz_ramp_nmps: rate at which the yaw moment is ramped to zero in the safe state, N m/s.
-        idle_timeout_s: in lockstep, how long to wait for frames before sending a heartbeat status, s.
+        idle_timeout_s: in lockstep, the longest one wait for a frame blocks (the stop request is checked between
+            waits), s.
+        car_lost_s: no valid trigger for this long: the car is lost (module docstring), s. Wall time in lockstep:
+            longer than the car's lockstep command timeout (2 s), which a live car waits out for a lost answer
+            before its next cycle, and shorter than two of them, so a live car is lost by time exactly when its
+            trigger counter jumped beyond the E2E receiver's limit (2 lost triggers or more).
         safety_mz_max_nm: the output safety layer's |M_z| limit, N m (the torque and rate limits are the motors').
         status_every_cycles: send TVC_STATUS every this many cycles; None: its DBC cycle time over ``period_s``
             (at least 1: every cycle at 100 Hz; every 10th at 1 kHz, which keeps a 1 kHz loop's bus load down).
@@ -58,6 +81,7 @@ class NodeConfig:
     recover_after_cycles: int = 10
     mz_ramp_nmps: float = 20000.0
     idle_timeout_s: float = 0.5
+    car_lost_s: float = 3.0
     safety_mz_max_nm: float = 5000.0
     status_every_cycles: int | None = None
     spin_s: float | None = None
@@ -65,11 +89,17 @@ class NodeConfig:
 
 @dataclass
 class ControllerNodeReport:
-    """Counters of one controller run."""
+    """Counters of one controller run.
+
+    ``ignored_triggers``: VEH_IMU frames that ran no cycle, per reason (their E2E status name, or EARLY: within
+    half a period of the last cycle's trigger, real time); ``car_lost_events``: times the car was lost.
+    """
 
     cycles: int = 0
     triggered_cycles: int = 0
     missed_triggers: int = 0
+    ignored_triggers: Counter[str] = field(default_factory=Counter)
+    car_lost_events: int = 0
     degraded_cycles: int = 0
     degraded_events: int = 0
     held_cycles: int = 0
@@ -124,6 +154,12 @@ class ControllerNode:
         self.spin_s = 0.0 if not self.cfg.lockstep else (
             lockstep_spin_s(True) if self.cfg.spin_s is None else self.cfg.spin_s)
         self._spin_until = 0.0
+        # the car: heard since the start or the last loss, and when its last valid trigger came (on _watch: wall
+        # time in lockstep, whose logical clock stands still without triggers; the node's clock in real time)
+        self.has_car = False
+        self._watch: Callable[[], float] = time.perf_counter if self.cfg.lockstep else self.clock.now
+        self._trigger_at = 0.0
+        self._trigger_stamp = 0.0  # receive time stamp of the last cycle's trigger (real time's spacing), s
 
     # ------------------------------------------------------------------------------------------ one cycle
     def cycle(self, echo: int, triggered: bool) -> ControllerOutput:
@@ -252,17 +288,59 @@ class ControllerNode:
         })
 
     # ------------------------------------------------------------------------------------------ main loop
-    def handle_frame(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> bool:
-        """Decode one received frame; runs a cycle when it is the trigger. True if a cycle ran."""
+    def handle_frame(
+        self, arbitration_id: int, data: bytes, is_extended_id: bool = False, stamp_s: float | None = None,
+    ) -> bool:
+        """Decode one received frame; runs a cycle when it is a valid trigger (module docstring). True if a cycle ran.
+
+        ``stamp_s``: the frame's receive time stamp (s, the interface's clock), for the spacing of triggers in real
+        time; None: the node's clock.
+        """
         d = self.codec.decode(arbitration_id, data, self.clock.now(), is_extended_id=is_extended_id)
         if d is None:
             return False
-        if self.carstate.on_frame(d):
-            self.cycle(self.carstate.last_echo, triggered=True)
-            if isinstance(self.clock, LogicalClock):
-                self.clock.advance(self.cfg.period_s)
-            return True
-        return False
+        if not self.carstate.on_frame(d):
+            if d.name == TRIGGER:
+                self.report.ignored_triggers[d.status.name] += 1
+                if self.cfg.lockstep and d.status is E2EStatus.WRONG_SEQUENCE and self.has_car:
+                    self.lose_car()
+            return False
+        now = self._watch()
+        stamp = now if stamp_s is None else stamp_s
+        early = stamp - self._trigger_stamp < MIN_TRIGGER_SPACING * self.cfg.period_s
+        if not self.cfg.lockstep and self.has_car and early:
+            self.report.ignored_triggers["EARLY"] += 1
+            return False
+        self.has_car = True
+        self._trigger_at = now
+        self._trigger_stamp = stamp
+        self.cycle(self.carstate.last_echo, triggered=True)
+        if isinstance(self.clock, LogicalClock):
+            self.clock.advance(self.cfg.period_s)
+        return True
+
+    def lose_car(self) -> None:
+        """Forget the car (module docstring): safe state with M_z = 0 and T_sum = 0 (the lost car's driver request is
+        no request for the next car), the control law and the output safety's previous command reset, every message
+        missing and every E2E receiver unsynchronised. Counted in ``car_lost_events``."""
+        rep = self.report
+        rep.car_lost_events += 1
+        self.has_car = False
+        if not self.degraded:
+            self.degraded = True
+            rep.degraded_events += 1
+        self._good = 0
+        self._bad = 0
+        self.controller.reset()
+        self.carstate.reset()
+        self._last_tsum = 0.0
+        self._last_cmd = equal_split(0.0, self.params)
+        self._sent = None
+        self._last_status = ControllerStatus(mode=Mode.DEGRADED)
+
+    def _car_lost(self) -> bool:
+        """No valid trigger for ``car_lost_s`` since the last one (False when there is no car to lose)."""
+        return self.has_car and self._watch() - self._trigger_at > self.cfg.car_lost_s
 
     def run(
         self, should_stop: Callable[[], bool], max_cycles: int | None = None, final_command: bool = True
@@ -277,8 +355,12 @@ class ControllerNode:
         heap.__enter__()
         try:
             while not should_stop() and (max_cycles is None or self.report.cycles < max_cycles):
+                if self._car_lost():
+                    self.lose_car()
                 if cfg.lockstep:
                     timeout = cfg.idle_timeout_s
+                    if self.has_car:  # wake up when the car would be lost
+                        timeout = min(timeout, max(0.0, self._trigger_at + cfg.car_lost_s - self._watch()) + 1e-3)
                 else:
                     timeout = max(0.0, deadline - self.clock.now())
                 try:
@@ -301,7 +383,7 @@ class ControllerNode:
                         self.cycle(self.carstate.last_echo, triggered=False)
                         deadline += cfg.period_s
                     continue
-                if self.handle_frame(frame.arbitration_id, frame.data, frame.is_extended_id):
+                if self.handle_frame(frame.arbitration_id, frame.data, frame.is_extended_id, frame.timestamp_s):
                     deadline = self.clock.now() + miss_after
         finally:
             self.report.run_wall_s = time.perf_counter() - w0
@@ -317,6 +399,7 @@ class ControllerNode:
         return node_summary(
             self.codec, self.port.frames_sent, self.port.frames_received,
             cycles=rep.cycles, triggered_cycles=rep.triggered_cycles, missed_triggers=rep.missed_triggers,
+            ignored_triggers=dict(rep.ignored_triggers), car_lost_events=rep.car_lost_events,
             held_cycles=rep.held_cycles, degraded_cycles=rep.degraded_cycles, degraded_events=rep.degraded_events,
             safety_clips=dict(self.safety.by_kind), bus_errors=rep.bus_errors,
             input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
