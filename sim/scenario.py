@@ -14,6 +14,7 @@ from tvhil.params import VehicleParams
 
 if TYPE_CHECKING:  # parsing a scenario does not load the plant
     from sim.vehicle import SimulatedVehicle
+    from tvhil.trace import Trace
 
 
 @dataclass
@@ -63,13 +64,14 @@ class Scenario:
             man.duration_s = duration_s
         return cls(params, man, speed, road, grade, wind)
 
-    def vehicle(self, control_dt_s: float = 0.01, plant_dt_s: float = 0.001, record_every: int = 1) -> SimulatedVehicle:
-        """A fresh simulated car for this scenario."""
+    def vehicle(self, control_dt_s: float = 0.01, plant_dt_s: float = 0.001, record_every: int = 1,
+                trace: Trace | None = None) -> SimulatedVehicle:
+        """A fresh simulated car for this scenario (``trace``: see :class:`~sim.vehicle.SimulatedVehicle`)."""
         from sim.vehicle import SimulatedVehicle
 
         return SimulatedVehicle(
             self.params, self.maneuver, self.speed_mps, self.mu, self.grade, self.wind, plant_dt_s, control_dt_s,
-            record_every,
+            record_every, trace=trace,
         )
 
     @property

@@ -9,6 +9,7 @@ sensors' errors) and :meth:`SimulatedVehicle.advance` applies a torque command f
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from sim.sensors import SensorModel
 from tvhil.params import VehicleParams
 from tvhil.sensor_params import SensorParams
 from tvhil.signals import ControllerStatus, VehicleInputs
-from tvhil.trace import Trace
+from tvhil.trace import Trace, open_row_writer
 
 WHEELS = ("fl", "fr", "rl", "rr")
 
@@ -37,6 +38,16 @@ CONTROL_COLUMNS = [
     "mz_achieved_nm", "t_rl_min_nm", "t_rl_max_nm", "t_rr_min_nm", "t_rr_max_nm", "solver_status",
     "solver_iterations", "solve_time_s", "fallback_count", "mu_est",
 ]
+#: the columns of a car's trace: truth, then what the controller reported
+TRACE_COLUMNS = TRUTH_COLUMNS + CONTROL_COLUMNS
+#: rows a long-running car holds in memory (:func:`live_trace`): one 10 ms control period at the 1 kHz default
+LIVE_TRACE_ROWS = 10
+
+
+def live_trace(out: Path | None) -> Trace:
+    """The trace of a car that may run for hours (``tvhil sim``): the newest :data:`LIVE_TRACE_ROWS` rows in memory
+    (what the live telemetry reads), every row streamed to ``out`` (``.csv`` or ``.parquet``) when given."""
+    return Trace(TRACE_COLUMNS, keep=LIVE_TRACE_ROWS, out=None if out is None else open_row_writer(out, TRACE_COLUMNS))
 
 
 def _status_row(s: ControllerStatus) -> tuple[float, ...]:
@@ -50,7 +61,9 @@ def _status_row(s: ControllerStatus) -> tuple[float, ...]:
 class SimulatedVehicle:
     """One simulated run: ``plant_dt_s`` integration step, ``control_dt_s`` sensor/command period (a multiple); the
     car's sensors are the vehicle's ``sensors`` (none: ideal), their noise seeded by ``sensor_seed`` (default: the
-    ``[sensors] seed``)."""
+    ``[sensors] seed``). Every ``record_every``-th plant step becomes a row of ``trace`` (:data:`TRACE_COLUMNS`;
+    default: a trace that holds every row, for batch runs; a long-running node passes one that keeps a bounded
+    ring and streams its rows to a file)."""
 
     def __init__(
         self,
@@ -64,6 +77,7 @@ class SimulatedVehicle:
         control_dt_s: float = 0.01,
         record_every: int = 1,
         sensor_seed: int | None = None,
+        trace: Trace | None = None,
     ) -> None:
         ratio = control_dt_s / plant_dt_s
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
@@ -92,7 +106,9 @@ class SimulatedVehicle:
         )
         sp = params.sensors or SensorParams.ideal()
         self.sensors = SensorModel(sp, sp.seed if sensor_seed is None else sensor_seed, control_dt_s)
-        self.trace = Trace(TRUTH_COLUMNS + CONTROL_COLUMNS)
+        if trace is not None and trace.columns != TRACE_COLUMNS:
+            raise ValueError("the car's trace must have the columns TRACE_COLUMNS")
+        self.trace = trace if trace is not None else Trace(TRACE_COLUMNS)
         self.torque_sum_nm = 0.0
         self.brakes_nm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self.t_cmd = (0.0, 0.0)

@@ -15,8 +15,9 @@ Entity layout (what :func:`tvhil.telemetry.default_blueprint` shows), SI units i
   cycles): the car's side of the bus.
 
 Live, :class:`VehicleTelemetry` is called once per cycle by the vehicle node (it reads the trace's newest row, so
-the values are exactly the trace's). In batch, :func:`log_trace` sends a finished trace as whole columns, with the
-controller's signals from the trace's control columns under ``tvc/`` (the names the controller node logs live).
+the values are exactly the trace's, whether the trace holds every row or only a ring of the newest). In batch,
+:func:`log_trace` sends a finished trace as whole columns, with the controller's signals from the trace's control
+columns under ``tvc/`` (the names the controller node logs live).
 """
 
 from __future__ import annotations
@@ -157,11 +158,11 @@ class VehicleTelemetry:
         if rep.cycles % self.can_every == 0:
             self._log_can(node, t_cycle)
         # ---- truth: the trace's newest row (the end of this cycle)
-        rows = self.car.trace.rows
-        if len(rows) == self._rows_seen:
+        trace = self.car.trace
+        if trace.count == self._rows_seen:
             return
-        self._rows_seen = len(rows)
-        row = rows[-1]
+        self._rows_seen = trace.count
+        row = trace.rows[-1]
         t = row[0]
         for entity, cols in TRUTH_GROUPS:
             sink.scalars(entity, t, {name: row[i] for name, i in cols})

@@ -18,6 +18,7 @@ def test_timer_wakeup_reports_lateness_percentiles_in_order() -> None:
     # a sleep never returns early, and the percentiles are ordered
     assert 0.0 <= r["p50_us"] <= r["p99_us"] <= r["p999_us"] <= r["max_us"]
     assert r["over_5ms"] <= r["over_1ms"] <= r["over_0_5ms"] <= 50
+    assert r["over_period"] == r["over_1ms"]  # later than one 1 ms period: the floor under a 1 kHz loop's misses
 
 
 def test_steal_share_is_a_percentage_of_cpu_time() -> None:

@@ -1,5 +1,6 @@
 """Nothing is lost on SIGINT or SIGTERM mid-run (real processes): both CAN logs are flushed and closed with exactly
-the frames each node sent and received, the car's trace CSV is written, and both exit 0."""
+the frames each node sent and received, the car's trace CSV is complete (streamed while it ran: rows were already in
+the file before the signal), and both exit 0."""
 
 from __future__ import annotations
 
@@ -29,3 +30,5 @@ def test_signal_mid_run_flushes_everything(tmp_path: Path, sig: str) -> None:
     tr = Trace.read_csv(tmp_path / "car.csv")
     assert len(tr) == 10 * car["cycles"]
     assert tr["t_s"][-1] < 4.9  # stopped mid-maneuver (5 s)
+    streamed = json.loads((tmp_path / "streamed.json").read_text())["rows_before_signal"]
+    assert 0 < streamed <= len(tr)  # rows reached the file as the car ran, not only at its end

@@ -67,7 +67,9 @@ class StealMeter:
 
 def timer_wakeup(n: int, period_s: float) -> dict[str, float]:
     """Sleep to ``n`` absolute deadlines ``period_s`` apart and measure how late each wake-up is, microseconds:
-    p50, p99, p99.9, max, and how many are later than 0.5 / 1 / 5 ms. Nothing else runs in this process."""
+    p50, p99, p99.9, max, and how many are later than 0.5 / 1 / 5 ms and than one period (``over_period``: the
+    misses a loop of this period would have on this machine if its own work took no time). Nothing else runs in
+    this process."""
     late: list[float] = []
     t_next = time.perf_counter()
     for _ in range(n):
@@ -86,7 +88,7 @@ def timer_wakeup(n: int, period_s: float) -> dict[str, float]:
     return {
         "p50_us": pct(0.5), "p99_us": pct(0.99), "p999_us": pct(0.999), "max_us": late[-1] * 1e6, "n": float(n),
         "over_0_5ms": float(sum(x > 0.5e-3 for x in late)), "over_1ms": float(sum(x > 1e-3 for x in late)),
-        "over_5ms": float(sum(x > 5e-3 for x in late)),
+        "over_5ms": float(sum(x > 5e-3 for x in late)), "over_period": float(sum(x > period_s for x in late)),
     }
 
 

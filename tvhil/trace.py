@@ -1,10 +1,18 @@
-"""Column-wise time series: append rows cheaply, export numpy arrays and CSV (or Parquet when pyarrow exists)."""
+"""Column-wise time series: append rows cheaply, export numpy arrays, and write them as CSV (or Parquet when pyarrow
+exists), either all at once at the end of a batch run or streamed row by row while a long run goes.
+
+A batch run keeps every row in memory (:class:`Trace` with ``keep=None``). A long-running node keeps a bounded ring
+of the newest rows (``keep=N``) and streams every row to a :class:`RowWriter` (``out=``), so its memory stays flat
+however long it runs; the streamed file is byte for byte what :meth:`Trace.write` writes of the same rows.
+"""
 
 from __future__ import annotations
 
 import csv
+import time
+from collections import deque
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Callable, Protocol, Sequence, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,21 +20,190 @@ from numpy.typing import NDArray
 from tvhil.errors import UsageError
 
 
-class Trace:
-    """A table with fixed columns, filled row by row (rows are tuples in column order)."""
+class RowWriter(Protocol):
+    """Where a trace's rows go as they are appended (:func:`open_row_writer`)."""
 
-    def __init__(self, columns: Sequence[str]) -> None:
+    def write(self, row: Sequence[float]) -> None:
+        """One row, in the writer's column order."""
+
+    def close(self) -> None:
+        """Write out what is pending and close the file (idempotent)."""
+
+
+class _LineSink:
+    """The file-like object the csv module formats into: ``write(line)`` calls ``collect(line)``."""
+
+    __slots__ = ("write",)
+
+    def __init__(self, collect: Callable[[str], None]) -> None:
+        self.write = collect
+
+
+class CsvRowWriter:
+    """CSV with a header row, floats in repr precision (``str(float)``: lossless), rows streamed as they come.
+
+    The header goes out at once. Rows collect in memory until ``flush_bytes`` of text are pending or ``flush_s``
+    seconds of wall time have passed since the last flush (checked on each row), then go to the file in one write
+    and are flushed to the operating system, so the file only ever holds whole rows (but for a kill in the middle of
+    that write) and what it holds is at most about a second old. :meth:`close` writes the rest.
+    """
+
+    def __init__(self, path: Path, columns: Sequence[str], *, flush_bytes: int = 1 << 16, flush_s: float = 1.0) -> None:
+        self.path = path
+        self.rows = 0
+        self._pending: list[str] = []
+        self._pending_bytes = 0
+        self._flush_bytes = flush_bytes
+        self._flush_s = flush_s
+        self._fh: TextIO | None = None
+        self._t_flush = time.monotonic()
+        try:
+            self._fh = open(path, "w", newline="")
+        except OSError as exc:
+            raise UsageError(f"{path}: cannot write: {exc.strerror}") from None
+        self._w = csv.writer(_LineSink(self._collect))  # formats each row into one whole line
+        self._w.writerow(columns)
+        self.flush()
+
+    def _collect(self, line: str) -> None:
+        self._pending.append(line)
+        self._pending_bytes += len(line)
+
+    def write(self, row: Sequence[float]) -> None:
+        """Format one row; flush when enough is pending or a second has passed."""
+        self._w.writerow(row)
+        self.rows += 1
+        if self._pending_bytes >= self._flush_bytes or time.monotonic() - self._t_flush >= self._flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the pending rows and flush them to the operating system."""
+        fh = self._fh
+        if fh is None:
+            return
+        try:
+            fh.write("".join(self._pending))
+            fh.flush()
+        except OSError as exc:
+            raise UsageError(f"{self.path}: cannot write: {exc.strerror}") from None
+        self._pending.clear()
+        self._pending_bytes = 0
+        self._t_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Write the rest and close the file."""
+        fh = self._fh
+        if fh is None:
+            return
+        try:
+            self.flush()
+        finally:
+            self._fh = None
+            fh.close()
+
+
+class ParquetRowWriter:
+    """Parquet (needs pyarrow), one row group per ``group_rows`` rows: rows fill a fixed numpy buffer
+    (``group_rows`` x columns float64: 5.6 MB for the car's 70 columns) that is written out when full and on
+    :meth:`close`. The file is readable once closed (Parquet's footer comes last)."""
+
+    def __init__(self, path: Path, columns: Sequence[str], *, group_rows: int = 10_000) -> None:
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise UsageError(f"{path}: Parquet output needs pyarrow (pip install 'tvhil[parquet]')") from None
+        self.path = path
+        self.rows = 0
+        self.columns = list(columns)
+        self._pa = pa
+        self._schema = pa.schema([(c, pa.float64()) for c in self.columns])
+        self._buf = np.empty((group_rows, len(self.columns)), dtype=np.float64)
+        self._n = 0
+        try:
+            self._pq: Any = pq.ParquetWriter(str(path), self._schema)
+        except OSError as exc:
+            raise UsageError(f"{path}: cannot write: {exc}") from None
+
+    def write(self, row: Sequence[float]) -> None:
+        """Buffer one row; write a row group when the buffer is full."""
+        self._buf[self._n] = row
+        self._n += 1
+        self.rows += 1
+        if self._n == len(self._buf):
+            self._write_group()
+
+    def _write_group(self) -> None:
+        if self._n == 0:
+            return
+        block = self._buf[: self._n]
+        table = self._pa.Table.from_arrays([block[:, i].copy() for i in range(block.shape[1])], schema=self._schema)
+        try:
+            self._pq.write_table(table)
+        except OSError as exc:
+            raise UsageError(f"{self.path}: cannot write: {exc}") from None
+        self._n = 0
+
+    def close(self) -> None:
+        """Write the last row group and the footer."""
+        if self._pq is None:
+            return
+        try:
+            self._write_group()
+        finally:
+            self._pq.close()
+            self._pq = None
+
+
+def open_row_writer(path: Path, columns: Sequence[str]) -> CsvRowWriter | ParquetRowWriter:
+    """A streaming writer for ``path`` by its suffix: ``.csv`` or ``.parquet`` (one error line otherwise)."""
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return CsvRowWriter(path, columns)
+    if suffix == ".parquet":
+        return ParquetRowWriter(path, columns)
+    raise UsageError(f"{path}: unknown output format {suffix!r} (use .csv or .parquet)")
+
+
+class Trace:
+    """A table with fixed columns, filled row by row (rows are tuples in column order).
+
+    ``keep``: hold only the newest ``keep`` rows (a ring; None: every row). ``out``: also hand every row to this
+    writer as it is appended (:meth:`close` closes it). :attr:`count` is the number of rows appended in all,
+    ``len()`` the number held.
+    """
+
+    def __init__(self, columns: Sequence[str], *, keep: int | None = None, out: RowWriter | None = None) -> None:
         self.columns = list(columns)
         self._index = {c: i for i, c in enumerate(self.columns)}
         if len(self._index) != len(self.columns):
             raise ValueError("duplicate column names")
-        self.rows: list[tuple[float, ...]] = []
+        if keep is not None and keep < 1:
+            raise ValueError("keep must be >= 1 row")
+        self.keep = keep
+        self.rows: list[tuple[float, ...]] | deque[tuple[float, ...]] = [] if keep is None else deque(maxlen=keep)
+        self.count = 0
+        self.out = out
         self._arrays: dict[str, NDArray[np.float64]] | None = None
 
     def append(self, row: tuple[float, ...]) -> None:
         """Add one row (same order as ``columns``)."""
         self.rows.append(row)
+        self.count += 1
         self._arrays = None
+        if self.out is not None:
+            self.out.write(row)
+
+    @property
+    def latest(self) -> tuple[float, ...] | None:
+        """The newest row (None before the first)."""
+        return self.rows[-1] if self.rows else None
+
+    def close(self) -> None:
+        """Close the streaming writer (if any): everything appended is then in its file."""
+        out, self.out = self.out, None
+        if out is not None:
+            out.close()
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -42,7 +219,8 @@ class Trace:
 
     @classmethod
     def read_csv(cls, path: Path) -> "Trace":
-        """A trace written by :meth:`write` as CSV (floats round-trip exactly)."""
+        """A trace written by :meth:`write` (or streamed by :class:`CsvRowWriter`) as CSV (floats round-trip
+        exactly)."""
         try:
             with open(path, newline="") as fh:
                 reader = csv.reader(fh)
@@ -54,28 +232,10 @@ class Trace:
         return tr
 
     def write(self, path: Path) -> None:
-        """Write as CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow)."""
-        suffix = path.suffix.lower()
-        if suffix == ".csv":
-            write_csv(path, self.columns, self.rows)
-        elif suffix == ".parquet":
-            try:
-                import pyarrow as pa
-                import pyarrow.parquet as pq
-            except ImportError:
-                raise UsageError(f"{path}: Parquet output needs pyarrow (pip install 'tvhil[parquet]')") from None
-            table = pa.table({c: self[c] for c in self.columns})
-            pq.write_table(table, path)
-        else:
-            raise UsageError(f"{path}: unknown output format {suffix!r} (use .csv or .parquet)")
-
-
-def write_csv(path: Path, columns: Sequence[str], rows: Iterable[Sequence[float]]) -> None:
-    """CSV with a header row; floats in repr precision (lossless)."""
-    try:
-        with open(path, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(columns)
-            w.writerows(rows)
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot write: {exc.strerror}") from None
+        """Write the rows held as CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow)."""
+        w = open_row_writer(path, self.columns)
+        try:
+            for row in self.rows:
+                w.write(row)
+        finally:
+            w.close()

@@ -1,6 +1,7 @@
 """Run inside a private network namespace: car and controller as real processes (udp_multicast, real time), each
 writing a CAN log; SIGTERM (or SIGINT) both mid-run and record what each reported (argv[1] = out dir,
-argv[2] = signal name)."""
+argv[2] = signal name), and how many whole rows the car's --out CSV already held just before the signal (it streams
+them as it runs; -1: no file yet)."""
 
 from __future__ import annotations
 
@@ -21,8 +22,11 @@ car = subprocess.Popen(tvhil + ["sim", "sine-with-dwell", *bus, "--log", str(out
                                 "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
                        stderr=open(out / "car.err", "wb"), stdout=subprocess.DEVNULL)
 time.sleep(4.0)
+csv = out / "car.csv"
+streamed = csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
 car.send_signal(sig)
 car.wait(timeout=30)
 tvc.send_signal(sig)
 tvc.wait(timeout=30)
 json.dump({"car": car.returncode, "tvc": tvc.returncode}, open(out / "rc.json", "w"))
+json.dump({"rows_before_signal": streamed}, open(out / "streamed.json", "w"))

@@ -1,14 +1,23 @@
-"""Soak: real-time 100 Hz operation of the car and the controller as two processes over udp_multicast inside a
-private network namespace, for 10 minutes by default. Not part of the default test run.
+"""Soak: the car and the controller as two processes at their defaults (``tvhil sim`` recording every plant step,
+``tvhil run``), real time at 100 Hz over udp_multicast inside a private network namespace, for an hour by default.
+Not part of the default test run.
 
-    sudo python tests/soak/soak.py [--minutes 10] [--out DIR]
+    sudo python tests/soak/soak.py [--minutes 60] [--fifo] [--trace] [--out DIR]
 
-Prints deadline misses (commands later than one period), round-trip latency percentiles and the memory growth
-(VmRSS after the first 10 s to the end) of both processes; exits 1 when a target is missed (no miss, growth < 10 MB).
-Beside them, what the machine allowed: the CPU time the hypervisor stole during the run (``/proc/stat``, sampled
-every second; how many misses fell within a second of a second with more than 10 % stolen) and, before the run,
-how late a bare process wakes from a 10 ms periodic sleep under the same policy (:mod:`tvhil.machine_probe`).
-``--fifo`` runs both nodes under SCHED_FIFO (``chrt -f 20``), as a HIL bench on a shared machine would.
+For the whole run a third, bare process sleeps to the same 10 ms deadlines under the same scheduling policy
+(:func:`tvhil.machine_probe.timer_wakeup`): its wake-ups later than one period are the misses the machine itself
+imposes on any loop of that period. Reported (and written to DIR/soak.json):
+
+- memory: VmRSS of both processes sampled every 5 s; growth from the end of the first minute to the end, and to the
+  highest sample after it;
+- ``loop_misses_over_floor``: the car's deadline misses (commands later than one period) minus the bare process's
+  late wake-ups scaled to the car's number of periods;
+- round-trip latency percentiles, and the CPU time the hypervisor stole (``/proc/stat``, every second) against the
+  times of the miss streaks.
+
+Exits 0 when both processes grew by less than 10 MB (highest sample) and ``loop_misses_over_floor <= 0``, 1 otherwise.
+``--fifo`` runs all three under SCHED_FIFO (``chrt -f 20``). ``--trace`` also streams the car's trace to
+DIR/car.csv (``tvhil sim --out``: about 1 kB a row, 3.5 GB an hour at the default 1 kHz recording).
 """
 
 from __future__ import annotations
@@ -22,109 +31,153 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-from tvhil.machine_probe import cpu_times, timer_wakeup  # noqa: E402  (the repository's own, run as a script)
+from tvhil.machine_probe import cpu_times  # noqa: E402  (the repository's own, run as a script)
+
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
+PERIOD_S = 0.01
+#: memory growth is measured from this long after the start (imports, arming, first allocations done), s
+SETTLE_S = 60.0
+SAMPLE_S = 5.0
+MAX_GROWTH_MB = 10.0
 
 
 def rss_kb(pid: int) -> int:
-    """Resident set size of ``pid``, kB."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
+    """Resident set size of ``pid``, kB (0 once it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
     return 0
 
 
-def inside(minutes: float, out: Path, fifo: bool) -> int:
-    """The soak itself (runs inside the namespace; under SCHED_FIFO with ``fifo``, which the nodes inherit)."""
-    wake = timer_wakeup(3000, 0.01)  # 30 s: the machine's floor under this policy
+def misses_over_floor(misses: int, cycles: int, bare_late: float, bare_n: float) -> float:
+    """The loop's misses minus the bare process's late wake-ups, normalised to the loop's number of periods."""
+    return misses - bare_late * cycles / max(bare_n, 1.0)
+
+
+def inside(minutes: float, out: Path, fifo: bool, trace: bool) -> int:
+    """The soak itself (runs inside the namespace; under SCHED_FIFO with ``fifo``, which the children inherit)."""
     bus = ["--interface", "udp_multicast", "--channel", "239.74.0.20", "--realtime"]
     exe = [sys.executable, "-m", "tvhil.cli"]
+    n_periods = int(round(minutes * 60 / PERIOD_S))
     tvc = subprocess.Popen(exe + ["run", *bus, "--summary-json", str(out / "tvc.json")], stdout=subprocess.DEVNULL)
-    car = subprocess.Popen(exe + ["sim", "double-lane-change", "--duration", str(minutes * 60), "--record-every", "1000",
-                                  *bus, "--summary-json", str(out / "car.json")], stdout=subprocess.DEVNULL)
+    car = subprocess.Popen(exe + ["sim", "double-lane-change", "--duration", str(minutes * 60), *bus,
+                                  "--summary-json", str(out / "car.json"),
+                                  *(["--out", str(out / "car.csv")] if trace else [])], stdout=subprocess.DEVNULL)
+    bare = subprocess.Popen([sys.executable, "-m", "tvhil.machine_probe", "wakeup", str(n_periods), str(PERIOD_S)],
+                            stdout=subprocess.PIPE, text=True)
+    t_launch = time.monotonic()
+    try:
+        return _watch(minutes, out, fifo, trace, tvc, car, bare, t_launch)
+    finally:
+        for p in (car, tvc, bare):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.Popen[bytes],
+           car: subprocess.Popen[bytes], bare: subprocess.Popen[str], t_launch: float) -> int:
     steal_s: list[tuple[float, float]] = []  # (monotonic time, % stolen in the second before it)
     last = cpu_times()
-
-    def sample_steal() -> None:
-        nonlocal last
-        now = cpu_times()
-        if now is not None and last is not None and now[0] > last[0]:
-            steal_s.append((time.monotonic(), 100.0 * (now[1] - last[1]) / (now[0] - last[0])))
-        last = now
-
-    for _ in range(10):
-        time.sleep(1.0)
-        sample_steal()
-    rss0 = {"car": rss_kb(car.pid), "tvc": rss_kb(tvc.pid)}
-    samples = []
-    k = 0
+    samples: list[dict[str, float]] = []
+    next_sample = t_launch + SAMPLE_S
     while car.poll() is None:
         time.sleep(1.0)
-        sample_steal()
-        k += 1
-        if k % 5 == 0 and car.poll() is None:
-            samples.append({"t": time.monotonic(), "car": rss_kb(car.pid), "tvc": rss_kb(tvc.pid)})
+        now_ct = cpu_times()
+        if now_ct is not None and last is not None and now_ct[0] > last[0]:
+            steal_s.append((time.monotonic(), 100.0 * (now_ct[1] - last[1]) / (now_ct[0] - last[0])))
+        last = now_ct
+        if time.monotonic() >= next_sample and car.poll() is None:
+            next_sample += SAMPLE_S
+            samples.append({"t_s": time.monotonic() - t_launch, "car": rss_kb(car.pid), "tvc": rss_kb(tvc.pid)})
     t_car_end = time.monotonic()
-    rss1 = samples[-1] if samples else rss0
     tvc.send_signal(signal.SIGTERM)
     tvc.wait(timeout=30)
+    bare_out, _ = bare.communicate(timeout=120)
+    wake = json.loads(bare_out)
     c = json.loads((out / "car.json").read_text())
     t = json.loads((out / "tvc.json").read_text())
-    growth = {k: (rss1[k] - rss0[k]) / 1024 for k in ("car", "tvc")}
+    after = [s for s in samples if s["t_s"] >= SETTLE_S]
+    if len(after) < 2:
+        print(f"soak: the run ended {t_car_end - t_launch:.0f} s after the start: too short to measure memory growth "
+              f"after the first {SETTLE_S:.0f} s", file=sys.stderr)
+        return 2
+    base, end = after[0], after[-1]
+    growth = {k: (end[k] - base[k]) / 1024 for k in ("car", "tvc")}
+    peak_growth = {k: (max(s[k] for s in after) - base[k]) / 1024 for k in ("car", "tvc")}
+    over_floor = misses_over_floor(int(c["misses"]), int(c["cycles"]), wake["over_period"], wake["n"])
     lat = c["latency"]
     # misses against stolen CPU: cycle k of the car ran at about t_end - run_wall_s + k * period (within ~1 s)
     t_start = t_car_end - float(c["run_wall_s"])
-    stolen_seconds = [t for t, pct in steal_s if pct > 10.0]
+    stolen_seconds = [ts for ts, pct in steal_s if pct > 10.0]
     miss_times = [t_start + k * float(c["period_s"]) for k in c.get("missing_starts", [])]
     near = sum(1 for tm in miss_times if any(abs(tm - ts) <= 1.5 for ts in stolen_seconds))
-    steal_pcts = [pct for t, pct in steal_s if t >= t_start]
-    # what "near" would be by chance: the share of the run within 1.5 s of such a second (checked every 0.1 s)
-    grid = [t_start + 0.1 * i for i in range(int(float(c["run_wall_s"]) * 10))]
-    coverage = sum(1 for tg in grid if any(abs(tg - ts) <= 1.5 for ts in stolen_seconds)) / max(len(grid), 1)
-    result = {
-        "minutes": minutes, "cycles": c["cycles"], "deadline_misses": c["misses"], "fallback_events": c["fallback_events"],
-        "latency_us": lat, "controller_step_us": t["step_time"], "rss_growth_mb": growth, "rss_start_mb": {k: v / 1024 for k, v in rss0.items()},
-        "fifo": fifo, "timer_wakeup_10ms": wake, "cpu_steal_pct_mean": sum(steal_pcts) / max(len(steal_pcts), 1),
+    steal_pcts = [pct for ts, pct in steal_s if ts >= t_start]
+    result: dict[str, Any] = {
+        "minutes": minutes, "period_s": PERIOD_S, "fifo": fifo, "trace_streamed": trace,
+        "cycles": c["cycles"], "deadline_misses": c["misses"], "fallback_events": c["fallback_events"],
+        "bare_wakeups": wake["n"], "bare_late_over_period": wake["over_period"],
+        "loop_misses_over_floor": over_floor, "bare_wakeup_late_us": wake,
+        "latency_us": lat, "controller_step_us": t["step_time"],
+        "rss_growth_mb": growth, "rss_peak_growth_mb": peak_growth,
+        "rss_at_settle_mb": {k: base[k] / 1024 for k in ("car", "tvc")}, "settle_s": base["t_s"],
+        "rss_samples_kb": samples,
+        "cpu_steal_pct_mean": sum(steal_pcts) / max(len(steal_pcts), 1),
         "cpu_steal_pct_max_1s": max(steal_pcts, default=0.0), "seconds_over_10pct_steal": len(stolen_seconds),
-        "miss_starts": len(miss_times), "miss_starts_near_steal": near, "near_steal_share_of_run": coverage,
-        "steal_per_second": [(round(t - t_start, 2), round(pct, 2)) for t, pct in steal_s],
+        "miss_starts": len(miss_times), "miss_starts_near_steal": near,
         "miss_start_times_s": [round(tm - t_start, 3) for tm in miss_times],
     }
+    ok = max(peak_growth.values()) < MAX_GROWTH_MB and over_floor <= 0
+    result["pass"] = ok
     (out / "soak.json").write_text(json.dumps(result, indent=2))
-    print(f"soak {minutes:g} min at 100 Hz, two processes over udp_multicast: {c['cycles']} cycles, "
-          f"{c['misses']} deadline misses, {c['fallback_events']} fallbacks")
-    print(f"round-trip latency p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us, max {lat['max_us']:.0f} us")
-    print(f"memory growth: car {growth['car']:+.1f} MB, controller {growth['tvc']:+.1f} MB "
-          f"(from {rss0['car'] / 1024:.0f} / {rss0['tvc'] / 1024:.0f} MB)")
-    print(f"machine: {'SCHED_FIFO' if fifo else 'normal scheduler'}; bare 10 ms timer wake-up late by p50 "
-          f"{wake['p50_us']:.0f} / p99 {wake['p99_us']:.0f} / max {wake['max_us']:.0f} us; CPU stolen by the "
-          f"hypervisor {result['cpu_steal_pct_mean']:.1f} % (max {result['cpu_steal_pct_max_1s']:.0f} % in 1 s, "
-          f"{len(stolen_seconds)} s over 10 %); {near} of {len(miss_times)} miss streaks within 1.5 s of such a second "
-          f"(which cover {100 * coverage:.0f} % of the run)")
-    ok = c["misses"] == 0 and max(growth.values()) < 10.0
+    policy = "SCHED_FIFO" if fifo else "normal scheduler"
+    print(f"soak {minutes:g} min at 100 Hz real time, two processes over udp_multicast, {policy}, car at its default "
+          f"recording{' streamed to ' + str(out / 'car.csv') if trace else ''}: {c['cycles']} cycles, "
+          f"{c['fallback_events']} inverter fallbacks")
+    print(f"memory growth from {base['t_s']:.0f} s to the end: car {growth['car']:+.1f} MB (highest "
+          f"{peak_growth['car']:+.1f}), controller {growth['tvc']:+.1f} MB (highest {peak_growth['tvc']:+.1f}), "
+          f"from {base['car'] / 1024:.0f} / {base['tvc'] / 1024:.0f} MB; target < {MAX_GROWTH_MB:g} MB")
+    print(f"deadline misses {c['misses']}; bare process, same period and policy: {wake['over_period']:.0f} of "
+          f"{wake['n']:.0f} wake-ups later than one period (late by p50 {wake['p50_us']:.0f} / p99 "
+          f"{wake['p99_us']:.0f} / max {wake['max_us']:.0f} us); loop_misses_over_floor {over_floor:+.1f} "
+          "(target <= 0)")
+    print(f"round-trip latency p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us, max {lat['max_us']:.0f} us; "
+          f"CPU stolen by the hypervisor {result['cpu_steal_pct_mean']:.1f} % (max "
+          f"{result['cpu_steal_pct_max_1s']:.0f} % in 1 s, {len(stolen_seconds)} s over 10 %); {near} of "
+          f"{len(miss_times)} miss streaks within 1.5 s of such a second")
+    print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--fifo", action="store_true", help="run both nodes under SCHED_FIFO (chrt -f 20)")
+    ap.add_argument("--minutes", type=float, default=60.0, help="length of the run (default 60)")
+    ap.add_argument("--out", type=Path, default=None, help="directory for the summaries (default: a fresh temp dir)")
+    ap.add_argument("--fifo", action="store_true", help="run all processes under SCHED_FIFO (chrt -f 20)")
+    ap.add_argument("--trace", action="store_true", help="also stream the car's trace to OUT/car.csv (tvhil sim --out)")
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.minutes * 60 < SETTLE_S + 2 * SAMPLE_S:
+        ap.error(f"--minutes must leave time after the first {SETTLE_S:.0f} s to measure memory growth (>= "
+                 f"{(SETTLE_S + 2 * SAMPLE_S) / 60:.2f})")
     out = a.out or Path(tempfile.mkdtemp(prefix="tvhil-soak-"))
     out.mkdir(parents=True, exist_ok=True)
     if a.inside:
-        return inside(a.minutes, out, a.fifo)
+        return inside(a.minutes, out, a.fifo, a.trace)
     if os.geteuid() != 0:
         print("soak: needs root for a private network namespace (unshare --net)", file=sys.stderr)
         return 2
     cmd = ["unshare", "--net", "sh", "-c", f"{SETUP} && exec \"$@\"", "sh",
            *(["chrt", "-f", "20"] if a.fifo else []), sys.executable, __file__, "--inside",
-           "--minutes", str(a.minutes), "--out", str(out), *(["--fifo"] if a.fifo else [])]
+           "--minutes", str(a.minutes), "--out", str(out), *(["--fifo"] if a.fifo else []),
+           *(["--trace"] if a.trace else [])]
     return subprocess.call(cmd, cwd=REPO)
 
 

@@ -46,7 +46,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_fault_options(parser)
     add_rerun_options(parser)
     parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step in the trace")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE",
+                        help="stream the car's truth trace to FILE as it runs (.csv, or .parquet with pyarrow; "
+                             "without it only the newest rows are kept)")
     parser.add_argument("--start-timeout", type=non_negative, default=15.0, metavar="S",
                         help="how long to wait for the controller's first answer, s")
     parser.set_defaults(func=run)
@@ -55,6 +57,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the simulated car until the maneuver ends (or SIGINT/SIGTERM)."""
     from sim.scenario import Scenario
+    from sim.vehicle import live_trace
     from sim.vehicle_node import VehicleNode
     from tvhil.clock import LogicalClock, WallClock
     from tvhil.codec import Codec
@@ -67,19 +70,22 @@ def run(args: argparse.Namespace) -> int:
     from tvhil.faults import for_node
 
     plan = for_node(fault_plan_from(args), "car")
-    car = sc.vehicle(control_dt_s=args.period, record_every=max(1, args.record_every))
     port = open_bus(bus_config_from(args), log_path=args.log)
-    clock = LogicalClock() if args.lockstep else WallClock()
-    bus = wrap_faults(port, plan, codec, clock, args.period)
-    sink = telemetry_sink_from(args, wall_time=not args.lockstep)
-    node = VehicleNode(bus, codec, car, clock, lockstep=args.lockstep, start_timeout_s=args.start_timeout, sink=sink)
+    trace = sink = None
     try:
+        trace = live_trace(args.out)  # streamed to --out as the car runs: memory stays flat however long it runs
+        car = sc.vehicle(control_dt_s=args.period, record_every=max(1, args.record_every), trace=trace)
+        clock = LogicalClock() if args.lockstep else WallClock()
+        bus = wrap_faults(port, plan, codec, clock, args.period)
+        sink = telemetry_sink_from(args, wall_time=not args.lockstep)
+        node = VehicleNode(bus, codec, car, clock, lockstep=args.lockstep, start_timeout_s=args.start_timeout,
+                           sink=sink)
         node.run(stop.is_set)
     finally:
         port.close()
         telemetry = close_telemetry(sink)
-        if args.out is not None:
-            car.trace.write(args.out)
+        if trace is not None:
+            trace.close()
     summary = node.summary()
     if telemetry is not None:
         summary["telemetry"] = telemetry
