@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from sim.attacker import Attack, AttackedPort, BusAttacker
 from sim.scenario import Scenario
 from sim.vehicle import SimulatedVehicle
 from sim.vehicle_node import VehicleNode
@@ -21,7 +22,7 @@ from tvhil.control.base import Controller
 from tvhil.controller_node import ControllerNode, NodeConfig
 from tvhil.faults import FaultPlan, FaultyPort
 from tvhil.sink import NullSink, RestampSink, TelemetrySink
-from tvhil.transport import BusConfig, Port, open_bus
+from tvhil.transport import BusConfig, Port, PortLike, open_bus
 
 _channels = itertools.count()
 
@@ -33,6 +34,7 @@ class LinkRun:
     vehicle: VehicleNode
     controller: ControllerNode
     car: SimulatedVehicle
+    attacker: BusAttacker | None = None
 
 
 def run_in_process(
@@ -50,6 +52,7 @@ def run_in_process(
     vehicle_faults: FaultPlan | None = None,
     controller_faults: FaultPlan | None = None,
     sink: TelemetrySink | None = None,
+    attack: Attack | None = None,
 ) -> LinkRun:
     """Run ``scenario`` with ``controller`` over a private virtual bus; ``log_path`` logs the car's frames.
 
@@ -57,6 +60,8 @@ def run_in_process(
     commands (:mod:`tvhil.faults`, on each node's clock). ``controller_max_cycles`` stops the controller node after that many cycles, with its zero-M_z final command,
     or without it when ``controller_crashes`` (a silent controller, for tests). ``sink`` takes both nodes'
     telemetry (the caller closes it); the controller's signals are stamped with the car's simulated time.
+    ``attack``: a third node on the bus answers every genuine torque command with its own frame
+    (:mod:`sim.attacker`).
     """
     params = scenario.params
     channel = f"tvhil-{os.getpid()}-{next(_channels)}"
@@ -67,12 +72,16 @@ def run_in_process(
     clock_c = LogicalClock() if lockstep else WallClock()
     clock_v = LogicalClock() if lockstep else WallClock()
     codec_c, codec_v = Codec(), Codec()
-    bus_c: Port | FaultyPort = port_c
+    bus_c: PortLike = port_c
     bus_v: Port | FaultyPort = port_v
     if controller_faults:
         bus_c = FaultyPort(port_c, controller_faults, codec_c, clock_c.now, period_s)
     if vehicle_faults:
         bus_v = FaultyPort(port_v, vehicle_faults, codec_v, clock_v.now, period_s)
+    attacker = None
+    if attack is not None:
+        attacker = BusAttacker(open_bus(BusConfig("virtual", channel)), attack)
+        bus_c = AttackedPort(bus_c, attacker)
     sink = sink or NullSink()
     csink = sink if isinstance(sink, NullSink) else RestampSink(sink, lambda: car.t_s)
     cnode = ControllerNode(bus_c, codec_c, controller, params, clock_c, sink=csink, config=cfg)
@@ -99,6 +108,8 @@ def run_in_process(
         th.join(timeout=5.0)
         port_v.close()
         port_c.close()
+        if attacker is not None:
+            attacker.port.close()
     if errors:
         raise errors[0]
-    return LinkRun(vnode, cnode, car)
+    return LinkRun(vnode, cnode, car, attacker)

@@ -4,10 +4,14 @@ Per control period: sense, send every sensor message due (at its DBC ``GenMsgCyc
 cycle's trigger, every period: at ``--period 0.001`` the trigger and the command run at 1 kHz, the other messages
 stay at their cycle times), collect torque commands, decide what the inverters apply, advance the plant one period.
 
-Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST and every signal is
-in range (INITIAL frames only resynchronise). When no valid command arrived for ``fallback_after_cycles`` cycles in
-a row the inverters fall back to an equal split of the driver's T_sum (M_z = 0) until valid commands return; in
-between, the last valid command is held. Every rejected frame, fallback cycle and fallback event is counted.
+Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST, every signal is
+in range (INITIAL frames only resynchronise) and it passes the inverters' own safety check
+(:mod:`sim.inverter_safety`: |M_z| bound, T_sum against the driver's request, rate limit). A command refused for
+its content leaves the E2E state as it was (:meth:`tvhil.codec.Codec.reject`), so a forged frame does not get the
+genuine command after it rejected. When no valid command arrived for ``fallback_after_cycles`` cycles in a row the
+inverters fall back to an equal split of the driver's T_sum (M_z = 0) until valid commands return; in between, the
+last valid command is held. Every rejected frame, fallback cycle and fallback event is counted; VEH_MOTOR_STATUS
+carries the count of rejected commands, the count of commands the safety check refused and the checks they failed.
 
 Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
 :class:`~tvhil.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
@@ -34,6 +38,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from sim.inverter_safety import InverterLimits, Violation, check_command, violation_names
 from sim.vehicle import SimulatedVehicle
 from sim.vehicle_telemetry import VehicleTelemetry
 from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
@@ -58,6 +63,8 @@ from tvhil.sink import NullSink, TelemetrySink
 from tvhil.transport import PortLike
 
 _APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
+#: E2E statuses whose command goes through the safety check (an INITIAL one only resynchronises if it passes)
+_CHECK = _APPLY | {E2EStatus.INITIAL}
 #: the sensor messages in the order they go out each cycle (VEH_IMU, the trigger, last)
 _SENSORS = ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_DRIVER", "VEH_MOTOR_STATUS", "VEH_IMU")
 
@@ -69,6 +76,8 @@ class VehicleNodeReport:
     cycles: int = 0
     commands_applied: int = 0
     commands_rejected: Counter[str] = field(default_factory=Counter)
+    #: checks failed by the commands the inverters' safety check refused (``mz``, ``tsum``, ``rate``)
+    safety_refusals: Counter[str] = field(default_factory=Counter)
     fallback_cycles: int = 0
     fallback_events: int = 0
     misses: int = 0
@@ -102,6 +111,7 @@ class VehicleNode:
         status_grace_s: float = 0.25,
         spin_s: float | None = None,
         start_timeout_s: float = 15.0,
+        inverter_limits: InverterLimits | None = None,
     ) -> None:
         self.port = port
         self.codec = codec
@@ -133,6 +143,13 @@ class VehicleNode:
         self.in_fallback = False
         self._applied = (0.0, 0.0)
         self._reject_count = 0
+        self.inverter_limits = inverter_limits or InverterLimits.for_vehicle(car.params, self.period_s)
+        self._safety_count = 0
+        self._safety_reason = Violation.NONE  # checks failed since the last VEH_MOTOR_STATUS frame
+        #: anchors of the rate check: (torques, cycle) of the last command that passed the checks and of the last
+        #: VEH_MOTOR_STATUS frame sent (cycle -1: none yet)
+        self._plausible: tuple[tuple[float, float], int] = ((0.0, 0.0), -1)
+        self._reported: tuple[tuple[float, float], int] = ((0.0, 0.0), -1)
         self._ctrl_status = ControllerStatus(mode=Mode.OFF)
         self._armed = False
         self._heard = False
@@ -141,16 +158,22 @@ class VehicleNode:
 
     # ----------------------------------------------------------------------------------------- sending
     def _sensor_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
-        st = self.car.state
         ws = s.wheel_speeds_mps
         return [
             ("VEH_STEERING", SteeringFrame(s.steer_wheel_rad, s.steer_wheel_rate_radps)),
             ("VEH_SPEED", SpeedFrame(max(s.vx_mps, 0.0))),
             ("VEH_WHEEL_SPEEDS", WheelSpeedsFrame(abs(ws[0]), abs(ws[1]), abs(ws[2]), abs(ws[3]))),
             ("VEH_DRIVER", DriverFrame(s.torque_sum_nm, s.tv_enable)),
-            ("VEH_MOTOR_STATUS", MotorStatusFrame(st.t_rl_nm, st.t_rr_nm, self.in_fallback, self._reject_count & 0xFF)),
+            ("VEH_MOTOR_STATUS", self._motor_status()),
             ("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)),
         ]
+
+    def _motor_status(self) -> MotorStatusFrame:
+        """VEH_MOTOR_STATUS: the motors' torques now, the fallback flag, the wrapping counts of rejected commands
+        and of commands refused by the safety check, the checks failed since the previous frame."""
+        st = self.car.state
+        return MotorStatusFrame(st.t_rl_nm, st.t_rr_nm, self.in_fallback, self._reject_count & 0xFF,
+                                self._safety_count & 0xFF, int(self._safety_reason))
 
     def _due_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
         """The records of the messages due this cycle, in :meth:`_sensor_records` order (only those are built)."""
@@ -165,7 +188,6 @@ class VehicleNode:
         """The due subset of :meth:`_sensor_records` (VEH_IMU is due every cycle)."""
         every = self._every
         cyc = self._cycle
-        st = self.car.state
         out: list[tuple[str, Record]] = []
         if cyc % every["VEH_STEERING"] == 0:
             out.append(("VEH_STEERING", SteeringFrame(s.steer_wheel_rad, s.steer_wheel_rate_radps)))
@@ -177,8 +199,7 @@ class VehicleNode:
         if cyc % every["VEH_DRIVER"] == 0:
             out.append(("VEH_DRIVER", DriverFrame(s.torque_sum_nm, s.tv_enable)))
         if cyc % every["VEH_MOTOR_STATUS"] == 0:
-            out.append(("VEH_MOTOR_STATUS", MotorStatusFrame(st.t_rl_nm, st.t_rr_nm, self.in_fallback,
-                                                             self._reject_count & 0xFF)))
+            out.append(("VEH_MOTOR_STATUS", self._motor_status()))
         out.append(("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)))  # every cycle
         return out
 
@@ -195,6 +216,9 @@ class VehicleNode:
                 self.report.bus_errors += 1
             if name == "VEH_IMU":
                 echo = data[1] & 0x0F
+            elif isinstance(rec, MotorStatusFrame):
+                self._safety_reason = Violation.NONE  # reported
+                self._reported = ((rec.torque_rl_nm, rec.torque_rr_nm), self._cycle)
         return echo
 
     # --------------------------------------------------------------------------------------- receiving
@@ -247,10 +271,20 @@ class VehicleNode:
             rec = d.record
             if isinstance(rec, TorqueCmdFrame) and rec.echo_counter == echo:
                 self._heard = True
-            if d.status not in _APPLY or rec is None or d.out_of_range or not isinstance(rec, TorqueCmdFrame):
-                why = d.status.name if d.status not in _APPLY else "OUT_OF_RANGE"
-                self.report.commands_rejected[why] += 1
-                self._reject_count += 1
+            if d.status not in _CHECK or rec is None or d.out_of_range or not isinstance(rec, TorqueCmdFrame):
+                self._reject("OUT_OF_RANGE" if d.out_of_range else d.status.name)
+                continue
+            violation = self._check(rec)
+            if violation:
+                self.codec.reject(d)  # the genuine command with this counter is still to come
+                self._reject("SAFETY")
+                self.report.safety_refusals.update(violation_names(violation))
+                self._safety_count += 1
+                self._safety_reason |= violation
+                continue
+            self._plausible = ((rec.torque_rl_nm, rec.torque_rr_nm), self._cycle)
+            if d.status not in _APPLY:
+                self._reject(d.status.name)
                 continue
             newest = rec
             if rec.echo_counter == echo:
@@ -263,6 +297,23 @@ class VehicleNode:
         if not answered:
             self.report.misses += 1
         return newest
+
+    def _reject(self, why: str) -> None:
+        self.report.commands_rejected[why] += 1
+        self._reject_count += 1
+
+    def _check(self, cmd: TorqueCmdFrame) -> Violation:
+        """The inverters' safety check of one command against the driver's request and the two anchors of the
+        controller's commands: the last command that passed the checks, and the torques the last VEH_MOTOR_STATUS
+        frame reported (which a starting controller, or one taking over from the fallback, steps from)."""
+        (cmd_nm, cmd_cycle), (reported_nm, reported_cycle) = self._plausible, self._reported
+        anchors = []
+        if cmd_cycle >= 0:  # that command and this one: one step per period between them (at least one)
+            anchors.append((cmd_nm, max(self._cycle - cmd_cycle, 1)))
+        if reported_cycle >= 0:  # sent at the start of its cycle: one step from it in that cycle
+            anchors.append((reported_nm, self._cycle - reported_cycle + 1))
+        return check_command(self.inverter_limits, cmd.torque_rl_nm, cmd.torque_rr_nm, self.car.torque_sum_nm,
+                             anchors)
 
     # ------------------------------------------------------------------------------------------- cycles
     def _arm(self, should_stop: Callable[[], bool]) -> None:
@@ -279,7 +330,9 @@ class VehicleNode:
                 self.report.misses = 0
                 del self.report.latency_s[:]
                 self.report.commands_rejected.clear()
-                self._reject_count = 0
+                self.report.safety_refusals.clear()
+                self._reject_count = self._safety_count = 0
+                self._safety_reason = Violation.NONE
                 return
         if should_stop():
             return
@@ -359,6 +412,7 @@ class VehicleNode:
             latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
             bus_errors=rep.bus_errors, missing_starts=rep.missing_starts, fallback_starts=rep.fallback_starts,
             takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),
+            safety_refusals=dict(rep.safety_refusals),
             run_wall_s=rep.run_wall_s, run_cpu_s=rep.run_cpu_s,
             sim_s_per_wall_s=(rep.cycles * self.period_s / rep.run_wall_s) if rep.run_wall_s > 0 else 0.0,
         )

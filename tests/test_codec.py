@@ -360,6 +360,28 @@ def test_decoded_values_outside_the_dbc_range_are_flagged() -> None:
         assert decoded.record.steer_wheel_rad == pytest.approx(math.radians(780.1))
 
 
+@pytest.mark.parametrize("fast", [True, False])
+def test_refused_frames_leave_the_e2e_state(fast: bool) -> None:
+    """Issue 19 item 5: a forged frame with a valid CRC and the next counter, out of range (refused by the codec)
+    or in range but refused by the consumer (Codec.reject), does not move the E2E state: the genuine frame with
+    that counter, right after it, is OK, not REPEATED."""
+    tx, rx = Codec(fast=fast), Codec(fast=fast)
+    cmd = TorqueCmdFrame(100.0, 120.0, 3)
+    fid, data = tx.encode(cmd, 0)
+    assert rx.decode(fid, data, 0.0).status is E2EStatus.INITIAL  # type: ignore[union-attr]
+    for k in range(1, 5):
+        genuine = tx.encode(cmd, k)[1]
+        oor = tx.out_of_range_payload("TVC_TORQUE_CMD", genuine)
+        d = rx.decode(fid, oor, 0.01 * k)
+        assert d is not None and d.status is E2EStatus.OK and d.out_of_range == ("TORQUE_RL_CMD",)
+        forged = rx.decode(fid, tx.encode(TorqueCmdFrame(1400.0, -900.0, 3), k)[1], 0.01 * k)
+        assert forged is not None and forged.status is E2EStatus.OK and forged.out_of_range == ()
+        rx.reject(forged)
+        d = rx.decode(fid, genuine, 0.01 * k + 0.001)
+        assert d is not None and d.status is E2EStatus.OK, k
+    assert rx.receivers["TVC_TORQUE_CMD"].revoked == 8
+
+
 def test_benchmark_reports_every_message() -> None:
     result = benchmark_codec(n=20)
     assert set(result) == {*MESSAGE_NAMES, "mean"}

@@ -36,6 +36,8 @@ REQUIRED = {
     "TORQUE_RR_ACT": ("Nm", 0.5, -3000, 3000),
     "INVERTER_FALLBACK": ("-", 1, 0, 1),
     "INVERTER_REJECT_COUNT": ("-", 1, 0, 255),
+    "INVERTER_SAFETY_COUNT": ("-", 1, 0, 255),
+    "INVERTER_SAFETY_REASON": ("-", 1, 0, 7),
     "TORQUE_RL_CMD": ("Nm", 0.1, -3000, 3000),
     "TORQUE_RR_CMD": ("Nm", 0.1, -3000, 3000),
     "ECHO_COUNTER": ("-", 1, 0, 14),
@@ -84,6 +86,7 @@ def test_required_signals_resolution_and_range() -> None:
     assert signals["TV_ENABLE"].length == 1 and signals["INVERTER_FALLBACK"].length == 1
     assert signals["ECHO_COUNTER"].length == 4 and signals["TV_MODE"].length == 3
     assert signals["TV_FAULTS"].length == 8 and signals["SOLVER_STATUS"].length == 4
+    assert signals["INVERTER_SAFETY_REASON"].length == 3  # sim.inverter_safety.Violation: MZ 1, TSUM 2, RATE 4
 
 
 def test_e2e_layout_and_data_ids() -> None:
@@ -165,7 +168,7 @@ def test_tvhil_dbc_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["dbc"]) == 0
     out = capsys.readouterr().out
     assert "0x0A0  TVC_TORQUE_CMD" in out and "VEH_IMU" in out
-    assert "worst-case load 18.6 % at 500 kbit/s: within the 40 % limit" in out
+    assert "worst-case load 18.8 % at 500 kbit/s: within the 40 % limit" in out
     assert main(["dbc", "--rate-hz", "1000", "--check"]) == 1
     assert "EXCEEDS" in capsys.readouterr().out
     assert main(["dbc", "--bitrate", "1000000", "--rate-hz", "VEH_IMU=1000"]) == 0

@@ -132,7 +132,98 @@ def test_receiver_invalid_counter_15_is_wrong_sequence() -> None:
     data[1] |= 0x0F
     data[0] = p01_crc(DATA_ID, data)  # a correct CRC over an invalid counter
     assert rx.receive(bytes(data), 0.01) is E2EStatus.WRONG_SEQUENCE
-    assert rx.receive(_frame(5), 0.02) is E2EStatus.INITIAL
+    assert rx.last_counter == 3                                     # an invalid frame moves nothing
+    assert rx.receive(_frame(5), 0.02) is E2EStatus.OK_SOME_LOST
+    fresh = E2EReceiver(DATA_ID)
+    assert fresh.receive(bytes(data), 0.0) is E2EStatus.WRONG_SEQUENCE  # nor does it lock a fresh receiver
+    assert fresh.last_counter is None
+
+
+def test_replayed_old_frames_do_not_move_the_reference() -> None:
+    """Issue 19 item 5: an old frame replayed after every genuine one (its own stream in sequence too) is
+    WRONG_SEQUENCE, and every genuine frame stays OK; neither replays nor repeats keep the message alive."""
+    rx = E2EReceiver(DATA_ID, timeout_s=0.03)
+    assert rx.receive(_frame(0), 0.0) is E2EStatus.INITIAL
+    for k in range(1, 40):
+        assert rx.receive(_frame(k % 15), k * 0.01) is E2EStatus.OK, k
+        assert rx.receive(_frame((k - 5) % 15), k * 0.01 + 0.001) is E2EStatus.WRONG_SEQUENCE, k
+    assert rx.last_counter == 39 % 15
+    assert rx.receive(_frame(39 % 15), 0.40) is E2EStatus.REPEATED
+    assert rx.receive(_frame(39 % 15), 0.42) is E2EStatus.REPEATED
+    assert rx.check(0.425) is E2EStatus.NO_NEW_DATA                 # 35 ms since the last accepted frame
+    assert rx.receive(_frame(39 % 15), 0.45) is E2EStatus.REPEATED  # frozen: never INITIAL after the timeout
+    assert rx.receive(_frame(1), 0.46) is E2EStatus.INITIAL
+
+
+def test_resync_after_a_restart_of_the_sender() -> None:
+    """A sender that restarts with another counter within the timeout: the receiver re-locks once
+    ``resync_frames`` consecutive frames are in sequence with each other."""
+    rx = E2EReceiver(DATA_ID, resync_frames=3)
+    for k in range(5):
+        rx.receive(_frame(k), k * 0.01)
+    assert rx.receive(_frame(11), 0.05) is E2EStatus.WRONG_SEQUENCE
+    assert rx.receive(_frame(12), 0.06) is E2EStatus.WRONG_SEQUENCE
+    assert rx.receive(_frame(14), 0.065) is E2EStatus.OK_SOME_LOST  # 3rd of the run (one lost): re-locked
+    assert rx.receive(_frame(0), 0.07) is E2EStatus.OK
+    one = E2EReceiver(DATA_ID, resync_frames=1)
+    one.receive(_frame(3), 0.0)
+    assert one.receive(_frame(9), 0.01) is E2EStatus.WRONG_SEQUENCE and one.last_counter == 9
+    with pytest.raises(ValueError):
+        E2EReceiver(DATA_ID, resync_frames=0)
+
+
+def test_a_run_broken_by_an_accepted_frame_does_not_relock() -> None:
+    rx = E2EReceiver(DATA_ID)
+    rx.receive(_frame(0), 0.0)
+    assert rx.receive(_frame(7), 0.001) is E2EStatus.WRONG_SEQUENCE
+    assert rx.receive(_frame(1), 0.002) is E2EStatus.OK              # the genuine stream: the run restarts
+    assert rx.receive(_frame(8), 0.003) is E2EStatus.WRONG_SEQUENCE  # 7 -> 8 but not consecutive: no re-lock
+    assert rx.last_counter == 1
+
+
+def test_revoke_restores_the_state_before_the_frame() -> None:
+    rx = E2EReceiver(DATA_ID, timeout_s=0.03)
+    assert rx.receive(_frame(4), 0.00) is E2EStatus.INITIAL
+    assert rx.receive(_frame(5), 0.01) is E2EStatus.OK              # e.g. a forged frame the consumer refuses
+    rx.revoke()
+    assert rx.last_counter == 4 and rx.last_rx_s == 0.00 and rx.revoked == 1
+    rx.revoke()                                                      # nothing more to revoke
+    assert rx.revoked == 1
+    assert rx.receive(_frame(5), 0.015) is E2EStatus.OK             # the genuine frame with that counter
+    bad = bytearray(_frame(6))
+    bad[2] ^= 1
+    rx.receive(bytes(bad), 0.02)
+    rx.revoke()                                                      # a wrong CRC changed nothing: no-op
+    assert rx.revoked == 1 and rx.last_counter == 5
+    first = E2EReceiver(DATA_ID)
+    first.receive(_frame(9), 0.0)
+    first.revoke()
+    assert first.last_counter is None and first.receive(_frame(2), 0.01) is E2EStatus.INITIAL
+    run = E2EReceiver(DATA_ID)
+    run.receive(_frame(0), 0.0)
+    run.receive(_frame(7), 0.001)
+    assert run.receive(_frame(8), 0.002) is E2EStatus.OK and run.last_counter == 8  # re-locked ...
+    run.revoke()
+    assert run.last_counter == 0                                     # ... and undone, the run back to one frame
+    assert run.receive(_frame(8), 0.003) is E2EStatus.OK and run.last_counter == 8
+
+
+@given(st.lists(st.tuples(st.sampled_from(["none", "replay", "refused"]), st.integers(0, 14)), min_size=1,
+                max_size=60))
+def test_genuine_stream_stays_ok_whatever_is_rejected_in_between(steps: list[tuple[str, int]]) -> None:
+    """Between any two genuine frames one other CRC-correct frame: a replay (counter 0 or more than
+    max_delta_counter behind or ahead), or any frame the consumer refuses (revoked). Every genuine frame is OK."""
+    rx = E2EReceiver(DATA_ID, timeout_s=1.0)
+    rx.receive(_frame(0), 0.0)
+    t = 0.0
+    for k, (kind, x) in enumerate(steps, start=1):
+        t += 0.01
+        if kind == "replay":
+            rx.receive(_frame((k - 1 + (0, *range(3, 15))[x % 13]) % 15), t)
+        elif kind == "refused":
+            rx.receive(_frame(x), t)
+            rx.revoke()
+        assert rx.receive(_frame(k % 15), t + 0.001) is E2EStatus.OK, (k, kind, x)
 
 
 def test_receiver_rejects_other_data_id_masquerade() -> None:

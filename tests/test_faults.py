@@ -49,6 +49,7 @@ def _run(params: VehicleParams, path: str, rule: FaultRule, duration: float = 1.
         vehicle_faults=plan if path == "sensor" else None,
         controller_faults=plan if path == "command" else None,
     )
+    assert not run.vehicle.report.safety_refusals  # the genuine commands never trip the inverters' own check
     tr = run.car.trace
     idx = np.arange(9, len(tr), 10)
     c = params.track_rear_m / (2 * params.rolling_radius_m)
@@ -67,12 +68,12 @@ def _first(mask: np.ndarray, after: int = 0) -> int:
 # ------------------------------------------------------------------------------ sensor path: car -> controller
 SENSOR_DEGRADING = [
     # kind, detection fault bit, E2E status / counter that records it, resynchronisation cycles after the fault
-    # (a counter that jumps by more than MaxDeltaCounter = 2 makes the first good frame WRONG_SEQUENCE)
-    # (a gap longer than the E2E timeout resynchronises through INITIAL instead, at no cost)
+    # (a gap longer than the E2E timeout, 30 ms, since the last accepted frame resynchronises through INITIAL, at no
+    # cost; repeated frames are no new data, so 5 frozen frames are such a gap too)
     (FaultKind.DROP, Fault.INPUT_TIMEOUT, None, 0),
     (FaultKind.CORRUPT, Fault.INPUT_E2E, "WRONG_CRC", 0),
-    (FaultKind.FREEZE, Fault.INPUT_E2E, "REPEATED", 1),
-    (FaultKind.STALE_COUNTER, Fault.INPUT_E2E, "REPEATED", 1),
+    (FaultKind.FREEZE, Fault.INPUT_E2E, "REPEATED", 0),
+    (FaultKind.STALE_COUNTER, Fault.INPUT_E2E, "REPEATED", 0),
     (FaultKind.WRONG_LENGTH, Fault.INPUT_TIMEOUT, "length", 0),
     (FaultKind.OUT_OF_RANGE, Fault.INPUT_RANGE, None, 0),
 ]

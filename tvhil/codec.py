@@ -13,7 +13,9 @@ measures both.
 
 E2E: every frame carries a profile 1 CRC (byte 0) and alive counter (low nibble of byte 1), see :mod:`tvhil.e2e`.
 :meth:`Codec.encode` writes both; :meth:`Codec.decode` checks both through one :class:`~tvhil.e2e.E2EReceiver`
-per message.
+per message. A frame whose values are out of the DBC range is refused before it can move its receiver's E2E
+state, and a consumer that refuses a frame for its content calls :meth:`Codec.reject` (the inverters' safety
+check): a refused frame never changes what the next genuine frame is judged against.
 """
 
 from __future__ import annotations
@@ -83,12 +85,16 @@ class DriverFrame:
 
 @dataclass(slots=True)
 class MotorStatusFrame:
-    """VEH_MOTOR_STATUS. Achieved wheel torques, N m; inverter fallback flag; wrapping count of rejected commands."""
+    """VEH_MOTOR_STATUS. Achieved wheel torques, N m; inverter fallback flag; wrapping count of rejected commands;
+    wrapping count of the commands the inverters' own safety check refused, and the checks they failed since the
+    previous frame (bit field: 1 = |M_z| bound, 2 = T_sum plausibility, 4 = rate limit)."""
 
     torque_rl_nm: float
     torque_rr_nm: float
     fallback: bool
     reject_count: int
+    safety_count: int = 0
+    safety_reason: int = 0
 
 
 @dataclass(slots=True)
@@ -225,6 +231,8 @@ SCHEMA: Final[dict[type[Any], tuple[str, tuple[_Field, ...]]]] = {
         _Field("torque_rr_nm", "TORQUE_RR_ACT", "torque"),
         _Field("fallback", "INVERTER_FALLBACK", "dimensionless", "bool"),
         _Field("reject_count", "INVERTER_REJECT_COUNT", "dimensionless", "int"),
+        _Field("safety_count", "INVERTER_SAFETY_COUNT", "dimensionless", "int"),
+        _Field("safety_reason", "INVERTER_SAFETY_REASON", "dimensionless", "int"),
     )),
     TorqueCmdFrame: ("TVC_TORQUE_CMD", (
         _Field("torque_rl_nm", "TORQUE_RL_CMD", "torque"),
@@ -520,6 +528,8 @@ class Codec:
         max_delta_counter: E2E receivers accept counter jumps up to this (OK_SOME_LOST above 1).
         timeout_cycles: E2E receiver timeout, in cycle times (``GenMsgCycleTime``) of each message.
         timeout_s: if given, the E2E timeout of every message, s (overrides ``timeout_cycles``).
+        resync_frames: E2E receivers re-lock onto a new counter sequence after this many consecutive frames
+            (:mod:`tvhil.e2e`).
 
     Attributes:
         path: the DBC file.
@@ -541,6 +551,7 @@ class Codec:
         max_delta_counter: int = 2,
         timeout_cycles: float = 3.0,
         timeout_s: float | None = None,
+        resync_frames: int = 2,
     ) -> None:
         self.path = Path(dbc_path) if dbc_path is not None else default_dbc_path()
         self.db = load_database(self.path)
@@ -552,7 +563,7 @@ class Codec:
         self.senders: dict[str, E2ESender] = {}
         self.unknown_ids: Counter[int] = Counter()
         self.length_errors: Counter[str] = Counter()
-        self._e2e_settings: dict[str, tuple[int, int, float]] = {}
+        self._e2e_settings: dict[str, tuple[int, int, float, int]] = {}
         data_ids: dict[int, str] = {}
         for record_type, (name, field_specs) in SCHEMA.items():
             plan = self._compile(record_type, name, field_specs)
@@ -565,14 +576,15 @@ class Codec:
             self._by_id[plan.frame_id] = plan
             self._by_name[name] = plan
             t_out = timeout_s if timeout_s is not None else timeout_cycles * plan.cycle_time_ms * 1e-3
-            self._e2e_settings[name] = (plan.data_id, max_delta_counter, t_out)
+            self._e2e_settings[name] = (plan.data_id, max_delta_counter, t_out, resync_frames)
         self.reset()
 
     def reset(self) -> None:
         """Forget all E2E state (every receiver back to INITIAL, every sender's counter to 0) and the counters of
         unknown identifiers and length errors: the codec as just constructed, without parsing the DBC again."""
-        for name, (data_id, max_delta, t_out) in self._e2e_settings.items():
-            self.receivers[name] = E2EReceiver(data_id, max_delta_counter=max_delta, timeout_s=t_out)
+        for name, (data_id, max_delta, t_out, resync) in self._e2e_settings.items():
+            self.receivers[name] = E2EReceiver(data_id, max_delta_counter=max_delta, timeout_s=t_out,
+                                               resync_frames=resync)
             self.senders[name] = E2ESender(data_id)
         self.unknown_ids.clear()
         self.length_errors.clear()
@@ -781,7 +793,8 @@ class Codec:
         Returns:
             None for an identifier not in the DBC (counted in ``unknown_ids``) or a payload whose length is not
             the DBC's DLC (counted in ``length_errors``); otherwise the :class:`DecodedFrame` with its E2E status
-            (its ``record`` is None when the CRC failed).
+            (its ``record`` is None when the CRC failed). A frame with a value out of the DBC range
+            (``out_of_range`` not empty) is refused: it leaves its receiver's E2E state as it was.
         """
         plan = None if is_extended_id else self._by_id.get(arbitration_id)
         if plan is None:
@@ -798,7 +811,15 @@ class Codec:
             record, oor = plan.decode_fn(data)
         else:
             record, oor = self._decode_cantools(plan, data)
+        if oor:
+            self.receivers[plan.name].revoke()
         return DecodedFrame(plan.name, plan.frame_id, record, counter, status, t_s, oor)
+
+    def reject(self, frame: DecodedFrame) -> None:
+        """The consumer refuses ``frame``, the last one :meth:`decode` returned for its message, for its content
+        (an implausible command): its E2E receiver forgets it, so the next genuine frame is judged against the state
+        from before it (:meth:`tvhil.e2e.E2EReceiver.revoke`)."""
+        self.receivers[frame.name].revoke()
 
     def _decode_cantools(self, plan: _MessagePlan, data: bytes) -> tuple[Record, tuple[str, ...]]:
         try:
@@ -833,7 +854,7 @@ def sample_record(record_type: type[Any]) -> Record:
         WheelSpeedsFrame: WheelSpeedsFrame(22.5, 21.9, 22.8, 21.7),
         ImuFrame: ImuFrame(0.21, -0.4, 4.6),
         DriverFrame: DriverFrame(850.0, True),
-        MotorStatusFrame: MotorStatusFrame(480.0, 370.0, False, 3),
+        MotorStatusFrame: MotorStatusFrame(480.0, 370.0, False, 3, 1, 2),
         TorqueCmdFrame: TorqueCmdFrame(480.0, 370.0, 7),
         TvStatusFrame: TvStatusFrame(2, 0, 412.0, 0, 12, 180e-6),
     }

@@ -12,23 +12,35 @@ ID and no final XOR is applied (AUTOSAR ``Crc_CalculateCRC8`` chained with start
 final XOR 0xFF, which cancel); the AUTOSAR profile 1 example (data ID 0x123, 8 zero bytes) gives 0xCC with
 counter 0 and 0x91 with counter 1.
 
-Counter: profile 1 semantics, 0..14 then back to 0 (:data:`COUNTER_MODULO` = 15); 15 is invalid. A receiver that
-sees 15 in a frame with a correct CRC reports :attr:`E2EStatus.WRONG_SEQUENCE` and resynchronises.
+Counter: profile 1 semantics, 0..14 then back to 0 (:data:`COUNTER_MODULO` = 15); 15 is invalid.
 
-Receiver state machine (:class:`E2EReceiver`), per frame with a correct CRC, ``delta`` = received counter minus
-last accepted counter, modulo 15:
+Receiver state machine (:class:`E2EReceiver`). Its *reference* is the counter and the time of the last accepted
+frame; only accepted frames (INITIAL, OK, OK_SOME_LOST) move it, so a frame that is rejected (a replayed or
+repeated one, one out of sequence, one the consumer refuses, see :meth:`E2EReceiver.revoke`) changes nothing the
+genuine stream is judged against: a replayed old frame between two genuine ones leaves the genuine ones OK. Per
+frame with a correct CRC, ``delta`` = received counter minus the reference counter, modulo 15:
 
-* not synchronised (start, after :meth:`E2EReceiver.reset`, after a timeout or an invalid counter): INITIAL, and
-  the receiver locks onto the received counter;
-* ``delta == 0``: REPEATED (reference unchanged);
+* not synchronised (start, after :meth:`E2EReceiver.reset` or a timeout): INITIAL, and the receiver locks onto the
+  received counter;
+* ``delta == 0``: REPEATED;
 * ``delta == 1``: OK;
 * ``2 <= delta <= max_delta_counter``: OK_SOME_LOST (``delta - 1`` frames lost);
-* ``delta > max_delta_counter``: WRONG_SEQUENCE, and the receiver re-locks onto the received counter, so the next
-  in-sequence frame is OK again (resynchronisation on the next good frame).
+* ``delta > max_delta_counter``, or the invalid counter 15: WRONG_SEQUENCE, reference unchanged.
+
+Resynchronisation (a sender that restarted, or lost frames beyond ``max_delta_counter`` within the timeout): the
+receiver re-locks onto a new sequence once ``resync_frames`` consecutive frames (default 2) were each out of
+sequence for the reference and each in sequence (``1 <= delta <= max_delta_counter``) with the one before; the
+frame that completes the run is accepted (OK or OK_SOME_LOST against its predecessor). Any frame in between that
+is not part of the run (an accepted one, a repeated one, another jump) restarts it, so a genuine stream that is
+still being received is never given up for frames interleaved with it. With the default 2 a benign jump costs one
+frame, as AUTOSAR profile 1's re-lock on the next good frame; ``resync_frames = 1`` re-locks on the jump itself
+(reported WRONG_SEQUENCE).
 
 A frame with a wrong CRC reports WRONG_CRC and leaves the state untouched. :meth:`E2EReceiver.check` reports
-NO_NEW_DATA once no frame arrived for more than ``timeout_s``; a timeout also drops synchronisation (after a long
-gap the 4-bit counter difference is ambiguous), so the next good frame is INITIAL.
+NO_NEW_DATA once no frame was accepted for more than ``timeout_s`` (as in profile 1, repeated frames are no new
+data); a timeout also drops synchronisation (after a long gap the 4-bit counter difference is ambiguous), so the
+next good frame is INITIAL, unless it carries the counter of the last accepted frame: a frozen sender's frame stays
+REPEATED however long it repeats.
 """
 
 from __future__ import annotations
@@ -154,24 +166,36 @@ class E2EReceiver:
     Attributes:
         data_id: the message's 16-bit E2E data ID.
         max_delta_counter: largest counter increment still accepted (as OK_SOME_LOST when > 1).
-        timeout_s: a gap longer than this between frames (or between the last frame and :meth:`check`) is a
-            timeout, s.
+        timeout_s: a gap longer than this since the last accepted frame (at the next frame or at :meth:`check`)
+            is a timeout, s.
+        resync_frames: consecutive in-sequence frames of a new sequence after which the receiver re-locks onto it.
         status: the status of the last received frame or timeout check; NO_NEW_DATA before the first frame.
         counts: number of frames per status; NO_NEW_DATA counts timeout episodes (transitions from receiving
             to timed out), not check calls, and not the wait for the very first frame.
-        last_counter: the last accepted counter (None when not synchronised).
-        last_rx_s: time of the last frame with a correct CRC, s (None before the first one).
+        revoked: frames with a correct CRC that the consumer then refused (:meth:`revoke`).
+        last_counter: the reference counter, the last accepted one (None when not synchronised).
+        last_rx_s: time of the last accepted frame, s (None before the first one and after a timeout).
     """
 
     data_id: int
     max_delta_counter: int = 2
     timeout_s: float = 0.03
+    resync_frames: int = 2
     status: E2EStatus = field(default=E2EStatus.NO_NEW_DATA, init=False)
     counts: dict[E2EStatus, int] = field(default_factory=lambda: {s: 0 for s in E2EStatus}, init=False)
+    revoked: int = field(default=0, init=False)
     last_counter: int | None = field(default=None, init=False)
     last_rx_s: float | None = field(default=None, init=False)
     _prefix: int = field(default=0, init=False, repr=False)
     _timed_out: bool = field(default=False, init=False, repr=False)
+    #: the run of frames out of sequence for the reference but in sequence with each other: last counter, length
+    _run_counter: int | None = field(default=None, init=False, repr=False)
+    _run_length: int = field(default=0, init=False, repr=False)
+    #: after a timeout, the counter of the last accepted frame: that frame again (frozen data) is still REPEATED
+    _stale_counter: int | None = field(default=None, init=False, repr=False)
+    #: the state before the last receive (for revoke), None when there is nothing to revoke
+    _before: tuple[int | None, float | None, bool, int | None, int, int | None] | None = field(
+        default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._prefix = data_id_prefix(self.data_id)
@@ -179,41 +203,68 @@ class E2EReceiver:
             raise ValueError(f"max_delta_counter {self.max_delta_counter} outside 1..{COUNTER_MODULO - 1}")
         if not self.timeout_s > 0.0:
             raise ValueError(f"E2E timeout {self.timeout_s} s must be positive")
+        if self.resync_frames < 1:
+            raise ValueError(f"resync_frames {self.resync_frames} must be at least 1")
 
     def reset(self) -> None:
         """Drop synchronisation (the next good frame is INITIAL); keeps the counts."""
         self.last_counter = None
         self.last_rx_s = None
         self._timed_out = False
+        self._run_counter = None
+        self._run_length = 0
+        self._stale_counter = None
+        self._before = None
         self.status = E2EStatus.NO_NEW_DATA
 
     def receive(self, payload: bytes | bytearray | memoryview, t_s: float) -> E2EStatus:
         """Check one received payload (CRC byte 0, counter low nibble of byte 1) that arrived at ``t_s`` (s)."""
+        self._before = None
         if len(payload) < 2 or crc8_register(memoryview(payload)[1:], self._prefix) != payload[CRC_BYTE]:
             return self._set(E2EStatus.WRONG_CRC)
         if self.last_rx_s is not None and t_s - self.last_rx_s > self.timeout_s:
             self._timeout()
-        self.last_rx_s = t_s
-        self._timed_out = False
+        self._before = (self.last_counter, self.last_rx_s, self._timed_out, self._run_counter, self._run_length,
+                        self._stale_counter)
         counter = payload[COUNTER_BYTE] & 0x0F
-        if counter >= COUNTER_MODULO:
-            self.last_counter = None
-            return self._set(E2EStatus.WRONG_SEQUENCE)
         last = self.last_counter
-        self.last_counter = counter
+        if counter >= COUNTER_MODULO:
+            self._run_counter, self._run_length = None, 0
+            return self._set(E2EStatus.WRONG_SEQUENCE)
         if last is None:
-            return self._set(E2EStatus.INITIAL)
+            if counter == self._stale_counter:  # the last accepted frame once more, after a timeout
+                return self._set(E2EStatus.REPEATED)
+            return self._accept(counter, t_s, E2EStatus.INITIAL)
         delta = (counter - last) % COUNTER_MODULO
         if delta == 0:
+            self._run_counter, self._run_length = None, 0
             return self._set(E2EStatus.REPEATED)
-        if delta == 1:
-            return self._set(E2EStatus.OK)
         if delta <= self.max_delta_counter:
-            return self._set(E2EStatus.OK_SOME_LOST)
+            return self._accept(counter, t_s, E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST)
+        # out of sequence: the reference stays; a run of such frames in sequence with each other re-locks
+        run = self._run_counter
+        step = (counter - run) % COUNTER_MODULO if run is not None else 0
+        self._run_length = self._run_length + 1 if 1 <= step <= self.max_delta_counter else 1
+        self._run_counter = counter
+        if self._run_length >= self.resync_frames:
+            if self._run_length == 1:  # resync_frames == 1: re-lock on the jump itself
+                return self._accept(counter, t_s, E2EStatus.WRONG_SEQUENCE)
+            return self._accept(counter, t_s, E2EStatus.OK if step == 1 else E2EStatus.OK_SOME_LOST)
         return self._set(E2EStatus.WRONG_SEQUENCE)
 
+    def revoke(self) -> None:
+        """The consumer refuses the frame just received (a value out of range, an implausible command): restore
+        the state from before it, as if it had never arrived (its status stays counted). Call it right after
+        :meth:`receive`; without a frame to revoke (a wrong CRC, called twice) it does nothing."""
+        if self._before is None:
+            return
+        (self.last_counter, self.last_rx_s, self._timed_out, self._run_counter, self._run_length,
+         self._stale_counter) = self._before
+        self._before = None
+        self.revoked += 1
+
     def check(self, now_s: float) -> E2EStatus:
-        """NO_NEW_DATA when no good frame arrived within ``timeout_s`` before ``now_s`` (s), else the last status."""
+        """NO_NEW_DATA when no frame was accepted within ``timeout_s`` before ``now_s`` (s), else the last status."""
         if self.last_rx_s is not None and now_s - self.last_rx_s <= self.timeout_s:
             return self.status
         if self.last_rx_s is not None:
@@ -221,10 +272,20 @@ class E2EReceiver:
         self.status = E2EStatus.NO_NEW_DATA
         return E2EStatus.NO_NEW_DATA
 
+    def _accept(self, counter: int, t_s: float, status: E2EStatus) -> E2EStatus:
+        self.last_counter = counter
+        self.last_rx_s = t_s
+        self._timed_out = False
+        self._run_counter, self._run_length = None, 0
+        self._stale_counter = None
+        return self._set(status)
+
     def _timeout(self) -> None:
         if not self._timed_out:
             self.counts[E2EStatus.NO_NEW_DATA] += 1
         self._timed_out = True
+        if self.last_counter is not None:
+            self._stale_counter = self.last_counter
         self.last_counter = None
         self.last_rx_s = None
 
