@@ -5,7 +5,9 @@ cycle's trigger, every period: at ``--period 0.001`` the trigger and the command
 stay at their cycle times), collect torque commands, decide what the inverters apply, advance the plant one period.
 
 Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST, every signal is
-in range (INITIAL frames only resynchronise) and it passes the inverters' own safety check
+in range (INITIAL frames only resynchronise), it answers one of the last ``echo_window`` VEH_IMU frames sent
+(its ECHO_COUNTER; an older answer, such as a replayed command that the 4-bit E2E counter cannot tell from a new one,
+is STALE_ECHO) and it passes the inverters' own safety check
 (:mod:`sim.inverter_safety`: |M_z| bound, T_sum against the driver's request, rate limit). A command refused for
 its content leaves the E2E state as it was (:meth:`tvhil.codec.Codec.reject`), so a forged frame does not get the
 genuine command after it rejected. When no valid command arrived for ``fallback_after_cycles`` cycles in a row the
@@ -112,6 +114,7 @@ class VehicleNode:
         spin_s: float | None = None,
         start_timeout_s: float = 15.0,
         inverter_limits: InverterLimits | None = None,
+        echo_window: int = 2,
     ) -> None:
         self.port = port
         self.codec = codec
@@ -145,6 +148,9 @@ class VehicleNode:
         self._reject_count = 0
         self.inverter_limits = inverter_limits or InverterLimits.for_vehicle(car.params, self.period_s)
         self._safety_count = 0
+        #: VEH_IMU counters of the last ``echo_window`` triggers sent, newest last: a command must answer one of them
+        self.echo_window = echo_window
+        self._recent_echoes: list[int] = []
         self._safety_reason = Violation.NONE  # checks failed since the last VEH_MOTOR_STATUS frame
         #: anchors of the rate check: (torques, cycle) of the last command that passed the checks and of the last
         #: VEH_MOTOR_STATUS frame sent (cycle -1: none yet)
@@ -216,6 +222,7 @@ class VehicleNode:
                 self.report.bus_errors += 1
             if name == "VEH_IMU":
                 echo = data[1] & 0x0F
+                self._recent_echoes = (self._recent_echoes + [echo])[-self.echo_window:]
             elif isinstance(rec, MotorStatusFrame):
                 self._safety_reason = Violation.NONE  # reported
                 self._reported = ((rec.torque_rl_nm, rec.torque_rr_nm), self._cycle)
@@ -273,6 +280,10 @@ class VehicleNode:
                 self._heard = True
             if d.status not in _CHECK or rec is None or d.out_of_range or not isinstance(rec, TorqueCmdFrame):
                 self._reject("OUT_OF_RANGE" if d.out_of_range else d.status.name)
+                continue
+            if rec.echo_counter not in self._recent_echoes:
+                self.codec.reject(d)  # an old answer (a replay): the genuine command with this counter may follow
+                self._reject("STALE_ECHO")
                 continue
             violation = self._check(rec)
             if violation:

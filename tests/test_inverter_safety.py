@@ -69,6 +69,26 @@ def test_a_replayed_old_command_every_cycle_changes_nothing(params: VehicleParam
     _same_drive(run, clean)
 
 
+@pytest.mark.parametrize("age", [13, pytest.param(14, marks=pytest.mark.xfail(strict=True, reason=(
+    "a replay exactly one counter period old (15 commands, sent in place of the next) carries the next E2E counter "
+    "and the echo of the next trigger: the 4-bit counters of E2E profile 1 cannot tell it from the genuine answer, "
+    "so the inverters apply the 150 ms old command and refuse the genuine one as REPEATED (only the safety check's "
+    "bounds still hold); closing it needs a longer counter or a freshness value in TVC_TORQUE_CMD")))])
+def test_a_replay_the_e2e_counter_cannot_tell_from_new_is_stale_by_its_echo(
+        params: VehicleParams, clean: LinkRun, age: int) -> None:
+    """A command 13 or 14 cycles old carries an E2E counter 2 or 1 ahead of the last (the 4-bit counter wraps at
+    15), so E2E accepts it; its ECHO_COUNTER answers a trigger 13 or 14 cycles old, not one of the last two: the
+    inverters refuse it as STALE_ECHO, the E2E state stays with the genuine stream, and the car drives exactly as
+    without the attacker (before the echo check: the replay was applied and the genuine command after it refused)."""
+    run = _run(params, Attack(AttackKind.REPLAY, age_cycles=age))
+    rep = run.vehicle.report
+    n = rep.commands_rejected["STALE_ECHO"]
+    assert run.attacker is not None and n >= rep.cycles - age - 1 and run.attacker.sent >= n
+    assert rep.commands_rejected == {"STALE_ECHO": n}
+    assert rep.fallback_cycles == 0 and rep.misses == 0 and rep.commands_applied == rep.cycles
+    _same_drive(run, clean)
+
+
 def test_out_of_range_forgeries_with_valid_crc_change_nothing(params: VehicleParams, clean: LinkRun) -> None:
     """After every genuine command, a copy with an out-of-range torque, the next counter and a valid CRC (the
     issue: 36 of 230 cycles in fallback; before the fix, 328 of 330): refused before it moves the E2E state, so
