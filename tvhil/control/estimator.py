@@ -48,9 +48,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from tvhil.control.jit import jit
 from tvhil.params import VehicleParams
 
+#: terms of the Horner series of phi1 in :func:`zoh_2x2`, and 1/(k+1)! for k = 0..N
+_ZOH_TERMS = 14
+_INV_FACTORIAL = tuple(1.0 / math.factorial(k + 1) for k in range(_ZOH_TERMS + 1))
 
+
+@jit
 def zoh_2x2(
     a11: float, a12: float, a21: float, a22: float, dt_s: float
 ) -> tuple[tuple[float, float, float, float], tuple[float, float, float, float]]:
@@ -58,7 +64,8 @@ def zoh_2x2(
 
     Then Bd = G B and Ed = G E. Method: phi1(M) = sum M^k/(k+1)! with M = A dt scaled by 2^-s so ||M|| <= 1/2
     (14-term Horner, truncation < 1e-17), then s doublings phi1(2M) = phi1(M) (2I + M phi1(M)) / 2, and
-    Ad = I + M phi1(M), G = dt phi1(A dt).
+    Ad = I + M phi1(M), G = dt phi1(A dt). Compiled (:mod:`tvhil.control.jit`): the Kalman filter calls it every
+    cycle.
     """
     m11, m12, m21, m22 = a11 * dt_s, a12 * dt_s, a21 * dt_s, a22 * dt_s
     norm = max(abs(m11) + abs(m12), abs(m21) + abs(m22))
@@ -69,11 +76,10 @@ def zoh_2x2(
     sc = 0.5**s
     h11, h12, h21, h22 = m11 * sc, m12 * sc, m21 * sc, m22 * sc
     # Horner: F = I/(N+1)!; F = I/(k+1)! + H F for k = N-1 .. 0
-    n_terms = 14
-    coef = 1.0 / math.factorial(n_terms + 1)
+    coef = _INV_FACTORIAL[_ZOH_TERMS]
     f11, f12, f21, f22 = coef, 0.0, 0.0, coef
-    for k in range(n_terms - 1, -1, -1):
-        c = 1.0 / math.factorial(k + 1)
+    for k in range(_ZOH_TERMS - 1, -1, -1):
+        c = _INV_FACTORIAL[k]
         f11, f12, f21, f22 = (
             c + h11 * f11 + h12 * f21,
             h11 * f12 + h12 * f22,
@@ -185,6 +191,7 @@ class LateralKalmanFilter:
         self.saturation_accel_fraction = saturation_accel_fraction
         self._kin = params.lr_m / params.wheelbase_m
         self.saturated = False
+        zoh_2x2(0.0, 0.0, 0.0, 0.0, dt_s)   # numba: compiled (or loaded from its cache) here, not in a cycle
         self.reset()
 
     def reset(self, vy_mps: float = 0.0, r_rps: float = 0.0) -> None:

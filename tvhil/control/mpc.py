@@ -51,6 +51,7 @@ from tvhil.control.controller import TorqueVectoringController, _clip
 from tvhil.control.estimator import model_coefficients, zoh_2x2
 from tvhil.control.loads import WheelBounds
 from tvhil.control.lqr import LqrSchedule, solve_dare, speed_grid
+from tvhil.control.mpc_kernel import compile_kernels, horizon_targets, torque_boxes
 from tvhil.control.mpc_qp import S_R, S_VY, Array, MpcQp, MpcStageData, MpcWeights
 from tvhil.control.qp import SolverCode
 from tvhil.control.solver import OsqpSettings, OsqpSparseQP, SparseQPSolution
@@ -130,6 +131,7 @@ class MpcController(TorqueVectoringController):
         if horizon is not None:
             cfg = cfg.with_overrides({"mpc.horizon": horizon})
         super().__init__(params, cfg, mu=mu, dt_s=dt_s)
+        compile_kernels()   # numba: compiled (or loaded from its cache) here, never in a control cycle
         mc = self.config.mpc
         self.horizon = mc.horizon
         self.weights = MpcWeights(mc.vy_err_mps, mc.r_err_rps, mc.mz_scale_nm, mc.tsum_err_nm, mc.du_err_nm,
@@ -167,13 +169,11 @@ class MpcController(TorqueVectoringController):
         for k in range(n_h):
             for j in range(1, k + 2):
                 lower[k, j] = alpha * (1.0 - alpha) ** (k + 1 - j)
-        self._filt_y0 = (1.0 - alpha) ** (np.arange(n_h) + 1.0)
+        self._filt_y0: Array = (1.0 - alpha) ** (np.arange(n_h, dtype=np.float64) + 1.0)
         self._filt_delta = lower.sum(axis=1)
         self._filt_rate = lower @ self._ramp
         self._filt_lower = lower
-        self._rhs0 = np.zeros(n_h)
-        self._rhs1 = np.zeros(n_h)
-        self._tmp = np.zeros(n_h)
+        self._box_in = (np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))   # static lo/hi, t_min/t_max
         self._steer_max_road = math.radians(params.max_steer_wheel_deg) / params.steering_ratio
         self._alpha_w = 0.0 if mc.disturbance_tau_s <= 0.0 else 1.0 - math.exp(-self.dt_s / mc.disturbance_tau_s)
         self._inputs: VehicleInputs | None = None
@@ -221,7 +221,6 @@ class MpcController(TorqueVectoringController):
     def _fill_stage(self, d: MpcStageData, vx: float, x0: tuple[float, float], delta: float, tsum: float,
                     bounds: WheelBounds) -> None:
         """Every number of this cycle's QP (physical units) into ``d``."""
-        n_h = self.horizon
         mu = self._mu_eff  # the assumed friction (lowered by the online estimate when [estimation] friction is on)
         if self._vx_model is None or abs(vx - self._vx_model) > self.config.mpc.model_update_mps:
             before = self._one_step(d) if self._x_prev is not None else None
@@ -232,25 +231,13 @@ class MpcController(TorqueVectoringController):
                 after = self._one_step(d)
                 self._w[0] += before[0] - after[0]
                 self._w[1] += before[1] - after[1]
-        a = d.ad
-        ad = (float(a[0, 0]), float(a[0, 1]), float(a[1, 0]), float(a[1, 1]))
-        bd = (float(d.bd[0]), float(d.bd[1]))
-        ed = (float(d.ed[0]), float(d.ed[1]))
         d.x0[0], d.x0[1] = x0
         # steering: prediction (held or extrapolated, within the lock), the saturation clip of the feedforward
         rate = self._steer_rate()
-        dp = self._delta_pred
-        np.multiply(self._ramp, rate, out=dp)
-        dp += delta
-        lim = self._steer_max_road
-        clipped = rate != 0.0 and (abs(float(dp[-1])) > lim)
-        if clipped:
-            np.clip(dp, -lim, lim, out=dp)
         ref = self.reference
         g = ref.gain(vx)
         rmax = min(ref.r_max(vx, mu), self._r_cap)   # the friction bound, and the measured a_y's while saturated
         d_sat = rmax / g if g > 0.0 else 0.0
-        np.clip(dp[:n_h], -d_sat, d_sat, out=d.delta)
         # disturbance: low-passed one-step residual of the model (same delta convention as the prediction)
         w = self._w
         if self._x_prev is not None and self._alpha_w > 0.0:
@@ -262,61 +249,25 @@ class MpcController(TorqueVectoringController):
             w[1] += al * (w1 - w[1])
         d.w[0], d.w[1] = w
         self._x_prev = x0
+        # references (the reference law, gain g and bound rmax, on the filtered predicted steering) and targets
+        # (equilibrium with r = r_ref, with the disturbance; the sideslip bound starts from the equilibrium without
+        # it, the reference's own steady state as the LQR's limiter: with w the target sideslip grows with the model
+        # error exactly when the car slides), compiled (tvhil.control.mpc_kernel)
+        beta_add = math.radians(self.config.mpc.beta_limit_deg_per_mu) * mu
+        horizon_targets(d.ad, d.bd, d.ed, d.w, vx, delta, rate, self._ramp, self._steer_max_road, d_sat,
+                        self._steer_filter.y, g, rmax, beta_add, self._filt_lower, self._filt_delta, self._filt_rate,
+                        self._filt_y0, self._delta_pred, d.delta, d.r_ref, d.beta_max, d.vy_ss, d.mz_ss)
         self._delta_eff_prev = float(d.delta[0])
-        # references: the reference law (gain g, bound rmax) on the filtered predicted steering
-        r_ref = d.r_ref
-        if clipped:
-            np.dot(self._filt_lower, dp, out=r_ref)
-        else:
-            np.multiply(self._filt_delta, delta, out=r_ref)
-            if rate != 0.0:
-                np.multiply(self._filt_rate, rate, out=self._tmp)
-                r_ref += self._tmp
-        np.multiply(self._filt_y0, self._steer_filter.y, out=self._tmp)
-        r_ref += self._tmp
-        r_ref *= g
-        np.clip(r_ref, -rmax, rmax, out=r_ref)
-        # targets: equilibrium with r = r_ref (vectorised 2 x 2 solve), with the disturbance; the sideslip bound
-        # starts from the equilibrium without it (the reference's own steady state, as the LQR's limiter): with w
-        # the target sideslip grows with the model error exactly when the car slides
-        a00, a01, a10, a11 = ad
-        b0, b1 = bd
-        det = -(1.0 - a00) * b1 - b0 * a10
-        rhs0, rhs1, tmp = self._rhs0, self._rhs1, self._tmp
-        np.multiply(d.delta, ed[0], out=rhs0)
-        np.multiply(r_ref, a01, out=tmp)
-        rhs0 += tmp
-        np.multiply(d.delta, ed[1], out=rhs1)
-        np.multiply(r_ref, 1.0 - a11, out=tmp)
-        rhs1 -= tmp
-        bmax = d.beta_max
-        np.multiply(rhs0, -b1 / det, out=bmax)
-        np.multiply(rhs1, b0 / det, out=tmp)
-        bmax += tmp                                     # vy_ss without w, m/s
-        np.arctan2(bmax, vx, out=bmax)
-        np.abs(bmax, out=bmax)
-        bmax += math.radians(self.config.mpc.beta_limit_deg_per_mu) * mu
-        rhs0 += w[0]
-        rhs1 += w[1]
-        np.multiply(rhs0, -b1 / det, out=d.vy_ss)
-        np.multiply(rhs1, b0 / det, out=tmp)
-        d.vy_ss += tmp
-        np.multiply(rhs1, (1.0 - a00) / det, out=d.mz_ss)
-        np.multiply(rhs0, a10 / det, out=tmp)
-        d.mz_ss += tmp
-        # torque: T_sum, last command, boxes
+        # torque: T_sum, last command, boxes (motor, power, friction, traction control: held over the horizon)
         d.tsum_nm = tsum
         tl = self._t_last
         d.t_last[0], d.t_last[1] = tl
-        lo, hi = d.box_lo, d.box_hi
-        reach = self._reach
-        for i in range(2):
-            lo_s = bounds.static_lo(i)   # motor, power, friction, traction control: held over the horizon
-            hi_s = bounds.static_hi(i)
-            np.minimum(lo_s, tl[i] + reach, out=lo[:, i])
-            np.maximum(hi_s, tl[i] - reach, out=hi[:, i])
-            lo[0, i] = bounds.t_min[i]
-            hi[0, i] = bounds.t_max[i]
+        s_lo, s_hi, t_min, t_max = self._box_in
+        s_lo[0], s_lo[1] = bounds.static_lo(0), bounds.static_lo(1)
+        s_hi[0], s_hi[1] = bounds.static_hi(0), bounds.static_hi(1)
+        t_min[0], t_min[1] = bounds.t_min
+        t_max[0], t_max[1] = bounds.t_max
+        torque_boxes(d.t_last, self._reach, s_lo, s_hi, t_min, t_max, d.box_lo, d.box_hi)
 
     def _one_step(self, d: MpcStageData) -> tuple[float, float]:
         """The model's prediction of the current state from the last cycle's (x, M_z, delta), without w."""

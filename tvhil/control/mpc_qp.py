@@ -1,4 +1,5 @@
-"""The MPC's quadratic program: a fixed sparsity pattern built once, values filled in place every cycle (numpy only).
+"""The MPC's quadratic program: a fixed sparsity pattern built once, values filled in place every cycle (numpy; the
+per-cycle vectors by the compiled kernel :func:`tvhil.control.mpc_kernel.qp_vectors`).
 
 Horizon N steps of dt. Decision vector (scaled, see below)::
 
@@ -42,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from tvhil.control.mpc_kernel import cold_start, qp_vectors
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -213,7 +216,6 @@ class MpcQp:
         self._build_shift()
         # scratch (no allocation in fill beyond numpy's temporaries)
         self._adk = np.zeros((2, 2))
-        self._tmp_n = np.zeros(n_h)
 
     # ------------------------------------------------------------------ indices
     def u_index(self, k: int, wheel: int) -> int:
@@ -395,46 +397,12 @@ class MpcQp:
 
     def fill_vectors(self, d: MpcStageData) -> None:
         """Write the per-cycle parts of ``q``, ``l``, ``u`` in place from ``d`` (the model in ``d`` must be the one
-        of the matrices; the constant bounds are written by :meth:`fill_constant_bounds`). No allocation: every
-        operation writes into the problem's own arrays."""
-        ts = self.ts
-        n_h = self.horizon
-        pf = d.pf
-        vx = d.vx_mps
-        tmp = self._tmp_n
-        # ---- q. Inputs: a_mz (u_RR - u_RL - M_ss/(c T_s))^2 + a_ts (u_RL + u_RR - T_sum/T_s)^2 + du from T_last
-        q = self.q
-        qu = q[self.iu : self.ix].reshape(n_h, 2)
-        np.multiply(d.mz_ss, self._k_mz, out=qu[:, 0])
-        np.negative(qu[:, 0], out=qu[:, 1])
-        qu -= 2.0 * self._a_ts * d.tsum_nm / ts
-        qu[0, 0] -= 2.0 * self._a_du * d.t_last[0] / ts
-        qu[0, 1] -= 2.0 * self._a_du * d.t_last[1] / ts
-        # states: stage (x - x_ss)' Q (x - x_ss) -> -2 Q x_ss (scaled); terminal: -2 P_f x_ss
-        qx = q[self.ix : self.is_].reshape(n_h, 2)
-        np.multiply(d.vy_ss, self._k_vy, out=qx[:, 0])
-        np.multiply(d.r_ref, self._k_r, out=qx[:, 1])
-        vt, rt = d.vy_ss[-1], d.r_ref[-1]
-        qx[-1, 0] = -2.0 * (pf[0, 0] * vt + pf[0, 1] * rt) * S_VY
-        qx[-1, 1] = -2.0 * (pf[1, 0] * vt + pf[1, 1] * rt) * S_R
-        q[self.is_ :] = self.weights.beta_l1_per_rad * S_VY / vx
-        # ---- l, u. Dynamics: x_1 - Bd M_0 = Ad x0 + Ed delta_0 + w; x_{k+1} - Ad x_k - Bd M_k = Ed delta_k + w
-        lo, up = self.l, self.u
-        rhs = lo[self.r_dyn : self.r_box].reshape(n_h, 2)
-        np.multiply(d.delta, d.ed[0] / S_VY, out=rhs[:, 0])
-        rhs[:, 0] += d.w[0] / S_VY
-        np.multiply(d.delta, d.ed[1] / S_R, out=rhs[:, 1])
-        rhs[:, 1] += d.w[1] / S_R
-        x0 = d.x0
-        rhs[0, 0] += (d.ad[0, 0] * x0[0] + d.ad[0, 1] * x0[1]) / S_VY
-        rhs[0, 1] += (d.ad[1, 0] * x0[0] + d.ad[1, 1] * x0[1]) / S_R
-        up[self.r_dyn : self.r_box] = lo[self.r_dyn : self.r_box]
-        np.multiply(d.box_lo.reshape(-1), 1.0 / ts, out=lo[self.r_box : self.r_rate])
-        np.multiply(d.box_hi.reshape(-1), 1.0 / ts, out=up[self.r_box : self.r_rate])
-        # sideslip rows: |vy_k| <= vx tan(beta_max,k) + sigma_k
-        np.tan(d.beta_max, out=tmp)
-        np.multiply(tmp, vx / S_VY, out=up[self.r_bhi : self.r_blo])
-        np.negative(up[self.r_bhi : self.r_blo], out=lo[self.r_blo : self.r_spos])
+        of the matrices; the constant bounds are written by :meth:`fill_constant_bounds`). Compiled
+        (:func:`tvhil.control.mpc_kernel.qp_vectors`), no allocation: it writes into the problem's own arrays."""
+        qp_vectors(self.q, self.l, self.u, self.iu, self.ix, self.is_, self.r_dyn, self.r_box, self.r_bhi,
+                   self.r_blo, S_VY, S_R, self.ts, self._k_mz, self._k_vy, self._k_r, self._a_ts, self._a_du,
+                   self.weights.beta_l1_per_rad, d.ad, d.ed, d.pf, d.w, d.x0, d.vx_mps, d.tsum_nm, d.t_last,
+                   d.delta, d.r_ref, d.vy_ss, d.mz_ss, d.beta_max, d.box_lo, d.box_hi)
 
     # ------------------------------------------------------------------ reading a solution
     def torques_nm(self, z: Array) -> Array:
@@ -453,16 +421,10 @@ class MpcQp:
         return s
 
     def initial_guess(self, d: MpcStageData, out: Array) -> Array:
-        """A feasible-ish cold start: the last command held, the states simulated with it, zero slack."""
-        n_h = self.horizon
-        out[self.iu : self.ix] = np.tile(d.t_last / self.ts, n_h)
-        mz = self.c * (d.t_last[1] - d.t_last[0])
-        x = d.x0.copy()
-        for k in range(n_h):
-            x = d.ad @ x + d.bd * mz + d.ed * d.delta[k] + d.w
-            out[self.x_index(k + 1, 0)] = x[0] / S_VY
-            out[self.x_index(k + 1, 1)] = x[1] / S_R
-        out[self.is_ :] = 0.0
+        """A feasible-ish cold start: the last command held, the states simulated with it, zero slack (compiled:
+        :func:`tvhil.control.mpc_kernel.cold_start`)."""
+        cold_start(d.ad, d.bd, d.ed, d.w, d.x0, d.t_last, d.delta, self.ts, self.c, S_VY, S_R, self.iu, self.ix,
+                   self.is_, out)
         return out
 
     # ------------------------------------------------------------------ dense form (tests, reference solvers)
