@@ -3,3 +3,6 @@
 May import the shared pieces of :mod:`tvhil` (parameters, signals, codec); :mod:`tvhil`'s controller side never
 imports this package.
 """
+
+#: the plant's integration step, s (a control period is a whole multiple of it)
+PLANT_DT_S = 0.001

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from sim import PLANT_DT_S
 from sim.maneuvers import Maneuver, build_maneuver
 from sim.schedule import RoadFriction, Schedule
 from sim.vehicle import SimulatedVehicle
@@ -34,7 +35,7 @@ def simulate(
     mu: RoadFriction | Schedule | None = None,
     grade: Schedule | None = None,
     wind: Schedule | None = None,
-    plant_dt_s: float = 0.001,
+    plant_dt_s: float = PLANT_DT_S,
     control_dt_s: float = 0.01,
     record_every: int = 1,
     sensor_seed: int | None = None,

@@ -7,8 +7,10 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from sim import PLANT_DT_S
 from sim.maneuvers import Maneuver, build_maneuver
 from sim.schedule import RoadFriction, Schedule
+from tvhil import bounds
 from tvhil.errors import UsageError
 from tvhil.params import VehicleParams
 
@@ -45,25 +47,26 @@ class Scenario:
         wind_mps: str = "0",
         duration_s: float | None = None,
     ) -> "Scenario":
-        """Parse and check the options (``--speed`` km/h, ``--mu`` as :meth:`RoadFriction.parse`, ``--grade``
-        percent, ``--wind`` m/s)."""
+        """Parse and check the options against :mod:`tvhil.bounds` (``--speed`` km/h within the DBC's VEH_SPEED
+        range, ``--mu`` as :meth:`RoadFriction.parse`, ``--grade`` percent, ``--wind`` m/s, ``--duration`` s); a bad
+        one is a :class:`UsageError` naming the option and the value."""
+        why = bounds.speed_kph().problem(speed_kph)
+        if why is not None:
+            raise UsageError(f"{bounds.named('--speed', f'{speed_kph:g}')}: {why}")
         speed = speed_kph / 3.6
-        if not speed > 0:
-            raise UsageError("--speed must be > 0 km/h for a maneuver")
         road = RoadFriction.parse(mu, "--mu")
-        g = Schedule.parse(grade_pct, "--grade")
-        if max(abs(g.min()), abs(g.max())) > 100:
-            raise UsageError(f"--grade must lie in [-100, 100] percent, got {grade_pct}")
+        g = Schedule.parse(grade_pct, "--grade", bounds.GRADE_PCT)
         grade = Schedule(list(zip(g.times, [math.atan(v / 100.0) for v in g.values])))
-        wind = Schedule.parse(wind_mps, "--wind")
+        wind = Schedule.parse(wind_mps, "--wind", bounds.WIND_MPS)
         man = build_maneuver(maneuver, params, speed)
         if duration_s is not None:
-            if not duration_s > 0:
-                raise UsageError("--duration must be > 0 s")
+            why = bounds.DURATION_S.problem(duration_s)
+            if why is not None:
+                raise UsageError(f"{bounds.named('--duration', f'{duration_s:g}')}: {why}")
             man.duration_s = duration_s
         return cls(params, man, speed, road, grade, wind)
 
-    def vehicle(self, control_dt_s: float = 0.01, plant_dt_s: float = 0.001, record_every: int = 1) -> SimulatedVehicle:
+    def vehicle(self, control_dt_s: float = 0.01, plant_dt_s: float = PLANT_DT_S, record_every: int = 1) -> SimulatedVehicle:
         """A fresh simulated car for this scenario."""
         from sim.vehicle import SimulatedVehicle
 

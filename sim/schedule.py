@@ -6,6 +6,7 @@ from __future__ import annotations
 import bisect
 import math
 
+from tvhil.bounds import MU_MAX, Range, named
 from tvhil.errors import UsageError
 
 
@@ -26,18 +27,31 @@ class Schedule:
         return cls([(0.0, value)])
 
     @classmethod
-    def parse(cls, text: str, what: str) -> "Schedule":
-        """``"0.5"`` (constant) or ``"0:1.0,4:1.0,4.5:0.5"`` (time s : value pairs)."""
+    def parse(cls, text: str, what: str, accepted: Range | None = None) -> "Schedule":
+        """``"0.5"`` (constant) or ``"0:1.0,4:1.0,4.5:0.5"`` (time s : value pairs); times finite, >= 0 and
+        distinct, every value finite and inside ``accepted``. Any error is one :class:`UsageError` that starts with
+        ``what`` (the option's name) and the text: ``--grade nan: ...``."""
+        head = named(what, text)
         try:
             if ":" not in text:
-                return cls.const(float(text))
-            pts = []
-            for part in text.split(","):
-                t, v = part.split(":")
-                pts.append((float(t), float(v)))
-            return cls(pts)
+                pts = [(0.0, float(text))]
+            else:
+                pts = []
+                for part in text.split(","):
+                    t_txt, v_txt = part.split(":")
+                    pts.append((float(t_txt), float(v_txt)))
         except ValueError:
-            raise UsageError(f"{what}: expected a number or 't:value,t:value,...', got {text!r}") from None
+            raise UsageError(f"{head}: expected a number or 't:value,t:value,...'") from None
+        for t, v in pts:
+            if not (math.isfinite(t) and t >= 0.0):
+                raise UsageError(f"{head}: time {_num(t)} s must be finite and >= 0")
+            why = accepted.problem(v) if accepted is not None else (None if math.isfinite(v) else "must be finite")
+            if why is not None:
+                raise UsageError(f"{head}: " + (f"{_num(v)} " if len(pts) > 1 else "") + why)
+        times = sorted(t for t, _ in pts)
+        if any(a == b for a, b in zip(times, times[1:])):
+            raise UsageError(f"{head}: a time repeats (a step needs two distinct points)")
+        return cls(pts)
 
     def __call__(self, t_s: float) -> float:
         if self.constant:
@@ -60,8 +74,6 @@ class Schedule:
         return max(self.values)
 
 
-#: friction coefficients a road may have: (0, MU_MAX]
-MU_MAX = 2.0
 #: prefix of a side's text that makes it a schedule along the distance travelled instead of time
 DISTANCE_PREFIX = "x:"
 

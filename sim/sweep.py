@@ -46,6 +46,7 @@ from tvhil.control.config import ControllerConfig, load_controller_config
 from tvhil.errors import ConfigError, TvhilError, UsageError
 from tvhil.params import VehicleParams, load_vehicle
 from tvhil.signals import ControllerOutput, Mode, VehicleInputs
+from tvhil.strict_json import dumps, finite_or_none
 
 #: the batch control period, s (the CAN cycle)
 CONTROL_DT_S = 0.01
@@ -356,7 +357,9 @@ class ResultStore:
                         self.ignored_lines += 1
 
     def append(self, record: dict[str, Any]) -> None:
-        """Store ``record`` and append it to the log at once (flushed)."""
+        """Store ``record`` and append it to the log at once (flushed), as strict JSON: a NaN or infinite KPI is
+        null (None), in the log and in memory alike (a resumed case reads back what a fresh one holds)."""
+        record = finite_or_none(record)
         if self._fh is None:
             torn = False
             if self.path.exists() and self.path.stat().st_size:
@@ -366,7 +369,7 @@ class ResultStore:
             self._fh = open(self.path, "a", encoding="utf-8")
             if torn:  # an interrupted run left half a line: end it so the next record starts on its own
                 self._fh.write("\n")
-        self._fh.write(json.dumps(record, sort_keys=True) + "\n")
+        self._fh.write(dumps(record, sort_keys=True) + "\n")
         self._fh.flush()
         self.records[str(record["case_id"])] = record
 

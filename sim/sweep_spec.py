@@ -64,6 +64,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from tvhil import bounds
 from tvhil.errors import ConfigError, TvhilError
 from tvhil.tomlconf import Section, load_toml
 
@@ -156,13 +157,13 @@ def _factor(v: Any) -> str | None:
 
 
 def _mu_number(v: float) -> str | None:
-    return None if 0 < v <= 2 else "must lie in (0, 2]"
+    return bounds.MU.problem(v)
 
 
 #: the built-in axes, in the order of the results table's parameter columns
 AXES: dict[str, AxisInfo] = {
     "maneuver": AxisInfo("str", "sine-with-dwell", "", "maneuver name (as for `tvhil simulate`)"),
-    "speed_kph": AxisInfo("num", 80.0, "km/h", "initial and target speed", _positive),
+    "speed_kph": AxisInfo("num", 80.0, "km/h", "initial and target speed", lambda v: bounds.speed_kph().problem(v)),
     "mu": AxisInfo("mu", 1.0, "-", "road friction as --mu: a number, a schedule 't:mu,...' or 'x:s:mu,...' "
                    "(along the path, m), or LEFT/RIGHT of those (split mu)"),
     "controller": AxisInfo("str", "lqr", "", "off | lqr | mpc"),
@@ -173,8 +174,8 @@ AXES: dict[str, AxisInfo] = {
     "yaw_inertia": AxisInfo("num", 1.0, "x", "further yaw-inertia factor", _factor),
     "tyre_stiffness": AxisInfo("num", 1.0, "x", "cornering-stiffness factor, both axles", _factor),
     "cg_height": AxisInfo("num", 1.0, "x", "CG-height factor", _factor),
-    "grade_pct": AxisInfo("num", 0.0, "%", "road grade", lambda v: None if -100 <= v <= 100 else "must lie in [-100, 100]"),
-    "wind_mps": AxisInfo("num", 0.0, "m/s", "head wind", lambda v: None if abs(v) <= 100 else "must lie in [-100, 100]"),
+    "grade_pct": AxisInfo("num", 0.0, "%", "road grade", bounds.GRADE_PCT.problem),
+    "wind_mps": AxisInfo("num", 0.0, "m/s", "head wind", bounds.WIND_MPS.problem),
     "duration_s": AxisInfo("num", None, "s", "maneuver duration (default: [sweep] duration_s, else the maneuver's)",
                            _positive),
     "noise_scale": AxisInfo("num", 1.0, "x", "factor on every [noise] sigma",

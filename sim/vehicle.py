@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from sim import PLANT_DT_S
 from sim.drivers import LongitudinalDriver
 from sim.maneuvers import Maneuver
 from sim.plant import Environment, Plant
@@ -60,7 +61,7 @@ class SimulatedVehicle:
         mu: RoadFriction | Schedule | None = None,
         grade: Schedule | None = None,
         wind: Schedule | None = None,
-        plant_dt_s: float = 0.001,
+        plant_dt_s: float = PLANT_DT_S,
         control_dt_s: float = 0.01,
         record_every: int = 1,
         sensor_seed: int | None = None,

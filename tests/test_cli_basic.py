@@ -117,3 +117,99 @@ def test_controller_side_never_imports_sim() -> None:
         "assert not any(k == 'sim' or k.startswith('sim.') for k in sys.modules), sorted(k for k in sys.modules if k.startswith('sim'))\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------------------------------- nonsense numbers (issue 19)
+#: (argv, the option the one error line starts with); {tmp} is the test's folder. Every number is checked against
+#: the physics or the DBC before any work: exit 2, one line `tvhil: error: --OPTION VALUE: ...`, no output written.
+BAD_NUMBERS = [
+    (["simulate", "step-steer", "--speed", "1e9"], "--speed 1e9: must be in [0.01, 327] km/h"),
+    (["simulate", "step-steer", "--speed", "nan"], "--speed nan: must be finite"),
+    (["demo", "--speed", "1000"], "--speed 1000: must be in [0.01, 327] km/h (what the DBC's VEH_SPEED"),
+    (["eval", "--speed", "1e9", "--out", "{tmp}/eval"], "--speed 1e9:"),
+    (["simulate", "step-steer", "--grade", "nan"], "--grade nan: must be finite and in [-100, 100] %"),
+    (["simulate", "step-steer", "--grade", "0:0,5:nan"], "--grade '0:0,5:nan': nan must be finite"),
+    (["simulate", "step-steer", "--grade", "0:0,5:150"], "--grade '0:0,5:150': 150 must be in [-100, 100] %"),
+    (["demo", "--grade", "nan"], "--grade nan: must be finite"),
+    (["simulate", "step-steer", "--wind", "nan"], "--wind nan: must be finite and in [-70, 70] m/s"),
+    (["simulate", "step-steer", "--wind", "1e6"], "--wind 1e6: must be in [-70, 70] m/s"),
+    (["demo", "--wind", "inf"], "--wind inf: must be finite"),
+    (["simulate", "step-steer", "--duration", "0"], "--duration 0: must be > 0"),
+    (["simulate", "step-steer", "--record-every", "0"], "--record-every 0: must be >= 1"),
+    (["simulate", "step-steer", "--record-every", "-1"], "--record-every -1: must be >= 1"),
+    (["sim", "--record-every", "0"], "--record-every 0: must be >= 1"),
+    (["simulate", "step-steer", "--controller-mu", "5"], "--controller-mu 5: must be in (0, 2]"),
+    (["sim", "--period", "1e9"], "--period 1e9: must be in [0.001, 0.02] s"),
+    (["demo", "--period", "0.05"], "--period 0.05: must be in [0.001, 0.02] s"),
+    (["demo", "--period", "0.0015"], "--period 0.0015: must be a whole multiple of the simulated plant's 1 ms step"),
+    (["run", "--period", "0", "--interface", "virtual"], "--period 0: must be in [0.001, 0.02] s"),
+    (["sim", "--start-timeout", "inf"], "--start-timeout inf: must be finite"),
+    (["run", "--recover-after", "0", "--interface", "virtual"], "--recover-after 0: must be >= 1 cycles"),
+    (["replay", "x.log", "--recover-after", "-1"], "--recover-after -1: must be >= 1 cycles"),
+    (["demo", "--bitrate", "2000000", "--interface", "socketcan"], "--bitrate 2000000: must be in [1, 1000000] bit/s"),
+    (["eval", "--mu", "1,nan", "--out", "{tmp}/eval"], "--mu 1,nan: nan must be finite"),
+    (["eval", "--jobs", "0", "--out", "{tmp}/eval"], "--jobs 0: must be >= 1"),
+    (["simulate", "step-steer", "--rerun", "save={tmp}/missing/x.rrd"], "--rerun save={tmp}/missing/x.rrd: its folder"),
+    (["demo", "--rerun", "save={tmp}/missing/x.rrd"], "--rerun save={tmp}/missing/x.rrd: its folder"),
+    (["simulate", "step-steer", "--out", "{tmp}/missing/x.csv"], "--out {tmp}/missing/x.csv: its folder"),
+    (["demo", "--log", "{tmp}/missing/x.log"], "--log {tmp}/missing/x.log: its folder"),
+    (["sim", "--summary-json", "{tmp}"], "--summary-json {tmp}: is a folder"),
+]
+
+
+@pytest.mark.parametrize("argv, head", BAD_NUMBERS, ids=[" ".join(a[:1] + a[-2:]) for a, _ in BAD_NUMBERS])
+def test_nonsense_numbers_are_one_line_exit_2_before_any_work(argv: list[str], head: str, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2, one line naming the option, its value and the accepted range, and nothing written: the summary
+    JSON asked for alongside is not created (the check comes before any work), nor is any missing folder."""
+    summary = tmp_path / "summary.json"
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    if argv[0] in ("sim", "demo", "run", "replay") and "--summary-json" not in argv:
+        argv += ["--summary-json", str(summary)]
+    code, out, err = _run(argv, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("tvhil: error: " + head.replace("{tmp}", str(tmp_path))), lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "an output was written or a folder created"
+
+
+def test_bench_json_into_a_missing_folder_fails_before_any_benchmark(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """``bench --json DIR/x.json`` with DIR missing: one line, exit 2, and no benchmark section ever called (it
+    used to fail with a FileNotFoundError after the whole benchmark)."""
+    from tvhil.commands import bench
+
+    called: list[str] = []
+    monkeypatch.setattr(bench, "SECTIONS", {n: (lambda q, n=n: called.append(n) or {}) for n in bench.SECTIONS})
+    code, _, err = _run(["bench", "--only", "codec", "--json", str(tmp_path / "missing" / "x.json")], capsys)
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"tvhil: error: --json {tmp_path / 'missing' / 'x.json'}: its folder")
+    assert called == [] and not (tmp_path / "missing").exists()
+
+
+def test_every_json_summary_is_strict_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """NaN and infinities are written as null (``json.loads`` with a strict parse_constant accepts the file); the
+    bench's ``--json`` goes the same way as every ``--summary-json``."""
+    from tvhil.commands import bench
+
+    monkeypatch.setattr(bench, "SECTIONS", {"codec": lambda q: {"ratio": math.nan, "top": math.inf, "ok": 1.5,
+                                                                "nested": [{"low": -math.inf}]}})
+    path = tmp_path / "bench.json"
+    assert _run(["bench", "--only", "codec", "--json", str(path)], capsys)[0] == 0
+
+    def refuse(name: str) -> None:
+        raise AssertionError(f"not JSON: {name}")
+
+    data = json.loads(path.read_text(), parse_constant=refuse)
+    assert data["codec"]["ratio"] is None and data["codec"]["top"] is None and data["codec"]["ok"] == 1.5
+    assert data["codec"]["nested"] == [{"low": None}]
+
+
+@pytest.mark.parametrize("command", ["simulate", "model", "dbc", "vcan", "sim", "run", "demo", "bench", "eval",
+                                     "replay", "sweep"])
+def test_every_help_prints(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--help`` of every command prints (the ranges in it are %-escaped for argparse) and exits 0."""
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0 and "usage:" in capsys.readouterr().out

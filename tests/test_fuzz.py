@@ -97,3 +97,29 @@ def test_vehicle_node_survives_random_frames_and_stays_safe(seq: list[tuple[int,
     assert all(_within_limits(PARAMS, a, b) for a, b in zip(tr["t_rl_cmd_nm"], tr["t_rr_cmd_nm"]))
     if node.report.commands_applied == 0:
         assert node.in_fallback
+
+
+# ------------------------------------------------------------------------------------------- scenario numbers
+numbers_as_text = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.sampled_from(["nan", "inf", "-inf", "1e9", "-1e308", "0", "327", "327.01", "100", "-100.5", "70", "70.5"]),
+)
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(speed=numbers_as_text, grade=numbers_as_text, wind=numbers_as_text)
+def test_scenario_numbers_are_in_range_or_one_usage_error_naming_the_option(speed: str, grade: str, wind: str) -> None:
+    """Any ``--speed`` / ``--grade`` / ``--wind`` text either gives a scenario whose numbers lie within
+    :mod:`tvhil.bounds` (speed within the DBC's VEH_SPEED range: what the car can report) or one UsageError that
+    starts with the option and its value; never NaN in a scenario, never another exception."""
+    from tvhil import bounds
+    from tvhil.errors import UsageError
+
+    try:
+        sc = Scenario.from_options(PARAMS, "step-steer", float(speed), "1.0", grade, wind)
+    except UsageError as exc:
+        assert str(exc).startswith(("--speed ", "--grade ", "--wind ")) and "\n" not in str(exc), str(exc)
+        return
+    assert bounds.speed_kph().contains(float(speed)) and sc.speed_mps == float(speed) / 3.6
+    assert all(math.isfinite(v) and abs(math.tan(v)) * 100 <= 100 + 1e-9 for v in sc.grade.values)
+    assert all(bounds.WIND_MPS.contains(v) for v in sc.wind.values)

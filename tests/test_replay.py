@@ -553,6 +553,67 @@ def test_other_formats_read_alike(mini: dict[str, Path]) -> None:
         assert _cmds(out) == _cmds(ref), suffix
 
 
+def _restamp(lines: list[str], stamps: dict[int, str]) -> str:
+    """candump lines with the time stamps of the lines numbered in ``stamps`` (0-based) replaced."""
+    return "".join(f"({stamps[i]}){line[line.index(')') + 1:]}" if i in stamps else line for i, line in enumerate(lines))
+
+
+def test_non_finite_time_stamps_are_skipped_and_never_paced(mini: dict[str, Path], monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Frames stamped nan (the first line too) and inf are malformed: counted, quoted and skipped, so the replay
+    equals that of the log without those lines; under ``--realtime`` the pacing only ever waits for finite log
+    times (inf used to raise OverflowError in the wall clock, nan to make it spin for ever). The wall clock's
+    sleep is replaced by a recorder: nothing here waits."""
+    from tvhil.clock import WallClock
+
+    lines = mini["log"].read_text().splitlines(keepends=True)[:60]
+    bad = {0: "nan", 10: "inf", 31: "nan"}
+    stamped, clean = mini["dir"] / "stamps.log", mini["dir"] / "clean.log"
+    stamped.write_text(_restamp(lines, bad))
+    clean.write_text("".join(line for i, line in enumerate(lines) if i not in bad))
+    targets: list[float] = []
+    monkeypatch.setattr(WallClock, "sleep_until", lambda self, t: targets.append(t))
+    rc, out, table = _replay(mini, stamped, "--realtime", tag="stamps")
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "3 malformed entries skipped" in text and "time stamp nan is not a finite number" in text, text
+    assert len(targets) == len(lines) - len(bad) and all(math.isfinite(t) for t in targets) and targets[0] == 0.0
+    rc, ref_out, ref_table = _replay(mini, clean, tag="clean")
+    assert rc == 0 and _cmds(out) == _cmds(ref_out)
+
+    def decided(rows: list[dict[str, str]]) -> list[dict[str, str]]:  # without the step's measured wall time
+        return [{k: v for k, v in r.items() if k != "step_time_s"} for r in rows]
+
+    assert decided(_rows(table)) == decided(_rows(ref_table))
+
+
+def test_wall_clock_refuses_non_finite_targets_and_sleeps_far_ones_in_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``sleep_until(nan)`` would spin for ever and ``sleep_until(inf)`` overflow ``time.sleep``: both are a
+    ValueError; a far target (1e12 s: beyond time.sleep's range) is slept towards in steps of at most MAX_SLEEP_S
+    (a fake monotonic clock that the fake sleep advances: nothing waits)."""
+    import tvhil.clock as clock_mod
+
+    now = [0.0]
+    slept: list[float] = []
+
+    def fake_sleep(s: float) -> None:
+        slept.append(s)
+        assert len(slept) < 10_000, "sleep_until spins for ever"
+        now[0] += s if s > 0 else 1e-6
+        if len(slept) > 5:  # enough steps seen: jump to the target
+            now[0] = 2e12
+
+    monkeypatch.setattr(clock_mod.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(clock_mod.time, "sleep", fake_sleep)
+    c = clock_mod.WallClock()
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError, match="not a finite time"):
+            c.sleep_until(bad)
+    assert slept == []
+    c.sleep_until(1e12)
+    assert slept and max(slept) <= clock_mod.MAX_SLEEP_S
+
+
 def test_period_trigger_runs_on_a_log_time_grid(mini: dict[str, Path]) -> None:
     """Without a trigger message: one cycle every period_s of log time, on a grid from the first frame."""
     m = mini["map"].read_text().replace('trigger = "MOTION"\n', "").replace("period_s = 0.01", "period_s = 0.02")

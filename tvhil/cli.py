@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from typing import Callable, Sequence
 
@@ -30,10 +31,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: argparse's message for a value its type refused, as tvhil's types word it: ``argument --speed: 1e9: must ...``
+_TYPE_ERROR = re.compile(r"argument (\S+): ('(?:[^'\\]|\\.)*'|\S+): (.*)", re.S)
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse that raises instead of printing usage and exiting, so errors stay one line."""
+    """argparse that raises instead of printing usage and exiting, so errors stay one line; a value refused by
+    one of tvhil's option types reads ``--speed 1e9: must be in (0, 327] km/h (...)``."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
+        m = _TYPE_ERROR.fullmatch(message)
+        if m:
+            raise UsageError(f"{m[1]} {m[2]}: {m[3]}")
         raise UsageError(f"{self.prog}: {message}")
 
 

@@ -7,6 +7,7 @@ would differ with machine load; it advances a :class:`LogicalClock` by one perio
 from __future__ import annotations
 
 import gc
+import math
 import os
 import threading
 import time
@@ -30,6 +31,9 @@ class Clock(Protocol):
 #: how long before its target :meth:`WallClock.sleep_until` stops sleeping and spins (a sleep overshoots by the
 #: timer slack, 50 us for normal threads, 0 under SCHED_FIFO, plus the wake-up latency), s
 SPIN_S = 0.0002
+#: the longest single sleep of :meth:`WallClock.sleep_until`, s: a far target is slept towards in such steps
+#: (``time.sleep`` overflows beyond ~9.2e9 s)
+MAX_SLEEP_S = 1.0
 
 
 class WallClock:
@@ -45,13 +49,19 @@ class WallClock:
     def sleep_until(self, t_s: float) -> None:
         """Sleep until ``t_s``: a coarse sleep to :data:`SPIN_S` before it, then a spin that yields the CPU
         (``sleep(0)``) for sub-millisecond accuracy. (The spin used to start 1.5 ms early, which at 1 kHz is the
-        whole period.)"""
+        whole period.) A far target is slept towards in steps of at most :data:`MAX_SLEEP_S`.
+
+        Raises:
+            ValueError: ``t_s`` is not a finite number (NaN would spin for ever, infinity sleep for ever).
+        """
+        if not math.isfinite(t_s):
+            raise ValueError(f"cannot sleep until {t_s} s: not a finite time")
         while True:
             left = t_s - self.now()
             if left <= 0:
                 return
             if left > SPIN_S:
-                time.sleep(left - SPIN_S)
+                time.sleep(min(left - SPIN_S, MAX_SLEEP_S))
             else:
                 time.sleep(0)
 

@@ -657,6 +657,17 @@ class Codec:
             raise CodecError(f"no tvhil message {message!r}")
         return plan.frame_id
 
+    def si_limits(self, record_type: type[Any], attr: str) -> tuple[float, float, float]:
+        """The DBC minimum, maximum and resolution (scale) of the signal behind field ``attr`` of ``record_type``,
+        in SI units (e.g. ``si_limits(SpeedFrame, "vx_mps")``: VEH_SPEED.VEHICLE_SPEED's [0, 327] km/h in steps of
+        0.01 km/h, in m/s)."""
+        plan = self._by_type.get(record_type)
+        fp = next((f for f in plan.fields if f.attr == attr), None) if plan is not None else None
+        if fp is None:
+            raise CodecError(f"no tvhil field {getattr(record_type, '__name__', record_type)}.{attr}")
+        k = fp.si_per_unit
+        return fp.minimum * k, fp.maximum * k, abs(fp.plan.scale) * k
+
     def name_of(self, arbitration_id: int) -> str | None:
         """DBC message name of an identifier (None when not a tvhil message)."""
         plan = self._by_id.get(arbitration_id)

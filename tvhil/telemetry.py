@@ -1147,8 +1147,7 @@ class _RerunWriter:
         self._bp = bp
         t = self.target
         if t.mode == "save":
-            assert t.path is not None
-            t.path.parent.mkdir(parents=True, exist_ok=True)
+            assert t.path is not None  # its folder exists: the CLI refuses a missing one (nothing is created)
             rec.save(t.path, default_blueprint=bp)
             self._connected = True
             self.stats.viewer_reachable = None

@@ -19,6 +19,7 @@ sender) get the same behaviour from the port, which drops the echo of each frame
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
@@ -667,7 +668,8 @@ class LogSource:
       :class:`~tvhil.errors.LogFormatError` naming the file and how many frames came before it; the frames already
       yielded stand.
 
-    Error frames are counted in :attr:`error_frames` and not yielded.
+    Error frames are counted in :attr:`error_frames` and not yielded. A frame whose time stamp is not a finite number
+    (``inf``, ``nan``: no replay can place or pace it) is malformed: counted in :attr:`skipped`, quoted, skipped.
 
     Args:
         path: the log file.
@@ -704,6 +706,13 @@ class LogSource:
         self.skipped += 1
         if len(self.examples) < MAX_LOG_EXAMPLES:
             self.examples.append(f"{where}: {_one_line(exc)}")
+
+    def _untimed(self, frame: Frame, where: str) -> bool:
+        """True (and the frame noted as malformed) when ``frame``'s time stamp is not a finite number."""
+        if math.isfinite(frame.timestamp_s):
+            return False
+        self._note(where, ValueError(f"time stamp {frame.timestamp_s} is not a finite number"))
+        return True
 
     def _check_not_garbage(self) -> None:
         """Give up on a file whose first :data:`MAX_LEADING_MALFORMED` entries are all malformed: it is not a log of
@@ -752,8 +761,12 @@ class LogSource:
                     if msg.is_error_frame:
                         self.error_frames += 1
                         continue
+                    frame = _to_frame(msg)
+                    if self._untimed(frame, f"line {lines.line_no} {lines.last.strip()[:60]!r}"):
+                        self._check_not_garbage()
+                        continue
                     self.frames += 1
-                    yield _to_frame(msg)
+                    yield frame
                 return
             except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
                 raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {lines.line_no} "
@@ -777,6 +790,7 @@ class LogSource:
         from can.io.canutils import CanutilsLogReader
 
         fromhex = bytes.fromhex
+        isfinite = math.isfinite
         for line in lines:
             parts = line.split()
             n = len(parts)
@@ -795,8 +809,11 @@ class LogSource:
                             data = fromhex(hexdata)
                             if len(data) > 8:
                                 raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
+                            t = float(ts[1:-1])
+                            if not isfinite(t):
+                                raise ValueError(f"time stamp {ts[1:-1]} is not a finite number")
                             self.frames += 1
-                            yield Frame(float(ts[1:-1]), can_id & 0x1FFFFFFF, data, i > 3, False, False, channel,
+                            yield Frame(t, can_id & 0x1FFFFFFF, data, i > 3, False, False, channel,
                                         n == 3 or parts[3] in ("R", "r"))
                             continue
                 msgs = list(CanutilsLogReader(file=io.StringIO(line)))
@@ -808,8 +825,12 @@ class LogSource:
                 if msg.is_error_frame:
                     self.error_frames += 1
                     continue
+                frame = _to_frame(msg)
+                if self._untimed(frame, f"line {lines.line_no} {line.strip()[:60]!r}"):
+                    self._check_not_garbage()
+                    continue
                 self.frames += 1
-                yield _to_frame(msg)
+                yield frame
 
     def _iter_binary(self, raw: Any) -> Iterator[Frame]:
         import gzip
@@ -828,8 +849,11 @@ class LogSource:
                 if msg.is_error_frame:
                     self.error_frames += 1
                     continue
+                frame = _to_frame(msg)
+                if self._untimed(frame, f"the record after frame {self.frames}"):
+                    continue
                 self.frames += 1
-                yield _to_frame(msg)
+                yield frame
             # python-can's BLF reader stops quietly at a cut; the header knows the whole file's size
             expected = getattr(reader, "file_size", None) if self.suffix == ".blf" and not self.compressed else None
             if isinstance(expected, int) and 0 < self.size_bytes < expected:

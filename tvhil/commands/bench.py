@@ -10,18 +10,19 @@ tests.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import os
 import time
 from pathlib import Path
 from typing import Any, Callable
 
+from tvhil.commands.common import output_file, write_json
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil bench``."""
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, figures noisier)")
-    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
+    parser.add_argument("--json", type=output_file, default=None, metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec, link, realtime, telemetry, replay, sweep")
     parser.set_defaults(func=run)
 
@@ -320,8 +321,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"== {name}")
         for key, value in _flatten(results[name]):
             print(f"  {key:48s} {_fmt(value)}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2, default=str))
+    write_json(args.json, results)
     return 0
 
 

@@ -6,8 +6,10 @@ import argparse
 import math
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
+from tvhil import bounds
+from tvhil.bounds import Range, shown
 from tvhil.control.base import Controller, EqualSplit
 from tvhil.errors import UsageError
 from tvhil.params import VehicleParams, load_vehicle
@@ -22,23 +24,92 @@ if TYPE_CHECKING:
 CONTROLLERS = ("off", "lqr", "mpc")
 
 
-def non_negative(text: str) -> float:
-    """argparse type: a finite number >= 0."""
+def _float(text: str) -> float:
     try:
-        v = float(text)
+        return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
+        raise argparse.ArgumentTypeError(f"{shown(text)}: not a number") from None
 
 
-def positive(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    v = non_negative(text)
-    if v == 0:
-        raise argparse.ArgumentTypeError("must be > 0")
-    return v
+def number_in(accepted: Range | Callable[[], Range]) -> Callable[[str], float]:
+    """argparse type: a number inside ``accepted`` (a :class:`~tvhil.bounds.Range`, or a function giving one,
+    called only when an option is parsed: the DBC-derived ranges); a refused one is one error line ``tvhil: error:
+    --OPTION VALUE: must be in [lo, hi] unit (reason)``."""
+
+    def parse(text: str) -> float:
+        v = _float(text)
+        why = (accepted if isinstance(accepted, Range) else accepted()).problem(v)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{shown(text)}: {why}")
+        return v
+
+    return parse
+
+
+def integer_in(accepted: Range) -> Callable[[str], int]:
+    """argparse type: a whole number inside ``accepted``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{shown(text)}: not a whole number") from None
+        why = accepted.problem(v)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{shown(text)}: {why}")
+        return v
+
+    return parse
+
+
+#: argparse types: a finite number >= 0; a finite number > 0
+non_negative = number_in(Range(0.0, math.inf, "", "", hi_open=True))
+positive = number_in(Range(0.0, math.inf, "", "", lo_open=True, hi_open=True))
+#: argparse type of a maneuver's speed, km/h (range from the DBC)
+speed_kph = number_in(bounds.speed_kph)
+#: argparse type of a friction coefficient (a road's, the controller's prior)
+friction = number_in(bounds.MU)
+#: argparse type of a CAN bit rate, bit/s
+bitrate = integer_in(bounds.BITRATE)
+#: argparse type of a count of at least one (``--record-every``, ``--jobs``)
+at_least_one = integer_in(Range(1, math.inf, "", ""))
+#: argparse type of ``--recover-after``: good cycles before the controller leaves its safe state
+recover_after = integer_in(Range(1, math.inf, "cycles", "with 0 the safe state would be left while the inputs are "
+                                 "still bad"))
+
+
+def period_type(step_s: float | None = None) -> Callable[[str], float]:
+    """argparse type of ``--period``, s: inside :func:`tvhil.bounds.period_s`; with ``step_s`` (the simulated
+    plant's integration step) also a whole multiple of it."""
+    inside = number_in(bounds.period_s)
+
+    def parse(text: str) -> float:
+        v = inside(text)
+        if step_s is not None and abs(v / step_s - round(v / step_s)) > 1e-9:
+            raise argparse.ArgumentTypeError(f"{shown(text)}: must be a whole multiple of the simulated plant's "
+                                             f"{step_s * 1e3:g} ms step")
+        return v
+
+    return parse
+
+
+def _output_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be an output file (None when it can): it is a folder, or its folder is missing."""
+    if not str(path) or path.is_dir():
+        return "is a folder, not a file"
+    parent = path.parent
+    if not parent.is_dir():
+        return f"its folder {parent} {'is not a folder' if parent.exists() else 'does not exist'} (it is not created)"
+    return None
+
+
+def output_file(text: str) -> Path:
+    """argparse type of an output file: its folder must exist (nothing is created) and it must not be a folder, so
+    a bad output path fails before any work, not after it."""
+    why = _output_problem(Path(text)) if text else "an empty file name"
+    if why is not None:
+        raise argparse.ArgumentTypeError(f"{shown(text)}: {why}")
+    return Path(text)
 
 
 def add_vehicle_option(parser: argparse.ArgumentParser) -> None:
@@ -56,9 +127,9 @@ def add_controller_options(parser: argparse.ArgumentParser, default: str = "lqr"
     """``--controller off|lqr|mpc`` and ``--controller-config FILE``."""
     parser.add_argument("--controller", default=default, metavar="NAME", help=f"{' | '.join(CONTROLLERS)} (default {default})")
     parser.add_argument("--controller-config", type=Path, default=None, metavar="FILE", help="controller TOML (default: shipped)")
-    parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
-                        help="test option: the controller's prior friction for this run (default: its config's, 1.0; "
-                             "it estimates the road's online). Results made with it are labelled so")
+    parser.add_argument("--controller-mu", type=friction, default=None, metavar="MU",
+                        help=f"test option: the controller's prior friction for this run, {bounds.MU.for_help()} (default: its "
+                             "config's, 1.0; it estimates the road's online). Results made with it are labelled so")
 
 
 def vehicle_from(args: argparse.Namespace) -> VehicleParams:
@@ -113,7 +184,8 @@ def add_bus_options(parser: argparse.ArgumentParser, default_interface: str | No
     d = f" (default {default_interface})" if default_interface else " (default: python-can config, else socketcan)"
     parser.add_argument("--interface", default=default_interface, metavar="NAME", help="python-can interface" + d)
     parser.add_argument("--channel", default=None, metavar="CH", help="channel, e.g. vcan0, can0, a virtual bus name")
-    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
+    parser.add_argument("--bitrate", type=bitrate, default=None, metavar="BPS",
+                        help=f"bit rate for hardware interfaces, {bounds.BITRATE.for_help()}")
 
 
 def bus_config_from(args: argparse.Namespace) -> BusConfig:
@@ -123,16 +195,20 @@ def bus_config_from(args: argparse.Namespace) -> BusConfig:
     return BusConfig(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
 
 
-def add_link_options(parser: argparse.ArgumentParser) -> None:
-    """Timing, logging and summary options shared by ``tvhil sim`` and ``tvhil run``."""
+def add_link_options(parser: argparse.ArgumentParser, step_s: float | None = None) -> None:
+    """Timing, logging and summary options shared by ``tvhil sim``, ``tvhil run`` and ``tvhil demo``; ``step_s``:
+    the simulated plant's step, which ``--period`` must be a whole multiple of (commands that run the plant)."""
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
                       help="advance only on the controller's answer (deterministic; default)")
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="pace by the wall clock")
-    parser.add_argument("--period", type=positive, default=0.01, metavar="S", help="control period, s (default 0.01)")
-    parser.add_argument("--log", type=Path, default=None, metavar="FILE",
+    multiple = f", a whole multiple of {step_s * 1e3:g} ms" if step_s else ""
+    parser.add_argument("--period", type=period_type(step_s), default=0.01, metavar="S",
+                        help=f"control period, s (default 0.01; {bounds.period_s().for_help()}{multiple})")
+    parser.add_argument("--log", type=output_file, default=None, metavar="FILE",
                         help="write every frame sent and received (.log candump, .asc, .blf, ...)")
-    parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the run's counters as JSON")
+    parser.add_argument("--summary-json", type=output_file, default=None, metavar="FILE",
+                        help="write the run's counters as JSON")
 
 
 def stop_on_signals() -> threading.Event:
@@ -151,13 +227,13 @@ def stop_on_signals() -> threading.Event:
 
 
 def write_json(path: Path | None, data: object) -> None:
-    """Write ``data`` as JSON to ``path`` (if given)."""
+    """Write ``data`` as strict JSON to ``path`` (if given): NaN and infinities as null (:mod:`tvhil.strict_json`)."""
     if path is None:
         return
-    import json
+    from tvhil.strict_json import dumps
 
     try:
-        path.write_text(json.dumps(data, indent=2, default=str))
+        path.write_text(dumps(data, indent=2, default=str))
     except OSError as exc:
         raise UsageError(f"{path}: cannot write: {exc.strerror}") from None
 
@@ -196,9 +272,13 @@ def rerun_target_arg(text: str):  # type: ignore[no-untyped-def]
     from tvhil.telemetry import parse_rerun_target
 
     try:
-        return parse_rerun_target(text)
+        target = parse_rerun_target(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+    why = _output_problem(target.path) if target.path is not None else None
+    if why is not None:  # a missing folder is refused here, before any work, rather than created
+        raise argparse.ArgumentTypeError(f"{shown(text)}: {why}")
+    return target
 
 
 def add_rerun_options(parser: argparse.ArgumentParser) -> None:

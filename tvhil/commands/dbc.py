@@ -13,6 +13,7 @@ from pathlib import Path
 
 from tvhil.busload import DEFAULT_LIMIT_PCT, STANDARD_BITRATES, BusLoad, bus_load
 from tvhil.codec import Codec, MessageInfo
+from tvhil.commands.common import bitrate
 from tvhil.errors import UsageError
 
 
@@ -29,21 +30,11 @@ def _rate(text: str) -> tuple[str | None, float]:
     return (name or None), hz
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid bit rate {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"bit rate {value} must be positive")
-    return value
-
-
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil dbc``."""
     parser.add_argument("--dbc", type=Path, default=None, metavar="FILE",
                         help="DBC file (default: the shipped tvhil.dbc)")
-    parser.add_argument("--bitrate", type=_positive_int, default=500_000, metavar="BPS",
+    parser.add_argument("--bitrate", type=bitrate, default=500_000, metavar="BPS",
                         help="bus bit rate, bit/s (default 500000)")
     parser.add_argument("--rate-hz", type=_rate, action="append", default=[], metavar="[MESSAGE=]HZ",
                         help="override the rate of every message (HZ) or of one (MESSAGE=HZ); repeatable")

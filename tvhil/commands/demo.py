@@ -15,14 +15,17 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from tvhil import bounds
 from tvhil.commands.common import (
     add_controller_options,
     add_fault_options,
     add_link_options,
     add_rerun_options,
+    bitrate,
     close_telemetry,
     fault_plan_from,
     make_controller,
+    output_file,
     stop_on_signals,
     vehicle_from,
     write_json,
@@ -33,16 +36,19 @@ from tvhil.errors import BusError, UsageError
 
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil demo``."""
+    from sim import PLANT_DT_S
+
     add_scenario_options(parser)
     add_controller_options(parser)
     parser.add_argument("--interface", default=None, metavar="NAME",
                         help="run two OS processes over this python-can interface (default: one process, virtual bus)")
     parser.add_argument("--channel", default=None, metavar="CH", help="channel for --interface (e.g. vcan0)")
-    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS", help="bit rate for hardware interfaces")
-    add_link_options(parser)
+    parser.add_argument("--bitrate", type=bitrate, default=None, metavar="BPS",
+                        help=f"bit rate for hardware interfaces, {bounds.BITRATE.for_help()}")
+    add_link_options(parser, step_s=PLANT_DT_S)
     add_fault_options(parser)
     add_rerun_options(parser)
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.add_argument("--out", type=output_file, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
     parser.set_defaults(func=run)
 
 

@@ -23,7 +23,6 @@ Output in ``--out DIR``: ``report.md`` (the KPI table and the gate), ``report.js
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -31,8 +30,10 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from tvhil.commands.common import CONTROLLERS, add_vehicle_option, positive, vehicle_from
+from tvhil import bounds
+from tvhil.commands.common import CONTROLLERS, add_vehicle_option, at_least_one, friction, speed_kph, vehicle_from
 from tvhil.errors import UsageError
+from tvhil.strict_json import dumps, finite_or_none
 
 #: FMVSS 126 is defined on a high-friction surface: runs on lower mu are reported, not gated
 GATE_MIN_MU = 0.9
@@ -50,11 +51,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mu", default=None, metavar="LIST",
                         help="comma-separated uniform friction values (default 1.0,0.5); split (LEFT/RIGHT) and "
                              "changing mu: `tvhil simulate --mu` or a sweep's mu axis")
-    parser.add_argument("--controller-mu", type=positive, default=None, metavar="MU",
+    parser.add_argument("--controller-mu", type=friction, default=None, metavar="MU",
                         help="test option: every controller's prior friction (default: its configuration's; the "
                              "controllers estimate the road's online); labelled so in the report")
-    parser.add_argument("--speed", type=positive, default=80.0, metavar="KPH", help="speed, km/h (default 80)")
-    parser.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPU count)")
+    parser.add_argument("--speed", type=speed_kph, default=80.0, metavar="KPH", help="speed, km/h (default 80)")
+    parser.add_argument("--jobs", type=at_least_one, default=None, metavar="N", help="worker processes (default: CPU count)")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the PNG per run")
     parser.add_argument("--no-recordings", dest="recordings", action="store_false", help="skip the .rrd per run")
     parser.add_argument("--controller-config", type=Path, default=None, metavar="FILE", help="controller TOML")
@@ -63,17 +64,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ one run
-def _clean(x: Any) -> Any:
-    """JSON-safe: NaN and infinities become None (strict JSON has neither)."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    return x
-
-
 def run_one(task: tuple[Any, Any, Path | None, Path, bool, bool]) -> dict[str, Any]:
     """Pool entry point: simulate and score one case, write its plot and recording; JSON-able result."""
     from sim.evaluate import evaluate_case
@@ -97,7 +87,7 @@ def run_one(task: tuple[Any, Any, Path | None, Path, bool, bool]) -> dict[str, A
         rrd = runs / f"{case.name}.rrd"
         _record(params, case, res, rrd)
         files["recording"] = rrd.relative_to(out_dir).as_posix()
-    return {"kpis": _clean(kpis), "files": files, "notes": notes, "sim_wall_s": sim_s,
+    return {"kpis": finite_or_none(kpis), "files": files, "notes": notes, "sim_wall_s": sim_s,
             "wall_s": time.perf_counter() - t0}
 
 
@@ -346,7 +336,7 @@ def write_reports(out: Path, runs: Sequence[dict[str, Any]], meta: dict[str, Any
     """``report.json`` and ``report.md`` in ``out``; returns the gate summary."""
     gate = gate_summary(runs)
     report = {"tool": "tvhil eval", **meta, "gate": gate, "runs": list(runs)}
-    (out / "report.json").write_text(json.dumps(_clean(report), indent=2, allow_nan=False))
+    (out / "report.json").write_text(dumps(report, indent=2))
     verdict = "PASS" if gate["passed"] else "FAIL"
     md = [
         "# tvhil maneuver report",
@@ -408,11 +398,10 @@ def run(args: argparse.Namespace) -> int:
         mus = [float(m) for m in _list(args.mu, [f"{m:g}" for m in SUITE_MU])]
     except ValueError:
         raise UsageError(f"--mu must be a comma-separated list of numbers, got {args.mu!r}") from None
-    if not all(0 < m <= 2 for m in mus):
-        raise UsageError("--mu values must lie in (0, 2]")
+    bad = next((m for m in mus if not bounds.MU.contains(m)), None)
+    if bad is not None:
+        raise UsageError(f"{bounds.named('--mu', args.mu)}: {bad:g} {bounds.MU.problem(bad)}")
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
-    if jobs < 1:
-        raise UsageError("--jobs must be >= 1")
     out: Path = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -4,13 +4,13 @@ Magic Formula tyre's steady-state forces."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 from typing import Any, Sequence
 
 from tvhil.commands.common import add_vehicle_option, positive, vehicle_from
 from tvhil.errors import ConfigError, UsageError
+from tvhil.strict_json import dumps
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +45,7 @@ def run_params(args: argparse.Namespace) -> int:
     """Print the parameters."""
     params = vehicle_from(args)
     if args.json:
-        print(json.dumps(params.to_dict(), indent=2))
+        print(dumps(params.to_dict(), indent=2))
         return 0
     print(f"# {params.name}")
     for name, value, unit in params.as_table():
@@ -82,7 +82,7 @@ def run_linearize(args: argparse.Namespace) -> int:
         out["Bd"] = dm.Bd.tolist()
         out["Ed"] = dm.Ed.tolist()
     if args.json:
-        print(json.dumps(out, indent=2, default=lambda x: None if x == math.inf else x).replace("Infinity", "null"))
+        print(dumps(out, indent=2))
         return 0
     print(f"linear model at vx = {args.vx:g} m/s ({args.vx * 3.6:.1f} km/h), {params.name}")
     print(f"  A = {lm.A.tolist()}")
@@ -196,8 +196,8 @@ def run_tyre(args: argparse.Namespace) -> int:
     if args.plot is not None:
         _plot_tyre(args.plot, c, loads, args.kappa or [0.0], args.alpha_deg or [0.0], mu, source)
     if args.json:
-        print(json.dumps({"source": source, "mu": mu, "fnomin_n": float(c[FNOMIN]), "ignored": list(ignored),
-                          "loads": summary, "points": points}, indent=2))
+        print(dumps({"source": source, "mu": mu, "fnomin_n": float(c[FNOMIN]), "ignored": list(ignored),
+                     "loads": summary, "points": points}, indent=2))
         return 0
     print(f"# MF 5.2 steady-state forces, {source}, mu = {mu:g} (file's sign convention: Fx > 0 driving, Fy = Kya alpha)")
     if ignored:

@@ -21,6 +21,8 @@ from tvhil.commands.common import (
     add_rerun_options,
     add_vehicle_option,
     close_telemetry,
+    output_file,
+    recover_after,
     telemetry_sink_from,
     write_json,
 )
@@ -35,13 +37,14 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", default=None, metavar="FILE.toml",
                         help="signal map: the car's signals -> controller inputs (a file, or a shipped map's name, "
                              "e.g. toyota_rav4_2017)")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE",
+    parser.add_argument("--out", type=output_file, default=None, metavar="FILE",
                         help="write the commands it would have sent (TVC_TORQUE_CMD + TVC_STATUS) as a CAN log")
-    parser.add_argument("--csv", type=Path, default=None, metavar="FILE",
+    parser.add_argument("--csv", type=output_file, default=None, metavar="FILE",
                         help="write decoded inputs and controller outputs, one row per cycle")
     parser.add_argument("--realtime", action="store_true", help="pace the replay by the wall clock at the log's speed")
-    parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
-    parser.add_argument("--summary-json", type=Path, default=None, metavar="FILE", help="write the summary as JSON")
+    parser.add_argument("--recover-after", type=recover_after, default=10, metavar="N",
+                        help="good cycles before leaving the safe state (default 10; N >= 1)")
+    parser.add_argument("--summary-json", type=output_file, default=None, metavar="FILE", help="write the summary as JSON")
     parser.add_argument("--channel", default=None, metavar="CH",
                         help="use frames of this channel only, over the map's (a name or a number: 1 matches can1; "
                              "'any': every channel)")

@@ -6,7 +6,6 @@ Never imports the simulator: this is what runs against a real car.
 from __future__ import annotations
 
 import argparse
-import json
 
 from tvhil.commands.common import (
     serve_until_stopped,
@@ -22,9 +21,11 @@ from tvhil.commands.common import (
     bus_config_from,
     make_controller,
     non_negative,
+    recover_after,
     stop_on_signals,
     vehicle_from,
 )
+from tvhil.strict_json import dumps
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +37,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_fault_options(parser)
     add_rerun_options(parser)
     parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="stop after S seconds of wall time")
-    parser.add_argument("--recover-after", type=int, default=10, metavar="N", help="good cycles before leaving the safe state")
+    parser.add_argument("--recover-after", type=recover_after, default=10, metavar="N",
+                        help="good cycles before leaving the safe state (default 10; N >= 1)")
     from tvhil.commands.run_mapped import add_map_options
 
     add_map_options(parser)
@@ -68,5 +70,5 @@ def run(args: argparse.Namespace) -> int:
     node = ControllerNode(wrap_faults(port, plan, codec, clock, args.period), codec, controller, params, clock,
                           sink=sink, config=cfg)
     summary = serve_until_stopped(node, port, sink, args, stop)
-    print(json.dumps({k: summary[k] for k in ("cycles", "degraded_events", "step_time")}))
+    print(dumps({k: summary[k] for k in ("cycles", "degraded_events", "step_time")}))
     return 0

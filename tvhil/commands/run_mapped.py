@@ -10,7 +10,6 @@ production car does not wait for the controller (``--lockstep`` and ``--period``
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from tvhil.commands.common import (
@@ -22,6 +21,7 @@ from tvhil.commands.common import (
     vehicle_from,
 )
 from tvhil.errors import UsageError
+from tvhil.strict_json import dumps
 
 
 def add_map_options(parser: argparse.ArgumentParser) -> None:
@@ -68,5 +68,5 @@ def run_mapped(args: argparse.Namespace) -> int:
     node = MappedControllerNode(port, codec, controller, params, WallClock(), smap, sink=sink, config=cfg)
     summary = serve_until_stopped(node, port, sink, args, stop)
     keys = ("cycles", "triggered_cycles", "missed_triggers", "degraded_events", "step_time")
-    print(json.dumps({**{k: summary[k] for k in keys}, "decoded": summary["map"]["decoded"]}))
+    print(dumps({**{k: summary[k] for k in keys}, "decoded": summary["map"]["decoded"]}))
     return 0

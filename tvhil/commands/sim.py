@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
+from tvhil import bounds
 from tvhil.commands.common import (
     add_bus_options,
     add_rerun_options,
@@ -17,7 +17,11 @@ from tvhil.commands.common import (
     add_link_options,
     add_vehicle_option,
     bus_config_from,
+    at_least_one,
     non_negative,
+    output_file,
+    positive,
+    speed_kph,
     stop_on_signals,
     vehicle_from,
     write_json,
@@ -28,25 +32,31 @@ def add_scenario_options(parser: argparse.ArgumentParser) -> None:
     """Maneuver, speed, friction, grade, wind (shared by ``tvhil sim`` and ``tvhil demo``)."""
     parser.add_argument("maneuver", nargs="?", default="sine-with-dwell", metavar="MANEUVER",
                         help="constant | step-steer | sine-with-dwell | ramp-steer | double-lane-change | launch | brake-in-turn (default sine-with-dwell)")
-    parser.add_argument("--speed", type=non_negative, default=80.0, metavar="KPH", help="speed, km/h (default 80)")
+    parser.add_argument("--speed", type=speed_kph, default=80.0, metavar="KPH",
+                        help=f"speed, km/h (default 80; {bounds.speed_kph().for_help()})")
     parser.add_argument("--mu", default="1.0", metavar="MU",
                         help="road friction: a number, a schedule 't:mu,...' (s) or 'x:s:mu,...' (m along the path), "
                              "or LEFT/RIGHT of those for split mu (e.g. 0.2/1.0)")
-    parser.add_argument("--grade", default="0", metavar="PCT", help="grade, percent, or a schedule")
-    parser.add_argument("--wind", default="0", metavar="MPS", help="head wind, m/s, or a schedule")
-    parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="override the maneuver's duration, s")
+    parser.add_argument("--grade", default="0", metavar="PCT",
+                        help=f"grade, percent, or a schedule 't:pct,...' (each {bounds.GRADE_PCT.for_help()})")
+    parser.add_argument("--wind", default="0", metavar="MPS",
+                        help=f"head wind, m/s, or a schedule 't:mps,...' (each {bounds.WIND_MPS.for_help()})")
+    parser.add_argument("--duration", type=positive, default=None, metavar="S", help="override the maneuver's duration, s")
     add_vehicle_option(parser)
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil sim``."""
+    from sim import PLANT_DT_S
+
     add_scenario_options(parser)
     add_bus_options(parser)
-    add_link_options(parser)
+    add_link_options(parser, step_s=PLANT_DT_S)
     add_fault_options(parser)
     add_rerun_options(parser)
-    parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step in the trace")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.add_argument("--record-every", type=at_least_one, default=1, metavar="N",
+                        help="record every N-th plant step in the trace (N >= 1)")
+    parser.add_argument("--out", type=output_file, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
     parser.add_argument("--start-timeout", type=non_negative, default=15.0, metavar="S",
                         help="how long to wait for the controller's first answer, s")
     parser.set_defaults(func=run)

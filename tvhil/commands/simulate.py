@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
+from tvhil import bounds
 from tvhil.commands.common import (
     add_controller_options,
     add_rerun_options,
     add_vehicle_option,
+    at_least_one,
     make_controller,
-    non_negative,
+    output_file,
+    positive,
+    speed_kph,
     vehicle_from,
 )
 
@@ -19,15 +22,21 @@ from tvhil.commands.common import (
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil simulate``."""
     parser.add_argument("maneuver", metavar="MANEUVER", help="constant | step-steer | sine-with-dwell | ramp-steer | double-lane-change | launch | brake-in-turn")
-    parser.add_argument("--speed", type=non_negative, default=80.0, metavar="KPH", help="initial and held speed, km/h (default 80)")
+    parser.add_argument("--speed", type=speed_kph, default=80.0, metavar="KPH",
+                        help=f"initial and held speed, km/h (default 80; {bounds.speed_kph().for_help()})")
     parser.add_argument("--mu", default="1.0", metavar="MU",
                         help="road friction: a number, a schedule 't:mu,t:mu' (s:-) or 'x:s:mu,s:mu' (m along the "
                              "path:-), or LEFT/RIGHT of those for split mu (e.g. 0.2/1.0, '0:1.0,3:0.2/1.0')")
-    parser.add_argument("--grade", default="0", metavar="PCT", help="road grade in percent (uphill > 0), or a schedule 't:pct,...'")
-    parser.add_argument("--wind", default="0", metavar="MPS", help="head wind, m/s, or a schedule 't:mps,...'")
-    parser.add_argument("--duration", type=non_negative, default=None, metavar="S", help="override the maneuver's duration, s")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write every time series (.csv, or .parquet with pyarrow)")
-    parser.add_argument("--record-every", type=int, default=1, metavar="N", help="record every N-th plant step (default 1 = 1 kHz)")
+    parser.add_argument("--grade", default="0", metavar="PCT",
+                        help=f"road grade in percent (uphill > 0), or a schedule 't:pct,...' (each "
+                             f"{bounds.GRADE_PCT.for_help()})")
+    parser.add_argument("--wind", default="0", metavar="MPS",
+                        help=f"head wind, m/s, or a schedule 't:mps,...' (each {bounds.WIND_MPS.for_help()})")
+    parser.add_argument("--duration", type=positive, default=None, metavar="S", help="override the maneuver's duration, s")
+    parser.add_argument("--out", type=output_file, default=None, metavar="FILE",
+                        help="write every time series (.csv, or .parquet with pyarrow)")
+    parser.add_argument("--record-every", type=at_least_one, default=1, metavar="N",
+                        help="record every N-th plant step (default 1 = 1 kHz; N >= 1)")
     add_vehicle_option(parser)
     add_controller_options(parser, default="off")
     add_rerun_options(parser)

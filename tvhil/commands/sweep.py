@@ -9,31 +9,17 @@ or option. The simulator is imported only inside :func:`run` (``tvhil run`` neve
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
 
+from tvhil.bounds import Range
+from tvhil.commands.common import at_least_one, integer_in
 from tvhil.errors import UsageError
 
-
-def _jobs(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError("must be >= 1")
-    return n
-
-
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError("must be >= 0")
-    return n
+#: argparse type of a count >= 0
+count = integer_in(Range(0, math.inf, "", ""))
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +27,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", type=Path, metavar="SPEC.toml", help="sweep specification (see examples/sweeps/)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output folder; a rerun into it skips finished cases (default: sweep-NAME)")
-    parser.add_argument("--jobs", type=_jobs, default=None, metavar="N",
+    parser.add_argument("--jobs", type=at_least_one, default=None, metavar="N",
                         help=f"worker processes, or the CPUs of a local Ray instance (default: all cores, {os.cpu_count()})")
     parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                         help="run the cases as Ray tasks: no ADDRESS or 'local' starts a private instance on "
@@ -49,7 +35,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="smoke run: first and last value of every axis, one draw")
     parser.add_argument("--fresh", action="store_true", help="discard the finished results in --out and rerun every case")
     parser.add_argument("--no-plots", action="store_true", help="write no PNG plots")
-    parser.add_argument("--list", type=_count, default=10, metavar="N", help="failing cases named on stderr (default 10)")
+    parser.add_argument("--list", type=count, default=10, metavar="N", help="failing cases named on stderr (default 10)")
     parser.set_defaults(func=run)
 
 
