@@ -152,7 +152,7 @@ def test_parquet_streams_in_row_groups(tmp_path: Path) -> None:
     assert np.array_equal(t["x"].to_numpy(), np.arange(20.0) ** 2)
 
 
-@pytest.mark.parametrize("name, why", [("no/such/dir/run.csv", "cannot write"), ("run.txt", "unknown output format")])
+@pytest.mark.parametrize("name, why", [("no/such/dir/run.csv", "does not exist"), ("run.txt", "unknown output format")])
 def test_bad_out_fails_before_the_run(tmp_path: Path, capsys: pytest.CaptureFixture[str], restore_signals: None,
                                       name: str, why: str) -> None:
     """A --out that cannot be written stops ``tvhil sim`` at once with one error line (exit 2), before arming."""
