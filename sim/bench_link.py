@@ -4,12 +4,17 @@
   the batch simulation (the controller called directly, no bus: the ceiling) as the baseline; both nodes in one
   process on python-can's ``virtual`` bus (:func:`sim.link.run_in_process`); both nodes as two OS processes over
   ``udp_multicast`` (``tvhil demo --interface udp_multicast``).
-* **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``): round-trip latency (sensor
-  frames out -> the matching command in, measured by the car) p50/p99/max, deadline misses (the car's ``misses``:
-  no matching command within one period), CPU per process (from the node summaries). Baseline: the bare transport's
-  round trip, one frame each way between two processes through :class:`tvhil.transport.Port` (:func:`ping_pong`),
-  and below it the machine's own floor: how late a bare process wakes from a 1 ms periodic sleep under the same
-  scheduling policy (:func:`timer_wakeup_baseline`; on a virtual machine mostly the hypervisor's doing).
+* **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``), under the normal scheduler and
+  under ``SCHED_FIFO``: round-trip latency (sensor frames out -> the matching command in, measured by the car)
+  p50/p99/max, deadline misses (the car's ``misses``: no matching command within one period), CPU per process
+  (from the node summaries). Each case is measured against the machine's floor in the same run, under the same
+  policy (:func:`realtime_case`): right before the loop, a bare process sleeps to as many deadlines of the same
+  period (:func:`timer_wakeup_baseline`); its wake-ups later than one period are the misses the machine imposes
+  on any loop of that period (on a virtual machine mostly the hypervisor's doing), and
+  ``loop_misses_over_floor`` (:func:`tvhil.machine_probe.loop_misses_over_floor`) is the loop's misses minus them,
+  scaled to the loop's number of periods. Beside it: the bare transport's round trip at the same period, one
+  frame each way between two processes through :class:`tvhil.transport.Port` (:func:`ping_pong`), and the load
+  average and the CPU time stolen by the hypervisor during the bare run and during the loop.
 
 Two-process runs happen only inside a private network namespace holding only loopback (``unshare --net``, lo up
 with multicast and a 224.0.0.0/4 route; as ``tests/netns.py``), never in the host's: multicast never leaves the
@@ -42,9 +47,10 @@ RT_PRIORITY = 20
 
 TARGETS = {
     "lockstep_two_processes_x_realtime": ">= 20 (100 Hz control, 1 kHz plant)",
-    "realtime_100hz": "no misses",
-    "realtime_1khz": "misses < 0.1 %, round trip p99 < 1 ms, for 60 s",
+    "realtime": "per period and policy: loop_misses_over_floor <= 0, round trip p99 <= one period",
 }
+#: the real-time cases: name, control period (s)
+REALTIME_PERIODS = (("100hz", 0.01), ("1khz", 0.001))
 
 
 def load_average() -> list[float]:
@@ -290,13 +296,47 @@ def bench_link_section(quick: bool) -> dict[str, Any]:
     return out
 
 
+def realtime_case(period_s: float, duration_s: float, *, fifo: bool = False, ping_pong_n: int = 0) -> dict[str, Any]:
+    """One real-time case against the machine's floor, both measured now under the same policy: a bare process
+    sleeping to ``duration_s / period_s`` deadlines ``period_s`` apart (:func:`timer_wakeup_baseline`), right
+    before :func:`realtime_two_processes` with the same period and duration; then, with ``ping_pong_n``, the bare
+    transport's round trip at that period (:func:`transport_round_trip`). The bare process runs before the loop,
+    not beside it: beside it, it would count the wake-ups the demo's start-up (two interpreters importing numpy,
+    cantools, OSQP on these cores) delays, a floor the loop itself never meets. Adds ``loop_misses_over_floor``,
+    ``bare_late_scaled`` (the bare process's late wake-ups scaled to the loop's periods), ``round_trip_p99_over_period``
+    (p99 / period), the load averages and the CPU time stolen during each part."""
+    from tvhil.machine_probe import StealMeter, loop_misses_over_floor, scaled_floor
+
+    n = max(1, int(round(duration_s / period_s)))
+    out: dict[str, Any] = {"period_s": period_s, "duration_s": duration_s, "load_average_before": load_average()}
+    steal = StealMeter()
+    bare = timer_wakeup_baseline(period_s, n, fifo=fifo)
+    out["cpu_steal_pct_bare"] = steal.percent()
+    steal.restart()
+    loop = realtime_two_processes(period_s, duration_s, fifo=fifo)
+    out["cpu_steal_pct_loop"] = steal.percent()
+    out["load_average_after"] = load_average()
+    out["loop"] = loop
+    out["bare_wakeup"] = bare
+    out["bare_late_wakeups"] = bare["over_period"]
+    out["bare_late_scaled"] = scaled_floor(bare["over_period"], bare["n"], loop["cycles"])
+    out["loop_misses"] = loop["misses"]
+    out["loop_misses_over_floor"] = loop_misses_over_floor(loop["misses"], loop["cycles"], bare["over_period"],
+                                                           bare["n"])
+    out["round_trip_p99_us"] = loop["round_trip_p99_us"]
+    out["round_trip_p99_over_period"] = loop["round_trip_p99_us"] * 1e-6 / period_s
+    if ping_pong_n:
+        out["transport_round_trip"] = transport_round_trip(period_s, ping_pong_n, fifo=fifo)
+    return out
+
+
 def bench_realtime_section(quick: bool) -> dict[str, Any]:
-    """``tvhil bench`` section ``realtime``: 100 Hz and 1 kHz real-time loops between two processes."""
+    """``tvhil bench`` section ``realtime``: :func:`realtime_case` at 100 Hz and 1 kHz, under the normal scheduler
+    and under SCHED_FIFO (60 s each, 3 s with ``quick``); keys ``{normal,sched_fifo}.loop_{100hz,1khz}``."""
     why = netns_unavailable()
     if why is not None:
         return {"skipped": why}
-    duration_100 = 5.0 if quick else 60.0
-    duration_1k = 5.0 if quick else 60.0
+    duration = 3.0 if quick else 60.0
     out: dict[str, Any] = {"load_average_before": load_average()}
     variants = [("normal", False)]
     fifo_why = fifo_unavailable()
@@ -306,13 +346,12 @@ def bench_realtime_section(quick: bool) -> dict[str, Any]:
         out["sched_fifo"] = {"skipped": fifo_why}
     for name, fifo in variants:
         sec: dict[str, Any] = {}
-        sec["timer_wakeup_1khz"] = timer_wakeup_baseline(0.001, 2000 if quick else 10000, fifo=fifo)
-        sec["transport_round_trip_1khz"] = transport_round_trip(0.001, 1000 if quick else 5000, fifo=fifo)
-        sec["loop_100hz"] = realtime_two_processes(0.01, duration_100, fifo=fifo)
-        sec["loop_1khz"] = realtime_two_processes(0.001, duration_1k, fifo=fifo)
+        for label, period in REALTIME_PERIODS:
+            pp_n = int(round((1.0 if quick else 5.0) / period))
+            sec[f"loop_{label}"] = realtime_case(period, duration, fifo=fifo, ping_pong_n=pp_n)
         out[name] = sec
     out["load_average_after"] = load_average()
-    out["target"] = f"100 Hz: {TARGETS['realtime_100hz']}; 1 kHz: {TARGETS['realtime_1khz']}"
+    out["target"] = TARGETS["realtime"]
     return out
 
 

@@ -31,8 +31,6 @@ process came up first.
 
 from __future__ import annotations
 
-from array import array
-
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -60,6 +58,7 @@ from tvhil.errors import BusError
 from tvhil.linkreport import latency_summary, node_summary
 from tvhil.signals import ControllerStatus, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
+from tvhil.stats import LogHistogram, latency_histogram
 from tvhil.transport import PortLike
 
 _APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
@@ -90,7 +89,8 @@ class VehicleNodeReport:
     fallback_starts: list[int] = field(default_factory=list)
     #: largest wheel-torque change of the first command applied after each fallback, N m
     takeover_steps_nm: list[float] = field(default_factory=list)
-    latency_s: array[float] = field(default_factory=lambda: array("d"))
+    #: round-trip latency of each answered cycle, s (bounded: a histogram at 1 %, exact max and count)
+    latency_s: LogHistogram = field(default_factory=latency_histogram)
 
 
 class VehicleNode:
@@ -328,7 +328,7 @@ class VehicleNode:
             if self._heard:
                 self._armed = True
                 self.report.misses = 0
-                del self.report.latency_s[:]
+                self.report.latency_s.clear()
                 self.report.commands_rejected.clear()
                 self.report.safety_refusals.clear()
                 self._reject_count = self._safety_count = 0

@@ -154,7 +154,7 @@ class VehicleTelemetry:
         # ---- CAN: round-trip latency of this cycle, counters every can_every cycles
         if len(rep.latency_s) > self._latency_seen:
             self._latency_seen = len(rep.latency_s)
-            sink.scalars("can", t_cycle, {"latency_us": rep.latency_s[-1] * 1e6})
+            sink.scalars("can", t_cycle, {"latency_us": rep.latency_s.last * 1e6})
         if rep.cycles % self.can_every == 0:
             self._log_can(node, t_cycle)
         # ---- truth: the trace's newest row (the end of this cycle)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -30,8 +31,11 @@ def test_two_process_figures_lockstep_realtime_and_transport() -> None:
     lock = bench_link.lockstep_two_processes(0.5, 1)
     assert lock["x_realtime_best"] > 0 and lock["car_run_cpu_s_median"] > 0
     assert "controller_run_cpu_s_median" in lock  # the controller's summary carries its own run-loop CPU
-    rt = bench_link.realtime_two_processes(0.001, 0.5)
-    assert rt["cycles"] == 500 and 0 <= rt["misses"] <= rt["cycles"]
+    case = bench_link.realtime_case(0.001, 0.5)
+    rt = case["loop"]
+    assert case["bare_wakeup"]["n"] == rt["cycles"] == 500 and 0 <= rt["misses"] <= rt["cycles"]
+    assert case["loop_misses_over_floor"] == rt["misses"] - case["bare_wakeup"]["over_period"]  # same periods
+    assert case["round_trip_p99_us"] == rt["round_trip_p99_us"]
     assert 0 <= rt["misses_pct"] <= 100 and rt["round_trip_p99_us"] >= rt["round_trip_p50_us"] > 0
     for key in ("round_trip_max_us", "car_cpu_pct", "controller_cpu_pct", "controller_step_p99_us"):
         assert math.isfinite(rt[key])
@@ -80,3 +84,43 @@ def test_the_1khz_loop_runs_the_trigger_and_command_every_period(params: Vehicle
     assert 50 <= v["frames_sent"]["VEH_STEERING"] <= 50 + armed
     assert c["frames_sent"]["TVC_TORQUE_CMD"] >= 500 and c["frames_sent"]["TVC_STATUS"] <= c["cycles"] // 10 + 1
     assert c["degraded_events"] == 0 and c["input_faults"] == {} and c["held_cycles"] == 0
+
+
+def test_each_realtime_case_runs_a_bare_process_with_the_same_period_periods_and_policy(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The structure of the real-time section (the runs faked): 100 Hz and 1 kHz under both policies, each loop
+    right after a bare process with its period, number of periods and policy; the floor scaled to the loop."""
+    calls: list[tuple[str, float, float, bool]] = []
+
+    def bare(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
+        calls.append(("bare", period_s, n, fifo))
+        return {"n": float(n), "over_period": 4.0, "p99_us": 50.0}
+
+    def loop(period_s: float, duration_s: float, *, fifo: bool = False) -> dict[str, Any]:
+        calls.append(("loop", period_s, duration_s, fifo))
+        cycles = int(round(duration_s / period_s)) - 2  # a loop may end a cycle or two short of its duration
+        return {"cycles": cycles, "misses": 3, "round_trip_p99_us": period_s * 0.5e6}
+
+    def ping(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
+        calls.append(("ping", period_s, n, fifo))
+        return {"p99_us": 100.0}
+
+    monkeypatch.setattr(bench_link, "netns_unavailable", lambda: None)
+    monkeypatch.setattr(bench_link, "fifo_unavailable", lambda: None)
+    monkeypatch.setattr(bench_link, "timer_wakeup_baseline", bare)
+    monkeypatch.setattr(bench_link, "realtime_two_processes", loop)
+    monkeypatch.setattr(bench_link, "transport_round_trip", ping)
+    out = bench_link.bench_realtime_section(quick=True)
+    assert list(out["normal"]) == list(out["sched_fifo"]) == ["loop_100hz", "loop_1khz"]
+    expected = []
+    for fifo in (False, True):
+        for period in (0.01, 0.001):
+            n = int(round(3.0 / period))
+            expected += [("bare", period, n, fifo), ("loop", period, 3.0, fifo), ("ping", period, round(1 / period), fifo)]
+    assert calls == expected
+    case = out["sched_fifo"]["loop_1khz"]
+    assert case["bare_late_scaled"] == pytest.approx(4.0 * 2998 / 3000)
+    assert case["loop_misses"] == 3 and case["loop_misses_over_floor"] == pytest.approx(3 - 4.0 * 2998 / 3000)
+    assert case["round_trip_p99_over_period"] == pytest.approx(0.5) and case["transport_round_trip"]["p99_us"] == 100
+    for key in ("load_average_before", "load_average_after", "cpu_steal_pct_bare", "cpu_steal_pct_loop"):
+        assert key in case

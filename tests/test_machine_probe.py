@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tvhil.machine_probe import StealMeter, cpu_times, python_reference_us, timer_wakeup
+from tvhil.machine_probe import StealMeter, cpu_times, loop_misses_over_floor, python_reference_us, timer_wakeup
 
 
 def test_timer_wakeup_reports_lateness_percentiles_in_order() -> None:
@@ -39,3 +39,9 @@ def test_python_reference_is_positive_and_the_probe_runs_as_a_command() -> None:
     assert json.loads(out.stdout)["n"] == 20
     bad = subprocess.run([sys.executable, "-m", "tvhil.machine_probe", "nonsense"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.startswith("usage:")
+
+
+def test_loop_misses_over_floor_scales_the_bare_process_to_the_loops_periods() -> None:
+    assert loop_misses_over_floor(5, 1000, 10.0, 2000.0) == 0.0  # 10 late in 2000 = 5 in the loop's 1000
+    assert loop_misses_over_floor(6, 1000, 10.0, 2000.0) == 1.0
+    assert loop_misses_over_floor(0, 500, 0.0, 0.0) == 0.0  # no bare wake-ups: no division by zero

@@ -137,7 +137,9 @@ def test_live_recording_has_every_entity_with_the_runs_values(live) -> None:  # 
     # CAN: a latency per answered cycle, counters every 10 cycles
     lat = ent["can/latency_us"]
     assert lat.rows == len(link.vehicle.report.latency_s) == cycles
-    assert lat.scalars is not None and np.allclose(lat.scalars, np.array(link.vehicle.report.latency_s) * 1e6)
+    hist = link.vehicle.report.latency_s  # bounded: the logged samples are the histogram's, to its resolution
+    assert lat.scalars is not None and lat.scalars[-1] == hist.last * 1e6 and lat.scalars.max() == hist.max * 1e6
+    assert abs(hist.quantile(0.99) * 1e6 / np.percentile(lat.scalars, 99, method="inverted_cdf") - 1) <= 0.01
     assert ent["can/rate/VEH_IMU"].rows == cycles // 10
     assert ent["can/rate/VEH_IMU"].scalars is not None and np.allclose(ent["can/rate/VEH_IMU"].scalars[1:], 100.0)
     e2e = ent["can/counters/e2e_errors"].scalars

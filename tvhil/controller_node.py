@@ -27,8 +27,6 @@ trigger is INITIAL and meets a reset controller, in the safe state until ``recov
 
 from __future__ import annotations
 
-from array import array
-
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -45,7 +43,7 @@ from tvhil.params import VehicleParams
 from tvhil.safety import OutputSafety, SafetyLimits
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
-from tvhil.stats import percentiles
+from tvhil.stats import LogHistogram, percentiles, step_time_histogram
 from tvhil.transport import PortLike
 
 #: in real time, a valid trigger received less than this many periods after the last cycle's trigger runs no cycle
@@ -106,7 +104,8 @@ class ControllerNodeReport:
     bus_errors: int = 0
     run_wall_s: float = 0.0
     run_cpu_s: float = 0.0
-    step_time_us: array[float] = field(default_factory=lambda: array("d"))
+    #: wall time of each step, us (bounded: a histogram at 1 %, exact max and count)
+    step_time_us: LogHistogram = field(default_factory=step_time_histogram)
 
 
 class ControllerNode:

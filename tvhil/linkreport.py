@@ -6,7 +6,7 @@ from collections import Counter
 from typing import Any, Mapping, Sequence
 
 from tvhil.codec import Codec
-from tvhil.stats import percentiles
+from tvhil.stats import LogHistogram, percentiles
 
 
 def frames_by_name(codec: Codec, counts: Mapping[int, int]) -> dict[str, int]:
@@ -37,8 +37,9 @@ def node_summary(codec: Codec, sent: Mapping[int, int], received: Mapping[int, i
     }
 
 
-def latency_summary(latency_s: Sequence[float]) -> dict[str, float]:
-    """Round-trip latency percentiles in microseconds."""
+def latency_summary(latency_s: Sequence[float] | LogHistogram) -> dict[str, float]:
+    """Round-trip latency percentiles in microseconds, from samples in seconds (a list, or a bounded
+    :class:`~tvhil.stats.LogHistogram`: within its 1 % resolution, max exact)."""
     return {f"{k}_us" if k != "n" else k: v for k, v in percentiles(latency_s, 1e6).items()}
 
 

@@ -92,6 +92,20 @@ def timer_wakeup(n: int, period_s: float) -> dict[str, float]:
     }
 
 
+def loop_misses_over_floor(misses: float, cycles: float, bare_late: float, bare_n: float) -> float:
+    """A real-time loop's deadline misses beyond what the machine itself imposes: ``misses`` (of ``cycles``
+    periods) minus the bare process's wake-ups later than one period (``bare_late`` of ``bare_n``, same period and
+    scheduling policy, :func:`timer_wakeup`'s ``over_period``) scaled to the loop's number of periods. ``<= 0``:
+    the loop misses no more deadlines than a process doing nothing would. The one definition of the bench
+    (``tvhil bench``, section ``realtime``) and the soak (``tests/soak/soak.py``)."""
+    return misses - scaled_floor(bare_late, bare_n, cycles)
+
+
+def scaled_floor(bare_late: float, bare_n: float, cycles: float) -> float:
+    """The bare process's late wake-ups (``bare_late`` of ``bare_n``) scaled to a loop's ``cycles`` periods."""
+    return bare_late * cycles / max(bare_n, 1.0)
+
+
 def machine_summary() -> dict[str, Any]:
     """The interpreter reference time (see the module docstring)."""
     return {"python_reference_us": python_reference_us(), "python_reference": REFERENCE_STMT}

@@ -4,18 +4,22 @@ Not part of the default test run.
 
     sudo python tests/soak/soak.py [--minutes 60] [--fifo] [--trace] [--out DIR]
 
-For the whole run a third, bare process sleeps to the same 10 ms deadlines under the same scheduling policy
-(:func:`tvhil.machine_probe.timer_wakeup`): its wake-ups later than one period are the misses the machine itself
-imposes on any loop of that period. Reported (and written to DIR/soak.json):
+From :data:`BARE_START_S` after the start to the end of the run, a third, bare process sleeps to the same 10 ms
+deadlines under the same scheduling policy (:func:`tvhil.machine_probe.timer_wakeup`): its wake-ups later than one
+period are the misses the machine itself imposes on any loop of that period. It starts late so that it does not
+count the wake-ups the nodes' start-up (two interpreters importing on these cores) delays: the car's misses are
+counted from its arming, after that start-up. Reported (and written to DIR/soak.json):
 
 - memory: VmRSS of both processes sampled every 5 s; growth from the end of the first minute to the end, and to the
   highest sample after it;
 - ``loop_misses_over_floor``: the car's deadline misses (commands later than one period) minus the bare process's
-  late wake-ups scaled to the car's number of periods;
+  late wake-ups scaled to the car's number of periods (:func:`tvhil.machine_probe.loop_misses_over_floor`, the
+  definition ``tvhil bench`` uses too);
 - round-trip latency percentiles, and the CPU time the hypervisor stole (``/proc/stat``, every second) against the
   times of the miss streaks.
 
-Exits 0 when both processes grew by less than 10 MB (highest sample) and ``loop_misses_over_floor <= 0``, 1 otherwise.
+Exits 0 when both processes grew by less than 10 MB (highest sample), ``loop_misses_over_floor <= 0`` and the
+round trip's p99 is within one period (``round_trip_p99_within_period``: the bench's real-time targets), 1 otherwise.
 ``--fifo`` runs all three under SCHED_FIFO (``chrt -f 20``). ``--trace`` also streams the car's trace to
 DIR/car.csv (``tvhil sim --out``: about 1 kB a row, 3.5 GB an hour at the default 1 kHz recording).
 """
@@ -35,7 +39,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-from tvhil.machine_probe import cpu_times  # noqa: E402  (the repository's own, run as a script)
+from tvhil.machine_probe import cpu_times, loop_misses_over_floor  # noqa: E402  (the repository's own, run as a script)
 
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 PERIOD_S = 0.01
@@ -43,6 +47,8 @@ PERIOD_S = 0.01
 SETTLE_S = 60.0
 SAMPLE_S = 5.0
 MAX_GROWTH_MB = 10.0
+#: the bare process starts this long after the nodes (their imports and arming done), s
+BARE_START_S = 10.0
 
 
 def rss_kb(pid: int) -> int:
@@ -56,28 +62,25 @@ def rss_kb(pid: int) -> int:
     return 0
 
 
-def misses_over_floor(misses: int, cycles: int, bare_late: float, bare_n: float) -> float:
-    """The loop's misses minus the bare process's late wake-ups, normalised to the loop's number of periods."""
-    return misses - bare_late * cycles / max(bare_n, 1.0)
-
-
 def inside(minutes: float, out: Path, fifo: bool, trace: bool) -> int:
     """The soak itself (runs inside the namespace; under SCHED_FIFO with ``fifo``, which the children inherit)."""
     bus = ["--interface", "udp_multicast", "--channel", "239.74.0.20", "--realtime"]
     exe = [sys.executable, "-m", "tvhil.cli"]
-    n_periods = int(round(minutes * 60 / PERIOD_S))
+    n_periods = int(round((minutes * 60 - BARE_START_S) / PERIOD_S))
     tvc = subprocess.Popen(exe + ["run", *bus, "--summary-json", str(out / "tvc.json")], stdout=subprocess.DEVNULL)
     car = subprocess.Popen(exe + ["sim", "double-lane-change", "--duration", str(minutes * 60), *bus,
                                   "--summary-json", str(out / "car.json"),
                                   *(["--out", str(out / "car.csv")] if trace else [])], stdout=subprocess.DEVNULL)
-    bare = subprocess.Popen([sys.executable, "-m", "tvhil.machine_probe", "wakeup", str(n_periods), str(PERIOD_S)],
-                            stdout=subprocess.PIPE, text=True)
     t_launch = time.monotonic()
+    bare: subprocess.Popen[str] | None = None
     try:
+        time.sleep(BARE_START_S)
+        bare = subprocess.Popen([sys.executable, "-m", "tvhil.machine_probe", "wakeup", str(n_periods),
+                                 str(PERIOD_S)], stdout=subprocess.PIPE, text=True)
         return _watch(minutes, out, fifo, trace, tvc, car, bare, t_launch)
     finally:
         for p in (car, tvc, bare):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
 
@@ -112,7 +115,7 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
     base, end = after[0], after[-1]
     growth = {k: (end[k] - base[k]) / 1024 for k in ("car", "tvc")}
     peak_growth = {k: (max(s[k] for s in after) - base[k]) / 1024 for k in ("car", "tvc")}
-    over_floor = misses_over_floor(int(c["misses"]), int(c["cycles"]), wake["over_period"], wake["n"])
+    over_floor = loop_misses_over_floor(int(c["misses"]), int(c["cycles"]), wake["over_period"], wake["n"])
     lat = c["latency"]
     # misses against stolen CPU: cycle k of the car ran at about t_end - run_wall_s + k * period (within ~1 s)
     t_start = t_car_end - float(c["run_wall_s"])
@@ -134,7 +137,8 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
         "miss_starts": len(miss_times), "miss_starts_near_steal": near,
         "miss_start_times_s": [round(tm - t_start, 3) for tm in miss_times],
     }
-    ok = max(peak_growth.values()) < MAX_GROWTH_MB and over_floor <= 0
+    result["round_trip_p99_within_period"] = rt_ok = bool(lat["p99_us"] <= PERIOD_S * 1e6)
+    ok = max(peak_growth.values()) < MAX_GROWTH_MB and over_floor <= 0 and rt_ok
     result["pass"] = ok
     (out / "soak.json").write_text(json.dumps(result, indent=2))
     policy = "SCHED_FIFO" if fifo else "normal scheduler"
@@ -148,7 +152,8 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
           f"{wake['n']:.0f} wake-ups later than one period (late by p50 {wake['p50_us']:.0f} / p99 "
           f"{wake['p99_us']:.0f} / max {wake['max_us']:.0f} us); loop_misses_over_floor {over_floor:+.1f} "
           "(target <= 0)")
-    print(f"round-trip latency p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us, max {lat['max_us']:.0f} us; "
+    print(f"round-trip latency p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us (target <= "
+          f"{PERIOD_S * 1e6:.0f}), max {lat['max_us']:.0f} us; "
           f"CPU stolen by the hypervisor {result['cpu_steal_pct_mean']:.1f} % (max "
           f"{result['cpu_steal_pct_max_1s']:.0f} % in 1 s, {len(stolen_seconds)} s over 10 %); {near} of "
           f"{len(miss_times)} miss streaks within 1.5 s of such a second")

@@ -1,18 +1,24 @@
 """``tvhil bench [--quick] [--json FILE]``: every benchmark in one run, each figure beside its baseline.
 
-Sections: the plant alone and a batch maneuver (simulated seconds per wall second), the controller step and the
-allocation QP against the exact 2-variable solution, and the codec against cantools; the closed loop over the bus
-(``link``: lockstep simulated s per wall s, batch vs one process vs two processes; ``realtime``: 100 Hz and 1 kHz
-between two processes, latency, misses, CPU; both in :mod:`sim.bench_link`). Timing targets live here, not in the
-tests.
+It prints a summary first (:mod:`tvhil.bench_summary`: one row per target with the figure, its baseline from the
+same run, the target and pass/fail), then every section's figures. Sections: the plant alone and a batch maneuver
+(simulated seconds per wall second), the controller step and the allocation QP against the exact 2-variable
+solution, the MPC, and the codec against cantools; the closed loop over the bus (``link``: lockstep simulated s per
+wall s, batch vs one process vs two processes; ``realtime``: 100 Hz and 1 kHz between two processes under both
+scheduling policies, against a bare process's late wake-ups; both in :mod:`sim.bench_link`), telemetry, replay and
+the sweep. Each section records the interpreter reference time measured right before it
+(``python_reference_us``: the CPU-bound rows' baseline) and the CPU time stolen while it ran. ``--quick`` runs only
+the summary's sections (:data:`tvhil.bench_summary.QUICK_SECTIONS`) with shorter runs: under 2 minutes. Timing
+targets live here and in the summary, not in the tests.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import platform
 import os
+import platform
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -20,7 +26,8 @@ from typing import Any, Callable
 
 def register(parser: argparse.ArgumentParser) -> None:
     """Options of ``tvhil bench``."""
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, figures noisier)")
+    parser.add_argument("--quick", action="store_true",
+                        help="only the summary's sections, shorter runs (a smoke run under 2 minutes, figures noisier)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec, link, realtime, telemetry, replay, sweep")
     parser.set_defaults(func=run)
@@ -98,11 +105,19 @@ def _controller_section(quick: bool) -> dict[str, Any]:
 
 
 def _mpc_section(quick: bool) -> dict[str, Any]:
-    """MPC update + solve vs N over the maneuver suite on the plant (the target) and the linear stress stream."""
+    """MPC update + solve vs N over the maneuver suite on the plant (the target) and the linear stress stream;
+    ``quick``: N = 20 on the maneuver stream only (the summary's row), 2,000 cycles, one run."""
     from sim.mpc_stream import make_maneuver_stream
     from tvhil.control import bench_mpc
 
-    return bench_mpc.run_all(quick=quick, maneuvers=make_maneuver_stream)
+    if not quick:
+        return bench_mpc.run_all(quick=False, maneuvers=make_maneuver_stream)
+    from tvhil.control.config import load_controller_config
+    from tvhil.params import load_vehicle
+
+    p, n = load_vehicle(), 2000
+    return {"maneuvers": bench_mpc.bench_mpc(p, load_controller_config(), horizons=(20,), n_cycles=n, repeats=1,
+                                             stream=make_maneuver_stream(p)), "cycles": n}
 
 
 def _codec_section(quick: bool) -> dict[str, Any]:
@@ -122,6 +137,7 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     ``scalars`` call, the CPU time of Rerun's logging process, and the load average before and after. A
     RerunSink is built before the run (its constructor waits until its logging process is ready, as in every
     command), so the figures are the loop with the logging running. Target: p99 within +10 % of the NullSink's."""
+    import copy
     import socket
     import subprocess
     import tempfile
@@ -154,8 +170,8 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
         st = percentiles(link.controller.report.step_time_us)
         lat = percentiles(link.vehicle.report.latency_s, 1e6)
         out: dict[str, Any] = {"step_p99_us": st["p99"], "cycle_p99_us": lat["p99"], "cycle_p50_us": lat["p50"],
-                               "close_s": close_s, "steps_us": list(link.controller.report.step_time_us),
-                               "cycles_us": [x * 1e6 for x in link.vehicle.report.latency_s]}
+                               "close_s": close_s, "steps": link.controller.report.step_time_us,
+                               "cycles": link.vehicle.report.latency_s}
         summary = getattr(sink, "summary", None)
         if summary is not None:
             sm = summary()
@@ -163,9 +179,12 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
                        longest_rerun_call_ms=sm["longest_rerun_call_ms"], logger_cpu_s=sm.get("logger_cpu_s"))
         return out
 
-    def pooled(rs: list[dict[str, Any]], key: str) -> float:
-        """p99 over every sample of every run."""
-        return float(percentiles([x for r in rs for x in r[key]])["p99"])
+    def pooled(rs: list[dict[str, Any]], key: str, scale: float = 1.0) -> float:
+        """p99 over every sample of every run (their histograms merged)."""
+        merged = copy.deepcopy(rs[0][key])
+        for r in rs[1:]:
+            merged.merge(r[key])
+        return float(percentiles(merged, scale)["p99"])
 
     configs: dict[str, Callable[[], TelemetrySink]] = {
         "null": NullSink,
@@ -186,8 +205,8 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
                     runs[name].append(one(make, lockstep, duration))
             base_cycle = min(r["cycle_p99_us"] for r in runs["null"])
             base_step = min(r["step_p99_us"] for r in runs["null"])
-            base_cycle_pooled = pooled(runs["null"], "cycles_us")
-            base_step_pooled = pooled(runs["null"], "steps_us")
+            base_cycle_pooled = pooled(runs["null"], "cycles", 1e6)
+            base_step_pooled = pooled(runs["null"], "steps")
             section: dict[str, Any] = {}
             for name, rs in runs.items():
                 row: dict[str, Any] = {
@@ -198,8 +217,8 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
                 }
                 row["step_p99_vs_null_pct"] = (row["step_p99_us"] / base_step - 1.0) * 100.0
                 row["cycle_p99_vs_null_pct"] = (row["cycle_p99_us"] / base_cycle - 1.0) * 100.0
-                row["step_p99_pooled_us"] = pooled(rs, "steps_us")
-                row["cycle_p99_pooled_us"] = pooled(rs, "cycles_us")
+                row["step_p99_pooled_us"] = pooled(rs, "steps")
+                row["cycle_p99_pooled_us"] = pooled(rs, "cycles", 1e6)
                 row["step_p99_pooled_vs_null_pct"] = (row["step_p99_pooled_us"] / base_step_pooled - 1.0) * 100.0
                 row["cycle_p99_pooled_vs_null_pct"] = (row["cycle_p99_pooled_us"] / base_cycle_pooled - 1.0) * 100.0
                 if "dropped" in rs[0]:
@@ -233,14 +252,20 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
 
 
 def _link_section(quick: bool) -> dict[str, Any]:
-    """Lockstep over the bus (issue 10): simulated s per wall s, batch (no bus) vs one process vs two processes."""
-    from sim.bench_link import bench_link_section
+    """Lockstep over the bus (issue 10): simulated s per wall s, batch (no bus) vs one process vs two processes;
+    ``quick``: two processes only (the summary's row), one 5 s run."""
+    from sim import bench_link
 
-    return bench_link_section(quick)
+    if not quick:
+        return bench_link.bench_link_section(False)
+    why = bench_link.netns_unavailable()
+    return {"two_processes_udp_multicast": {"skipped": why} if why else bench_link.lockstep_two_processes(5.0, 1),
+            "target": f"two processes {bench_link.TARGETS['lockstep_two_processes_x_realtime']}"}
 
 
 def _realtime_section(quick: bool) -> dict[str, Any]:
-    """Real-time loops at 100 Hz and 1 kHz between two processes (issue 10): latency, misses, CPU."""
+    """Real-time loops at 100 Hz and 1 kHz between two processes under both policies, each against a bare
+    process's late wake-ups (issue 20): latency, misses, CPU."""
     from sim.bench_link import bench_realtime_section
 
     return bench_realtime_section(quick)
@@ -291,38 +316,68 @@ def _fmt(v: Any) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sections and print one table."""
+    """Run the sections (progress on stderr), then print the summary and every section's figures."""
+    from tvhil.bench_summary import QUICK_SECTIONS, format_summary, summary_rows
     from tvhil.errors import UsageError
 
-    names = list(SECTIONS) if args.only is None else [args.only]
+    names = section_names(args.only, args.quick)
     for n in names:
         if n not in SECTIONS:
             raise UsageError(f"unknown section {n!r}; known: {', '.join(SECTIONS)}")
-    from tvhil.machine_probe import StealMeter, machine_summary
+    if args.json is not None and not args.json.parent.is_dir():  # before the run, not after it
+        raise UsageError(f"--json {args.json}: directory {args.json.parent} does not exist")
+    from tvhil.machine_probe import StealMeter, machine_summary, python_reference_us
 
+    t_start = time.perf_counter()
+    machine = {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
+               "platform": platform.platform(), "load_average": list(os.getloadavg()), **machine_summary()}
+    sections: dict[str, Any] = {}
+    for k, name in enumerate(names, 1):
+        print(f"tvhil bench: {name} ({k}/{len(names)}) ...", file=sys.stderr, flush=True)
+        reference_us = python_reference_us(repeats=5, number=1000)  # the CPU-bound rows' baseline, right before
+        steal = StealMeter()
+        t0 = time.perf_counter()
+        try:
+            sections[name] = SECTIONS[name](args.quick)
+        except ImportError as exc:
+            sections[name] = {"skipped": f"not available: {exc}"}
+        if isinstance(sections[name], dict):
+            sections[name]["python_reference_us"] = reference_us
+            sections[name]["wall_s"] = time.perf_counter() - t0
+            stolen = steal.percent()
+            if stolen is not None:
+                sections[name]["cpu_steal_pct"] = stolen  # the hypervisor's share while this section ran
+    summary = summary_rows(sections)
     results: dict[str, Any] = {
-        "machine": {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
-                    "platform": platform.platform(), "load_average": list(os.getloadavg()), **machine_summary()},
+        "machine": machine,
+        "run": {"quick": args.quick, "sections": names, "quick_sections": list(QUICK_SECTIONS),
+                "wall_s": time.perf_counter() - t_start},
+        "summary": summary, **sections,
     }
-    m = results["machine"]
+    m = machine
     print(f"== machine: {m['cpu_count']} x {m['cpu_model']}, Python {m['python']}, {m['platform']}, "
           f"load average {' '.join(f'{x:.2f}' for x in m['load_average'])}, "
-          f"{m['python_reference']} {m['python_reference_us']:.1f} us (interpreter speed; ~10 us on a 4 GHz core)")
+          f"{m['python_reference']} {m['python_reference_us']:.1f} us (interpreter speed; ~10 us on a 4 GHz core); "
+          f"{len(names)} sections in {results['run']['wall_s']:.0f} s{' (--quick)' if args.quick else ''}")
+    print("== summary (figure, its baseline from this run, the target)")
+    for line in format_summary(summary):
+        print(line)
     for name in names:
-        steal = StealMeter()
-        try:
-            results[name] = SECTIONS[name](args.quick)
-        except ImportError as exc:
-            results[name] = {"skipped": f"not available: {exc}"}
-        stolen = steal.percent()
-        if stolen is not None and isinstance(results[name], dict):
-            results[name]["cpu_steal_pct"] = stolen  # the hypervisor's share while this section ran
         print(f"== {name}")
-        for key, value in _flatten(results[name]):
+        for key, value in _flatten(sections[name]):
             print(f"  {key:48s} {_fmt(value)}")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2, default=str))
     return 0
+
+
+def section_names(only: str | None, quick: bool) -> list[str]:
+    """The sections a run covers: ``only``, else the summary's with ``quick``, else all."""
+    from tvhil.bench_summary import QUICK_SECTIONS
+
+    if only is not None:
+        return [only]
+    return list(QUICK_SECTIONS) if quick else list(SECTIONS)
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
