@@ -21,11 +21,10 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
 
 from tvhil.codec import Codec, TorqueCmdFrame
 from tvhil.e2e import COUNTER_MODULO
-from tvhil.transport import Frame, PortLike
+from tvhil.transport import Frame, PortLike, PortWrapper
 
 
 class AttackKind(str, Enum):
@@ -98,23 +97,13 @@ class BusAttacker:
         return self.codec.encode(TorqueCmdFrame(a.t_rl_nm, a.t_rr_nm, echo), nxt)[1]
 
 
-class AttackedPort:
+class AttackedPort(PortWrapper):
     """The controller's port, unchanged, except that the attacker reacts right after each genuine command."""
 
     def __init__(self, port: PortLike, attacker: BusAttacker) -> None:
-        self.port = port
+        super().__init__(port)
         self.attacker = attacker
         self._cmd_id = attacker.codec.frame_id(TorqueCmdFrame)
-
-    @property
-    def frames_sent(self) -> Any:
-        """Counters of the wrapped port."""
-        return self.port.frames_sent
-
-    @property
-    def frames_received(self) -> Any:
-        """Counters of the wrapped port."""
-        return self.port.frames_received
 
     def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> object:
         """Send; after a torque command, the attacker's turn."""
@@ -122,11 +111,3 @@ class AttackedPort:
         if arbitration_id == self._cmd_id and not is_extended_id:
             self.attacker.react()
         return out
-
-    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
-        """Receive from the wrapped port."""
-        return self.port.recv(timeout_s)
-
-    def close(self) -> None:
-        """Close the wrapped port."""
-        self.port.close()

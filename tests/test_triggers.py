@@ -12,7 +12,7 @@ import os
 import threading
 import time
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -30,7 +30,7 @@ from tvhil.e2e import E2EStatus
 from tvhil.params import VehicleParams
 from tvhil.sensor_params import SensorParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
-from tvhil.transport import BusConfig, Frame, PortLike, open_bus
+from tvhil.transport import BusConfig, Frame, PortLike, PortWrapper, open_bus
 
 from tests.doubles import CapturePort
 
@@ -244,25 +244,17 @@ def test_realtime_car_lost_after_car_lost_s(params: VehicleParams) -> None:
 
 
 # ------------------------------------------------------------------------------------ item 7: bad or extra triggers
-class _Attacker:
+class _Attacker(PortWrapper):
     """The car's port, and an attacker on the same bus (a port of its own) that sends ``n`` VEH_IMU frames right
     behind each genuine one: ``forge(genuine payload, k)`` makes the k-th."""
 
     def __init__(self, port: PortLike, attacker: PortLike, forge: Callable[[bytes, int], bytes], n: int) -> None:
-        self.port = port
+        super().__init__(port)
         self.attacker = attacker
         self.forge = forge
         self.n = n
         self.imu_id = Codec().frame_id(ImuFrame)
         self.injected = 0
-
-    @property
-    def frames_sent(self) -> Any:
-        return self.port.frames_sent
-
-    @property
-    def frames_received(self) -> Any:
-        return self.port.frames_received
 
     def send(self, fid: int, data: bytes, *, is_extended_id: bool = False) -> object:
         out = self.port.send(fid, data)
@@ -271,12 +263,6 @@ class _Attacker:
                 self.attacker.send(fid, self.forge(data, k))
                 self.injected += 1
         return out
-
-    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
-        return self.port.recv(timeout_s)
-
-    def close(self) -> None:
-        self.port.close()
 
 
 def _bad_crc(data: bytes, k: int) -> bytes:

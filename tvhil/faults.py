@@ -24,7 +24,7 @@ from typing import Any, Callable
 from tvhil.codec import Codec
 from tvhil.errors import BusError, ConfigError, UsageError
 from tvhil.tomlconf import Section, load_toml
-from tvhil.transport import Frame, PortLike
+from tvhil.transport import Frame, PortLike, PortWrapper
 
 
 class FaultKind(str, Enum):
@@ -181,14 +181,14 @@ class FaultStats:
     babbled: int = 0
 
 
-class FaultyPort:
+class FaultyPort(PortWrapper):
     """A :class:`Port` whose sends go through a :class:`FaultPlan` (receives pass unchanged except ``bus_gone``).
 
     ``clock`` is the node's time (s); ``period_s`` converts ``delay_cycles`` into time.
     """
 
     def __init__(self, port: PortLike, plan: FaultPlan, codec: Codec, clock: Callable[[], float], period_s: float) -> None:
-        self.port = port
+        super().__init__(port)
         self.plan = plan
         self.codec = codec
         self.clock = clock
@@ -202,21 +202,7 @@ class FaultyPort:
         self._frozen: dict[int, bytes] = {}
         self.stats = FaultStats()
 
-    # the Port interface -----------------------------------------------------------------------------------
-    @property
-    def frames_sent(self) -> Any:
-        """Counters of the wrapped port."""
-        return self.port.frames_sent
-
-    @property
-    def frames_received(self) -> Any:
-        """Counters of the wrapped port."""
-        return self.port.frames_received
-
-    def close(self) -> None:
-        """Close the wrapped port."""
-        self.port.close()
-
+    # the Port interface (counters and close: the wrapped port's) ------------------------------------------
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """Receive (raises BusError while a ``bus_gone`` rule is active)."""
         if self._node_fault(FaultKind.BUS_GONE, count=False, receiving=True):

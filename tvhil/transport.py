@@ -643,6 +643,36 @@ class PortLike(Protocol):
         ...
 
 
+class PortWrapper:
+    """A port that passes everything through to the wrapped ``port``: the base of wrappers that change one thing
+    (fault injection, an attacker's turn after each send in tests); subclasses override what they change."""
+
+    def __init__(self, port: PortLike) -> None:
+        self.port = port
+
+    @property
+    def frames_sent(self) -> Mapping[int, int]:
+        """Counters of the wrapped port."""
+        return self.port.frames_sent
+
+    @property
+    def frames_received(self) -> Mapping[int, int]:
+        """Counters of the wrapped port."""
+        return self.port.frames_received
+
+    def send(self, arbitration_id: int, data: bytes, *, is_extended_id: bool = False) -> object:
+        """Send through the wrapped port."""
+        return self.port.send(arbitration_id, data, is_extended_id=is_extended_id)
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        """Receive from the wrapped port."""
+        return self.port.recv(timeout_s)
+
+    def close(self) -> None:
+        """Close the wrapped port."""
+        self.port.close()
+
+
 def read_log(path: Path) -> Iterator[Frame]:
     """The frames of a CAN log file, in file order; the format follows the suffix (``.log``, ``.asc``, ...).
 
