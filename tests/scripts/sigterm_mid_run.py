@@ -21,9 +21,20 @@ tvc = subprocess.Popen(tvhil + ["run", *bus, "--log", str(out / "tvc.asc"), "--s
 car = subprocess.Popen(tvhil + ["sim", "sine-with-dwell", *bus, "--log", str(out / "car.log"),
                                 "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
                        stderr=open(out / "car.err", "wb"), stdout=subprocess.DEVNULL)
-time.sleep(4.0)
 csv = out / "car.csv"
-streamed = csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
+
+
+def rows() -> int:
+    """Whole rows in the car's CSV so far (-1: no file yet)."""
+    return csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
+
+
+# mid-run: once the car has driven 1 s of its 5 s maneuver (a loaded machine may take long to start both nodes; no
+# fixed sleep), at most 120 s
+t_end = time.monotonic() + 120.0
+while rows() < 1000 and time.monotonic() < t_end and car.poll() is None:
+    time.sleep(0.05)
+streamed = rows()
 car.send_signal(sig)
 car.wait(timeout=30)
 tvc.send_signal(sig)
