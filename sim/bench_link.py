@@ -3,7 +3,9 @@
 * **Lockstep** (simulated seconds per wall second, sine with dwell at 80 km/h, LQR, 100 Hz control, 1 kHz plant):
   the batch simulation (the controller called directly, no bus: the ceiling) as the baseline; both nodes in one
   process on python-can's ``virtual`` bus (:func:`sim.link.run_in_process`); both nodes as two OS processes over
-  ``udp_multicast`` (``tvhil demo --interface udp_multicast``).
+  ``udp_multicast`` (``tvhil demo --interface udp_multicast``), with the breakdown of a cycle's time
+  (``breakdown_us``, :func:`cycle_breakdown`: the car's sense, codec, transport, plant and wait for the answer, the
+  controller's busy parts, the rest of that wait as bus and scheduling; from the nodes' own timers).
 * **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``): round-trip latency (sensor
   frames out -> the matching command in, measured by the car) p50/p99/max, deadline misses (the car's ``misses``:
   no matching command within one period), CPU per process (from the node summaries). Baseline: the bare transport's
@@ -156,18 +158,51 @@ def _node_cpu(summary: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def cycle_breakdown(summary: dict[str, Any]) -> dict[str, Any]:
+    """Where one lockstep cycle's wall time goes, us per cycle, from both nodes' ``cycle_breakdown_us`` (their own
+    timers): the car's parts (sense, codec, transport, plant, telemetry, other) and its ``wait`` for the answer;
+    the controller's busy parts per cycle (control, codec, transport, other: its waits are idle time); and
+    ``bus_and_scheduling``: the car's wait less the controller's busy time, i.e. the frames' way through the kernel
+    both ways and the processes' wake-ups (the controller's work after its command, which overlaps the car's plant,
+    makes it an underestimate)."""
+    car = dict(summary["vehicle"]["cycle_breakdown_us"])
+    ctl = dict(summary["controller"]["cycle_breakdown_us"])
+    busy = {k: float(ctl[k]) for k in ("control", "codec", "transport", "other")}
+    out: dict[str, Any] = {"cycle": float(car.pop("cycle")), "car": car, "controller": busy,
+                           "controller_busy": sum(busy.values())}
+    if car.get("wait") is not None:
+        out["bus_and_scheduling"] = float(car["wait"]) - out["controller_busy"]
+    return out
+
+
+def _median_tree(trees: list[dict[str, Any]]) -> dict[str, Any]:
+    """Key by key median of equally shaped nested dicts of numbers (None where any is None)."""
+    out: dict[str, Any] = {}
+    for k, v in trees[0].items():
+        if isinstance(v, dict):
+            out[k] = _median_tree([t[k] for t in trees])
+        else:
+            vals = [t.get(k) for t in trees]
+            nums = [float(x) for x in vals if x is not None]
+            out[k] = statistics.median(nums) if len(nums) == len(vals) else None
+    return out
+
+
 def lockstep_two_processes(duration_s: float, reps: int, *, fifo: bool = False) -> dict[str, Any]:
-    """Lockstep between two processes over udp_multicast: the car's simulated s per wall s (median and best)."""
-    rates, lat50, cpus = [], [], []
+    """Lockstep between two processes over udp_multicast: the car's simulated s per wall s (median and best) and
+    the median breakdown of a cycle's time (:func:`cycle_breakdown`, ``breakdown_us``)."""
+    rates, lat50, cpus, parts = [], [], [], []
     for _ in range(reps):
         s = demo_two_processes(["sine-with-dwell", "--duration", f"{duration_s:g}", "--lockstep"], fifo=fifo)
         v = s["vehicle"]
         rates.append(float(v["sim_s_per_wall_s"]))
         lat50.append(float(v["latency"]["p50_us"]))
         cpus.append(_node_cpu(s))
+        parts.append(cycle_breakdown(s))
     return {"x_realtime_best": max(rates), "x_realtime_median": statistics.median(rates),
             "round_trip_p50_us_median": statistics.median(lat50),
-            **{f"{k}_median": statistics.median(c[k] for c in cpus) for k in cpus[0]}, "runs": reps}
+            **{f"{k}_median": statistics.median(c[k] for c in cpus) for k in cpus[0]},
+            "breakdown_us": _median_tree(parts), "runs": reps}
 
 
 # ---------------------------------------------------------------------------------------------- real time

@@ -350,6 +350,20 @@ class Plant:
                     env.grade_rad, env.wind_mps)
         st.fzv[:] = self._u[k.U_FZ:k.U_FZ + 4]
 
+    def run_recorded(
+        self, st: PlantState, delta: np.ndarray, t_rl_cmd: float, t_rr_cmd: float, env: Environment,
+        brakes: tuple[float, float, float, float], first: int, every: int, rec: np.ndarray,
+    ) -> int:
+        """:meth:`run`, recording the end of every step whose count since the start (``first`` steps before
+        ``delta[0]``) is a multiple of ``every`` into the rows of ``rec`` (``sim.plant_kernel.REC_*`` columns: the
+        state and what :meth:`record_forces` fills at it): one compiled call for the steps and their records.
+        Returns the number of rows written."""
+        n: int = k.run_recorded(st.xv, st.hv, self._p, self._cf, self._cr, self._u, self._u_record, self._work,
+                                st.aux, delta, t_rl_cmd, t_rr_cmd, brakes[0], brakes[1], brakes[2], brakes[3],
+                                env.mu_left, env.mu_right, env.grade_rad, env.wind_mps, first, every, rec)
+        st.fzv[:] = self._u[k.U_FZ:k.U_FZ + 4]
+        return n
+
     def record_forces(self, st: PlantState, env: Environment,
                       brakes: tuple[float, float, float, float] = NO_BRAKES) -> None:
         """Fill ``st``'s tyre forces, slips and rear yaw moment at the current state (for logging)."""
@@ -364,7 +378,13 @@ class Plant:
             om = st.xv
             return (float(om[k.OMEGA]) * re, float(om[k.OMEGA + 1]) * re, float(om[k.OMEGA + 2]) * re,
                     float(om[k.OMEGA + 3]) * re)
-        w = self._wheel_velocities(st.vx, st.vy, st.r, st.delta)
+        return self.free_rolling_speeds_mps(st.vx, st.vy, st.r, st.delta)
+
+    def free_rolling_speeds_mps(self, vx: float, vy: float, r: float, delta: float
+                                ) -> tuple[float, float, float, float]:
+        """The linear seed model's wheel speeds: each wheel's longitudinal velocity in its own frame, m/s, at body
+        velocities ``vx``, ``vy`` (m/s), yaw rate ``r`` (rad/s) and road-wheel angle ``delta`` (rad)."""
+        w = self._wheel_velocities(vx, vy, r, delta)
         return w[0][0], w[1][0], w[2][0], w[3][0]
 
     def kinetic_energy_j(self, st: PlantState) -> float:
@@ -390,6 +410,7 @@ def compile_kernel() -> None:
     st = plant.initial_state(10.0, env)
     plant.step(st, 0.01, 100.0, 100.0, env, (10.0, 10.0, 10.0, 10.0))
     plant.run(st, np.zeros(10), 100.0, 100.0, env)
+    plant.run_recorded(st, np.zeros(10), 100.0, 100.0, env, NO_BRAKES, 0, 1, np.zeros((10, k.NREC)))
     plant.record_forces(st, env)
     plant.derivatives(st, env)
     plant.normal_loads(0.0, 0.0, 10.0, 0.0, 0.0)

@@ -367,3 +367,62 @@ def run_steps(
     for k in range(delta.shape[0]):
         step(x, h, p, cf, cr, u, work, aux, delta[k], t_cmd_rl, t_cmd_rr, brake_fl, brake_fr, brake_rl, brake_rr,
              mu_left, mu_right, grade_rad, wind_mps)
+
+
+# ------------------------------------------------------------------------------ recorded steps (trace rows)
+#: columns of :func:`run_recorded`'s record of a step (the state at the step's end): time, road-wheel angle, body
+#: state and pose, CG accelerations, applied motor torques, rear yaw moment, then per wheel the loads, tyre forces,
+#: slips and spin speeds
+(REC_T, REC_DELTA, REC_VX, REC_VY, REC_R, REC_X, REC_Y, REC_PSI, REC_AX, REC_AY, REC_T_RL, REC_T_RR,
+ REC_MZ_REAR) = range(13)
+REC_FZ, REC_FX, REC_FY, REC_ALPHA, REC_OMEGA, REC_KAPPA = 13, 17, 21, 25, 29, 33  #: + wheel index
+NREC = 37
+
+
+@njit(cache=True, error_model="numpy")
+def run_recorded(
+    x: np.ndarray, h: np.ndarray, p: np.ndarray, cf: np.ndarray, cr: np.ndarray, u: np.ndarray, u_rec: np.ndarray,
+    work: np.ndarray, aux: np.ndarray, delta: np.ndarray, t_cmd_rl: float, t_cmd_rr: float, brake_fl: float,
+    brake_fr: float, brake_rl: float, brake_rr: float, mu_left: float, mu_right: float, grade_rad: float,
+    wind_mps: float, first: int, every: int, rec: np.ndarray,
+) -> int:
+    """:func:`run_steps`, also recording the state at the end of each step ``j`` for which ``first + j + 1`` is a
+    multiple of ``every`` (``first``: the steps taken before ``delta[0]``): one row of ``rec`` (``NREC`` columns,
+    ``REC_*``) per recorded step, with the tyre forces and slips of :func:`derivatives` at that state and its held
+    inputs built as ``sim.plant.Plant.record_forces`` builds them (``u_rec``: scratch for those). One compiled call
+    per control period instead of one per step and per record. The state evolves exactly as under
+    :func:`run_steps`; ``aux`` ends as the last record left it. Returns the number of rows written."""
+    n = 0
+    for j in range(delta.shape[0]):
+        step(x, h, p, cf, cr, u, work, aux, delta[j], t_cmd_rl, t_cmd_rr, brake_fl, brake_fr, brake_rl, brake_rr,
+             mu_left, mu_right, grade_rad, wind_mps)
+        if (first + j + 1) % every != 0:
+            continue
+        for i in range(4):
+            u_rec[U_FZ + i] = u[U_FZ + i]
+        held_inputs(p, u_rec, h[H_DELTA], h[H_T_RL], h[H_T_RR], brake_fl, brake_fr, brake_rl, brake_rr, mu_left,
+                    mu_right, grade_rad, wind_mps)
+        derivatives(x, p, cf, cr, u_rec, work[0:NX], aux, True)
+        row = rec[n]
+        row[REC_T] = h[H_T]
+        row[REC_DELTA] = h[H_DELTA]
+        row[REC_VX] = x[VX]
+        row[REC_VY] = x[VY]
+        row[REC_R] = x[R]
+        row[REC_X] = x[X]
+        row[REC_Y] = x[Y]
+        row[REC_PSI] = x[PSI]
+        row[REC_AX] = h[H_AX]
+        row[REC_AY] = h[H_AY]
+        row[REC_T_RL] = h[H_T_RL]
+        row[REC_T_RR] = h[H_T_RR]
+        row[REC_MZ_REAR] = aux[A_MZ_REAR]
+        for i in range(4):
+            row[REC_FZ + i] = u[U_FZ + i]
+            row[REC_FX + i] = aux[A_FX + i]
+            row[REC_FY + i] = aux[A_FY + i]
+            row[REC_ALPHA + i] = aux[A_ALPHA + i]
+            row[REC_OMEGA + i] = x[OMEGA + i]
+            row[REC_KAPPA + i] = aux[A_KAPPA + i]
+        n += 1
+    return n

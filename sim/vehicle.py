@@ -15,7 +15,8 @@ import numpy as np
 
 from sim.drivers import LongitudinalDriver
 from sim.maneuvers import Maneuver
-from sim.plant import Environment, Plant
+from sim import plant_kernel as kernel
+from sim.plant import Environment, Plant, V_SLIP_MIN_MPS
 from sim.schedule import RoadFriction, Schedule
 from sim.sensors import SensorModel
 from tvhil.params import VehicleParams
@@ -40,6 +41,22 @@ CONTROL_COLUMNS = [
 ]
 #: the columns of a car's trace: truth, then what the controller reported
 TRACE_COLUMNS = TRUTH_COLUMNS + CONTROL_COLUMNS
+_COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
+#: trace columns of the plant's record columns (sim.plant_kernel.REC_*), in that order
+_REC_TO_TRACE = np.array([_COL[c] for c in (
+    "t_s", "delta_rad", "vx_mps", "vy_mps", "r_rps", "x_m", "y_m", "psi_rad", "ax_mps2", "ay_mps2", "t_rl_nm",
+    "t_rr_nm", "mz_rear_nm", *[f"fz_{w}_n" for w in WHEELS], *[f"fx_{w}_n" for w in WHEELS],
+    *[f"fy_{w}_n" for w in WHEELS], *[f"alpha_{w}_rad" for w in WHEELS], *[f"omega_{w}_rps" for w in WHEELS],
+    *[f"kappa_{w}" for w in WHEELS])])
+assert len(_REC_TO_TRACE) == kernel.NREC
+#: trace columns that stay the same over a control period, in :meth:`SimulatedVehicle._record`'s order
+_CONST = np.array([_COL[c] for c in (
+    "torque_sum_nm", "t_rl_cmd_nm", "t_rr_cmd_nm", "mu", "grade_rad", "wind_mps", *[f"brake_{w}_nm" for w in WHEELS],
+    "mu_left", "mu_right", "distance_m", *CONTROL_COLUMNS)])
+_SW, _BETA = _COL["steer_wheel_rad"], _COL["beta_rad"]
+_OMEGA = np.array([_COL[f"omega_{w}_rps"] for w in WHEELS])
+_VX_VY = [kernel.REC_VX, kernel.REC_VY]
+_VX_VY_R_DELTA = [kernel.REC_VX, kernel.REC_VY, kernel.REC_R, kernel.REC_DELTA]
 #: rows a long-running car holds in memory (:func:`live_trace`): one 10 ms control period at the 1 kHz default
 LIVE_TRACE_ROWS = 10
 
@@ -123,6 +140,8 @@ class SimulatedVehicle:
         self._steer_rate = 0.0
         self._deltas = np.zeros(self.steps_per_cycle)
         self._sw = np.zeros(self.steps_per_cycle)
+        self._rec = np.zeros((self.steps_per_cycle, kernel.NREC))  # the plant's records of one period
+        self._rows = np.zeros((self.steps_per_cycle, len(TRACE_COLUMNS)))  # their trace rows
 
     @property
     def t_s(self) -> float:
@@ -199,39 +218,36 @@ class SimulatedVehicle:
             sw = self._steer((k + j) * dt)
             sws[j] = sw
             deltas[j] = sw * inv_ratio
-        every = self.record_every
         vx0 = st.vx
-        j = 0
-        while j < n:  # in runs of steps up to the next recorded one
-            nxt = every - ((k + j) % every)  # steps to the next step whose end is recorded
-            run = min(nxt, n - j)
-            plant.run(st, deltas[j:j + run], t_rl_cmd_nm, t_rr_cmd_nm, self.env, self.brakes_nm)
-            j += run
-            if (k + j) % every == 0:
-                self._k = k + j
-                self._record(float(sws[j - 1]))
+        rec = self._rec
+        m = plant.run_recorded(st, deltas[:n], t_rl_cmd_nm, t_rr_cmd_nm, self.env, self.brakes_nm, k,
+                               self.record_every, rec)
+        if m:
+            self._record(m, k, n)
         self._k = k + n
         self.distance_m += 0.5 * (vx0 + st.vx) * n * dt
         self.steer_wheel_rad = float(sws[n - 1])
         self._steer_rate = (self.steer_wheel_rad - sw_start) / self.control_dt_s
         self._prev_steer = self.steer_wheel_rad
 
-    def _record(self, sw: float) -> None:
-        st = self.state
+    def _record(self, m: int, k: int, n: int) -> None:
+        """The trace rows of the ``m`` steps of this period (steps ``k`` to ``k + n - 1``) that the plant recorded
+        (:meth:`sim.plant.Plant.run_recorded`), appended in one go: the kernel's columns, the steering wheel's angle
+        at each, the sideslip angle, and what stays the same over the period (driver, command, road, air, brakes,
+        distance at its start, the controller's status)."""
+        rec = self._rec[:m]
+        rows = self._rows[:m]
+        rows[:, _REC_TO_TRACE] = rec
+        every = self.record_every
+        rows[:, _SW] = self._sw[[j for j in range(n) if (k + j + 1) % every == 0]]
+        vmin = V_SLIP_MIN_MPS
+        rows[:, _BETA] = [math.atan2(vy, max(abs(vx), vmin)) for vx, vy in rec[:, _VX_VY].tolist()]
+        if self.plant.linear:  # no wheel states: the free-rolling speeds over the rolling radius
+            re = self.params.rolling_radius_m
+            speeds = self.plant.free_rolling_speeds_mps
+            rows[:, _OMEGA] = [[v / re for v in speeds(vx, vy, r, d)] for vx, vy, r, d in rec[:, _VX_VY_R_DELTA].tolist()]
         env = self.env
-        self.plant.record_forces(st, env, self.brakes_nm)
-        fz, fx, fy, al, om, ka = st.fz, st.fx, st.fy, st.alpha, st.omega, st.kappa
-        if self.plant.linear:
-            om = tuple(v / self.params.rolling_radius_m for v in self.plant.wheel_speeds_mps(st))  # type: ignore[assignment]
         t_cmd = self.t_cmd
-        b = self.brakes_nm
-        self.trace.append(
-            (
-                st.t_s, sw, st.delta, st.vx, st.vy, st.r, st.beta_rad, st.x, st.y, st.psi, st.ax, st.ay,
-                self.torque_sum_nm, t_cmd[0], t_cmd[1], st.t_rl_nm, st.t_rr_nm, st.mz_rear_nm,
-                fz[0], fz[1], fz[2], fz[3], fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
-                al[0], al[1], al[2], al[3], env.mu, env.grade_rad, env.wind_mps,
-                om[0], om[1], om[2], om[3], ka[0], ka[1], ka[2], ka[3], b[0], b[1], b[2], b[3],
-                env.mu_left, env.mu_right, self.distance_m, *self._status_row,
-            )
-        )
+        rows[:, _CONST] = (self.torque_sum_nm, t_cmd[0], t_cmd[1], env.mu, env.grade_rad, env.wind_mps,
+                           *self.brakes_nm, env.mu_left, env.mu_right, self.distance_m, *self._status_row)
+        self.trace.extend(rows)

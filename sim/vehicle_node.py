@@ -57,7 +57,7 @@ from tvhil.codec import (
 from tvhil.control.base import equal_split
 from tvhil.e2e import E2EStatus
 from tvhil.errors import BusError
-from tvhil.linkreport import latency_summary, node_summary
+from tvhil.linkreport import CycleTimes, latency_summary, node_summary
 from tvhil.signals import ControllerStatus, Mode, VehicleInputs
 from tvhil.sink import NullSink, TelemetrySink
 from tvhil.transport import PortLike
@@ -155,6 +155,10 @@ class VehicleNode:
         self._heard = False
         self._t0 = 0.0
         self.telemetry = VehicleTelemetry(self.sink, car)
+        #: where the run loop's time goes (summary ``cycle_breakdown_us``): sensing, building and encoding the
+        #: frames and decoding the answers, the port's sends and receives, the plant's period (with its trace rows),
+        #: telemetry; the port's waits for the controller
+        self.times = CycleTimes("sense", "codec", "transport", "plant", "telemetry")
 
     # ----------------------------------------------------------------------------------------- sending
     def _sensor_records(self, s: VehicleInputs) -> list[tuple[str, Record]]:
@@ -208,17 +212,29 @@ class VehicleNode:
         echo = -1
         encode = self.codec.encode
         send = self.port.send
-        for name, rec in self._due_records(s):
+        parts = self.times.parts
+        clock = time.perf_counter
+        t = clock()
+        records = self._due_records(s)
+        codec_s = transport_s = 0.0
+        for name, rec in records:
             fid, data = encode(rec, clip=True)
+            t1 = clock()
             try:
                 send(fid, data)
             except BusError:
                 self.report.bus_errors += 1
+            t2 = clock()
+            codec_s += t1 - t
+            transport_s += t2 - t1
+            t = t2
             if name == "VEH_IMU":
                 echo = data[1] & 0x0F
             elif isinstance(rec, MotorStatusFrame):
                 self._safety_reason = Violation.NONE  # reported
                 self._reported = ((rec.torque_rl_nm, rec.torque_rr_nm), self._cycle)
+        parts["codec"] += codec_s
+        parts["transport"] += transport_s
         return echo
 
     # --------------------------------------------------------------------------------------- receiving
@@ -232,8 +248,10 @@ class VehicleNode:
         answered = False
         self._heard = False
         spin_until = t_sent + self.spin_s
+        parts = self.times.parts
+        clock = time.perf_counter
         while True:
-            now = time.perf_counter()
+            now = clock()
             left = deadline_s - now
             if left <= 0:
                 break
@@ -242,6 +260,7 @@ class VehicleNode:
                     frame = self.port.recv(0.0)
                     if frame is None:
                         time.sleep(0)
+                        parts["transport"] += clock() - now
                         continue
                 else:
                     frame = self.port.recv(left)
@@ -249,9 +268,12 @@ class VehicleNode:
                 self.report.bus_errors += 1
                 time.sleep(min(left, self.period_s))  # the interface is gone: no command this cycle
                 break
+            t1 = clock()
+            parts["transport"] += t1 - now
             if frame is None:
                 break
             d = self.codec.decode(frame.arbitration_id, frame.data, self.clock.now(), is_extended_id=frame.is_extended_id)
+            parts["codec"] += clock() - t1
             if d is None:
                 continue
             if isinstance(d.record, TvStatusFrame) and d.status in _APPLY:
@@ -333,6 +355,7 @@ class VehicleNode:
                 self.report.safety_refusals.clear()
                 self._reject_count = self._safety_count = 0
                 self._safety_reason = Violation.NONE
+                self.times.start(getattr(self.port, "wait_s", None))  # the run loop's figures only
                 return
         if should_stop():
             return
@@ -341,8 +364,11 @@ class VehicleNode:
     def run_cycle(self) -> None:
         """One control period: sense, send, collect, apply, advance."""
         car = self.car
+        parts = self.times.parts
+        t0 = time.perf_counter()
         s = car.sense()
         t_sent = time.perf_counter()
+        parts["sense"] += t_sent - t0
         echo = self._send_sensors(s)
         if self.lockstep:
             collect_young(self._cycle)  # while the controller works on the frames just sent
@@ -379,10 +405,14 @@ class VehicleNode:
             t_rl, t_rr = equal_split(car.torque_sum_nm, car.params)
         else:
             t_rl, t_rr = self._applied
+        t0 = time.perf_counter()
         car.advance(t_rl, t_rr, self._ctrl_status)
+        t1 = time.perf_counter()
         self._cycle += 1
         rep.cycles += 1
         self.telemetry.on_cycle(self)
+        parts["plant"] += t1 - t0
+        parts["telemetry"] += time.perf_counter() - t1
         if isinstance(self.clock, LogicalClock):
             self.clock.advance(self.period_s)
         elif not self.lockstep:
@@ -399,6 +429,7 @@ class VehicleNode:
                 self.run_cycle()
             self.report.run_wall_s = time.perf_counter() - w0
             self.report.run_cpu_s = time.process_time() - c0
+            self.times.stop(getattr(self.port, "wait_s", None))
         return self.report
 
     def summary(self) -> dict[str, Any]:
@@ -414,5 +445,6 @@ class VehicleNode:
             takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),
             safety_refusals=dict(rep.safety_refusals),
             run_wall_s=rep.run_wall_s, run_cpu_s=rep.run_cpu_s,
+            cycle_breakdown_us=self.times.per_cycle_us(rep.run_wall_s, rep.cycles),
             sim_s_per_wall_s=(rep.cycles * self.period_s / rep.run_wall_s) if rep.run_wall_s > 0 else 0.0,
         )

@@ -40,7 +40,7 @@ from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
 from tvhil.control.base import Controller, equal_split
 from tvhil.e2e import E2EStatus
 from tvhil.errors import BusError, TvhilError
-from tvhil.linkreport import node_summary
+from tvhil.linkreport import CycleTimes, node_summary
 from tvhil.params import VehicleParams
 from tvhil.safety import OutputSafety, SafetyLimits
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
@@ -160,6 +160,9 @@ class ControllerNode:
         self._watch: Callable[[], float] = time.perf_counter if self.cfg.lockstep else self.clock.now
         self._trigger_at = 0.0
         self._trigger_stamp = 0.0  # receive time stamp of the last cycle's trigger (real time's spacing), s
+        #: where the run loop's time goes (summary ``cycle_breakdown_us``): the control step (inputs, control law,
+        #: output safety), decoding and encoding frames, the port's receives and sends; the port's waits
+        self.times = CycleTimes("control", "codec", "transport")
 
     # ------------------------------------------------------------------------------------------ one cycle
     def cycle(self, echo: int, triggered: bool) -> ControllerOutput:
@@ -202,6 +205,7 @@ class ControllerNode:
         self._guard(out)
         step_s = time.perf_counter() - t0
         out.status.step_time_s = step_s
+        self.times.parts["control"] += step_s
         self._send(out, echo)
         collect_young(rep.cycles)  # while the car applies the command
         if self.spin_s:
@@ -257,16 +261,31 @@ class ControllerNode:
         """TVC_STATUS first, then TVC_TORQUE_CMD: a car that stops listening on the matching command has the
         same cycle's status already (one frame time of latency, deterministic lockstep traces)."""
         st = out.status
+        parts = self.times.parts
+        clock = time.perf_counter
+        t0 = clock()
         if self._status_every == 1 or (self.report.cycles - 1) % self._status_every == 0:
             status = TvStatusFrame(
                 int(st.mode), st.faults & 0xFF, st.mz_demand_nm, min(max(st.solver_status, 0), 6),
                 min(max(st.solver_iterations, 0), 255), min(st.step_time_s, 4.095),
             )
             fid, data = self.codec.encode(status, clip=True)
-            self.port.send(fid, data)
+            t1 = clock()
+            try:
+                self.port.send(fid, data)
+            finally:
+                t2 = clock()
+                parts["codec"] += t1 - t0
+                parts["transport"] += t2 - t1
+            t0 = t2
         cmd = TorqueCmdFrame(out.torque_rl_nm, out.torque_rr_nm, echo % 15)
         fid, data = self.codec.encode(cmd, clip=True)
-        self.port.send(fid, data)
+        t1 = clock()
+        try:
+            self.port.send(fid, data)
+        finally:
+            parts["codec"] += t1 - t0
+            parts["transport"] += clock() - t1
 
     def _log(self, t: float, inputs: VehicleInputs, out: ControllerOutput) -> None:
         s = out.status
@@ -296,7 +315,9 @@ class ControllerNode:
         ``stamp_s``: the frame's receive time stamp (s, the interface's clock), for the spacing of triggers in real
         time; None: the node's clock.
         """
+        t0 = time.perf_counter()
         d = self.codec.decode(arbitration_id, data, self.clock.now(), is_extended_id=is_extended_id)
+        self.times.parts["codec"] += time.perf_counter() - t0
         if d is None:
             return False
         if not self.carstate.on_frame(d):
@@ -351,6 +372,9 @@ class ControllerNode:
         miss_after = 1.5 * cfg.period_s
         deadline = self.clock.now() + miss_after
         w0, c0 = time.perf_counter(), time.process_time()
+        times = self.times
+        times.start(getattr(self.port, "wait_s", None))
+        parts = times.parts
         heap = frozen_heap()
         heap.__enter__()
         try:
@@ -363,14 +387,17 @@ class ControllerNode:
                         timeout = min(timeout, max(0.0, self._trigger_at + cfg.car_lost_s - self._watch()) + 1e-3)
                 else:
                     timeout = max(0.0, deadline - self.clock.now())
+                t_recv = time.perf_counter()
                 try:
-                    if time.perf_counter() < self._spin_until:  # poll (yielding) before blocking
+                    if t_recv < self._spin_until:  # poll (yielding) before blocking
                         frame = self.port.recv(0.0)
                         if frame is None:
                             time.sleep(0)
+                            parts["transport"] += time.perf_counter() - t_recv
                             continue
                     else:
                         frame = self.port.recv(timeout)
+                    parts["transport"] += time.perf_counter() - t_recv
                 except BusError:
                     # interface down or closed: no inputs this cycle (safe state after 3), try again
                     self.report.bus_errors += 1
@@ -388,6 +415,7 @@ class ControllerNode:
         finally:
             self.report.run_wall_s = time.perf_counter() - w0
             self.report.run_cpu_s = time.process_time() - c0
+            times.stop(getattr(self.port, "wait_s", None))
             heap.__exit__(None, None, None)
             if final_command:
                 self.shutdown()
@@ -405,6 +433,7 @@ class ControllerNode:
             input_faults=dict(self.carstate.faults_count), controller=self.controller.name,
             step_time=percentiles(rep.step_time_us), lockstep=self.cfg.lockstep, cpu_s=time.process_time(),
             run_wall_s=rep.run_wall_s, run_cpu_s=rep.run_cpu_s, period_s=self.cfg.period_s,
+            cycle_breakdown_us=self.times.per_cycle_us(rep.run_wall_s, rep.cycles),
         )
 
     def shutdown(self) -> None:

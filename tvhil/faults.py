@@ -213,6 +213,12 @@ class FaultyPort:
         """Counters of the wrapped port."""
         return self.port.frames_received
 
+    @property
+    def wait_s(self) -> float | None:
+        """The wrapped port's time blocked waiting for frames, s (None where it cannot tell)."""
+        wait: float | None = getattr(self.port, "wait_s", None)
+        return wait
+
     def close(self) -> None:
         """Close the wrapped port."""
         self.port.close()

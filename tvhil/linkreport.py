@@ -37,6 +37,42 @@ def node_summary(codec: Codec, sent: Mapping[int, int], received: Mapping[int, i
     }
 
 
+class CycleTimes:
+    """Where a node's run-loop time goes, by part (cheap ``perf_counter`` timers around the calls; seconds summed
+    over the run). ``wait`` is the time blocked waiting for frames, as the port counts it (:attr:`Port.wait_s
+    <tvhil.transport.Port.wait_s>`, read at :meth:`start` and :meth:`stop`); the other parts are busy time."""
+
+    __slots__ = ("parts", "_wait0", "_wait")
+
+    def __init__(self, *names: str) -> None:
+        self.parts: dict[str, float] = dict.fromkeys(names, 0.0)
+        self._wait0: float | None = None
+        self._wait: float | None = None
+
+    def start(self, wait_s: float | None) -> None:
+        """Count from now: parts zeroed, the port's wait counter ``wait_s`` (s; None: unknown) taken as zero."""
+        for k in self.parts:
+            self.parts[k] = 0.0
+        self._wait0 = wait_s
+        self._wait = None
+
+    def stop(self, wait_s: float | None) -> None:
+        """The run is over: keep the waits since :meth:`start` (``wait_s``: the port's counter now)."""
+        self._wait = None if wait_s is None or self._wait0 is None else wait_s - self._wait0
+
+    def per_cycle_us(self, wall_s: float, cycles: int) -> dict[str, float | None]:
+        """Mean per cycle, us: each part, ``wait`` (None when the port cannot tell; then it stays inside
+        ``transport``), ``other``: the rest of the wall time ``wall_s`` (loop, checks, bookkeeping), and ``cycle``:
+        the wall time per cycle."""
+        n = max(cycles, 1)
+        busy = {k: v * 1e6 / n for k, v in self.parts.items()}
+        wait = None if self._wait is None else self._wait * 1e6 / n
+        if wait is not None and "transport" in busy:
+            busy["transport"] -= wait  # the receive calls' time included their waits
+        other = wall_s * 1e6 / n - sum(busy.values()) - (wait or 0.0)
+        return {**busy, "wait": wait, "other": other, "cycle": wall_s * 1e6 / n}
+
+
 def latency_summary(latency_s: Sequence[float]) -> dict[str, float]:
     """Round-trip latency percentiles in microseconds."""
     return {f"{k}_us" if k != "n" else k: v for k, v in percentiles(latency_s, 1e6).items()}

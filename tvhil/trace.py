@@ -26,6 +26,9 @@ class RowWriter(Protocol):
     def write(self, row: Sequence[float]) -> None:
         """One row, in the writer's column order."""
 
+    def write_block(self, rows: NDArray[np.float64]) -> None:
+        """Rows (a 2-D array, one row per line, the writer's column order), as :meth:`write` of each."""
+
     def close(self) -> None:
         """Write out what is pending and close the file (idempotent)."""
 
@@ -73,6 +76,13 @@ class CsvRowWriter:
         """Format one row; flush when enough is pending or a second has passed."""
         self._w.writerow(row)
         self.rows += 1
+        if self._pending_bytes >= self._flush_bytes or time.monotonic() - self._t_flush >= self._flush_s:
+            self.flush()
+
+    def write_block(self, rows: NDArray[np.float64]) -> None:
+        """Format the rows of a 2-D array (each float as :meth:`write` formats it); then flush as :meth:`write`."""
+        self._w.writerows(rows.tolist())
+        self.rows += len(rows)
         if self._pending_bytes >= self._flush_bytes or time.monotonic() - self._t_flush >= self._flush_s:
             self.flush()
 
@@ -133,6 +143,19 @@ class ParquetRowWriter:
         if self._n == len(self._buf):
             self._write_group()
 
+    def write_block(self, rows: NDArray[np.float64]) -> None:
+        """Buffer the rows of a 2-D array (copied in slices, not row by row); write row groups as they fill."""
+        buf = self._buf
+        i = 0
+        while i < len(rows):
+            take = min(len(rows) - i, len(buf) - self._n)
+            buf[self._n:self._n + take] = rows[i:i + take]
+            self._n += take
+            self.rows += take
+            i += take
+            if self._n == len(buf):
+                self._write_group()
+
     def _write_group(self) -> None:
         if self._n == 0:
             return
@@ -185,14 +208,29 @@ class Trace:
         self.count = 0
         self.out = out
         self._arrays: dict[str, NDArray[np.float64]] | None = None
+        #: a trace that holds every row and got them all from :meth:`extend` keeps the blocks too (the column arrays
+        #: are then one concatenation instead of a conversion of every row); None once a row came another way
+        self._blocks: list[NDArray[np.float64]] | None = [] if keep is None else None
 
     def append(self, row: tuple[float, ...]) -> None:
         """Add one row (same order as ``columns``)."""
         self.rows.append(row)
         self.count += 1
         self._arrays = None
+        self._blocks = None
         if self.out is not None:
             self.out.write(row)
+
+    def extend(self, rows: NDArray[np.float64]) -> None:
+        """Add the rows of a 2-D float array (columns as ``columns``) at once: held as tuples of floats, as
+        :meth:`append` holds them, and handed to the writer as one block."""
+        self.rows.extend(map(tuple, rows.tolist()))
+        self.count += len(rows)
+        self._arrays = None
+        if self._blocks is not None:
+            self._blocks.append(np.array(rows, dtype=np.float64))  # a copy: callers reuse their buffers
+        if self.out is not None:
+            self.out.write_block(rows)
 
     @property
     def latest(self) -> tuple[float, ...] | None:
@@ -210,7 +248,10 @@ class Trace:
 
     def __getitem__(self, column: str) -> NDArray[np.float64]:
         if self._arrays is None:
-            data = np.array(self.rows, dtype=np.float64).reshape(len(self.rows), len(self.columns))
+            if self._blocks:
+                data = np.concatenate(self._blocks)
+            else:
+                data = np.array(self.rows, dtype=np.float64).reshape(len(self.rows), len(self.columns))
             self._arrays = {c: data[:, i] for c, i in self._index.items()}
         return self._arrays[column]
 
@@ -230,6 +271,28 @@ class Trace:
         except (OSError, StopIteration, ValueError) as exc:
             raise UsageError(f"{path}: not a tvhil trace CSV: {exc}") from None
         return tr
+
+    @classmethod
+    def read_parquet(cls, path: Path) -> "Trace":
+        """A trace written as Parquet by :meth:`write` or :class:`ParquetRowWriter` (needs pyarrow)."""
+        try:
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise UsageError(f"{path}: reading Parquet needs pyarrow (pip install 'tvhil[parquet]')") from None
+        try:
+            table = pq.read_table(str(path))
+        except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+            raise UsageError(f"{path}: not a tvhil trace Parquet file: {exc}") from None
+        tr = cls(table.column_names)
+        if table.num_rows:
+            tr.extend(np.column_stack([table.column(i).to_numpy().astype(np.float64)
+                                       for i in range(table.num_columns)]))
+        return tr
+
+    @classmethod
+    def read(cls, path: Path) -> "Trace":
+        """A trace file by its suffix: ``.parquet`` (:meth:`read_parquet`), else CSV (:meth:`read_csv`)."""
+        return cls.read_parquet(path) if Path(path).suffix.lower() == ".parquet" else cls.read_csv(path)
 
     def write(self, path: Path) -> None:
         """Write the rows held as CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow)."""

@@ -263,7 +263,7 @@ class _UdpFastPath:
     """
 
     __slots__ = ("sock", "dest", "channel", "bufsize", "ancsize", "unpack_message", "packb", "unpackb", "own",
-                 "own_order")
+                 "own_order", "wait_s")
 
     def __init__(self, sock: socket.socket, dest: Any, channel: str | None, bufsize: int, unpack_message: Any,
                  packb: Any, unpackb: Any) -> None:
@@ -278,6 +278,8 @@ class _UdpFastPath:
         #: datagrams sent whose loopback copy has not come back yet (bytes -> copies) and their order
         self.own: dict[bytes, int] = {}
         self.own_order: deque[bytes] = deque()
+        #: time blocked in ``select`` waiting for a datagram, s
+        self.wait_s = 0.0
 
     @classmethod
     def attach(cls, bus: can.BusABC, channel: str | None) -> _UdpFastPath | None:
@@ -327,7 +329,7 @@ class _UdpFastPath:
 
     def recv(self, timeout_s: float | None) -> tuple[bytes, float] | None:
         """The next datagram and its kernel receive time stamp (s), waiting up to ``timeout_s``; None on timeout.
-        Raises OSError from the socket."""
+        Time blocked waiting for one is added to :attr:`wait_s`. Raises OSError from the socket."""
         sock = self.sock
         while True:
             try:
@@ -335,7 +337,9 @@ class _UdpFastPath:
             except BlockingIOError:
                 if timeout_s is not None and timeout_s <= 0.0:
                     return None
+                t0 = time.perf_counter()
                 ready, _, _ = select.select([sock], [], [], timeout_s)
+                self.wait_s += time.perf_counter() - t0
                 if not ready:
                     return None
                 continue
@@ -412,6 +416,12 @@ class Port:
     def closed(self) -> bool:
         """The port (and its bus) is closed."""
         return self._closed
+
+    @property
+    def wait_s(self) -> float | None:
+        """Time :meth:`recv` spent blocked waiting for a frame, s, on the ``udp_multicast`` fast path; None on other
+        interfaces (python-can waits inside its own ``recv``, which cannot tell waiting from work)."""
+        return None if self._fast is None else self._fast.wait_s
 
     def _count_received(self, msg: can.Message) -> None:
         """Count a received frame and mark it received. A port never receives its own frames

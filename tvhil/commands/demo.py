@@ -45,7 +45,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_link_options(parser)
     add_fault_options(parser)
     add_rerun_options(parser)
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv)")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the car's truth trace (.csv, or .parquet with pyarrow)")
     parser.set_defaults(func=run)
 
 
@@ -215,7 +215,9 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
             ctrl_cmd += ["--controller-mu", str(args.controller_mu)]
         if args.controller_config:
             ctrl_cmd += ["--controller-config", str(args.controller_config)]
-        trace = args.out or tmp / "truth.csv"
+        # the car's trace only for the KPIs: Parquet where pyarrow is installed (a 1 kHz CSV trace costs the car
+        # more per control cycle than its plant: float formatting), else CSV
+        trace = args.out or tmp / ("truth.parquet" if _have_pyarrow() else "truth.csv")
         sim_cmd = [
             "sim", args.maneuver, "--speed", str(args.speed), "--mu", args.mu, "--grade", args.grade, "--wind", args.wind,
             *bus, *mode, *vehicle, "--sensors", args.sensors, "--summary-json", str(tmp / "vehicle.json"),
@@ -237,7 +239,14 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
             from tvhil.telemetry import merge_rrd
 
             merge_rrd(merge[0], merge[1])
-        return vs, cs, Trace.read_csv(trace)
+        return vs, cs, Trace.read(trace)
+
+
+def _have_pyarrow() -> bool:
+    """pyarrow is importable (the car can stream its trace as Parquet)."""
+    import importlib.util
+
+    return importlib.util.find_spec("pyarrow") is not None
 
 
 def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctrl_cmd: list[str]
