@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Sequence
 
-import numpy as np
 
 from sim.maneuvers import Maneuver
 from sim.vehicle import CONTROL_COLUMNS, TRUTH_COLUMNS, WHEELS, SimulatedVehicle

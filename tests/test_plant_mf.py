@@ -19,7 +19,7 @@ import pytest
 from sim.batch import simulate
 from sim.maneuvers import Maneuver, ramp_steer
 from sim.plant import Environment, Plant
-from sim.plant_kernel import R, VX, VY
+from sim.plant_kernel import R, VY
 from sim.schedule import RoadFriction
 from sim.tyre import coefficient_array, cornering_stiffness_npr, mf_fy0, peak_slip_angle_rad, peak_slip_ratio
 from tvhil.linear import linearize

@@ -203,6 +203,12 @@ class FaultyPort(PortWrapper):
         self.stats = FaultStats()
 
     # the Port interface (counters and close: the wrapped port's) ------------------------------------------
+    @property
+    def wait_s(self) -> float | None:
+        """The wrapped port's time blocked waiting for frames, s (None where it cannot tell)."""
+        wait: float | None = getattr(self.port, "wait_s", None)
+        return wait
+
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """Receive (raises BusError while a ``bus_gone`` rule is active)."""
         if self._node_fault(FaultKind.BUS_GONE, count=False, receiving=True):
