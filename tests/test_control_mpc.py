@@ -385,7 +385,7 @@ def test_bench_command_times_the_mpc_on_both_streams(tmp_path: Path, monkeypatch
     monkeypatch.setattr(bm, "run_all", lambda quick, maneuvers=None: run_all(quick, n_cycles=150, maneuvers=maneuvers))
     monkeypatch.setattr(bm, "bench_mpc", lambda *a, **k: bench_mpc(*a, **{**k, "horizons": (20,), "repeats": 1}))
     out = tmp_path / "bench.json"
-    assert main(["bench", "--quick", "--only", "mpc", "--json", str(out)]) == 0
+    assert main(["bench", "--only", "mpc", "--json", str(out)]) == 0  # the full section (--quick: N = 20, maneuvers only)
     mpc = json.loads(out.read_text())["mpc"]
     assert set(mpc) >= {"maneuvers", "stress", "cycles"} and mpc["cycles"] == 150
     for name in ("maneuvers", "stress"):

@@ -100,7 +100,7 @@ def test_a_new_car_meets_a_reset_controller(params: VehicleParams) -> None:
     the recovery's cycles, then the fresh controller's own output for a straight road (|M_z| < 50 N m throughout).
     (Before: the controller stayed ACTIVE and commanded up to 3.8 kN m on car B, SAFETY_CLIP | ALLOC_SAT.)"""
     p = replace(params, sensors=SensorParams.ideal())
-    cfg = NodeConfig(period_s=0.01, lockstep=True, car_lost_s=1.5)
+    cfg = NodeConfig(period_s=0.01, lockstep=True, car_lost_s=2.5)  # above the car's 2 s command timeout
     bench = _Bench(p, make_controller("lqr", p, mu=1.0), cfg)
     try:
         _, car_a = bench.drive(Scenario.from_options(p, "step-steer", 80.0, duration_s=2.0))
@@ -169,9 +169,10 @@ def _commands(params: VehicleParams, port: CapturePort) -> list[float]:
 
 def test_lockstep_counter_jump_is_a_new_car(params: VehicleParams) -> None:
     """Lockstep, no pause at all: car B's counters restart at 0 after car A's reached 5 (a jump of 10 > the E2E
-    receiver's 2). The node takes it for what it is, a car it does not know: the jumped trigger runs no cycle, the
-    car is lost (controller reset, E2E receivers unsynchronised), car B's next trigger is INITIAL and meets the
-    safe state (M_z = 0) for the recovery's cycles, then a controller that starts from zero, not from car A's
+    receiver's 2). Its first trigger is out of sequence and runs no cycle (as a replayed frame would: no reason yet
+    to drop the car); its second, in sequence with the first, re-locks the E2E receiver onto the new sequence: a new
+    car. The node forgets car A (controller reset, E2E receivers unsynchronised) and answers B's trigger from the
+    safe state (M_z = 0) for the recovery's cycles, then with a controller that starts from zero, not from car A's
     600 N m."""
     cfg = NodeConfig(period_s=0.01, lockstep=True, recover_after_cycles=5)
     port = CapturePort()
@@ -184,14 +185,38 @@ def test_lockstep_counter_jump_is_a_new_car(params: VehicleParams) -> None:
     n_sent = len(port.sent)
     _feed(car_b, node)  # counter 0 after 5
     assert len(port.sent) == n_sent  # no cycle
-    assert node.report.car_lost_events == 1 and ctrl.resets == 1
+    assert node.report.car_lost_events == 0 and ctrl.resets == 0
     assert dict(node.report.ignored_triggers) == {"WRONG_SEQUENCE": 1}
-    for _ in range(7):
+    _feed(car_b, node)  # counter 1: the receiver re-locks onto car B's sequence
+    assert node.report.car_lost_events == 1 and ctrl.resets == 1
+    for _ in range(6):
         _feed(car_b, node)
-    assert node.codec.receivers["VEH_IMU"].counts[E2EStatus.INITIAL] == 2  # car A's first frame and car B's 2nd
+    assert node.codec.receivers["VEH_IMU"].counts[E2EStatus.INITIAL] == 2  # car A's first frame and car B's 3rd
     mz = _commands(params, port)[6:]
-    assert mz == pytest.approx([0, 0, 0, 0, 100, 200, 300], abs=1.0)
+    assert mz == pytest.approx([0, 0, 0, 0, 0, 100, 200], abs=1.0)
     assert node.report.car_lost_events == 1 and node.report.degraded_events == 1
+
+
+def test_lockstep_one_replayed_trigger_does_not_lose_the_car(params: VehicleParams) -> None:
+    """Lockstep: one VEH_IMU of 8 cycles ago replayed once between two genuine ones is out of sequence and runs no
+    cycle, and that is all: the car is not lost, the controller keeps its state, the genuine triggers go on."""
+    port = CapturePort()
+    ctrl = _Windup(params)
+    node = ControllerNode(port, Codec(), ctrl, params, LogicalClock(),  # type: ignore[arg-type]
+                          config=NodeConfig(period_s=0.01, lockstep=True))
+    car = Codec()
+    imus = []
+    for _ in range(10):
+        for rec in _RECORDS:
+            fid, data = car.encode(rec)
+            node.handle_frame(fid, data)
+        imus.append((fid, data))
+    node.handle_frame(*imus[1])  # the trigger of 8 cycles before the last
+    for _ in range(3):
+        _feed(car, node)
+    assert dict(node.report.ignored_triggers) == {"WRONG_SEQUENCE": 1}
+    assert node.report.car_lost_events == 0 and ctrl.resets == 0 and node.report.degraded_events == 0
+    assert _commands(params, port) == pytest.approx([100.0 * k for k in range(1, 14)], abs=1.0)
 
 
 class _ManualClock:
@@ -314,6 +339,33 @@ def test_extra_or_bad_triggers_run_no_cycle(params: VehicleParams, attack: str, 
         assert np.array_equal(car.trace[col], car_clean.trace[col]), col
 
 
+def test_realtime_an_early_forged_trigger_moves_nothing(params: VehicleParams) -> None:
+    """Real time: a forged VEH_IMU with a valid CRC and the next counter, 0.4 ms behind the genuine trigger, is
+    EARLY; it is refused before the car state takes it, so neither its counter (the E2E reference) nor its yaw rate
+    (the inputs) stay: the genuine trigger with that counter one period later runs the cycle, on its own data
+    (before: the forgery moved the reference, the genuine trigger was refused as REPEATED, every period)."""
+    clock = _ManualClock()
+    port = CapturePort()
+    seen: list[float] = []
+
+    class _Recorder(_Windup):
+        def step(self, inputs: VehicleInputs) -> ControllerOutput:
+            seen.append(inputs.yaw_rate_rps)
+            return super().step(inputs)
+
+    node = ControllerNode(port, Codec(), _Recorder(params), params, clock,  # type: ignore[arg-type]
+                          config=NodeConfig(period_s=0.01, lockstep=False, recover_after_cycles=1))
+    car, forger = Codec(), Codec()
+    for k in range(6):
+        clock.t = 0.01 * k
+        _feed(car, node)
+        nxt = car.senders["VEH_IMU"].counter  # the counter the car sends next
+        clock.t += 0.0004
+        node.handle_frame(*forger.encode(ImuFrame(0.5, 0.0, 0.0), nxt))
+    assert node.report.cycles == 6 and dict(node.report.ignored_triggers) == {"EARLY": 6}
+    assert seen and all(r == 0.0 for r in seen)  # the genuine yaw rate, never the forged 0.5 rad/s
+
+
 def test_realtime_at_most_one_cycle_per_period(params: VehicleParams) -> None:
     """Real time: forged VEH_IMU frames with a valid CRC and the next counters (E2E cannot tell them from the car:
     it is no security) right behind the genuine one run no cycle, being received less than half a period after the
@@ -324,13 +376,16 @@ def test_realtime_at_most_one_cycle_per_period(params: VehicleParams) -> None:
     port = CapturePort()
     node = ControllerNode(port, Codec(), _Windup(params), params, clock,  # type: ignore[arg-type]
                           config=NodeConfig(period_s=0.01, lockstep=False))
-    car = Codec()
+    car, forger = Codec(), Codec()
     _feed(car, node)
     imu = ImuFrame(0.0, 0.0, 0.0)
-    for k in range(1, 10):  # counters 1..9, each one more than the last: OK for the E2E receiver
+    nxt = car.senders["VEH_IMU"].counter
+    for k in range(9):  # the car's next counters: the first two OK / OK_SOME_LOST for the E2E receiver
         clock.t += 0.0004
-        node.handle_frame(*car.encode(imu))
-    assert node.report.cycles == 1 and dict(node.report.ignored_triggers) == {"EARLY": 9}
+        node.handle_frame(*forger.encode(imu, (nxt + k) % 15))
+    ignored = node.report.ignored_triggers
+    assert node.report.cycles == 1 and sum(ignored.values()) == 9 and ignored["EARLY"] >= 2
+    assert set(ignored) <= {"EARLY", "WRONG_SEQUENCE"}  # refused early, or out of sequence (none moved the state)
     clock.t = 0.01
     _feed(car, node)
     assert node.report.cycles == 2 and len(_commands(params, port)) == 2
@@ -338,4 +393,4 @@ def test_realtime_at_most_one_cycle_per_period(params: VehicleParams) -> None:
     for stamp in (100.03, 100.04):
         assert node.handle_frame(*car.encode(imu), stamp_s=stamp)
     assert node.handle_frame(*car.encode(imu), stamp_s=100.042) is False  # and a forged one 2 ms behind
-    assert node.report.cycles == 4 and dict(node.report.ignored_triggers) == {"EARLY": 10}
+    assert node.report.cycles == 4 and sum(node.report.ignored_triggers.values()) == 10

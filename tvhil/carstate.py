@@ -34,7 +34,6 @@ TRIGGER = "VEH_IMU"
 #: messages the controller cannot work without
 REQUIRED = ("VEH_STEERING", "VEH_SPEED", "VEH_WHEEL_SPEEDS", "VEH_IMU", "VEH_DRIVER")
 #: usable for data (INITIAL is CRC-correct and new; its sequence is verified from the next frame on)
-_USABLE = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL})
 _STATUS_NAME = {s: s.name for s in E2EStatus}
 _E2E_BIT = 1 << Fault.INPUT_E2E
 _TIMEOUT_BIT = 1 << Fault.INPUT_TIMEOUT
@@ -98,7 +97,7 @@ class CarState:
         docstring). Its data may still be out of range (then the cycle runs with INPUT_RANGE)."""
         self.frames_by_status[_STATUS_NAME[d.status]] += 1
         slot = self._slots.get(d.name)
-        good = d.status in _USABLE and d.record is not None
+        good = d.status.is_usable and d.record is not None
         if slot is not None:
             if not good:
                 slot.bad_e2e = True

@@ -8,8 +8,9 @@ Cycle: each valid ``VEH_IMU`` frame (the car's last frame of a cycle) triggers o
 command echoes the IMU frame's alive counter. Valid: its E2E status is OK, OK_SOME_LOST or INITIAL (the first frame
 of a car, see :mod:`tvhil.carstate`); a trigger with a wrong CRC, a repeated counter (a copy) or a broken sequence
 runs no cycle, and neither does, in real time, one received less than half a period after the last cycle's
-trigger (by the frames' receive time stamps, so a backlog of genuine triggers handled at once keeps its spacing):
-at most one cycle per period, whatever extra frames are on the bus. In lockstep the E2E sequence alone decides
+trigger (by the frames' receive time stamps, so a backlog of genuine triggers handled at once keeps its spacing;
+refused before the car state takes it, so it moves neither the E2E reference nor the inputs): at most one cycle per
+period, whatever extra frames are on the bus. In lockstep the E2E sequence alone decides
 (wall time says nothing there), so lockstep at full speed is never throttled. Every trigger not taken is counted
 per reason (``ignored_triggers``). In real time a trigger that does not come within 1.5 periods runs the cycle
 anyway, with the inputs missing. Safe state: inputs missing or invalid for ``degrade_after_cycles`` cycles in a row -> mode
@@ -18,8 +19,9 @@ returns to normal after ``recover_after_cycles`` good cycles in a row (and is re
 last command.
 
 Lost car: no valid trigger for ``car_lost_s`` (real time: by the node's clock; lockstep: by wall time, the only
-clock that moves without the car), or, in lockstep, a trigger whose alive counter jumped by more than the E2E
-receiver accepts (the car restarted, or lost more triggers than the counter can tell). The node then forgets the
+clock that moves without the car), or, in lockstep, a trigger that re-locks the E2E receiver onto a new counter
+sequence (two triggers in sequence with each other after a jump: the car restarted, or lost more triggers than the
+counter can tell; a single frame out of sequence, such as a replayed one, only runs no cycle). The node then forgets the
 car (:meth:`ControllerNode.lose_car`, counted in ``car_lost_events``): the safe state with M_z = 0 and T_sum = 0,
 the control law reset (filters, integrators, estimators), the E2E receivers unsynchronised. The next car's first
 trigger is INITIAL and meets a reset controller, in the safe state until ``recover_after_cycles`` good cycles.
@@ -36,7 +38,6 @@ from tvhil.carstate import TRIGGER, CarState
 from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
 from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
 from tvhil.control.base import Controller, equal_split
-from tvhil.e2e import E2EStatus
 from tvhil.errors import BusError, TvhilError
 from tvhil.linkreport import CycleTimes, node_summary
 from tvhil.params import VehicleParams
@@ -319,17 +320,20 @@ class ControllerNode:
         self.times.parts["codec"] += time.perf_counter() - t0
         if d is None:
             return False
+        now = self._watch()
+        stamp = now if stamp_s is None else stamp_s
+        if d.name == TRIGGER and self.has_car:
+            if self.cfg.lockstep and self.codec.receivers[TRIGGER].relocked:
+                self.lose_car()  # a new alive-counter sequence: a new car; this frame is its first trigger
+            elif not self.cfg.lockstep and d.status.is_usable \
+                    and stamp - self._trigger_stamp < MIN_TRIGGER_SPACING * self.cfg.period_s:
+                # before the car state takes it: an early trigger moves neither the E2E reference nor the inputs
+                self.codec.reject(d)
+                self.report.ignored_triggers["EARLY"] += 1
+                return False
         if not self.carstate.on_frame(d):
             if d.name == TRIGGER:
                 self.report.ignored_triggers[d.status.name] += 1
-                if self.cfg.lockstep and d.status is E2EStatus.WRONG_SEQUENCE and self.has_car:
-                    self.lose_car()
-            return False
-        now = self._watch()
-        stamp = now if stamp_s is None else stamp_s
-        early = stamp - self._trigger_stamp < MIN_TRIGGER_SPACING * self.cfg.period_s
-        if not self.cfg.lockstep and self.has_car and early:
-            self.report.ignored_triggers["EARLY"] += 1
             return False
         self.has_car = True
         self._trigger_at = now

@@ -185,6 +185,9 @@ class E2EReceiver:
     counts: dict[E2EStatus, int] = field(default_factory=lambda: {s: 0 for s in E2EStatus}, init=False)
     revoked: int = field(default=0, init=False)
     last_counter: int | None = field(default=None, init=False)
+    #: the last frame received re-locked the receiver onto a new sequence (the sender restarted, or lost more frames
+    #: than the counter can tell within the timeout)
+    relocked: bool = field(default=False, init=False)
     last_rx_s: float | None = field(default=None, init=False)
     _prefix: int = field(default=0, init=False, repr=False)
     _timed_out: bool = field(default=False, init=False, repr=False)
@@ -220,6 +223,7 @@ class E2EReceiver:
     def receive(self, payload: bytes | bytearray | memoryview, t_s: float) -> E2EStatus:
         """Check one received payload (CRC byte 0, counter low nibble of byte 1) that arrived at ``t_s`` (s)."""
         self._before = None
+        self.relocked = False
         if len(payload) < 2 or crc8_register(memoryview(payload)[1:], self._prefix) != payload[CRC_BYTE]:
             return self._set(E2EStatus.WRONG_CRC)
         if self.last_rx_s is not None and t_s - self.last_rx_s > self.timeout_s:
@@ -247,6 +251,7 @@ class E2EReceiver:
         self._run_length = self._run_length + 1 if 1 <= step <= self.max_delta_counter else 1
         self._run_counter = counter
         if self._run_length >= self.resync_frames:
+            self.relocked = True
             if self._run_length == 1:  # resync_frames == 1: re-lock on the jump itself
                 return self._accept(counter, t_s, E2EStatus.WRONG_SEQUENCE)
             return self._accept(counter, t_s, E2EStatus.OK if step == 1 else E2EStatus.OK_SOME_LOST)
@@ -262,6 +267,7 @@ class E2EReceiver:
          self._stale_counter) = self._before
         self._before = None
         self.revoked += 1
+        self.relocked = False
 
     def check(self, now_s: float) -> E2EStatus:
         """NO_NEW_DATA when no frame was accepted within ``timeout_s`` before ``now_s`` (s), else the last status."""

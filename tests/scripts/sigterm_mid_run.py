@@ -35,9 +35,15 @@ t_end = time.monotonic() + 120.0
 while rows() < 1000 and time.monotonic() < t_end and car.poll() is None:
     time.sleep(0.05)
 streamed = rows()
-car.send_signal(sig)
-car.wait(timeout=30)
-tvc.send_signal(sig)
-tvc.wait(timeout=30)
+try:
+    car.send_signal(sig)
+    car.wait(timeout=30)
+    tvc.send_signal(sig)
+    tvc.wait(timeout=30)
+finally:  # neither node outlives this script, whatever happened
+    for proc in (car, tvc):
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 json.dump({"car": car.returncode, "tvc": tvc.returncode}, open(out / "rc.json", "w"))
 json.dump({"rows_before_signal": streamed}, open(out / "streamed.json", "w"))

@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
 
     plan = for_node(fault_plan_from(args), "car")
     port = open_bus(bus_config_from(args), log_path=args.log)
+    trace = None
     try:
         trace = live_trace(args.out)  # streamed to --out as the car runs: memory stays flat however long it runs
         car = sc.vehicle(control_dt_s=args.period, record_every=max(1, args.record_every), trace=trace)
@@ -121,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
             _receive_until_stdin_ends(port, stop)
     finally:
         port.close()
+        if trace is not None:
+            trace.close()  # idempotent: also when the car could not be built (nothing half-written stays open)
     summary = node.summary()  # counts every frame in the log, the ones received after the maneuver included
     if telemetry is not None:
         summary["telemetry"] = telemetry
