@@ -213,3 +213,11 @@ def test_every_help_prints(command: str, capsys: pytest.CaptureFixture[str]) -> 
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
     assert exc.value.code == 0 and "usage:" in capsys.readouterr().out
+
+
+def test_demo_summary_prints_a_time_without_samples_as_na() -> None:
+    """A two-process real-time demo on a slow machine may answer no cycle in time: the car's strict-JSON summary
+    then has null latencies, which the demo's summary prints as n/a (it once raised a TypeError on them)."""
+    from tvhil.commands.demo import _us
+
+    assert _us(None) == "n/a" and _us(float("nan")) == "n/a" and _us(1234.4) == "1234 us"

@@ -348,8 +348,8 @@ def test_realtime_demo_over_vcan_reports_latency(tmp_path: Path) -> None:
     lat = v["latency"]
     print(proc.stdout)
     print(f"vcan real time ({RT_PERIOD * 1e3:g} ms period{', emulated CPU' if EMULATED else ''}): latency p50 "
-          f"{lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us over {lat['n']} of {v['cycles']} cycles; "
-          f"misses {v['misses']}")
+          f"{lat['p50_us']} us, p99 {lat['p99_us']} us over {lat['n']} of {v['cycles']} cycles (null: no answered "
+          f"cycle); misses {v['misses']}")
     assert v["cycles"] == cycles
     assert {"n", "p50_us", "p99_us", "max_us"} <= set(lat)
     if EMULATED:

@@ -9,6 +9,7 @@ are started and stopped). SIGINT or SIGTERM cuts the maneuver short in both mode
 from __future__ import annotations
 
 import argparse
+import math
 import subprocess
 import sys
 import tempfile
@@ -308,6 +309,11 @@ def _kpi_line(k: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _us(value: float | None) -> str:
+    """A time in microseconds for the summary; "n/a" where there was no sample (None in a child's strict JSON)."""
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.0f} us"
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print the summary. SIGINT or SIGTERM cuts the maneuver short: everything is still written
     (no KPIs for a cut-short maneuver) and the exit status is 128 + the signal's number (130, 143)."""
@@ -334,12 +340,12 @@ def run(args: argparse.Namespace) -> int:
     e2e = {**{f"car<-{k}": v for k, v in vs["e2e_errors"].items()}, **{f"tvc<-{k}": v for k, v in cs["e2e_errors"].items()}}
     print(f"  E2E errors: {e2e if e2e else 'none'}; commands rejected by the inverters: {vs['commands_rejected'] or 'none'}")
     lat = vs["latency"]
-    print(f"  round-trip latency (sensor frame out -> matching command in): p50 {lat['p50_us']:.0f} us, "
-          f"p99 {lat['p99_us']:.0f} us, max {lat['max_us']:.0f} us over {lat['n']} cycles")
+    print(f"  round-trip latency (sensor frame out -> matching command in): p50 {_us(lat['p50_us'])}, "
+          f"p99 {_us(lat['p99_us'])}, max {_us(lat['max_us'])} over {lat['n']} cycles")
     print(f"  misses {vs['misses']}; inverter fallbacks {vs['fallback_events']} ({vs['fallback_cycles']} cycles); "
           f"controller safe-state entries {cs['degraded_events']}")
     st = cs["step_time"]
-    print(f"  controller step time p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
+    print(f"  controller step time p50 {_us(st['p50'])}, p99 {_us(st['p99'])}")
     if kpis is None:
         print(f"  KPIs: none, the maneuver was cut short by {cut_by} at {vs.get('sim_time_s', float('nan')):.2f} s")
     else:
