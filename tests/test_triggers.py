@@ -366,6 +366,20 @@ def test_realtime_an_early_forged_trigger_moves_nothing(params: VehicleParams) -
     assert seen and all(r == 0.0 for r in seen)  # the genuine yaw rate, never the forged 0.5 rad/s
 
 
+def test_realtime_trigger_spacing_survives_a_clock_stepping_back(params: VehicleParams) -> None:
+    """Real time: the receive stamps are the interface's wall clock; when it steps back (NTP), the next genuine
+    triggers still run their cycles (before: each was EARLY against the last stamp, until the car counted as lost)."""
+    clock = _ManualClock()
+    node = ControllerNode(CapturePort(), Codec(), _Windup(params), params, clock,  # type: ignore[arg-type]
+                          config=NodeConfig(period_s=0.01, lockstep=False))
+    car = Codec()
+    imu = ImuFrame(0.0, 0.0, 0.0)
+    for k, stamp in enumerate((1000.00, 1000.01, 1000.02, 500.03, 500.04, 500.05)):  # stepped back by 500 s
+        clock.t = 0.01 * k
+        assert node.handle_frame(*car.encode(imu), stamp_s=stamp), stamp
+    assert node.report.cycles == 6 and not node.report.ignored_triggers
+
+
 def test_realtime_at_most_one_cycle_per_period(params: VehicleParams) -> None:
     """Real time: forged VEH_IMU frames with a valid CRC and the next counters (E2E cannot tell them from the car:
     it is no security) right behind the genuine one run no cycle, being received less than half a period after the

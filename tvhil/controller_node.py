@@ -326,8 +326,10 @@ class ControllerNode:
             if self.cfg.lockstep and self.codec.receivers[TRIGGER].relocked:
                 self.lose_car()  # a new alive-counter sequence: a new car; this frame is its first trigger
             elif not self.cfg.lockstep and d.status.is_usable \
-                    and stamp - self._trigger_stamp < MIN_TRIGGER_SPACING * self.cfg.period_s:
+                    and 0.0 <= stamp - self._trigger_stamp < MIN_TRIGGER_SPACING * self.cfg.period_s:
                 # before the car state takes it: an early trigger moves neither the E2E reference nor the inputs
+                # (a stamp before the last trigger's is a clock that stepped back, e.g. the interface's wall
+                # clock set by NTP: not early, or every trigger would be until the car counted as lost)
                 self.codec.reject(d)
                 self.report.ignored_triggers["EARLY"] += 1
                 return False
