@@ -55,36 +55,27 @@ def _same_drive(a: LinkRun, b: LinkRun) -> None:
 
 
 # ------------------------------------------------------------------------------------------ on the bus (item 5)
-@pytest.mark.parametrize("age", [1, 5, 12])
-def test_a_replayed_old_command_every_cycle_changes_nothing(params: VehicleParams, clean: LinkRun, age: int) -> None:
-    """A genuine command of ``age`` cycles ago replayed after every genuine one (the issue: fallback in 141 of 331
-    cycles; here, before the fix, in 323 of 330): each replay is WRONG_SEQUENCE, every genuine command is applied,
-    no fallback, and the car drives exactly as without the attacker."""
-    run = _run(params, Attack(AttackKind.REPLAY, age_cycles=age))
-    rep = run.vehicle.report
-    n = rep.commands_rejected["WRONG_SEQUENCE"]
-    assert run.attacker is not None and n >= rep.cycles - age - 1 and run.attacker.sent >= n
-    assert rep.commands_rejected == {"WRONG_SEQUENCE": n}
-    assert rep.fallback_cycles == 0 and rep.misses == 0 and rep.commands_applied == rep.cycles
-    _same_drive(run, clean)
-
-
-@pytest.mark.parametrize("age", [13, pytest.param(14, marks=pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.parametrize("age, refused_as", [(1, "WRONG_SEQUENCE"), (5, "WRONG_SEQUENCE"), (12, "WRONG_SEQUENCE"),
+                                              (13, "STALE_ECHO"),
+                                              pytest.param(14, "STALE_ECHO", marks=pytest.mark.xfail(strict=True, reason=(
     "a replay exactly one counter period old (15 commands, sent in place of the next) carries the next E2E counter "
     "and the echo of the next trigger: the 4-bit counters of E2E profile 1 cannot tell it from the genuine answer, "
     "so the inverters apply the 150 ms old command and refuse the genuine one as REPEATED (only the safety check's "
     "bounds still hold); closing it needs a longer counter or a freshness value in TVC_TORQUE_CMD")))])
-def test_a_replay_the_e2e_counter_cannot_tell_from_new_is_stale_by_its_echo(
-        params: VehicleParams, clean: LinkRun, age: int) -> None:
-    """A command 13 or 14 cycles old carries an E2E counter 2 or 1 ahead of the last (the 4-bit counter wraps at
-    15), so E2E accepts it; its ECHO_COUNTER answers a trigger 13 or 14 cycles old, not one of the last two: the
-    inverters refuse it as STALE_ECHO, the E2E state stays with the genuine stream, and the car drives exactly as
-    without the attacker (before the echo check: the replay was applied and the genuine command after it refused)."""
+def test_a_replayed_old_command_every_cycle_changes_nothing(params: VehicleParams, clean: LinkRun, age: int,
+                                                            refused_as: str) -> None:
+    """A genuine command of ``age`` cycles ago replayed after every genuine one (the issue: fallback in 141 of 331
+    cycles; here, before the fix, in 323 of 330): every replay is refused, every genuine command is applied, no
+    fallback, and the car drives exactly as without the attacker. Up to 12 cycles old the E2E counter tells it
+    (WRONG_SEQUENCE); at 13 the 4-bit counter has wrapped to 2 ahead and E2E accepts it, but its ECHO_COUNTER
+    answers a trigger 13 cycles old, not one of the last two, so the inverters refuse it as STALE_ECHO and the E2E
+    state stays with the genuine stream (before the echo check: the replay was applied and the genuine command
+    after it refused)."""
     run = _run(params, Attack(AttackKind.REPLAY, age_cycles=age))
     rep = run.vehicle.report
-    n = rep.commands_rejected["STALE_ECHO"]
+    n = rep.commands_rejected[refused_as]
     assert run.attacker is not None and n >= rep.cycles - age - 1 and run.attacker.sent >= n
-    assert rep.commands_rejected == {"STALE_ECHO": n}
+    assert rep.commands_rejected == {refused_as: n}
     assert rep.fallback_cycles == 0 and rep.misses == 0 and rep.commands_applied == rep.cycles
     _same_drive(run, clean)
 
