@@ -1,6 +1,6 @@
 """Acceptance on a road the controller does not know (issue 17, item 8): each controller with its default settings
 (prior friction 1.0, estimated online; sideslip observer; stability envelope; the production sensor errors of
-``[sensors]``), every maneuver of the suite at 80 km/h on mu 1.0, 0.5 and 0.3, a mu step from 1.0 to 0.3 at 2.5 s
+``[sensors]``), every maneuver of the suite at 40 and 80 km/h on mu 1.0, 0.5 and 0.3, a mu step from 1.0 to 0.3 at 2.5 s
 (mid-maneuver in each: the sine with dwell's dwell, the step steer's held turn, the ramp's first seconds, the lane
 change's first lane) and split mu (0.3 left, 1.0 right).
 
@@ -27,38 +27,39 @@ from tvhil.params import load_vehicle
 
 ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "split": "0.3/1.0"}
 
-#: (maneuver, road, controller) -> the figure measured, for the cases that miss a gate
-MISSES: dict[tuple[str, str, str], str] = {
-    ("ramp-steer", "split", "lqr"): "peak sideslip 7.97 deg >= 6 (passive 87.2 deg): the sideslip observer reads "
-                                    "2.6 deg low on split mu (3.6 against 6.3 deg at 5 s), the envelope trips late",
-    ("ramp-steer", "split", "mpc"): "peak sideslip 9.31 deg >= 6 (passive 87.2 deg), as the LQR's",
-}
+SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hide below the sensors' noise
+
+#: (maneuver, road, controller, speed) -> the figure measured, for the cases that miss a gate (none today; the ramp
+#: steer on split mu reached 7.97 / 9.31 deg at 80 km/h and 5.8-25.9 deg at 40 km/h before the sideslip observer's
+#: model-error indicator and the reference's yield to the sideslip limiter)
+MISSES: dict[tuple[str, str, str, float], str] = {}
 
 
 @lru_cache(maxsize=None)
-def _kpis(maneuver: str, road: str, controller: str) -> dict[str, Any]:
+def _kpis(maneuver: str, road: str, controller: str, speed_kph: float = 80.0) -> dict[str, Any]:
     params = load_vehicle()
-    sc = Scenario.from_options(params, maneuver, 80.0, mu=ROADS[road])
+    sc = Scenario.from_options(params, maneuver, speed_kph, mu=ROADS[road])
     ctrl = make_controller(controller, params)   # the shipped configuration: no oracle
     res = simulate(params, sc.maneuver, sc.speed_mps, ctrl, mu=sc.mu)
-    return case_kpis(params, Case(maneuver, mu_min(ROADS[road]), controller), res)
+    return case_kpis(params, Case(maneuver, mu_min(ROADS[road]), controller, speed_kph), res)
 
 
 def _cases() -> list[Any]:
     out = []
-    for m in SUITE_MANEUVERS:
-        for road in ROADS:
-            for c in ("lqr", "mpc"):
-                key = (m, road, c)
-                marks = [pytest.mark.xfail(strict=True, reason=MISSES[key])] if key in MISSES else []
-                out.append(pytest.param(*key, marks=marks, id=f"{m}-{road}-{c}"))
+    for kph in SPEEDS_KPH:
+        for m in SUITE_MANEUVERS:
+            for road in ROADS:
+                for c in ("lqr", "mpc"):
+                    key = (m, road, c, kph)
+                    marks = [pytest.mark.xfail(strict=True, reason=MISSES[key])] if key in MISSES else []
+                    out.append(pytest.param(*key, marks=marks, id=f"{m}-{road}-{c}-{kph:.0f}kph"))
     return out
 
 
-@pytest.mark.parametrize("maneuver,road,controller", _cases())
-def test_gates_hold_without_knowing_mu(maneuver: str, road: str, controller: str) -> None:
-    run = {"kpis": _kpis(maneuver, road, controller)}
-    passive = {"kpis": _kpis(maneuver, road, "off")}
+@pytest.mark.parametrize("maneuver,road,controller,speed_kph", _cases())
+def test_gates_hold_without_knowing_mu(maneuver: str, road: str, controller: str, speed_kph: float) -> None:
+    run = {"kpis": _kpis(maneuver, road, controller, speed_kph)}
+    passive = {"kpis": _kpis(maneuver, road, "off", speed_kph)}
     assert gate_failures(run, [run, passive]) == []
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tvhil.control.loads import friction_bound, lateral_forces, normal_loads, power_bound, slip_angles, torque_bounds
-from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference
+from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap, sideslip_yaw_cap
 from tvhil.linear import linearize, steady_state_yaw_gain
 from tvhil.params import VehicleParams
 
@@ -160,3 +160,12 @@ def test_torque_bounds_intersection_and_rate_reconciliation(params: VehicleParam
     assert b3.t_min[0] == b3.t_max[0] == pytest.approx(1500.0 - step)
     for lo, hi in zip(b3.t_min, b3.t_max):
         assert lo <= hi
+
+
+def test_the_measured_caps_follow_the_kinematics() -> None:
+    """beta_dot = a_y / vx - r: the saturated cap leaves (|a_y| + margin) / vx, the sideslip cap takes gain x excess
+    off a_y / vx (so tracking it brings the excess back at that rate) and never goes below zero; no speed, no cap."""
+    assert measured_yaw_cap(10.0, -4.0, 0.5) == pytest.approx(0.45)
+    assert sideslip_yaw_cap(10.0, -4.0, math.radians(2.0), 2.0) == pytest.approx(0.4 - 2.0 * math.radians(2.0))
+    assert sideslip_yaw_cap(10.0, 0.1, 0.5, 2.0) == 0.0
+    assert math.isinf(sideslip_yaw_cap(0.0, 4.0, 0.1, 2.0)) and math.isinf(measured_yaw_cap(-1.0, 4.0, 0.5))

@@ -93,8 +93,9 @@ def _errors(params: VehicleParams, maneuver: str, kmh: float, mu: str, ctrl: str
 @pytest.mark.parametrize("ctrl", ["off", "lqr"])
 def test_sine_with_dwell_on_a_road_the_controller_does_not_know(params: VehicleParams, ctrl: str) -> None:
     """Issue 17's target: sine with dwell at 80 km/h on mu 0.3, the controller (and its Kalman filter) assuming
-    mu 1.0, default sensor errors: < 1.5 deg RMS and < 3 deg peak. Measured: passive 0.49 / 1.23 (the car peaks at
-    26 deg), LQR 1.11 / 2.52 (it spins to 65 deg); the Kalman filter 10.8 / 25.0 and 32.5 / 64.8."""
+    mu 1.0, default sensor errors: < 1.5 deg RMS and < 3 deg peak. Measured: passive 0.06 / 0.11 (the car peaks at
+    26 deg), LQR 0.31 / 0.91 (it spins to 65 deg; 1.11 / 2.52 before the model-error indicator); the Kalman filter
+    10.8 / 25.0 and 32.5 / 64.8."""
     e = _errors(params, "sine-with-dwell", 80, "0.3", ctrl)
     assert e["true_peak"] > 20.0  # a real slide
     assert e["rms"] < 1.5 and e["peak"] < 3.0, e
@@ -122,25 +123,23 @@ def test_linear_range_is_no_worse_than_the_kalman_filter(params: VehicleParams, 
 ])
 def test_reported_cases(params: VehicleParams, maneuver: str, mu: str, ctrl: str, rms_max: float) -> None:
     """The issue's other cases at 80 km/h (measured RMS / peak, deg, observer vs Kalman filter):
-    sine with dwell mu 1: 0.54/1.62 vs 22.9/52.8 passive, 0.08/0.20 vs 1.00/2.28 LQR; mu 0.5: 0.72/1.91 vs
-    28.1/67.5, 0.34/0.92 vs 12.9/23.8; ramp mu 1: 1.08/1.66 vs 1.20/1.69, 1.47/2.12 vs 1.75/2.99; ramp mu 0.5:
-    1.28/1.89 vs 2.85/4.95, 2.58/6.10 vs 34.1/79.7 (1.61/3.40 before traction control); mu step 1.0 -> 0.3 at
-    2.5 s: 0.65/1.90 vs 32.1/83.1, 0.69/1.92 vs 29.9/68.6; split mu 0.3/1.0: 0.68/1.89 vs 31.3/81.2, 0.51/1.11 vs
-    10.1/17.1.
+    sine with dwell mu 1: 0.09/0.18 vs 22.9/52.8 passive, 0.09/0.22 vs 1.00/2.28 LQR; mu 0.5: 0.12/0.49 vs
+    28.1/67.5, 0.13/0.34 vs 12.9/23.8; ramp mu 1: 1.08/1.66 vs 1.20/1.69, 1.47/2.12 vs 1.75/2.99; ramp mu 0.5:
+    1.28/1.89 vs 2.85/4.95, 1.44/2.81 vs 34.1/79.7 (2.58/6.10 before the model-error indicator); mu step 1.0 -> 0.3
+    at 2.5 s: 0.29/1.07 vs 32.1/83.1, 0.23/0.84 vs 29.9/68.6; split mu 0.3/1.0: 0.25/0.86 vs 31.3/81.2, 0.09/0.21
+    vs 10.1/17.1.
     Bounds: the measured figure rounded up, and never worse than the filter."""
     e = _errors(params, maneuver, 80, mu, ctrl)
     assert e["rms"] <= rms_max, e
     assert e["rms"] <= e["kf_rms"], e
 
 
-@pytest.mark.parametrize("ctrl", ["off", pytest.param("lqr", marks=pytest.mark.xfail(
-    strict=True, reason="with traction control on (default): 1.69 deg RMS / 3.61 deg peak (the car to 67.5 deg); "
-    "1.06 / 2.52 with it off"))])
+@pytest.mark.parametrize("ctrl", ["off", "lqr"])
 def test_adverse_gyro_offset(params: VehicleParams, ctrl: str) -> None:
     """The default offsets (a_y +0.1 m/s^2, gyro +0.3 deg/s) nearly cancel in a_y - r vx at 80 km/h (drift
     -0.015 m/s^2), which would flatter an integrator: with the gyro offset reversed they add (0.22 m/s^2) and the
-    target holds for the passive car (measured 0.28 / 0.77); the LQR with traction control misses it (1.69 / 3.61,
-    1.06 / 2.52 before traction control)."""
+    target still holds: measured 0.32 / 0.59 deg passive, 0.88 / 2.02 deg LQR (the car to 67.5 deg; 1.69 / 3.61
+    before the model-error indicator let the slide's kinematics past the drift correction)."""
     sp = params.sensors
     assert sp is not None
     adverse = dataclasses.replace(params, sensors=dataclasses.replace(sp, yaw_rate=dataclasses.replace(sp.yaw_rate, bias=-abs(sp.yaw_rate.bias))))
@@ -209,3 +208,29 @@ def test_sideways_slide_and_reversal_keep_integrating(params: VehicleParams) -> 
     assert not ob.low_speed
     assert math.hypot(ob.vx_mps, ob.vy_mps) == pytest.approx(20.0, rel=0.05)
     assert ob.vx_mps < 0.0 and abs(ob.beta_rad) > math.pi / 2
+
+
+@pytest.mark.parametrize("indicator", [True, False])
+def test_a_slow_steady_slide_at_low_speed_is_seen(params: VehicleParams, indicator: bool) -> None:
+    """40 km/h, a steady turn whose yaw rate is what the steering asks (so the yaw-rate test reads nothing) but
+    0.5 m/s^2 more than the lateral acceleration carries: kinematically vy falls by 0.5 m/s per second (beta by
+    2.6 deg/s), while the model's vy stays at its steady value. The rate tests see only 0.5 m/s^2, below their
+    thresholds; the model-error indicator integrates it (after the 1 s window 0.32 m/s = 1.6 deg, lambda rising),
+    and within 3 s the estimate has taken at least half of the 1.5 m/s the kinematics say (the torque-vectored
+    ramp steer at 40 km/h: both axles saturating together, the yaw rate held on its reference). Without the
+    indicator (its thresholds out of reach) the estimate stays within 0.1 m/s of the model."""
+    cfg = SideslipObserverConfig() if indicator else SideslipObserverConfig(model_error_lo_rad=1.0, model_error_hi_rad=1.5)
+    ob = SideslipObserver(params, cfg)
+    v, r = 40.0 / 3.6, 0.4
+    delta = r * (params.wheelbase_m + params.understeer_gradient * v * v) / v
+    vy_model = 0.3
+    for _ in range(100):  # settle in the turn, no slide
+        ob.step(v, r, r * v, 0.0, delta, vy_model, 1.0, DT)
+    vy0 = ob.vy_mps
+    for _ in range(300):
+        ob.step(v, r, r * v - 0.5, 0.0, delta, vy_model, 1.0, DT)
+    moved = vy0 - ob.vy_mps
+    if indicator:
+        assert moved >= 0.75 and ob.nonlinearity > 0.5, (moved, ob.indicators)
+    else:
+        assert abs(ob.vy_mps - vy_model) < 0.1, (moved, ob.indicators)

@@ -50,7 +50,9 @@ class EstimationConfig:
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx, and while the
-    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx; first-order steering filter with time
+    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx, and while the sideslip limiter acts on a car
+    sliding out of the turn |r_ref| <= |a_y| / vx - sideslip_yaw_gain_per_s x (its excess sideslip, rad); first-order
+    steering filter with time
     constant steer_filter_tau_s; mu is the controller's prior friction (lowered by the online estimate)."""
 
     target_understeer_ratio: float
@@ -58,6 +60,7 @@ class ReferenceConfig:
     mu: float
     steer_filter_tau_s: float
     measured_ay_margin_mps2: float = 0.5
+    sideslip_yaw_gain_per_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -343,6 +346,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         mu=ref.number("mu", gt=0.0, le=2.0),
         steer_filter_tau_s=ref.number("steer_filter_tau_s", ge=0.0, lt=1.0),
         measured_ay_margin_mps2=ref.number("measured_ay_margin_mps2", default=0.5, ge=0.0, lt=10.0),
+        sideslip_yaw_gain_per_s=ref.number("sideslip_yaw_gain_per_s", default=2.0, ge=0.0, le=50.0),
     )
     estimator = EstimatorConfig(
         min_speed_mps=est.number("min_speed_mps", gt=0.0),

@@ -12,10 +12,13 @@ One :meth:`TorqueVectoringController.step` per control period (``config.dt_s``):
            --> normal loads from a_x, a_y; lateral tyre forces from the estimated slip angles
            --> traction control: a slip bound per rear wheel                   (tvhil.control.traction)
            --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed), and while
-               the tyres are saturated |r_ref| <= (|a_y| + margin) / vx
+               the tyres are saturated (or the observer reads a slide) |r_ref| <= (|a_y| + margin) / vx; while the
+               sideslip limiter acts on a car sliding out of the turn |r_ref| <= |a_y| / vx - gain x excess
+               (the reference yields, so the yaw-rate feedback does not cancel the limiter's moment)
            --> M_z = M_ff (steady state of the linear model at r_ref)
                    - K(vx) [vy - vy_ss, r - r_ref, integral(r - r_ref)]     (gain-scheduled LQR)
-                   + sideslip limiter; outside the envelope blended into the stabilising moment; clipped to +-mz_max
+                   + sideslip limiter (the integrator bleeds while it acts); outside the envelope blended into the
+                   stabilising moment; clipped to +-mz_max
            --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/traction/rate bounds
            --> anti-windup: conditional integration + back-calculation of the integral part
 
@@ -51,7 +54,13 @@ from tvhil.control.loads import WheelBounds, lateral_forces, normal_loads, slip_
 from tvhil.control.lqr import LqrSchedule, LqrWeights, build_schedule, speed_grid
 from tvhil.control.offsets import SensorOffsets
 from tvhil.control.qp import SolverCode
-from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap
+from tvhil.control.reference import (
+    ActivationHysteresis,
+    FirstOrderLowPass,
+    YawReference,
+    measured_yaw_cap,
+    sideslip_yaw_cap,
+)
 from tvhil.control.sideslip import SideslipObserver
 from tvhil.control.solver import OsqpSettings
 from tvhil.control.traction import TractionControl
@@ -180,6 +189,8 @@ class TorqueVectoringController:
         self.traction.reset()
         self._ay_filter.reset()
         self._r_cap = math.inf
+        self._sliding = False
+        self._beta_excess = 0.0
         self.allocator.set_mz_weight_gain(1.0)
         self._integ = 0.0
         self._t_last = (0.0, 0.0)
@@ -302,7 +313,7 @@ class TorqueVectoringController:
             if self.friction is not None:  # the prior friction, lowered by what the car is measured to get
                 mu = min(self.mu, self.friction.step(vx, r_meas, inputs.ax_mps2, inputs.ay_mps2, delta, ws,
                                                      self._t_last[0], self._t_last[1], dt,
-                                                     limit_evidence=env is not None and env.left))
+                                                     limit_evidence=(env is not None and env.left) or self._sliding))
             st.mu_est = mu
             self._mu_eff = mu
             fz = normal_loads(p, vx, inputs.ax_mps2, inputs.ay_mps2)
@@ -342,8 +353,13 @@ class TorqueVectoringController:
                 env.step(vx, st.beta_est_rad, inputs.ay_mps2, r_meas, dt)
                 extra["envelope_index"] = env.index
                 extra["envelope_weight"] = env.weight
-            saturated = (env is not None and env.left) or (self.friction is not None and self.friction.saturated_recently)
+            self._sliding = self.sideslip is not None and self.sideslip.sliding
+            saturated = ((env is not None and env.left) or self._sliding
+                         or (self.friction is not None and self.friction.saturated_recently))
             self._r_cap = measured_yaw_cap(vx, ay_f, cfg.reference.measured_ay_margin_mps2) if saturated else math.inf
+            if self._beta_excess > 0.0:  # the last cycle's sideslip limiter: the reference yields to it
+                self._r_cap = min(self._r_cap, sideslip_yaw_cap(vx, ay_f, self._beta_excess,
+                                                                cfg.reference.sideslip_yaw_gain_per_s))
             extra["tyres_saturated"] = float(saturated)
             st.fz_est_n = fz
             st.fy_est_n = fy
@@ -370,6 +386,7 @@ class TorqueVectoringController:
             if mode is Mode.ACTIVE:  # unreachable: ACTIVE implies usable inputs, hence bounds
                 mode = Mode.DEGRADED
             self._integ = 0.0
+            self._beta_excess = 0.0
             self._consecutive_fallbacks = 0
             self.allocator.set_mz_weight_gain(1.0)
             if mode is Mode.DEGRADED:
@@ -431,6 +448,21 @@ class TorqueVectoringController:
         q_max = cfg.yaw_moment.mz_max_nm / k_i
         return _clip(q, -q_max, q_max)
 
+    def _sideslip_excess(self, beta_rad: float, vy_ss_mps: float, vx_mps: float, r_ref_rps: float,
+                         limit_deg_per_mu: float) -> float:
+        """The sideslip beyond the limiter's bound |beta_ss| + limit x mu, rad (<= 0 inside it).
+
+        Also sets the excess the next cycle's reference yields to (:func:`~tvhil.control.reference.sideslip_yaw_cap`):
+        how far beta lies *outside* the turn from the steady state beta_ss (against the reference's sense) beyond
+        limit x mu. Signed, because at low speed beta_ss points into the turn (the kinematic l_r r / vx) while a
+        sliding car's beta points out of it: |beta| - |beta_ss| would see 6 deg of slide from beta_ss = +1.5 deg
+        as 3 deg."""
+        beta_ss = math.atan2(vy_ss_mps, vx_mps)
+        lim = math.radians(limit_deg_per_mu) * self._mu_eff
+        outward = -(beta_rad - beta_ss) * math.copysign(1.0, r_ref_rps) if r_ref_rps != 0.0 else 0.0
+        self._beta_excess = max(0.0, outward - lim)
+        return abs(beta_rad) - (abs(beta_ss) + lim)
+
     def _active(
         self, st: ControllerStatus, vx: float, r_meas: float, r_ref: float, delta_ff: float, tsum: float,
         bounds: WheelBounds, faults: int,
@@ -448,9 +480,7 @@ class TorqueVectoringController:
         # sideslip limiter: beyond |beta_ss| + beta_lim(mu), a moment of the sign of beta (it turns the heading
         # towards the velocity, i.e. opposes the growth of |beta|)
         beta = st.beta_est_rad
-        beta_ss = math.atan2(vy_ss, vx)
-        beta_bound = abs(beta_ss) + math.radians(ym.beta_limit_deg_per_mu) * self._mu_eff
-        excess = abs(beta) - beta_bound
+        excess = self._sideslip_excess(beta, vy_ss, vx, r_ref, ym.beta_limit_deg_per_mu)
         limiter = excess > 0.0
         # torque vectoring acts while the driver turns or the car deviates beyond the deadband (hysteresis, ramped):
         # sensor errors and a gently curving road on a straight drive make no yaw moment, neither by the feedback
@@ -458,7 +488,7 @@ class TorqueVectoringController:
         env = self.envelope
         stabilising = env is not None and env.weight > 0.0
         weight = self.engagement.step(e_r, r_ref, limiter or stabilising)
-        if not self.engagement.engaged or stabilising:
+        if not self.engagement.engaged or stabilising or limiter:
             self._integ = self.engagement.leak(self._integ)
         mz_ff *= weight
         mz_fb = -weight * (k_vy * e_vy + k_r * e_r + k_i * self._integ)
@@ -495,8 +525,8 @@ class TorqueVectoringController:
         st.solve_time_s = res.solve_time_s
         extra["mz_beta_nm"] = mz_beta
         extra["mz_unclipped_nm"] = mz_raw
-        extra["beta_ss_rad"] = beta_ss
-        extra["beta_bound_rad"] = beta_bound
+        extra["beta_ss_rad"] = math.atan2(vy_ss, vx)
+        extra["beta_bound_rad"] = abs(beta) - excess
         extra["limiter_active"] = float(limiter)
         extra["feedback_weight"] = weight
         extra["vy_ss_mps"] = vy_ss

@@ -108,6 +108,17 @@ def measured_yaw_cap(vx_mps: float, ay_mps2: float, margin_mps2: float) -> float
     return (abs(ay_mps2) + margin_mps2) / vx_mps
 
 
+def sideslip_yaw_cap(vx_mps: float, ay_mps2: float, excess_rad: float, gain_per_s: float) -> float:
+    """The yaw rate that brings an excess sideslip back, max(0, |a_y| / vx - gain x excess), rad/s (inf at vx <= 0).
+
+    With beta_dot = a_y / vx - r, a car that tracks this yaw rate reduces its sideslip excess (rad, > 0) with the
+    rate gain x excess (time constant 1 / gain). Used while the sideslip limiter acts on a car sliding out of the
+    turn: the yaw-rate reference yields to the limiter instead of its feedback cancelling the limiter's moment."""
+    if vx_mps <= 0.0:
+        return math.inf
+    return max(0.0, abs(ay_mps2) / vx_mps - gain_per_s * excess_rad)
+
+
 class ActivationHysteresis:
     """Active once vx >= on_speed, inactive again once vx < off_speed (off < on)."""
 

@@ -63,7 +63,14 @@ Here, every control cycle (all quantities as measured, SI units):
    c. the **yaw-rate deviation** |r - r_lin| / |r_lin| from the linear steady state r_lin = vx delta / (L + K vx^2)
       (lagged by the yaw response time): the ESC's under/oversteer test, the one that sees a *steady* limit (in a
       steady state a_y = r vx, so a. and b. read zero there: the ramp steer's plough);
-   d. the **friction utilisation** |a| / (mu_est g), only when a friction estimate ``mu_est`` is given.
+   d. the **friction utilisation** |a| / (mu_est g), only when a friction estimate ``mu_est`` is given;
+   e. the **model's sideslip error over the last second**: the kinematic change of vy against the model's change,
+      e' = (a_y - r vx - drift) - d(vy_model)/dt with a leak of ``model_error_window_s``, as an angle |e| / vx. It
+      is b. integrated, so it needs no threshold in m/s^2 (which scales with the speed: a slide at 4 deg/s is
+      0.77 m/s^2 at 40 km/h and 1.5 m/s^2 at 80): a slow, steady slide at low speed, where the rate of b. stays
+      below its noise threshold and a. reads only vx beta_dot, adds up to degrees within the window (the ramp
+      steer at 40 km/h on mu 0.5 under torque vectoring: both axles saturate together at a sideslip rate of
+      1-4 deg/s while the yaw rate stays on its reference, so c. reads zero too).
 
    Each maps through a linear ramp between a "surely linear" and a "surely at the limit" threshold; lambda rises at
    once and, after ``release_hold_s``, decays with ``release_tau_s`` (the usual ESC latch: the car is not declared
@@ -73,6 +80,10 @@ Here, every control cycle (all quantities as measured, SI units):
    right and the integrator's drift must be removed quickly; long at the limit, where the model is wrong), the
    correction rate scaled by ``model_confidence`` and, at the limit, capped at ``max_correction_nl_mps2``
    (no more than the largest drift the sensors and a bank can cause: the model cannot drag a real slide away).
+   A slide slower than that cap (0.3 m/s^2 is 1.5 deg/s at 40 km/h) would still be cancelled by it, so the
+   correction is further scaled by 1 - e. (the model-error indicator): a window that holds more sideslip than the
+   drift can explain is a slide; and where e. is the news (lambda was below it), the estimate also takes that share
+   of the window's kinematic vy, vy_model + e.
 4. **Straight-and-steady bleed and drift learning**: small steering, yaw rate and lateral acceleration for
    ``straight_settle_s``: the tyres carry no lateral force, so the car cannot be sliding; vy bleeds with
    ``straight_tau_s`` to the model's (or with no model confidence, the linear model's) value, lambda is cleared,
@@ -141,7 +152,11 @@ class SideslipObserverConfig:
             reads < 0.1.
         yaw_lag_s: lag of r_lin, s. 0.15 s: the car's yaw response time at 80-100 km/h.
         util_lo / util_hi: friction utilisation |a|/(mu_est g) at which lambda starts / is 1 (only with a
-            ``mu_est``). 0.7 / 0.9: the Magic Formula tyre leaves its linear range at 60-70 % of its peak force.
+            ``mu_est``). 0.55 / 0.8: the Magic Formula tyre leaves its linear range at 60-70 % of its peak force,
+            and the friction estimate, once it has found the road, reads the utilisation at the limit as 0.8-0.9
+            of itself (its estimate is the peak; the car holds 85 % of it in a steady turn); at 0.7 / 0.9 a car
+            held at that limit kept lambda near 0.5 and the model pulled a slow slide (1.2 deg/s, 40 km/h ramp
+            steer on mu 0.3) out of the estimate: 5 deg estimated against 13 deg true.
         release_hold_s: lambda does not decay for this long after its last rise, s. 0.3 s: two lateral time
             constants of the car, so one quiet cycle in a slide (a zero crossing of the residual during a
             reversal) does not let the wrong model in.
@@ -163,6 +178,12 @@ class SideslipObserverConfig:
             straight run, yet averaging over 50 cycles of the a_y signal's 0.098 m/s^2 quantum.
         drift_max_mps2: bound of the learned drift, m/s^2. 0.5 m/s^2: 0.1 m/s^2 a_y offset + 0.3 deg/s x 40 m/s
             + 1 deg of bank is 0.48 m/s^2; anything beyond is a sensor fault, not an offset.
+        model_error_window_s: leak time constant of the model-error integral e (indicator e.), s. 1.0 s: a slide of
+            1.5 deg/s shows 1.5 deg within it, while a residual accelerometer offset of 0.1 m/s^2 (what drift
+            learning leaves at worst) adds at most 0.1 m/s = 0.5 deg at 40 km/h.
+        model_error_lo_rad / model_error_hi_rad: |e| / vx at which lambda starts / is 1, rad. 1.5 / 3.0 deg: the
+            lateral Kalman filter's vy stays within 1 deg of the truth in the dry-road suite up to 0.8 g; 3 deg is
+            beyond any linear-range model error.
         vx_tau_linear_s / vx_tau_nonlinear_s: correction of the kinematic vx to the measured speed in the linear
             range / at the limit, s. 0.05 s: the wheel speeds are right (free-rolling front wheels); 1.5 s: in a
             slide they read up to 3 m/s high, the integration of a_x (0.1 m/s^2 offset) drifts < 0.2 m/s in 2 s.
@@ -189,8 +210,8 @@ class SideslipObserverConfig:
     yaw_dev_hi: float = 0.7
     yaw_dev_floor_rps: float = 0.05
     yaw_lag_s: float = 0.15
-    util_lo: float = 0.7
-    util_hi: float = 0.9
+    util_lo: float = 0.55
+    util_hi: float = 0.8
     release_hold_s: float = 0.3
     release_tau_s: float = 0.5
     straight_max_steer_rad: float = 0.01
@@ -203,6 +224,9 @@ class SideslipObserverConfig:
     drift_max_mps2: float = 0.5
     vx_tau_linear_s: float = 0.05
     vx_tau_nonlinear_s: float = 5.0
+    model_error_window_s: float = 1.0
+    model_error_lo_rad: float = math.radians(1.5)
+    model_error_hi_rad: float = math.radians(3.0)
     slide_beta_lo_rad: float = math.radians(4.0)
     slide_beta_hi_rad: float = math.radians(8.0)
     front_wheel_speed: bool = True
@@ -267,6 +291,8 @@ class SideslipObserver:
         self._n_rate = 0.0
         self._n_util = 0.0
         self._n_yaw = 0.0
+        self._n_err = 0.0
+        self._model_err = 0.0
         self._held = False
         self._drift = 0.0
 
@@ -312,10 +338,21 @@ class SideslipObserver:
         return self._lambda
 
     @property
-    def indicators(self) -> tuple[float, float, float, float]:
-        """The last step's four nonlinearity ramps (tyre-force residual, rate mismatch, yaw-rate deviation,
-        friction utilisation), each in [0, 1] before the latch."""
-        return self._n_residual, self._n_rate, self._n_yaw, self._n_util
+    def indicators(self) -> tuple[float, float, float, float, float]:
+        """The last step's five nonlinearity ramps (tyre-force residual, rate mismatch, yaw-rate deviation,
+        friction utilisation, the model's sideslip error over the window), each in [0, 1] before the latch."""
+        return self._n_residual, self._n_rate, self._n_yaw, self._n_util, self._n_err
+
+    @property
+    def sliding(self) -> bool:
+        """Indicator e. read a slide in the last step: the kinematics added more sideslip over the window than the
+        model can explain (more than ``model_error_lo_rad``), so the tyres are at their limit."""
+        return self._n_err > 0.0
+
+    @property
+    def model_error_mps(self) -> float:
+        """The kinematic change of vy minus the model's over the leak window (indicator e.), m/s."""
+        return self._model_err
 
     @property
     def ay_residual_mps2(self) -> float:
@@ -405,7 +442,8 @@ class SideslipObserver:
             self._low_speed = True
             self._correction = 0.0
             self._beta_dot = 0.0
-            self._n_residual = self._n_rate = self._n_util = self._n_yaw = 0.0
+            self._n_residual = self._n_rate = self._n_util = self._n_yaw = self._n_err = 0.0
+            self._model_err = 0.0
             self._r_lin_f = 0.0
             return self._vy
         if not self._initialised:
@@ -426,7 +464,7 @@ class SideslipObserver:
         self._beta_dot = (vx * ay - vy * ax) / v2 - r if v2 > 1e-6 else 0.0
 
         # ---- 2. nonlinearity measures
-        n_res = n_rate = n_util = n_yaw = 0.0
+        n_res = n_rate = n_util = n_yaw = n_err = 0.0
         if model_ok:
             # a. linear single-track lateral model driven by the measured yaw rate (exact scalar ZOH)
             v = v_meas
@@ -444,6 +482,10 @@ class SideslipObserver:
             ar = _alpha(dt, cfg.rate_filter_tau_s)
             model_rate = 0.0 if self._vy_model_prev is None else (vy_model - self._vy_model_prev) / dt
             self._vy_model_prev = vy_model
+            # e. the model's sideslip error over the window: b. integrated with a leak, as an angle
+            err = (self._model_err + (kin_rate - self._drift - model_rate) * dt) * math.exp(-dt / cfg.model_error_window_s)
+            self._model_err = err
+            n_err = _ramp(abs(err) / v, cfg.model_error_lo_rad, cfg.model_error_hi_rad)
             self._kin_rate_f += ar * (kin_rate - self._drift - self._kin_rate_f)
             self._model_rate_f += ar * (model_rate - self._model_rate_f)
             n_rate = _ramp(abs(self._kin_rate_f - self._model_rate_f), cfg.rate_lo_mps2, cfg.rate_hi_mps2)
@@ -455,11 +497,13 @@ class SideslipObserver:
         else:
             self._vy_lin = vy_noslip
             self._vy_model_prev = None
+            self._model_err = 0.0
         if mu_est is not None and math.isfinite(mu_est) and mu_est > 0.0:
             util = math.hypot(ax, ay) / (min(mu_est, 2.0) * p.gravity_mps2)
             n_util = _ramp(util, cfg.util_lo, cfg.util_hi)
-        self._n_residual, self._n_rate, self._n_util, self._n_yaw = n_res, n_rate, n_util, n_yaw
-        target = max(n_res, n_rate, n_util, n_yaw)
+        self._n_residual, self._n_rate, self._n_util, self._n_yaw, self._n_err = n_res, n_rate, n_util, n_yaw, n_err
+        target = max(n_res, n_rate, n_util, n_yaw, n_err)
+        lam_before = self._lambda
         if target >= self._lambda:
             if target > self._lambda:
                 self._since_rise_s = 0.0
@@ -493,7 +537,22 @@ class SideslipObserver:
                 # the cap fades in with lambda: none at 0, max_correction_nl at 1
                 cap = cfg.max_correction_nl_mps2 * dt / lam
                 corr = _clip(corr, -cap, cap)
+            # what indicator e. reads is a slide, not drift (the window holds less than 0.5 deg of the drift
+            # learning leaves): the correction, whose cap is as large as a slow slide's rate, gives way to it
+            corr *= 1.0 - n_err
         vy_new = vy_p + corr
+        share = n_err - lam_before
+        if share > 0.0:
+            # the slide indicator e. reads what the kinematics added over the window and the model missed; where it
+            # is the news (the estimate was closer to the model than it says, lambda before this step below it) and
+            # says more slip than the estimate (in the same sense), the estimate takes that share of it. Once the
+            # estimate integrates the kinematics itself (lambda near 1) it is the better of the two: the window's
+            # leak makes e lag a reversal
+            shadow = vy_model + self._model_err
+            if abs(shadow - vy_model) > abs(vy_new - vy_model) and (shadow - vy_model) * (vy_new - vy_model) >= 0.0:
+                inject = share * (shadow - vy_new)
+                vy_new += inject
+                corr += inject
         if self._straight:
             target_vy = conf * vy_model + (1.0 - conf) * self._vy_lin
             bleed = _alpha(dt, cfg.straight_tau_s) * (target_vy - vy_new)
@@ -501,6 +560,7 @@ class SideslipObserver:
             corr += bleed
             self._lambda = 0.0
             self._since_rise_s = math.inf
+            self._model_err = 0.0
         self._correction = corr
 
         # ---- 5. vx: kinematic, corrected to the measured speed while the wheels can be trusted
