@@ -222,54 +222,48 @@ def test_module_does_not_import_the_simulator() -> None:
 
 
 # ------------------------------------------------------------------------------------------- against the car
-#: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target ("without the 0.2 s
-#: persistence": the same replay with ``lateral_persist_s = 0``)
+#: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target
 CONVERGE_MISSES = {
-    ("off", "sine-with-dwell", "split"): "never converges (final 0.42 against 0.3)",
-    ("off", "ramp-steer", "step"): "converges in 0.67 s (0.38 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "split"): "never converges (final 0.48 against 0.3)",
+    ("off", "ramp-steer", "step"): "converges in 0.69 s",
     ("off", "ramp-steer", "split"): "converges in 10.00 s: the car's |a| averages the two sides",
     ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
-    ("off", "step-steer", "step"): "converges in 0.68 s (0.22 s without the 0.2 s persistence)",
+    ("off", "step-steer", "step"): "converges in 0.75 s",
     ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
     ("lqr", "sine-with-dwell", "split"): "never converges (final 0.53 against 0.3)",
-    ("lqr", "ramp-steer", "step"): "converges in 1.03 s",
-    ("lqr", "ramp-steer", "split"): "never converges (final 0.59 against 0.3)",
-    ("lqr", "double-lane-change", "split"): "never converges (final 0.79 against 0.3)",
-    ("lqr", "step-steer", "step"): "converges in 0.82 s",
+    ("lqr", "ramp-steer", "step"): "converges in 1.43 s",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.72 against 0.3)",
+    ("lqr", "double-lane-change", "split"): "never converges (final 0.69 against 0.3)",
+    ("lqr", "step-steer", "step"): "converges in 2.37 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
-    ("lqr", "launch", "step"): "never converges: 0.63 from 3.6 s on against 0.3 (without the 0.2 s persistence: "
-                               "at once, but a mean error of 0.10, final 0.19)",
-    ("lqr", "launch", "split"): "converges in 0.69 s (0.38 s without the 0.2 s persistence)",
+    ("lqr", "launch", "step"): "never converges (final 0.63 against 0.3)",
+    ("lqr", "launch", "split"): "converges in 0.69 s",
 }
 UNSAFE_MISSES = {
-    ("off", "sine-with-dwell", "0.3"): "0.32 s above the low side + 0.15 while saturated "
-                                       "(0.10 s without the 0.2 s persistence)",
-    ("off", "sine-with-dwell", "step"): "0.31 s above (0.00 s without the 0.2 s persistence)",
-    ("off", "sine-with-dwell", "split"): "2.70 s above",
-    ("off", "ramp-steer", "split"): "8.70 s above",
-    ("off", "double-lane-change", "split"): "0.52 s above (0.00 s without the 0.2 s persistence)",
-    ("off", "step-steer", "0.3"): "0.69 s above (0.00 s without the 0.2 s persistence)",
-    ("off", "step-steer", "step"): "0.50 s above (0.06 s without the 0.2 s persistence)",
-    ("off", "launch", "0.5"): "0.41 s above at the spin-up (0.20 s without the 0.2 s persistence)",
-    ("off", "launch", "0.3"): "0.43 s above at the spin-up (0.23 s without the 0.2 s persistence)",
-    ("off", "launch", "step"): "0.48 s above after the step (0.08 s without the 0.2 s persistence)",
-    ("off", "launch", "split"): "0.43 s above at the spin-up (0.23 s without the 0.2 s persistence)",
+    ("off", "sine-with-dwell", "0.3"): "0.32 s above",
+    ("off", "sine-with-dwell", "split"): "3.90 s above",
+    ("off", "ramp-steer", "split"): "8.61 s above",
+    ("off", "double-lane-change", "split"): "0.52 s above",
+    ("off", "step-steer", "0.3"): "0.69 s above",
+    ("off", "step-steer", "step"): "0.51 s above",
+    ("off", "launch", "0.5"): "0.41 s above",
+    ("off", "launch", "0.3"): "0.43 s above",
+    ("off", "launch", "step"): "0.48 s above",
+    ("off", "launch", "split"): "0.43 s above",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
     ("lqr", "sine-with-dwell", "split"): "1.25 s above",
-    ("lqr", "ramp-steer", "0.5"): "1.04 s above",
-    ("lqr", "ramp-steer", "0.3"): "1.01 s above",
-    ("lqr", "ramp-steer", "step"): "0.93 s above",
+    ("lqr", "ramp-steer", "0.5"): "1.24 s above",
+    ("lqr", "ramp-steer", "0.3"): "1.39 s above",
+    ("lqr", "ramp-steer", "step"): "1.26 s above",
     ("lqr", "ramp-steer", "split"): "12.23 s above",
-    ("lqr", "double-lane-change", "split"): "0.86 s above",
+    ("lqr", "double-lane-change", "split"): "0.88 s above",
     ("lqr", "step-steer", "0.5"): "2.96 s above",
-    ("lqr", "step-steer", "step"): "1.17 s above",
+    ("lqr", "step-steer", "step"): "1.40 s above",
     ("lqr", "step-steer", "split"): "4.22 s above",
-    ("lqr", "launch", "0.5"): "0.76 s above: the estimate holds 0.69-0.70 from 1.1 s on "
-                              "(0.12 s without the 0.2 s persistence)",
-    ("lqr", "launch", "0.3"): "0.60 s above at the spin-up (0.26 s without the 0.2 s persistence)",
-    ("lqr", "launch", "step"): "0.34 s above: the estimate holds 0.63 against 0.3 "
-                               "(0.03 s without the 0.2 s persistence)",
-    ("lqr", "launch", "split"): "0.60 s above at the spin-up (0.26 s without the 0.2 s persistence)",
+    ("lqr", "launch", "0.5"): "0.76 s above",
+    ("lqr", "launch", "0.3"): "0.60 s above",
+    ("lqr", "launch", "step"): "0.34 s above",
+    ("lqr", "launch", "split"): "0.60 s above",
 }
 
 _ALL = [(c, m, r) for c in ("off", "lqr") for m in MANEUVERS for r in ROADS]

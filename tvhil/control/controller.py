@@ -189,7 +189,7 @@ class TorqueVectoringController:
         self.traction.reset()
         self._ay_filter.reset()
         self._r_cap = math.inf
-        self._sliding = False
+        self._sliding = self._sliding_out = False
         self._beta_excess = 0.0
         self.allocator.set_mz_weight_gain(1.0)
         self._integ = 0.0
@@ -313,7 +313,7 @@ class TorqueVectoringController:
             if self.friction is not None:  # the prior friction, lowered by what the car is measured to get
                 mu = min(self.mu, self.friction.step(vx, r_meas, inputs.ax_mps2, inputs.ay_mps2, delta, ws,
                                                      self._t_last[0], self._t_last[1], dt,
-                                                     limit_evidence=(env is not None and env.left) or self._sliding))
+                                                     limit_evidence=(env is not None and env.left) or self._sliding_out))
             st.mu_est = mu
             self._mu_eff = mu
             fz = normal_loads(p, vx, inputs.ax_mps2, inputs.ay_mps2)
@@ -354,6 +354,7 @@ class TorqueVectoringController:
                 extra["envelope_index"] = env.index
                 extra["envelope_weight"] = env.weight
             self._sliding = self.sideslip is not None and self.sideslip.sliding
+            self._sliding_out = self._sliding and self.sideslip is not None and self.sideslip.sliding_out
             saturated = ((env is not None and env.left) or self._sliding
                          or (self.friction is not None and self.friction.saturated_recently))
             self._r_cap = measured_yaw_cap(vx, ay_f, cfg.reference.measured_ay_margin_mps2) if saturated else math.inf

@@ -87,6 +87,12 @@ class FrictionEstimatorConfig:
         q_use_car: the car-level test (a_y against the linear steady state of the low-passed steering) counts
             only below 0.6: its "curve" mixes both axles and the transient lag, so it is kept for the clear case
             (the driver steers for 1.7 x the lateral acceleration the car gives: 90 % of the peak on the curve).
+        q_plough: the car-level test below this for ``lateral_persist_s`` (the driver has steered for twice the
+            lateral acceleration the car gives for 0.2 s): the car ploughs at its limit, so its utilisation is a
+            reading of the peak as when it has left the stability envelope (``limit_fraction``). 0.5 is 99 % of the
+            peak on the Magic Formula shape (C = 1.47). Without it, the lateral candidates' highest reading of the
+            run, taken at the plough's onset, held the estimate at 0.45 on mu 0.3 through a whole ramp steer once
+            torque vectoring kept the car from sliding.
         steer_response_tau_s: low-pass of the steering for that test, 0.15 s (the lateral-acceleration response
             time of a saloon at 80 km/h, ISO 7401 step steer: 0.1-0.2 s), so a fast steer is not a saturation.
         spin_slip: |kappa| beyond which a driven wheel spins (far past the peak): 0.3, about twice the peak slip of
@@ -147,6 +153,7 @@ class FrictionEstimatorConfig:
     slip_stiffness_per_load: float = 19.5
     q_use: float = 0.75
     q_use_car: float = 0.6
+    q_plough: float = 0.5
     steer_response_tau_s: float = 0.15
     spin_slip: float = 0.3
     sliding_ratio: float = 0.75
@@ -285,6 +292,7 @@ class FrictionEstimator:
         self._rdot = Derivative(c.rate_filter_tau_s)
         self._wheels = RearWheelObserver(params, c.rate_filter_tau_s, c.slip_speed_floor_mps)
         self._lat_persist = _Persistent(c.lateral_persist_s)
+        self._plough_s = 0.0
         self._wheel_persist = (_Persistent(c.lateral_persist_s, windowed=True),
                                _Persistent(c.lateral_persist_s, windowed=True))
         self.reset(mu0)
@@ -307,6 +315,7 @@ class FrictionEstimator:
         self._util = 0.0
         self._lb = 0.0
         self._lat_persist.reset()
+        self._plough_s = 0.0
         for q in self._wheel_persist:
             q.reset()
         self._diag = FrictionDiagnostics(mu_car=self.mu0, mu_left=self.mu0, mu_right=self.mu0)
@@ -455,6 +464,7 @@ class FrictionEstimator:
         # ---- 2. (second) lateral: axle saturation from the beta-free slip-angle difference
         excess = q_lat = mu_lat = math.nan
         q_min = math.inf
+        plough = False
         if vx >= c.min_speed_lat_mps and abs(ay) >= c.min_ay_mps2:
             L = p.wheelbase_m
             iz = p.yaw_inertia_kgm2
@@ -491,6 +501,7 @@ class FrictionEstimator:
             # neutral car under torque vectoring): q = a_y / a_y,lin(delta_f)
             ay_lin = vx * steady_state_yaw_gain(p, vx) * delta_f
             q_ss = ay / ay_lin if ay * ay_lin > 0.0 else math.nan
+            plough = math.isfinite(q_ss) and q_ss < c.q_plough
             if math.isfinite(q_ss) and q_ss < c.q_use_car:
                 q_min = min(q_min, q_ss)
                 frac = peak_fraction(q_ss, c.shape_lat)
@@ -507,8 +518,10 @@ class FrictionEstimator:
             # a spin too: traction control's torque pulses at walking pace wind the carcass up to a kinematic slip
             # of 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
             cands[i] = self._wheel_persist[i].step(cands[i], dt_s)
-        # the envelope: outside it the tyres deliver about their peak
-        if limit_evidence and vx >= c.min_speed_lat_mps:
+        # the envelope: outside it the tyres deliver about their peak; so does a car that has ploughed for the
+        # persistence time
+        self._plough_s = self._plough_s + dt_s if plough else 0.0
+        if (limit_evidence or self._plough_s >= c.lateral_persist_s) and vx >= c.min_speed_lat_mps:
             cand_env = util / (c_dir * c.limit_fraction)
             mu_lat = cand_env if not math.isfinite(mu_lat) else min(mu_lat, cand_env)
         # ---- 4./5. update

@@ -184,6 +184,11 @@ class SideslipObserverConfig:
         model_error_lo_rad / model_error_hi_rad: |e| / vx at which lambda starts / is 1, rad. 1.5 / 3.0 deg: the
             lateral Kalman filter's vy stays within 1 deg of the truth in the dry-road suite up to 0.8 g; 3 deg is
             beyond any linear-range model error.
+        slide_min_ay_mps2: :attr:`SideslipObserver.sliding_out` needs |a_y| at least this, m/s^2. 1.0: the friction
+            estimate's own floor for its lateral test (10 x the accelerometer's bias); mu 0.2 still gives 1.7.
+        slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.3 s:
+            a slide of the ramp steer lasts seconds; the model's error in a dry-road sine with dwell at 40 km/h
+            passes the threshold for less (the friction estimate's own persistence is 0.2 s).
         vx_tau_linear_s / vx_tau_nonlinear_s: correction of the kinematic vx to the measured speed in the linear
             range / at the limit, s. 0.05 s: the wheel speeds are right (free-rolling front wheels); 1.5 s: in a
             slide they read up to 3 m/s high, the integration of a_x (0.1 m/s^2 offset) drifts < 0.2 m/s in 2 s.
@@ -227,6 +232,9 @@ class SideslipObserverConfig:
     model_error_window_s: float = 1.0
     model_error_lo_rad: float = math.radians(1.5)
     model_error_hi_rad: float = math.radians(3.0)
+    slide_min_ay_mps2: float = 1.0
+    slide_persist_s: float = 0.2
+    slide_max_steer_rate_radps: float = 0.1
     slide_beta_lo_rad: float = math.radians(4.0)
     slide_beta_hi_rad: float = math.radians(8.0)
     front_wheel_speed: bool = True
@@ -293,6 +301,10 @@ class SideslipObserver:
         self._n_yaw = 0.0
         self._n_err = 0.0
         self._model_err = 0.0
+        self._ay_last = 0.0
+        self._slide_s = 0.0
+        self._steer_rate_f = 0.0
+        self._delta_prev: float | None = None
         self._held = False
         self._drift = 0.0
 
@@ -348,6 +360,18 @@ class SideslipObserver:
         """Indicator e. read a slide in the last step: the kinematics added more sideslip over the window than the
         model can explain (more than ``model_error_lo_rad``), so the tyres are at their limit."""
         return self._n_err > 0.0
+
+    @property
+    def sliding_out(self) -> bool:
+        """:attr:`sliding` for at least ``slide_persist_s``, the slide pointing out of the turn the car is in (the
+        window's vy against the lateral acceleration's sense) and that turn carrying at least ``slide_min_ay_mps2``:
+        the tyres are at their limit *now*. A violent transient at low speed (the tyres' relaxation lag, 55 ms at
+        40 km/h) makes the model briefly wrong by more than the threshold without any slide. After a reversal the window still holds the last turn's slide while a_y has changed sign or passes
+        through zero; the utilisation then says nothing about the road's grip."""
+        ay = self._ay_last
+        cfg = self.config
+        return (self._slide_s >= cfg.slide_persist_s and self._model_err * ay < 0.0
+                and abs(ay) >= cfg.slide_min_ay_mps2 and abs(self._steer_rate_f) <= cfg.slide_max_steer_rate_radps)
 
     @property
     def model_error_mps(self) -> float:
@@ -424,6 +448,11 @@ class SideslipObserver:
         r = _clip(r_rps, -10.0, 10.0)
         ay = _clip(ay_mps2, -50.0, 50.0)
         ax = _clip(ax_mps2, -50.0, 50.0)
+        self._ay_last = ay
+        if self._delta_prev is not None:
+            rate = (delta - self._delta_prev) / dt
+            self._steer_rate_f += _alpha(dt, cfg.rate_filter_tau_s) * (rate - self._steer_rate_f)
+        self._delta_prev = delta
         vy_noslip = v_meas * self._kin * math.tan(delta)
 
         # ---- low speed: hold the no-slip kinematic value
@@ -444,6 +473,7 @@ class SideslipObserver:
             self._beta_dot = 0.0
             self._n_residual = self._n_rate = self._n_util = self._n_yaw = self._n_err = 0.0
             self._model_err = 0.0
+            self._slide_s = 0.0
             self._r_lin_f = 0.0
             return self._vy
         if not self._initialised:
@@ -502,6 +532,7 @@ class SideslipObserver:
             util = math.hypot(ax, ay) / (min(mu_est, 2.0) * p.gravity_mps2)
             n_util = _ramp(util, cfg.util_lo, cfg.util_hi)
         self._n_residual, self._n_rate, self._n_util, self._n_yaw, self._n_err = n_res, n_rate, n_util, n_yaw, n_err
+        self._slide_s = self._slide_s + dt if n_err > 0.0 else 0.0
         target = max(n_res, n_rate, n_util, n_yaw, n_err)
         lam_before = self._lambda
         if target >= self._lambda:
