@@ -23,7 +23,8 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         subprocess.run([exe, "analytics", "disable"], capture_output=True, check=False, timeout=60)
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+#: the shared data folder: ``../shared`` beside the repository, or ``$TVHIL_SHARED`` (a git worktree elsewhere)
+SHARED = Path(os.environ.get("TVHIL_SHARED") or REPO.parent / "shared")
 
 
 @pytest.fixture(scope="session")
@@ -46,7 +47,7 @@ def seed_params() -> VehicleParams:
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
-    """``../shared`` beside the repository (skip when absent)."""
+    """``../shared`` beside the repository, or ``$TVHIL_SHARED`` (skip when absent)."""
     if not SHARED.is_dir():
         pytest.skip(f"{SHARED} is absent: the shared data folder is not beside this checkout")
     return SHARED
