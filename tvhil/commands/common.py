@@ -10,12 +10,12 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from tvhil import bounds
 from tvhil.bounds import Range, shown
-from tvhil.control.base import Controller, EqualSplit
 from tvhil.errors import UsageError
 from tvhil.params import VehicleParams, load_vehicle
 
 if TYPE_CHECKING:
     from tvhil.clock import Clock
+    from tvhil.control.base import Controller
     from tvhil.codec import Codec
     from tvhil.control.config import ControllerConfig
     from tvhil.faults import FaultPlan, FaultyPort
@@ -167,6 +167,8 @@ def make_controller(
     file ``config_path`` (or a loaded configuration; default: the shipped one); ``mu`` overrides its prior friction
     (default: its configuration's)."""
     if name == "off":
+        from tvhil.control.base import EqualSplit
+
         return EqualSplit(params)
     if name == "lqr":
         from tvhil.control.controller import TorqueVectoringController
@@ -303,12 +305,14 @@ def wrap_faults(port: Port, plan: FaultPlan, codec: Codec, clock: Clock, period_
 
 # ------------------------------------------------------------------------------------------ telemetry (Rerun)
 if TYPE_CHECKING:
+    from tvhil.rerun_target import RerunTarget
     from tvhil.sink import TelemetrySink
 
 
-def rerun_target_arg(text: str):  # type: ignore[no-untyped-def]
-    """argparse type of ``--rerun``: a :class:`~tvhil.telemetry.RerunTarget` (no Rerun import until it is used)."""
-    from tvhil.telemetry import parse_rerun_target
+def rerun_target_arg(text: str) -> RerunTarget:
+    """argparse type of ``--rerun``: a :class:`~tvhil.rerun_target.RerunTarget` (neither Rerun nor
+    :mod:`tvhil.telemetry` is imported until a sink is made)."""
+    from tvhil.rerun_target import parse_rerun_target
 
     try:
         target = parse_rerun_target(text)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from tvhil.commands.common import (
     add_controller_options,
@@ -26,7 +26,9 @@ from tvhil.commands.common import (
     telemetry_sink_from,
     write_json,
 )
-from tvhil.replay import ReplayProgress
+
+if TYPE_CHECKING:  # the replay machinery (codec, controller, python-can) is imported by run(), not by parsing
+    from tvhil.replay import ReplayProgress
 
 
 def register(parser: argparse.ArgumentParser) -> None:
