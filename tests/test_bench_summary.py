@@ -36,6 +36,8 @@ def _figures(good: bool) -> dict[str, Any]:
         "sweep": {"local_cases_per_s_per_core": 4.0, "ray_cases_per_s_per_core": 4.0 * (0.9 if good else 0.8),
                   "python_reference_us": 20.0},
         "plant": {"plant_alone_x_realtime": 500.0 / f, "python_reference_us": 20.0},
+        "replay": {"startup_included_ratio": 1.25 * f, "startup_included_replay_wall_s": 0.75 * f,
+                   "startup_included_bare_wall_s": 0.6, "python_reference_us": 20.0},
     }
 
 
@@ -44,7 +46,7 @@ def test_summary_rows_have_stable_keys_and_pass_when_every_target_is_met() -> No
     keys = [f"realtime_{r}_{p}_{w}" for p in ("normal", "sched_fifo") for r in ("100hz", "1khz")
             for w in ("misses", "round_trip_p99")]
     keys += ["lockstep_two_processes", "lqr_step_p99", "mpc_step_p99", "sweep_cases_per_s_per_core",
-             "sweep_ray_over_local", "plant_alone"]
+             "sweep_ray_over_local", "plant_alone", "replay_startup_included"]
     assert sorted(rows) == sorted(keys) and len(ROWS) == len(keys)
     for key, r in rows.items():
         assert set(r) >= {"label", "figure", "unit", "baseline", "baseline_what", "normalised", "target", "pass",
@@ -62,6 +64,9 @@ def test_summary_rows_have_stable_keys_and_pass_when_every_target_is_met() -> No
     assert rows["plant_alone"]["normalised"] == pytest.approx(500.0 * 20.0 / REFERENCE_US)
     ray = rows["sweep_ray_over_local"]
     assert ray["figure"] == pytest.approx(0.9) and ray["baseline"] == 4.0 and ray["target"] == ">= 0.85"
+    # the replay row: the ratio to the bare python-can + cantools process, that process's wall time beside it
+    rp = rows["replay_startup_included"]
+    assert (rp["figure"], rp["baseline"], rp["target"], rp["normalised"]) == (1.25, 0.6, "<= 1.5", None)
 
 
 def test_summary_rows_fail_each_missed_target_and_say_na_for_missing_figures() -> None:
@@ -80,8 +85,10 @@ def test_summary_rows_fail_each_missed_target_and_say_na_for_missing_figures() -
     assert all(r["pass"] is None and r["figure"] is None for k, r in rows.items() if k.startswith("realtime_"))
     assert rows["lqr_step_p99"]["pass"] is True
     lines = format_summary(rows)
-    assert lines[-1].startswith("  4 pass, 0 fail, 10 not measured")
-    assert sum(line.endswith(" n/a") for line in lines) == 10 and sum(line.endswith(" PASS") for line in lines) == 4
+    assert lines[-1].startswith("  5 pass, 0 fail, 10 not measured")
+    assert sum(line.endswith(" n/a") for line in lines) == 10 and sum(line.endswith(" PASS") for line in lines) == 5
+    figs["replay"] = {"skipped": "the RAV4 sample is not at ..."}
+    assert summary_rows(figs)["replay_startup_included"]["pass"] is None
 
 
 def test_quick_runs_the_summarys_sections_and_prints_the_summary_first(
@@ -106,7 +113,7 @@ def test_quick_runs_the_summarys_sections_and_prints_the_summary_first(
     assert calls == [(name, True) for name in QUICK_SECTIONS]
     text = capsys.readouterr().out
     assert text.index("== machine") < text.index("== summary") < text.index("== plant")
-    assert "14 pass, 0 fail, 0 not measured" in text
+    assert "15 pass, 0 fail, 0 not measured" in text
     data = json.loads(out.read_text())
     assert list(data)[:3] == ["machine", "run", "summary"] and data["run"]["sections"] == list(QUICK_SECTIONS)
     assert data["summary"]["lqr_step_p99"]["pass"] is True

@@ -14,6 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
+import cantools
 import numpy as np
 import pytest
 
@@ -721,14 +722,20 @@ def test_progress_bar_draws_and_erases() -> None:
     assert buf.getvalue().endswith("\r\033[K")
 
 
-def test_replay_benchmark_reports_its_figures(rav4: Path) -> None:
+def test_replay_benchmark_reports_its_figures(rav4: Path, rav4_frames: list[Frame]) -> None:
     """The bench section runs and reports the figures beside their targets (timing is judged by `tvhil bench`)."""
     b = replay_benchmark(quick=True, data_dir=rav4)
     assert b["log_frames"] == 53_800 and b["cycles"] == 4974
     assert b["decode_frames_mapped"] == 3 * 4974
     for k in ("replay_wall_s", "replay_cpu_s", "decode_mapped_s", "decode_cantools_s",
-              "decode_ratio_mapped_over_cantools"):
+              "decode_ratio_mapped_over_cantools", "startup_included_ratio", "startup_included_replay_wall_s",
+              "startup_included_bare_wall_s", "startup_included_cpu_ratio"):
         assert b[k] > 0
+    # the bare reference decoded every frame whose identifier the DBC knows (an honest baseline, not a cut-down one)
+    db = cantools.database.load_file(str(rav4 / RAV4_DBC), strict=False)
+    known = {m.frame_id for m in db.messages}
+    assert b["startup_included_bare_decoded_frames"] == sum(f.arbitration_id in known for f in rav4_frames)
+    assert b["startup_included_runs"] == 3
 
 
 def test_replay_telemetry_on_the_log_time_line(mini: dict[str, Path]) -> None:

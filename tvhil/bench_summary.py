@@ -15,7 +15,10 @@ Baselines ("from the same run"):
   reference takes :data:`REFERENCE_US` (about a 4 GHz desktop core): times times ``REFERENCE_US / ref``, rates
   times ``ref / REFERENCE_US``, so figures of sessions whose speed differs compare (Python-bound code scales about
   so; the compiled plant less). Pass/fail is always on the figure as measured, never on the normalised one;
-* the Ray sweep: the local pool's cases/s per core of the same run (the target is their ratio).
+* the Ray sweep: the local pool's cases/s per core of the same run (the target is their ratio);
+* the replay (start-up included): the wall time of a fresh process running the bare python-can + cantools
+  decoding loop over the same log, interleaved with the replay's runs (``replay.startup_included_bare_wall_s``;
+  the figure is already their ratio, :func:`tvhil.replay.startup_included`).
 
 A row whose figure is missing (section not run, skipped, Ray not installed) has ``pass`` None, printed ``n/a``.
 """
@@ -31,7 +34,7 @@ from typing import Any, Callable, Mapping
 REFERENCE_US = 10.0
 
 #: ``tvhil bench --quick`` runs these sections (the ones the summary's rows come from), with shorter runs
-QUICK_SECTIONS = ("plant", "controller", "mpc", "link", "realtime", "sweep")
+QUICK_SECTIONS = ("plant", "controller", "mpc", "link", "realtime", "replay", "sweep")
 
 _OPS: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, ">=": operator.ge}
 
@@ -86,6 +89,8 @@ def _rows() -> list[Row]:
             "cases/s/core", "rate"),
         Row("sweep_ray_over_local", "sweep, Ray / local pool", "sweep.ray_cases_per_s_per_core", ">=", 0.85, "ratio"),
         Row("plant_alone", "plant alone", "plant.plant_alone_x_realtime", ">=", 100.0, "x real time", "rate"),
+        Row("replay_startup_included", "replay RAV4 log / bare decode (start-up incl.)",
+            "replay.startup_included_ratio", "<=", 1.5, "ratio"),
     ]
     return rows
 
@@ -104,6 +109,9 @@ def _baseline(row: Row, results: Mapping[str, Any]) -> tuple[float | None, str]:
             "bare transport round trip p99, us"
     if row.key == "sweep_ray_over_local":
         return _number(_get(results, "sweep.local_cases_per_s_per_core")), "local pool, cases/s/core"
+    if row.key == "replay_startup_included":
+        return _number(_get(results, "replay.startup_included_bare_wall_s")), \
+            "bare can.LogReader + cantools loop, wall s"
     return _number(_get(results, f"{section}.python_reference_us")), "interpreter reference, us"  # right before
 
 
@@ -148,5 +156,6 @@ def format_summary(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
     n_fail = sum(1 for r in rows.values() if r["pass"] is False)
     lines.append(f"  {n_pass} pass, {n_fail} fail, {len(rows) - n_pass - n_fail} not measured; baselines: "
                  "misses = bare process's late wake-ups, round trip = bare transport, CPU-bound = interpreter "
-                 f"reference (norm. = scaled to a {REFERENCE_US:g} us reference), Ray = local pool")
+                 f"reference (norm. = scaled to a {REFERENCE_US:g} us reference), Ray = local pool, replay = bare "
+                 "python-can + cantools process")
     return lines

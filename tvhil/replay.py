@@ -646,6 +646,9 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
       signals) plus one :meth:`MappedCarState.cycle` per trigger (SI conversion, freshness);
       ``decode_cantools_s``: cantools' ``decode_message`` alone on the frames of the mapped messages (the same
       frames; cantools is handed the ID filter for free). Best of 3 (quick) or 7, interleaved. Target: ratio <= 2.
+    * ``startup_included_*``: ``tvhil replay`` as a user runs it, a fresh process with start-up included, against a
+      fresh process running the bare python-can + cantools loop over the same file (:func:`startup_included`);
+      best of 3 (quick) or 5 interleaved pairs. Target: ``startup_included_ratio`` <= 1.5 (issue 18).
     """
     import tempfile
 
@@ -707,5 +710,95 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
         "decode_frames_all": len(frames),
         "decode_frames_mapped": len(subset),
         "decode_ratio_mapped_over_cantools": t_map / t_ref,
-        "target": "60 s RAV4 log replayed in < 3 s; decoding <= 2x cantools alone on the same frames (issue 7)",
+        **startup_included(log, dbc, map_ref, runs=3 if quick else 5),
+        "target": "60 s RAV4 log replayed in < 3 s; decoding <= 2x cantools alone on the same frames (issue 7); "
+                  "tvhil replay <= 1.5x the bare can.LogReader + cantools loop, start-up included (issue 18)",
+    }
+
+
+#: the baseline of :func:`startup_included`: the loop a user would write to read a log and decode it with python-can
+#: and cantools (every frame whose identifier the DBC knows, cantools' defaults; the RAV4 DBC, like most production
+#: DBCs, loads only with ``strict=False``); argv: LOG DBC; prints the number of frames decoded
+BARE_DECODE_LOOP: Final = """\
+import sys
+
+import can
+import cantools
+
+db = cantools.database.load_file(sys.argv[2], strict=False)
+known = {m.frame_id for m in db.messages}
+decoded = 0
+for msg in can.LogReader(sys.argv[1]):
+    if msg.arbitration_id in known:
+        try:
+            db.decode_message(msg.arbitration_id, msg.data)
+        except cantools.database.DecodeError:
+            continue
+        decoded += 1
+print(decoded)
+"""
+
+
+def startup_included(
+    log: Path, dbc: Path, map_ref: str, runs: int = 5, *, tvhil_root: Path | None = None,
+) -> dict[str, Any]:
+    """``tvhil replay LOG --dbc DBC --map MAP --out cmds.log --csv cycles.csv`` (the defaults otherwise: the lqr
+    controller, no telemetry; outputs to a temporary folder) as a fresh process, start-up included, against a fresh
+    process running :data:`BARE_DECODE_LOOP` over the same file: wall time (and the process's CPU time, user +
+    system) of each, best of ``runs`` interleaved pairs (the order alternating, so a drift of the machine's load
+    hits both), and their ratio. ``tvhil_root``: the folder holding the ``tvhil`` package to run (default: this
+    one's, put first on the child's ``PYTHONPATH``, so a checkout measures itself, not an installed copy).
+
+    Raises:
+        TvhilError: a process failed (its last line of stderr in the message).
+    """
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    root = tvhil_root or Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
+
+    def timed(cmd: list[str], cwd: str) -> tuple[float, float, str]:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=cwd, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise TvhilError(f"bench: {' '.join(cmd[:4])} ... failed (exit {proc.returncode}): {last}")
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        return wall, cpu, proc.stdout
+
+    walls: dict[str, list[float]] = {"replay": [], "bare": []}
+    cpus: dict[str, list[float]] = {"replay": [], "bare": []}
+    decoded = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        cmds = {
+            "replay": [sys.executable, "-m", "tvhil.cli", "replay", str(log), "--dbc", str(dbc), "--map", map_ref,
+                       "--out", str(Path(tmp) / "cmds.log"), "--csv", str(Path(tmp) / "cycles.csv")],
+            "bare": [sys.executable, "-c", BARE_DECODE_LOOP, str(log), str(dbc)],
+        }
+        for k in range(runs):
+            for name in (("replay", "bare") if k % 2 == 0 else ("bare", "replay")):
+                wall, cpu, out = timed(cmds[name], tmp)
+                walls[name].append(wall)
+                cpus[name].append(cpu)
+                if name == "bare":
+                    decoded = int(out.split()[-1])
+    replay_wall, bare_wall = min(walls["replay"]), min(walls["bare"])
+    replay_cpu, bare_cpu = min(cpus["replay"]), min(cpus["bare"])
+    return {
+        "startup_included_ratio": replay_wall / bare_wall,
+        "startup_included_replay_wall_s": replay_wall,
+        "startup_included_bare_wall_s": bare_wall,
+        "startup_included_cpu_ratio": replay_cpu / bare_cpu,
+        "startup_included_replay_cpu_s": replay_cpu,
+        "startup_included_bare_cpu_s": bare_cpu,
+        "startup_included_runs": runs,
+        "startup_included_bare_decoded_frames": decoded,
     }
