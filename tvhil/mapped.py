@@ -63,9 +63,18 @@ class CycleSource(Protocol):
 
     last_echo: int
     last_inputs: VehicleInputs | None
+    #: the identifiers :meth:`take` uses (None: all); a frame of another one need not be built or handed to it, only
+    #: counted with :meth:`note_skipped`
+    ids: frozenset[int] | None
+    #: cycles come from :meth:`cycles_due` (a period of log time); False: it always returns no cycle
+    periodic: bool
 
     def cycles_due(self, t_s: float) -> list[float]:
         """Times (s) of the period-triggered cycles to run before the frame stamped ``t_s`` is taken."""
+        ...
+
+    def note_skipped(self, n: int) -> None:
+        """``n`` frames of identifiers outside :attr:`ids` were not handed to :meth:`take`."""
         ...
 
     def take(self, frame: Frame) -> bool:
@@ -165,6 +174,7 @@ class MappedCarState(CarState):
         self._by_id: dict[int, list[_Slot]] = {}
         for slot in self._mslots:
             self._by_id.setdefault(slot.decoder.frame_id, []).append(slot)
+        self.ids: frozenset[int] | None = frozenset(self._by_id)
         if smap.trigger is not None:
             by_key[(smap.trigger, smap.trigger_channel)].is_trigger = True
         # compiled inputs, in INPUTS order: (slot or None, signal indices, factor, bias, constant); per input its
@@ -190,7 +200,7 @@ class MappedCarState(CarState):
         self._ws_default = tuple(name not in smap.inputs for name in _WHEELS)
         self._period = smap.period_s
         self._max_gap = smap.max_gap_s
-        self._periodic = smap.trigger is None
+        self.periodic = smap.trigger is None
         self._anchor: float | None = None
         self._k = 0
         self.triggers = 0
@@ -206,7 +216,7 @@ class MappedCarState(CarState):
     # ------------------------------------------------------------------------------------------ frames
     def cycles_due(self, t_s: float) -> list[float]:
         """See :meth:`CycleSource.cycles_due` (always empty with a trigger message)."""
-        if not self._periodic:
+        if not self.periodic:
             return []
         if self._anchor is None:
             self._anchor, self._k = t_s, 1
@@ -259,6 +269,10 @@ class MappedCarState(CarState):
             self.triggers += 1
             self.last_echo = self.triggers % ECHO_MODULO
         return trig
+
+    def note_skipped(self, n: int) -> None:
+        """See :meth:`CycleSource.note_skipped`: counted in :attr:`skipped_by_id`."""
+        self.skipped_by_id += n
 
     def _channel_ok(self, want: str, got: object) -> bool:
         key = (want, got)
@@ -345,6 +359,10 @@ class OwnCarState(CarState):
     controller's commands.
     """
 
+    #: every frame goes to :meth:`take` (the codec counts the identifiers it does not know)
+    ids: frozenset[int] | None = None
+    periodic = False
+
     def __init__(self, codec: Codec, period_s: float = 0.01) -> None:
         super().__init__(codec)
         self.period_s = period_s
@@ -355,6 +373,9 @@ class OwnCarState(CarState):
     def cycles_due(self, t_s: float) -> list[float]:
         """Never: cycles are triggered by VEH_IMU."""
         return []
+
+    def note_skipped(self, n: int) -> None:
+        """Never called: :attr:`ids` is None."""
 
     def take(self, frame: Frame) -> bool:
         """Decode and store one frame; True for VEH_IMU."""

@@ -464,11 +464,15 @@ def run_replay(
     t_prev = -math.inf
     t_first = math.nan
     next_report = t_wall0 + 0.2
+    # frames of identifiers the source does not use come as None (never built); the period grid of a map without
+    # a trigger message needs every frame's time stamp
+    due = src.cycles_due if src.periodic else None
+    take = src.take
+    skipped = 0
     try:
         if out_csv is not None:
             csv_out = _CsvOut(out_csv)
-        for frame in source_log:
-            t = frame.timestamp_s
+        for t, frame in source_log.stamped(src.ids):
             n = source_log.frames
             if n == 1:
                 t_first = t
@@ -487,9 +491,12 @@ def run_replay(
                 if deadline < t:  # a silence longer than max_gap_s: no more cycles until the next trigger
                     res.gaps += 1
                     deadline = None
-            for tc in src.cycles_due(t):
-                run_cycle(tc, True)
-            if src.take(frame):
+            if due is not None:
+                for tc in due(t):
+                    run_cycle(tc, True)
+            if frame is None:
+                skipped += 1
+            elif take(frame):
                 run_cycle(t, True)
                 if timeout is not None:
                     last_trigger = t
@@ -502,6 +509,7 @@ def run_replay(
     except LogFormatError as exc:
         res.error = str(exc)
     finally:
+        src.note_skipped(skipped)
         res.frames = source_log.frames
         res.last_t_s = t_prev if source_log.frames else math.nan
         res.malformed = source_log.skipped

@@ -28,7 +28,7 @@ import socket
 import struct
 import time
 from collections import Counter, deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Container, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -863,17 +863,40 @@ class LogSource:
             raise LogFormatError(f"{self.path}: not a {self.suffix} CAN log: none of its first {self.skipped} "
                                  f"entries is a frame ({self.examples[0]})")
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _open(self) -> Any:
         try:
             raw = open(self.path, "rb")
         except OSError as exc:
             raise LogFormatError(f"{self.path}: cannot read: {exc.strerror}") from None
         self._raw = raw
+        return raw
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self.suffix == ".log":
+            for _t, frame in self.stamped():
+                if frame is not None:  # always, without an identifier filter
+                    yield frame
+            return
+        raw = self._open()
         try:
             if self.suffix in TEXT_LOG_SUFFIXES:
                 yield from self._iter_text(raw)
             else:
                 yield from self._iter_binary(raw)
+        finally:
+            self.close()
+
+    def stamped(self, ids: Container[int] | None = None) -> Iterator[tuple[float, Frame | None]]:
+        """(time stamp, frame) of every frame, in file order, with the counting and the skipping of bad entries of
+        iterating the source; with ``ids``, a frame of another identifier comes as (time stamp, None): validated and
+        counted as every frame, but never built (a replay that uses 3 of a car's 50 identifiers, say)."""
+        if self.suffix != ".log":
+            for frame in self:
+                yield frame.timestamp_s, (frame if ids is None or frame.arbitration_id in ids else None)
+            return
+        raw = self._open()
+        try:
+            yield from self._iter_candump(raw, ids)
         finally:
             self.close()
 
@@ -886,13 +909,6 @@ class LogSource:
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
-        if self.suffix == ".log":
-            try:
-                yield from self._iter_candump(lines)
-            except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
-                raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {lines.line_no} "
-                                     f"({self.frames} frames read)") from None
-            return
         reader_type: Any = MESSAGE_READERS[self.suffix]
         last_failure = -1
         while True:
@@ -922,57 +938,73 @@ class LogSource:
                 self._check_not_garbage()
                 lines.skip_bad_line()
 
-    def _iter_candump(self, lines: _Lines) -> Iterator[Frame]:
-        """candump ``-L`` lines: the plain data frames (nearly all of them) parsed here, straight into
-        :class:`Frame`; anything else (CAN FD, remote and error frames) by python-can's own reader, one line at a
-        time. A line neither accepts is malformed: counted, quoted and skipped. Unlike python-can, an odd number of
-        hex digits is malformed, not padded with a zero nibble (it is what a line cut short looks like)."""
+    def _iter_candump(self, raw: Any, ids: Container[int] | None) -> Iterator[tuple[float, Frame | None]]:
+        """candump ``-L`` lines (see :meth:`stamped`): the plain data frames (nearly all of them) parsed here,
+        straight into :class:`Frame` (or not at all, for an identifier outside ``ids``); anything else (CAN FD,
+        remote and error frames) by python-can's own reader, one line at a time. A line neither accepts is
+        malformed: counted, quoted and skipped. Unlike python-can, an odd number of hex digits is malformed, not
+        padded with a zero nibble (it is what a line cut short looks like)."""
+        import gzip
         import io
+
+        import zlib
 
         from can.io.canutils import CanutilsLogReader
 
+        binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
+        text = io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None)
         fromhex = bytes.fromhex
         isfinite = math.isfinite
-        for line in lines:
-            parts = line.split()
-            n = len(parts)
-            if n == 0:
-                continue
-            try:
-                if (n == 3 or (n == 4 and parts[3] in ("R", "T", "r", "t"))) and parts[0][:1] == "(":
-                    ts, channel, body = parts[0], parts[1], parts[2]
-                    i = body.find("#")
-                    if i > 0 and body[i + 1:i + 2] not in ("#", "R", "r") and ts[-1] == ")":
-                        can_id = int(body[:i], 16)
-                        if not can_id & _CAN_ERR_FLAG:
-                            hexdata = body[i + 1:]
-                            if len(hexdata) & 1:
-                                raise ValueError("odd number of hex digits (a line cut short?)")
-                            data = fromhex(hexdata)
-                            if len(data) > 8:
-                                raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
-                            t = float(ts[1:-1])
-                            if not isfinite(t):
-                                raise ValueError(f"time stamp {ts[1:-1]} is not a finite number")
-                            self.frames += 1
-                            yield Frame(t, can_id & 0x1FFFFFFF, data, i > 3, False, False, channel,
-                                        n == 3 or parts[3] in ("R", "r"))
-                            continue
-                msgs = list(CanutilsLogReader(file=io.StringIO(line)))
-            except Exception as exc:  # ValueError from int/float/fromhex, python-can's own errors
-                self._note(f"line {lines.line_no} {line.strip()[:60]!r}", exc)
-                self._check_not_garbage()
-                continue
-            for msg in msgs:
-                if msg.is_error_frame:
-                    self.error_frames += 1
+        line_no = 0
+        try:
+            for line in text:
+                line_no += 1
+                parts = line.split()
+                n = len(parts)
+                if n == 0:
                     continue
-                frame = _to_frame(msg)
-                if self._untimed(frame, f"line {lines.line_no} {line.strip()[:60]!r}"):
+                try:
+                    if (n == 3 or (n == 4 and parts[3] in ("R", "T", "r", "t"))) and parts[0][:1] == "(":
+                        ts, channel, body = parts[0], parts[1], parts[2]
+                        i = body.find("#")
+                        if i > 0 and body[i + 1:i + 2] not in ("#", "R", "r") and ts[-1] == ")":
+                            can_id = int(body[:i], 16)
+                            if not can_id & _CAN_ERR_FLAG:
+                                hexdata = body[i + 1:]
+                                if len(hexdata) & 1:
+                                    raise ValueError("odd number of hex digits (a line cut short?)")
+                                data = fromhex(hexdata)
+                                if len(data) > 8:
+                                    raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
+                                t = float(ts[1:-1])
+                                if not isfinite(t):
+                                    raise ValueError(f"time stamp {ts[1:-1]} is not a finite number")
+                                self.frames += 1
+                                can_id &= 0x1FFFFFFF
+                                if ids is not None and can_id not in ids:
+                                    yield t, None
+                                else:
+                                    yield t, Frame(t, can_id, data, i > 3, False, False, channel,
+                                                   n == 3 or parts[3] in ("R", "r"))
+                                continue
+                    msgs = list(CanutilsLogReader(file=io.StringIO(line)))
+                except Exception as exc:  # ValueError from int/float/fromhex, python-can's own errors
+                    self._note(f"line {line_no} {line.strip()[:60]!r}", exc)
                     self._check_not_garbage()
                     continue
-                self.frames += 1
-                yield frame
+                for msg in msgs:
+                    if msg.is_error_frame:
+                        self.error_frames += 1
+                        continue
+                    frame = _to_frame(msg)
+                    if self._untimed(frame, f"line {line_no} {line.strip()[:60]!r}"):
+                        self._check_not_garbage()
+                        continue
+                    self.frames += 1
+                    yield frame.timestamp_s, (frame if ids is None or frame.arbitration_id in ids else None)
+        except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
+            raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {line_no} "
+                                 f"({self.frames} frames read)") from None
 
     def _iter_binary(self, raw: Any) -> Iterator[Frame]:
         import gzip
