@@ -117,6 +117,31 @@ def test_log_contains_exactly_the_frames_sent_and_received(channel: str, tmp_pat
     assert all(x.timestamp_s <= y.timestamp_s for x, y in zip(frames, frames[1:]))
 
 
+@pytest.mark.parametrize("channel_name", ["tvhil", "1", None])
+def test_replay_port_writes_a_candump_log_byte_for_byte_as_python_can(tmp_path: Path, channel_name: str | None) -> None:
+    """LogPort writes ``.log`` itself (no can.Message per frame): the same bytes as python-can's CanutilsLogWriter,
+    standard and extended identifiers, empty and full payloads, a time stamp before the first frame's, a channel
+    that is a number (written canN) or none (python-can's vcan0); the frames it returns are as before."""
+    sends = [(12.5, 0x0A0, b"\x01\x02\x03", False), (12.5, 0x300, b"", False), (12.51, 0x1ABCDE, bytes(range(8)), True),
+             (3.0, 0x7FF, b"\xff" * 8, False), (0.0, 0x000, b"\x00", False), (1e5 + 0.1234567, 0x123, b"\xab", False)]
+    ours = tmp_path / "ours.log"
+    port = transport.LogPort(ours, channel=channel_name)
+    returned = []
+    for t, fid, data, ext in sends:
+        port.now_s = t
+        returned.append(port.send(fid, data, is_extended_id=ext))
+    port.close()
+    ref = tmp_path / "ref.log"
+    writer = can.Logger(ref)
+    for t, fid, data, ext in sends:
+        writer.on_message_received(can.Message(timestamp=t, arbitration_id=fid, data=data, is_extended_id=ext,
+                                               is_rx=False, channel=channel_name, check=False))
+    writer.stop()
+    assert ours.read_bytes() == ref.read_bytes()
+    assert returned == [Frame(t, fid, data, ext, False, False, channel_name, False) for t, fid, data, ext in sends]
+    assert port.frames_sent == {fid: 1 for _, fid, _, _ in sends}
+
+
 def test_unknown_log_suffix(channel: str, tmp_path: Path) -> None:
     with pytest.raises(LogFormatError) as info:
         open_bus(BusConfig("virtual", channel), log_path=tmp_path / "frames.xyz")

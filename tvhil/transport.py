@@ -1066,10 +1066,38 @@ def _gzip_problem(exc: BaseException) -> str:
 _CAN_ERR_FLAG: Final = 0x20000000
 
 
+class _CandumpWriter:
+    """A candump ``-L`` log (``.log``) written straight from a frame's fields, byte for byte what python-can's
+    ``CanutilsLogWriter`` writes for a sent classical frame (the tests compare them), without a ``can.Message`` per
+    frame: ``(%f) CHANNEL ID#DATA T``, the identifier as 3 (11-bit) or 8 (29-bit) upper-case hex digits, a channel
+    that is a number written ``canN``, a time stamp before the first frame's written as the first frame's."""
+
+    def __init__(self, path: Path, channel: str | None) -> None:
+        import locale
+
+        ch = channel if channel is not None else "vcan0"  # python-can's default channel
+        self._channel = f"can{ch}" if ch.isdigit() else ch
+        self._first: float | None = None
+        self._fh = open(path, "w", encoding=locale.getpreferredencoding(False))
+
+    def write(self, t_s: float, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        """One frame sent at ``t_s``."""
+        first = self._first
+        if first is None:
+            first = self._first = t_s or 0.0
+        ident = f"{arbitration_id:08X}" if is_extended_id else f"{arbitration_id:03X}"
+        self._fh.write(f"({first if t_s < first else t_s:f}) {self._channel} {ident}#{data.hex().upper()} T\n")
+
+    def stop(self) -> None:
+        """Flush and close the file."""
+        self._fh.close()
+
+
 class LogPort:
     """A port without a bus, for offline replay (a :class:`PortLike`): every frame sent goes to a CAN log (or
     nowhere when ``log_path`` is None), stamped with :attr:`now_s`, the caller's time line (a replayed log's time
-    stamps); nothing is ever received. The format follows the suffix, as for :class:`Port`.
+    stamps); nothing is ever received. The format follows the suffix, as for :class:`Port` (a ``.log`` is written
+    by :class:`_CandumpWriter`, as python-can would, only faster).
 
     Args:
         log_path: where the sent frames go, or None.
@@ -1088,7 +1116,15 @@ class LogPort:
         self.channel = channel
         self.description = "replay"
         self.log_path = Path(log_path) if log_path is not None else None
-        self._writer = _open_writer(self.log_path) if self.log_path is not None else None
+        self._writer: MessageWriter | None = None
+        self._candump: _CandumpWriter | None = None
+        if self.log_path is not None and self.log_path.suffix.lower() == ".log":
+            try:
+                self._candump = _CandumpWriter(self.log_path, channel)
+            except OSError as exc:
+                raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+        elif self.log_path is not None:
+            self._writer = _open_writer(self.log_path)
         self.frames_sent: Counter[int] = Counter()
         self.frames_received: Counter[int] = Counter()
         self.now_s = 0.0
@@ -1101,17 +1137,19 @@ class LogPort:
         if len(data) > 8 or not 0 <= arbitration_id <= (0x1FFFFFFF if is_extended_id else 0x7FF):
             raise BusError(f"CAN bus {self.description}: invalid frame ID 0x{arbitration_id:X} with "
                            f"{len(data)} bytes (classical CAN: 11/29-bit ID, at most 8 bytes)")
-        msg = can.Message(
-            timestamp=self.now_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
-            is_rx=False, channel=self.channel, check=False,
-        )
+        data = bytes(data)
         self.frames_sent[arbitration_id] += 1
-        if self._writer is not None:
-            try:
-                self._writer.on_message_received(msg)
-            except Exception as exc:
-                raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
-        return _to_frame(msg)
+        try:
+            if self._candump is not None:
+                self._candump.write(self.now_s, arbitration_id, data, is_extended_id)
+            elif self._writer is not None:
+                self._writer.on_message_received(can.Message(
+                    timestamp=self.now_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
+                    is_rx=False, channel=self.channel, check=False,
+                ))
+        except Exception as exc:
+            raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+        return Frame(self.now_s, arbitration_id, data, is_extended_id, False, False, self.channel, False)
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """Nothing is ever received: None."""
@@ -1122,9 +1160,10 @@ class LogPort:
         if self._closed:
             return
         self._closed = True
-        if self._writer is not None:
+        writer = self._candump or self._writer
+        if writer is not None:
             try:
-                self._writer.stop()
+                writer.stop()
             except Exception as exc:
                 raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
 
