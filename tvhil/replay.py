@@ -757,6 +757,11 @@ def startup_included(
     hits both), and their ratio. ``tvhil_root``: the folder holding the ``tvhil`` package to run (default: this
     one's, put first on the child's ``PYTHONPATH``, so a checkout measures itself, not an installed copy).
 
+    Both children run with byte-code caching on, into a temporary ``PYTHONPYCACHEPREFIX`` that one untimed run of
+    each fills first: the state of an installed copy (with ``PYTHONDONTWRITEBYTECODE`` set, as in some development
+    shells, every replay would compile tvhil's sources anew, which no installation does; the bare loop's libraries
+    would not be compiled at all). Nothing is written into the source tree.
+
     Raises:
         TvhilError: a process failed (its last line of stderr in the message).
     """
@@ -769,6 +774,7 @@ def startup_included(
     root = tvhil_root or Path(__file__).resolve().parents[1]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
 
     def timed(cmd: list[str], cwd: str) -> tuple[float, float, str]:
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -786,11 +792,14 @@ def startup_included(
     cpus: dict[str, list[float]] = {"replay": [], "bare": []}
     decoded = 0
     with tempfile.TemporaryDirectory() as tmp:
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
         cmds = {
             "replay": [sys.executable, "-m", "tvhil.cli", "replay", str(log), "--dbc", str(dbc), "--map", map_ref,
                        "--out", str(Path(tmp) / "cmds.log"), "--csv", str(Path(tmp) / "cycles.csv")],
             "bare": [sys.executable, "-c", BARE_DECODE_LOOP, str(log), str(dbc)],
         }
+        for cmd in cmds.values():  # untimed: fills the byte-code cache
+            timed(cmd, tmp)
         for k in range(runs):
             for name in (("replay", "bare") if k % 2 == 0 else ("bare", "replay")):
                 wall, cpu, out = timed(cmds[name], tmp)
