@@ -88,6 +88,47 @@ def test_candump_reader_equals_python_can(rav4: Path, rav4_frames: list[Frame]) 
     assert rav4_frames == ref
 
 
+#: candump lines the plain-line pattern takes, lines it must leave to the general parser, and malformed ones
+_CANDUMP_LINES = [
+    "(1436509052.249713) can0 123#0011223344556677 R\n", "(1.5) can0 123#0011 T\n", "(1.5) vcan1 7FF# r\n",
+    "(1.5) can0 7ff#ab t\n", "(2.0) can0 1ABCDEF0#DEADBEEF\n", "(2.0) can0 00000123#00 R\n", "(2.0) 1 0AA#0102\n",
+    "(2.25) can0 123#0011 R   \n", "(2.5)  can0 123#0011 R\n", "(2.5)\tcan0\t123#0011\tR\n", "  (2.5) can0 123#00 R\n",
+    "(3.0) can0 0x1F#00 R\n", "(3.0) can0 1_F#00 R\n", "(3e0) can0 123#00 R\n", "(+3.0) can0 123#00 R\n", "(3) can0 123#00\n",
+    "(3.0) can0 20000080#0000080000000000 R\n", "(3.0) can0 123#R R\n", "(3.0) can0 123##1122 R\n", "(3.0) can0 123#R\n",
+    "(4.0) can0 123#001 R\n", "(4.0) can0 123#001122334455667788 R\n", "(4.0) can0 123#zz R\n", "(4.0) can0 123#0011 X\n",
+    "(inf) can0 123#00 R\n", "(nan) can0 123#00 R\n", "(4.0) can0 1234567890#00 R\n", "(4.0) can0 123#00 R extra\n",
+    "\n", "garbage\n", "(5.0) can0 123#0011 R\n",
+]
+
+
+def test_candump_plain_line_pattern_changes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pattern that takes nearly every candump line is only a short cut: frames, malformed lines (counted and
+    quoted) and error frames are what the general parser gives for the same lines; and ``stamped(ids)`` gives the
+    same time stamps and counts, with None for the identifiers outside ``ids``."""
+    from tvhil import transport
+
+    log = tmp_path / "lines.log"
+    log.write_text("".join(_CANDUMP_LINES))
+
+    def read() -> tuple[list[Frame], int, list[str], int, list[tuple[float, Frame | None]]]:
+        src = LogSource(log)
+        frames = list(src)
+        filtered = LogSource(log)
+        stamped = list(filtered.stamped({0x123}))
+        assert (filtered.frames, filtered.skipped, filtered.examples) == (src.frames, src.skipped, src.examples)
+        return frames, src.skipped, src.examples, src.error_frames, stamped
+
+    fast = read()
+    assert transport._CANDUMP_PLAIN.fullmatch(_CANDUMP_LINES[0]) is not None
+    monkeypatch.setattr(transport, "_CANDUMP_PLAIN", __import__("re").compile(r"(?!)"))  # never matches
+    general = read()
+    assert fast == general
+    frames, skipped, _, error_frames, stamped = fast
+    assert len(frames) == 20 and skipped == 8 and error_frames == 2
+    assert [t for t, _ in stamped] == [f.timestamp_s for f in frames]
+    assert [f for _, f in stamped] == [f if f.arbitration_id == 0x123 else None for f in frames]
+
+
 def test_foreign_decoder_equals_cantools_on_every_frame(rav4: Path, rav4_frames: list[Frame]) -> None:
     """The compiled extraction gives cantools' decode_message values, exactly, for every signal of every frame of
     the drive whose message the DBC knows (big-endian Toyota layouts included)."""

@@ -23,6 +23,7 @@ import errno
 import ipaddress
 import logging
 import math
+import re
 import select
 import socket
 import struct
@@ -955,10 +956,25 @@ class LogSource:
         text = io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None)
         fromhex = bytes.fromhex
         isfinite = math.isfinite
+        plain = _CANDUMP_PLAIN.fullmatch
         line_no = 0
         try:
             for line in text:
                 line_no += 1
+                m = plain(line)
+                if m is not None:  # nearly every line: checked by the pattern, nothing to validate but the flag
+                    ts, channel, ident, hexdata, direction = m.groups()
+                    can_id = int(ident, 16)
+                    if not can_id & _CAN_ERR_FLAG:
+                        t = float(ts)
+                        self.frames += 1
+                        can_id &= 0x1FFFFFFF
+                        if ids is not None and can_id not in ids:
+                            yield t, None
+                        else:
+                            yield t, Frame(t, can_id, fromhex(hexdata), len(ident) > 3, False, False, channel,
+                                           direction != "T" and direction != "t")
+                        continue
                 parts = line.split()
                 n = len(parts)
                 if n == 0:
@@ -1064,6 +1080,12 @@ def _gzip_problem(exc: BaseException) -> str:
 
 #: candump's error-frame flag in the identifier (python-can's CAN_ERR_FLAG)
 _CAN_ERR_FLAG: Final = 0x20000000
+#: the plain candump -L line of a classical data frame: ``(SECONDS.FRACTION) CHANNEL ID#DATA`` with single spaces,
+#: 1-8 hex digits of identifier, 0-8 whole bytes of data, an optional direction R or T, nothing after it; exactly
+#: lines the general parser (split on whitespace) reads as such a frame, with the same fields: everything else
+#: goes to it
+_CANDUMP_PLAIN: Final = re.compile(
+    r"\(([0-9]+\.[0-9]+)\) (\S+) ([0-9A-Fa-f]{1,8})#((?:[0-9A-Fa-f]{2}){0,8})(?: ([RTrt]))?\s*")
 
 
 class _CandumpWriter:
