@@ -66,18 +66,16 @@ import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from tvhil.errors import TvhilError
-from tvhil.rerun_target import DEFAULT_HOST, DEFAULT_PORT, RerunTarget
-from tvhil.rerun_target import parse_rerun_target as parse_rerun_target  # re-exported (the option's own module)
+from tvhil.rerun_target import DEFAULT_HOST, DEFAULT_PORT
+from tvhil.rerun_target import RerunTarget as RerunTarget  # re-exported: the option lives in tvhil.rerun_target
+from tvhil.rerun_target import parse_rerun_target as parse_rerun_target
 from tvhil.sink import Point2, Rgb
-
-if TYPE_CHECKING:
-    import rerun as rr
 
 APPLICATION_ID = "tvhil"
 Array = NDArray[np.float64]
