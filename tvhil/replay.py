@@ -56,7 +56,7 @@ CSV_COLUMNS = (
     "yaw_rate_bias_rps",
 )
 
-#: input -> (VehicleInputs value getter name, SI unit) for the summary's ranges
+#: (input, SI unit) of the summary's ranges, in the order the replay loop reads them from VehicleInputs
 _RANGE_INPUTS = (
     ("steer_wheel_angle", "rad"), ("vehicle_speed", "m/s"), ("yaw_rate", "rad/s"), ("ay", "m/s^2"),
     ("ax", "m/s^2"), ("torque_sum", "N m"),
@@ -394,8 +394,13 @@ def run_replay(
     period = prepared.period_s
     timeout = prepared.trigger_timeout_s
     max_gap = prepared.max_gap_s
-    ranges: dict[str, list[float]] = {}
-    last_val: dict[str, float] = {}
+    # per input of _RANGE_INPUTS: [min, max] (None before its first finite value), its last finite value, how often
+    # it changed; the order in which they first had a finite value (the summary's order)
+    lo_hi: list[list[float] | None] = [None] * len(_RANGE_INPUTS)
+    last_val = [math.nan] * len(_RANGE_INPUTS)
+    n_changes = [0] * len(_RANGE_INPUTS)
+    first_seen: list[int] = []
+    isfinite = math.isfinite
     t_wall0 = time.perf_counter()
     wall_pace = None
     if realtime:
@@ -428,22 +433,22 @@ def run_replay(
             return
         if csv_out is not None:
             csv_out.row(res.cycles, triggered, u, out)
-        vals = {"steer_wheel_angle": u.steer_wheel_rad, "vehicle_speed": u.vx_mps, "yaw_rate": u.yaw_rate_rps,
-                "ay": u.ay_mps2, "ax": u.ax_mps2, "torque_sum": u.torque_sum_nm}
-        for k, v in vals.items():
-            if not math.isfinite(v):
+        # in _RANGE_INPUTS' order
+        for i, v in enumerate((u.steer_wheel_rad, u.vx_mps, u.yaw_rate_rps, u.ay_mps2, u.ax_mps2, u.torque_sum_nm)):
+            if not isfinite(v):
                 continue
-            r = ranges.get(k)
+            r = lo_hi[i]
             if r is None:
-                ranges[k] = [v, v]
+                lo_hi[i] = [v, v]
+                first_seen.append(i)
             else:
                 if v < r[0]:
                     r[0] = v
                 elif v > r[1]:
                     r[1] = v
-            if k in last_val and v != last_val[k]:
-                res.changes[k] += 1
-            last_val[k] = v
+                if v != last_val[i]:
+                    n_changes[i] += 1
+            last_val[i] = v
         if telemetry_off:
             return
         sink.scalars("replay/inputs", t, {
@@ -537,7 +542,12 @@ def run_replay(
     from tvhil.stats import percentiles
 
     res.step_time_us = percentiles(rep.step_time_us)
-    res.ranges = ranges
+    for i in first_seen:
+        name, r = _RANGE_INPUTS[i][0], lo_hi[i]
+        assert r is not None
+        res.ranges[name] = r
+        if n_changes[i]:
+            res.changes[name] = n_changes[i]
     if out_log is not None:
         sent = sum(port.frames_sent.values())
         res.outputs[str(out_log)] = f"{sent:,} frames: TVC_TORQUE_CMD + TVC_STATUS"
