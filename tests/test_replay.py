@@ -802,19 +802,70 @@ def test_a_file_that_is_not_a_log_at_all(mini: dict[str, Path], capsys: pytest.C
     assert "not a .log CAN log: none of its first 100 entries is a frame" in err
 
 
-def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:
-    """The replay path is controller side: it runs without the simulator package ever being imported."""
+def _modules_after(code: str) -> set[str]:
+    """The modules a fresh interpreter holds after running ``code`` (this checkout's tvhil first on its path)."""
+    import os
     import subprocess
 
+    import tvhil
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(tvhil.__file__).resolve().parents[1]),
+                                                    env.get("PYTHONPATH")) if p)
+    code += "\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))\n"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return set(json.loads(proc.stdout.splitlines()[-1]))
+
+
+def _packages(modules: set[str], *names: str) -> list[str]:
+    """The ones of ``names`` (packages or modules) that ``modules`` holds, or any module below them."""
+    return sorted(n for n in names if any(m == n or m.startswith(n + ".") for m in modules))
+
+
+#: never on the replay path: the simulator, telemetry (unless --rerun asks for it), plotting, Arrow
+_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry")
+#: the other commands' modules
+_OTHER_COMMANDS = tuple(f"tvhil.commands.{c}" for c in ("simulate", "model", "dbc", "vcan", "sim", "run",
+                                                         "run_mapped", "demo", "bench", "eval", "sweep"))
+
+
+def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
+    """Issue 18, item 9: ``tvhil replay`` imports what the replay uses and nothing else. Parsing its command line
+    (every option at its default) imports no replay machinery at all (no python-can, cantools, numpy, numba, OSQP:
+    ``tvhil replay --help`` and a bad option are instant); a whole replay (the default lqr controller, CSV and
+    command log written) imports neither the simulator nor Rerun, matplotlib, pyarrow or tvhil's telemetry module,
+    nor any other command's module. Behaviour only: how long anything takes is ``tvhil bench``'s business."""
+    parsed = _modules_after(
+        "from tvhil.cli import build_parser\n"
+        f"args = build_parser('replay').parse_args(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, "
+        f"'--map', {str(mini['map'])!r}, '--csv', 'cycles.csv', '--out', 'cmds.log'])\n"
+        "assert args.func is not None and not args.rerun.enabled\n"
+    )
+    assert "tvhil.commands.replay" in parsed
+    assert _packages(parsed, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
+    assert _packages(parsed, "tvhil.replay", "tvhil.control.controller", "can", "cantools", "numpy", "numba", "osqp",
+                     "scipy") == []
+    out = mini["dir"] / "imports"
+    out.mkdir(exist_ok=True)
+    ran = _modules_after(
+        "from tvhil.cli import main\n"
+        f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}, "
+        f"'--csv', {str(out / 'cycles.csv')!r}, '--out', {str(out / 'cmds.log')!r}])\n"
+        "assert rc == 0, rc\n"
+    )
+    assert {"tvhil.replay", "tvhil.control.controller", "cantools"} <= ran  # it did replay, with the lqr controller
+    assert _packages(ran, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
+
+
+def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:
+    """The replay path is controller side: it runs without the simulator package ever being imported."""
     code = (
-        "import sys\n"
         "from tvhil.cli import main\n"
         f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}])\n"
         "assert rc == 0, rc\n"
-        "assert not [m for m in sys.modules if m == 'sim' or m.startswith('sim.')], 'sim imported'\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    assert _packages(_modules_after(code), "sim") == []
 
 
 @pytest.mark.parametrize("controller", ["lqr", "mpc"])
