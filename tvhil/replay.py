@@ -666,7 +666,9 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
       frames; cantools is handed the ID filter for free). Best of 3 (quick) or 7, interleaved. Target: ratio <= 2.
     * ``startup_included_*``: ``tvhil replay`` as a user runs it, a fresh process with start-up included, against a
       fresh process running the bare python-can + cantools loop over the same file (:func:`startup_included`);
-      best of 3 (quick) or 5 interleaved pairs. Target: ``startup_included_ratio`` <= 1.5 (issue 18).
+      best of 3 (quick) or 5 interleaved pairs. Target: ``startup_included_ratio`` <= 1.5 (issue 18). The full run
+      adds ``startup_included_controller_off_*``: the same with ``--controller off`` (equal split: the replay's own
+      machinery without the control law, its imports and its start-up).
     """
     import tempfile
 
@@ -729,6 +731,8 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
         "decode_frames_mapped": len(subset),
         "decode_ratio_mapped_over_cantools": t_map / t_ref,
         **startup_included(log, dbc, map_ref, runs=3 if quick else 5),
+        **({} if quick else startup_included(log, dbc, map_ref, runs=5, extra_args=("--controller", "off"),
+                                             prefix="startup_included_controller_off_")),
         "target": "60 s RAV4 log replayed in < 3 s; decoding <= 2x cantools alone on the same frames (issue 7); "
                   "tvhil replay <= 1.5x the bare can.LogReader + cantools loop, start-up included (issue 18)",
     }
@@ -758,14 +762,18 @@ print(decoded)
 
 
 def startup_included(
-    log: Path, dbc: Path, map_ref: str, runs: int = 5, *, tvhil_root: Path | None = None,
+    log: Path, dbc: Path, map_ref: str, runs: int = 5, *, extra_args: tuple[str, ...] = (),
+    tvhil_root: Path | None = None, prefix: str = "startup_included_",
 ) -> dict[str, Any]:
     """``tvhil replay LOG --dbc DBC --map MAP --out cmds.log --csv cycles.csv`` (the defaults otherwise: the lqr
-    controller, no telemetry; outputs to a temporary folder) as a fresh process, start-up included, against a fresh
-    process running :data:`BARE_DECODE_LOOP` over the same file: wall time (and the process's CPU time, user +
-    system) of each, best of ``runs`` interleaved pairs (the order alternating, so a drift of the machine's load
-    hits both), and their ratio. ``tvhil_root``: the folder holding the ``tvhil`` package to run (default: this
-    one's, put first on the child's ``PYTHONPATH``, so a checkout measures itself, not an installed copy).
+    controller, no telemetry; outputs to a temporary folder; ``extra_args`` appended) as a fresh process, start-up
+    included, against a fresh process running :data:`BARE_DECODE_LOOP` over the same file: wall time (and the
+    process's CPU time, user + system) of each, best of ``runs`` interleaved pairs (the order alternating, so a
+    drift of the machine's load hits both), and their ratio. Keys: ``prefix`` + ``ratio`` (replay wall over bare
+    wall), ``replay_wall_s``, ``bare_wall_s``, ``cpu_ratio``, ``replay_cpu_s``, ``bare_cpu_s``, ``runs``,
+    ``bare_decoded_frames`` (what the bare loop decoded: every frame of an identifier in the DBC). ``tvhil_root``:
+    the folder holding the ``tvhil`` package to run (default: this one's, put first on the child's ``PYTHONPATH``,
+    so a checkout measures itself, not an installed copy).
 
     Both children run with byte-code caching on, into a temporary ``PYTHONPYCACHEPREFIX`` that one untimed run of
     each fills first: the state of an installed copy (with ``PYTHONDONTWRITEBYTECODE`` set, as in some development
@@ -805,7 +813,7 @@ def startup_included(
         env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
         cmds = {
             "replay": [sys.executable, "-m", "tvhil.cli", "replay", str(log), "--dbc", str(dbc), "--map", map_ref,
-                       "--out", str(Path(tmp) / "cmds.log"), "--csv", str(Path(tmp) / "cycles.csv")],
+                       "--out", str(Path(tmp) / "cmds.log"), "--csv", str(Path(tmp) / "cycles.csv"), *extra_args],
             "bare": [sys.executable, "-c", BARE_DECODE_LOOP, str(log), str(dbc)],
         }
         for cmd in cmds.values():  # untimed: fills the byte-code cache
@@ -819,13 +827,9 @@ def startup_included(
                     decoded = int(out.split()[-1])
     replay_wall, bare_wall = min(walls["replay"]), min(walls["bare"])
     replay_cpu, bare_cpu = min(cpus["replay"]), min(cpus["bare"])
-    return {
-        "startup_included_ratio": replay_wall / bare_wall,
-        "startup_included_replay_wall_s": replay_wall,
-        "startup_included_bare_wall_s": bare_wall,
-        "startup_included_cpu_ratio": replay_cpu / bare_cpu,
-        "startup_included_replay_cpu_s": replay_cpu,
-        "startup_included_bare_cpu_s": bare_cpu,
-        "startup_included_runs": runs,
-        "startup_included_bare_decoded_frames": decoded,
+    figures = {
+        "ratio": replay_wall / bare_wall, "replay_wall_s": replay_wall, "bare_wall_s": bare_wall,
+        "cpu_ratio": replay_cpu / bare_cpu, "replay_cpu_s": replay_cpu, "bare_cpu_s": bare_cpu, "runs": runs,
+        "bare_decoded_frames": decoded,
     }
+    return {prefix + k: v for k, v in figures.items()}
