@@ -835,7 +835,8 @@ def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
     (every option at its default) imports no replay machinery at all (no python-can, cantools, numpy, numba, OSQP:
     ``tvhil replay --help`` and a bad option are instant); a whole replay (the default lqr controller, CSV and
     command log written) imports neither the simulator nor Rerun, matplotlib, pyarrow or tvhil's telemetry module,
-    nor any other command's module. Behaviour only: how long anything takes is ``tvhil bench``'s business."""
+    nor any other command's module; with ``--controller off`` not even numpy, numba, OSQP or scipy (the control
+    law's). Behaviour only: how long anything takes is ``tvhil bench``'s business."""
     parsed = _modules_after(
         "from tvhil.cli import build_parser\n"
         f"args = build_parser('replay').parse_args(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, "
@@ -856,6 +857,16 @@ def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
     )
     assert {"tvhil.replay", "tvhil.control.controller", "cantools"} <= ran  # it did replay, with the lqr controller
     assert _packages(ran, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
+    # without a control law (equal split) none of the controller's libraries either
+    plain = _modules_after(
+        "from tvhil.cli import main\n"
+        f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}, "
+        f"'--controller', 'off', '--csv', {str(out / 'off.csv')!r}])\n"
+        "assert rc == 0, rc\n"
+    )
+    assert "tvhil.replay" in plain
+    assert _packages(plain, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS, "tvhil.control.controller", "numpy", "numba",
+                     "osqp", "scipy") == []
 
 
 def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:

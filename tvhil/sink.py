@@ -10,10 +10,11 @@ and ``close`` stays a valid sink.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
-import numpy as np
-from numpy.typing import NDArray
+if TYPE_CHECKING:  # for the annotations only: every node imports this module, not every node needs numpy
+    import numpy as np
+    from numpy.typing import NDArray
 
 #: a 2-D point (x, y), m
 Point2 = tuple[float, float]
