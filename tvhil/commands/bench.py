@@ -273,7 +273,8 @@ def _realtime_section(quick: bool) -> dict[str, Any]:
 
 
 def _replay_section(quick: bool) -> dict[str, Any]:
-    """Offline replay of the real 60 s RAV4 log, and its decoding against cantools alone (issue 7)."""
+    """Offline replay of the real 60 s RAV4 log, its decoding against cantools alone (issue 7), and ``tvhil replay``
+    as a fresh process against the bare python-can + cantools loop, start-up included (issue 18)."""
     from tvhil.replay import replay_benchmark
 
     return replay_benchmark(quick=quick)
