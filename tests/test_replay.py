@@ -14,6 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
+import cantools
 import numpy as np
 import pytest
 
@@ -85,6 +86,47 @@ def test_candump_reader_equals_python_can(rav4: Path, rav4_frames: list[Frame]) 
     ref = [_to_frame(m) for m in can.LogReader(rav4 / RAV4_LOG)]
     assert len(rav4_frames) == len(ref) == 53_800
     assert rav4_frames == ref
+
+
+#: candump lines the plain-line pattern takes, lines it must leave to the general parser, and malformed ones
+_CANDUMP_LINES = [
+    "(1436509052.249713) can0 123#0011223344556677 R\n", "(1.5) can0 123#0011 T\n", "(1.5) vcan1 7FF# r\n",
+    "(1.5) can0 7ff#ab t\n", "(2.0) can0 1ABCDEF0#DEADBEEF\n", "(2.0) can0 00000123#00 R\n", "(2.0) 1 0AA#0102\n",
+    "(2.25) can0 123#0011 R   \n", "(2.5)  can0 123#0011 R\n", "(2.5)\tcan0\t123#0011\tR\n", "  (2.5) can0 123#00 R\n",
+    "(3.0) can0 0x1F#00 R\n", "(3.0) can0 1_F#00 R\n", "(3e0) can0 123#00 R\n", "(+3.0) can0 123#00 R\n", "(3) can0 123#00\n",
+    "(3.0) can0 20000080#0000080000000000 R\n", "(3.0) can0 123#R R\n", "(3.0) can0 123##1122 R\n", "(3.0) can0 123#R\n",
+    "(4.0) can0 123#001 R\n", "(4.0) can0 123#001122334455667788 R\n", "(4.0) can0 123#zz R\n", "(4.0) can0 123#0011 X\n",
+    "(inf) can0 123#00 R\n", "(nan) can0 123#00 R\n", "(4.0) can0 1234567890#00 R\n", "(4.0) can0 123#00 R extra\n",
+    "\n", "garbage\n", "(5.0) can0 123#0011 R\n",
+]
+
+
+def test_candump_plain_line_pattern_changes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pattern that takes nearly every candump line is only a short cut: frames, malformed lines (counted and
+    quoted) and error frames are what the general parser gives for the same lines; and ``stamped(ids)`` gives the
+    same time stamps and counts, with None for the identifiers outside ``ids``."""
+    from tvhil import transport
+
+    log = tmp_path / "lines.log"
+    log.write_text("".join(_CANDUMP_LINES))
+
+    def read() -> tuple[list[Frame], int, list[str], int, list[tuple[float, Frame | None]]]:
+        src = LogSource(log)
+        frames = list(src)
+        filtered = LogSource(log)
+        stamped = list(filtered.stamped({0x123}))
+        assert (filtered.frames, filtered.skipped, filtered.examples) == (src.frames, src.skipped, src.examples)
+        return frames, src.skipped, src.examples, src.error_frames, stamped
+
+    fast = read()
+    assert transport._CANDUMP_PLAIN.fullmatch(_CANDUMP_LINES[0]) is not None
+    monkeypatch.setattr(transport, "_CANDUMP_PLAIN", __import__("re").compile(r"(?!)"))  # never matches
+    general = read()
+    assert fast == general
+    frames, skipped, _, error_frames, stamped = fast
+    assert len(frames) == 20 and skipped == 8 and error_frames == 2
+    assert [t for t, _ in stamped] == [f.timestamp_s for f in frames]
+    assert [f for _, f in stamped] == [f if f.arbitration_id == 0x123 else None for f in frames]
 
 
 def test_foreign_decoder_equals_cantools_on_every_frame(rav4: Path, rav4_frames: list[Frame]) -> None:
@@ -721,14 +763,20 @@ def test_progress_bar_draws_and_erases() -> None:
     assert buf.getvalue().endswith("\r\033[K")
 
 
-def test_replay_benchmark_reports_its_figures(rav4: Path) -> None:
+def test_replay_benchmark_reports_its_figures(rav4: Path, rav4_frames: list[Frame]) -> None:
     """The bench section runs and reports the figures beside their targets (timing is judged by `tvhil bench`)."""
     b = replay_benchmark(quick=True, data_dir=rav4)
     assert b["log_frames"] == 53_800 and b["cycles"] == 4974
     assert b["decode_frames_mapped"] == 3 * 4974
     for k in ("replay_wall_s", "replay_cpu_s", "decode_mapped_s", "decode_cantools_s",
-              "decode_ratio_mapped_over_cantools"):
+              "decode_ratio_mapped_over_cantools", "startup_included_ratio", "startup_included_replay_wall_s",
+              "startup_included_bare_wall_s", "startup_included_cpu_ratio"):
         assert b[k] > 0
+    # the bare reference decoded every frame whose identifier the DBC knows (an honest baseline, not a cut-down one)
+    db = cantools.database.load_file(str(rav4 / RAV4_DBC), strict=False)
+    known = {m.frame_id for m in db.messages}
+    assert b["startup_included_bare_decoded_frames"] == sum(f.arbitration_id in known for f in rav4_frames)
+    assert b["startup_included_runs"] == 3
 
 
 def test_replay_telemetry_on_the_log_time_line(mini: dict[str, Path]) -> None:
@@ -754,19 +802,81 @@ def test_a_file_that_is_not_a_log_at_all(mini: dict[str, Path], capsys: pytest.C
     assert "not a .log CAN log: none of its first 100 entries is a frame" in err
 
 
-def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:
-    """The replay path is controller side: it runs without the simulator package ever being imported."""
+def _modules_after(code: str) -> set[str]:
+    """The modules a fresh interpreter holds after running ``code`` (this checkout's tvhil first on its path)."""
+    import os
     import subprocess
 
+    import tvhil
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(tvhil.__file__).resolve().parents[1]),
+                                                    env.get("PYTHONPATH")) if p)
+    code += "\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))\n"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return set(json.loads(proc.stdout.splitlines()[-1]))
+
+
+def _packages(modules: set[str], *names: str) -> list[str]:
+    """The ones of ``names`` (packages or modules) that ``modules`` holds, or any module below them."""
+    return sorted(n for n in names if any(m == n or m.startswith(n + ".") for m in modules))
+
+
+#: never on the replay path: the simulator, telemetry (unless --rerun asks for it), plotting, Arrow
+_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry")
+#: the other commands' modules
+_OTHER_COMMANDS = tuple(f"tvhil.commands.{c}" for c in ("simulate", "model", "dbc", "vcan", "sim", "run",
+                                                         "run_mapped", "demo", "bench", "eval", "sweep"))
+
+
+def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
+    """Issue 18, item 9: ``tvhil replay`` imports what the replay uses and nothing else. Parsing its command line
+    (every option at its default) imports no replay machinery at all (no python-can, cantools, numpy, numba, OSQP:
+    ``tvhil replay --help`` and a bad option are instant); a whole replay (the default lqr controller, CSV and
+    command log written) imports neither the simulator nor Rerun, matplotlib, pyarrow or tvhil's telemetry module,
+    nor any other command's module; with ``--controller off`` not even numpy, numba, OSQP or scipy (the control
+    law's). Behaviour only: how long anything takes is ``tvhil bench``'s business."""
+    parsed = _modules_after(
+        "from tvhil.cli import build_parser\n"
+        f"args = build_parser('replay').parse_args(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, "
+        f"'--map', {str(mini['map'])!r}, '--csv', 'cycles.csv', '--out', 'cmds.log'])\n"
+        "assert args.func is not None and not args.rerun.enabled\n"
+    )
+    assert "tvhil.commands.replay" in parsed
+    assert _packages(parsed, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
+    assert _packages(parsed, "tvhil.replay", "tvhil.control.controller", "can", "cantools", "numpy", "numba", "osqp",
+                     "scipy") == []
+    out = mini["dir"] / "imports"
+    out.mkdir(exist_ok=True)
+    ran = _modules_after(
+        "from tvhil.cli import main\n"
+        f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}, "
+        f"'--csv', {str(out / 'cycles.csv')!r}, '--out', {str(out / 'cmds.log')!r}])\n"
+        "assert rc == 0, rc\n"
+    )
+    assert {"tvhil.replay", "tvhil.control.controller", "cantools"} <= ran  # it did replay, with the lqr controller
+    assert _packages(ran, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
+    # without a control law (equal split) none of the controller's libraries either
+    plain = _modules_after(
+        "from tvhil.cli import main\n"
+        f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}, "
+        f"'--controller', 'off', '--csv', {str(out / 'off.csv')!r}])\n"
+        "assert rc == 0, rc\n"
+    )
+    assert "tvhil.replay" in plain
+    assert _packages(plain, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS, "tvhil.control.controller", "numpy", "numba",
+                     "osqp", "scipy") == []
+
+
+def test_replay_and_mapped_run_never_import_the_simulator(mini: dict[str, Path]) -> None:
+    """The replay path is controller side: it runs without the simulator package ever being imported."""
     code = (
-        "import sys\n"
         "from tvhil.cli import main\n"
         f"rc = main(['replay', {str(mini['log'])!r}, '--dbc', {str(mini['dbc'])!r}, '--map', {str(mini['map'])!r}])\n"
         "assert rc == 0, rc\n"
-        "assert not [m for m in sys.modules if m == 'sim' or m.startswith('sim.')], 'sim imported'\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    assert _packages(_modules_after(code), "sim") == []
 
 
 @pytest.mark.parametrize("controller", ["lqr", "mpc"])

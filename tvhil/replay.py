@@ -56,7 +56,7 @@ CSV_COLUMNS = (
     "yaw_rate_bias_rps",
 )
 
-#: input -> (VehicleInputs value getter name, SI unit) for the summary's ranges
+#: (input, SI unit) of the summary's ranges, in the order the replay loop reads them from VehicleInputs
 _RANGE_INPUTS = (
     ("steer_wheel_angle", "rad"), ("vehicle_speed", "m/s"), ("yaw_rate", "rad/s"), ("ay", "m/s^2"),
     ("ax", "m/s^2"), ("torque_sum", "N m"),
@@ -394,8 +394,13 @@ def run_replay(
     period = prepared.period_s
     timeout = prepared.trigger_timeout_s
     max_gap = prepared.max_gap_s
-    ranges: dict[str, list[float]] = {}
-    last_val: dict[str, float] = {}
+    # per input of _RANGE_INPUTS: [min, max] (None before its first finite value), its last finite value, how often
+    # it changed; the order in which they first had a finite value (the summary's order)
+    lo_hi: list[list[float] | None] = [None] * len(_RANGE_INPUTS)
+    last_val = [math.nan] * len(_RANGE_INPUTS)
+    n_changes = [0] * len(_RANGE_INPUTS)
+    first_seen: list[int] = []
+    isfinite = math.isfinite
     t_wall0 = time.perf_counter()
     wall_pace = None
     if realtime:
@@ -428,22 +433,22 @@ def run_replay(
             return
         if csv_out is not None:
             csv_out.row(res.cycles, triggered, u, out)
-        vals = {"steer_wheel_angle": u.steer_wheel_rad, "vehicle_speed": u.vx_mps, "yaw_rate": u.yaw_rate_rps,
-                "ay": u.ay_mps2, "ax": u.ax_mps2, "torque_sum": u.torque_sum_nm}
-        for k, v in vals.items():
-            if not math.isfinite(v):
+        # in _RANGE_INPUTS' order
+        for i, v in enumerate((u.steer_wheel_rad, u.vx_mps, u.yaw_rate_rps, u.ay_mps2, u.ax_mps2, u.torque_sum_nm)):
+            if not isfinite(v):
                 continue
-            r = ranges.get(k)
+            r = lo_hi[i]
             if r is None:
-                ranges[k] = [v, v]
+                lo_hi[i] = [v, v]
+                first_seen.append(i)
             else:
                 if v < r[0]:
                     r[0] = v
                 elif v > r[1]:
                     r[1] = v
-            if k in last_val and v != last_val[k]:
-                res.changes[k] += 1
-            last_val[k] = v
+                if v != last_val[i]:
+                    n_changes[i] += 1
+            last_val[i] = v
         if telemetry_off:
             return
         sink.scalars("replay/inputs", t, {
@@ -464,11 +469,15 @@ def run_replay(
     t_prev = -math.inf
     t_first = math.nan
     next_report = t_wall0 + 0.2
+    # frames of identifiers the source does not use come as None (never built); the period grid of a map without
+    # a trigger message needs every frame's time stamp
+    due = src.cycles_due if src.periodic else None
+    take = src.take
+    skipped = 0
     try:
         if out_csv is not None:
             csv_out = _CsvOut(out_csv)
-        for frame in source_log:
-            t = frame.timestamp_s
+        for t, frame in source_log.stamped(src.ids):
             n = source_log.frames
             if n == 1:
                 t_first = t
@@ -487,9 +496,12 @@ def run_replay(
                 if deadline < t:  # a silence longer than max_gap_s: no more cycles until the next trigger
                     res.gaps += 1
                     deadline = None
-            for tc in src.cycles_due(t):
-                run_cycle(tc, True)
-            if src.take(frame):
+            if due is not None:
+                for tc in due(t):
+                    run_cycle(tc, True)
+            if frame is None:
+                skipped += 1
+            elif take(frame):
                 run_cycle(t, True)
                 if timeout is not None:
                     last_trigger = t
@@ -502,6 +514,7 @@ def run_replay(
     except LogFormatError as exc:
         res.error = str(exc)
     finally:
+        src.note_skipped(skipped)
         res.frames = source_log.frames
         res.last_t_s = t_prev if source_log.frames else math.nan
         res.malformed = source_log.skipped
@@ -529,7 +542,12 @@ def run_replay(
     from tvhil.stats import percentiles
 
     res.step_time_us = percentiles(rep.step_time_us)
-    res.ranges = ranges
+    for i in first_seen:
+        name, r = _RANGE_INPUTS[i][0], lo_hi[i]
+        assert r is not None
+        res.ranges[name] = r
+        if n_changes[i]:
+            res.changes[name] = n_changes[i]
     if out_log is not None:
         sent = sum(port.frames_sent.values())
         res.outputs[str(out_log)] = f"{sent:,} frames: TVC_TORQUE_CMD + TVC_STATUS"
@@ -646,6 +664,11 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
       signals) plus one :meth:`MappedCarState.cycle` per trigger (SI conversion, freshness);
       ``decode_cantools_s``: cantools' ``decode_message`` alone on the frames of the mapped messages (the same
       frames; cantools is handed the ID filter for free). Best of 3 (quick) or 7, interleaved. Target: ratio <= 2.
+    * ``startup_included_*``: ``tvhil replay`` as a user runs it, a fresh process with start-up included, against a
+      fresh process running the bare python-can + cantools loop over the same file (:func:`startup_included`);
+      best of 3 (quick) or 5 interleaved pairs. Target: ``startup_included_ratio`` <= 1.5 (issue 18). The full run
+      adds ``startup_included_controller_off_*``: the same with ``--controller off`` (equal split: the replay's own
+      machinery without the control law, its imports and its start-up).
     """
     import tempfile
 
@@ -707,5 +730,106 @@ def replay_benchmark(quick: bool = False, data_dir: Path | None = None) -> dict[
         "decode_frames_all": len(frames),
         "decode_frames_mapped": len(subset),
         "decode_ratio_mapped_over_cantools": t_map / t_ref,
-        "target": "60 s RAV4 log replayed in < 3 s; decoding <= 2x cantools alone on the same frames (issue 7)",
+        **startup_included(log, dbc, map_ref, runs=3 if quick else 5),
+        **({} if quick else startup_included(log, dbc, map_ref, runs=5, extra_args=("--controller", "off"),
+                                             prefix="startup_included_controller_off_")),
+        "target": "60 s RAV4 log replayed in < 3 s; decoding <= 2x cantools alone on the same frames (issue 7); "
+                  "tvhil replay <= 1.5x the bare can.LogReader + cantools loop, start-up included (issue 18)",
     }
+
+
+#: the baseline of :func:`startup_included`: the loop a user would write to read a log and decode it with python-can
+#: and cantools (every frame whose identifier the DBC knows, cantools' defaults; the RAV4 DBC, like most production
+#: DBCs, loads only with ``strict=False``); argv: LOG DBC; prints the number of frames decoded
+BARE_DECODE_LOOP: Final = """\
+import sys
+
+import can
+import cantools
+
+db = cantools.database.load_file(sys.argv[2], strict=False)
+known = {m.frame_id for m in db.messages}
+decoded = 0
+for msg in can.LogReader(sys.argv[1]):
+    if msg.arbitration_id in known:
+        try:
+            db.decode_message(msg.arbitration_id, msg.data)
+        except cantools.database.DecodeError:
+            continue
+        decoded += 1
+print(decoded)
+"""
+
+
+def startup_included(
+    log: Path, dbc: Path, map_ref: str, runs: int = 5, *, extra_args: tuple[str, ...] = (),
+    tvhil_root: Path | None = None, prefix: str = "startup_included_",
+) -> dict[str, Any]:
+    """``tvhil replay LOG --dbc DBC --map MAP --out cmds.log --csv cycles.csv`` (the defaults otherwise: the lqr
+    controller, no telemetry; outputs to a temporary folder; ``extra_args`` appended) as a fresh process, start-up
+    included, against a fresh process running :data:`BARE_DECODE_LOOP` over the same file: wall time (and the
+    process's CPU time, user + system) of each, best of ``runs`` interleaved pairs (the order alternating, so a
+    drift of the machine's load hits both), and their ratio. Keys: ``prefix`` + ``ratio`` (replay wall over bare
+    wall), ``replay_wall_s``, ``bare_wall_s``, ``cpu_ratio``, ``replay_cpu_s``, ``bare_cpu_s``, ``runs``,
+    ``bare_decoded_frames`` (what the bare loop decoded: every frame of an identifier in the DBC). ``tvhil_root``:
+    the folder holding the ``tvhil`` package to run (default: this one's, put first on the child's ``PYTHONPATH``,
+    so a checkout measures itself, not an installed copy).
+
+    Both children run with byte-code caching on, into a temporary ``PYTHONPYCACHEPREFIX`` that one untimed run of
+    each fills first: the state of an installed copy (with ``PYTHONDONTWRITEBYTECODE`` set, as in some development
+    shells, every replay would compile tvhil's sources anew, which no installation does; the bare loop's libraries
+    would not be compiled at all). Nothing is written into the source tree.
+
+    Raises:
+        TvhilError: a process failed (its last line of stderr in the message).
+    """
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    root = tvhil_root or Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+
+    def timed(cmd: list[str], cwd: str) -> tuple[float, float, str]:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=cwd, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise TvhilError(f"bench: {' '.join(cmd[:4])} ... failed (exit {proc.returncode}): {last}")
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        return wall, cpu, proc.stdout
+
+    walls: dict[str, list[float]] = {"replay": [], "bare": []}
+    cpus: dict[str, list[float]] = {"replay": [], "bare": []}
+    decoded = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
+        cmds = {
+            "replay": [sys.executable, "-m", "tvhil.cli", "replay", str(log), "--dbc", str(dbc), "--map", map_ref,
+                       "--out", str(Path(tmp) / "cmds.log"), "--csv", str(Path(tmp) / "cycles.csv"), *extra_args],
+            "bare": [sys.executable, "-c", BARE_DECODE_LOOP, str(log), str(dbc)],
+        }
+        for cmd in cmds.values():  # untimed: fills the byte-code cache
+            timed(cmd, tmp)
+        for k in range(runs):
+            for name in (("replay", "bare") if k % 2 == 0 else ("bare", "replay")):
+                wall, cpu, out = timed(cmds[name], tmp)
+                walls[name].append(wall)
+                cpus[name].append(cpu)
+                if name == "bare":
+                    decoded = int(out.split()[-1])
+    replay_wall, bare_wall = min(walls["replay"]), min(walls["bare"])
+    replay_cpu, bare_cpu = min(cpus["replay"]), min(cpus["bare"])
+    figures = {
+        "ratio": replay_wall / bare_wall, "replay_wall_s": replay_wall, "bare_wall_s": bare_wall,
+        "cpu_ratio": replay_cpu / bare_cpu, "replay_cpu_s": replay_cpu, "bare_cpu_s": bare_cpu, "runs": runs,
+        "bare_decoded_frames": decoded,
+    }
+    return {prefix + k: v for k, v in figures.items()}

@@ -23,12 +23,13 @@ import errno
 import ipaddress
 import logging
 import math
+import re
 import select
 import socket
 import struct
 import time
 from collections import Counter, deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Container, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -863,17 +864,40 @@ class LogSource:
             raise LogFormatError(f"{self.path}: not a {self.suffix} CAN log: none of its first {self.skipped} "
                                  f"entries is a frame ({self.examples[0]})")
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _open(self) -> Any:
         try:
             raw = open(self.path, "rb")
         except OSError as exc:
             raise LogFormatError(f"{self.path}: cannot read: {exc.strerror}") from None
         self._raw = raw
+        return raw
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self.suffix == ".log":
+            for _t, frame in self.stamped():
+                if frame is not None:  # always, without an identifier filter
+                    yield frame
+            return
+        raw = self._open()
         try:
             if self.suffix in TEXT_LOG_SUFFIXES:
                 yield from self._iter_text(raw)
             else:
                 yield from self._iter_binary(raw)
+        finally:
+            self.close()
+
+    def stamped(self, ids: Container[int] | None = None) -> Iterator[tuple[float, Frame | None]]:
+        """(time stamp, frame) of every frame, in file order, with the counting and the skipping of bad entries of
+        iterating the source; with ``ids``, a frame of another identifier comes as (time stamp, None): validated and
+        counted as every frame, but never built (a replay that uses 3 of a car's 50 identifiers, say)."""
+        if self.suffix != ".log":
+            for frame in self:
+                yield frame.timestamp_s, (frame if ids is None or frame.arbitration_id in ids else None)
+            return
+        raw = self._open()
+        try:
+            yield from self._iter_candump(raw, ids)
         finally:
             self.close()
 
@@ -886,13 +910,6 @@ class LogSource:
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
-        if self.suffix == ".log":
-            try:
-                yield from self._iter_candump(lines)
-            except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
-                raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {lines.line_no} "
-                                     f"({self.frames} frames read)") from None
-            return
         reader_type: Any = MESSAGE_READERS[self.suffix]
         last_failure = -1
         while True:
@@ -922,57 +939,88 @@ class LogSource:
                 self._check_not_garbage()
                 lines.skip_bad_line()
 
-    def _iter_candump(self, lines: _Lines) -> Iterator[Frame]:
-        """candump ``-L`` lines: the plain data frames (nearly all of them) parsed here, straight into
-        :class:`Frame`; anything else (CAN FD, remote and error frames) by python-can's own reader, one line at a
-        time. A line neither accepts is malformed: counted, quoted and skipped. Unlike python-can, an odd number of
-        hex digits is malformed, not padded with a zero nibble (it is what a line cut short looks like)."""
+    def _iter_candump(self, raw: Any, ids: Container[int] | None) -> Iterator[tuple[float, Frame | None]]:
+        """candump ``-L`` lines (see :meth:`stamped`): the plain data frames (nearly all of them) parsed here,
+        straight into :class:`Frame` (or not at all, for an identifier outside ``ids``); anything else (CAN FD,
+        remote and error frames) by python-can's own reader, one line at a time. A line neither accepts is
+        malformed: counted, quoted and skipped. Unlike python-can, an odd number of hex digits is malformed, not
+        padded with a zero nibble (it is what a line cut short looks like)."""
+        import gzip
         import io
+
+        import zlib
 
         from can.io.canutils import CanutilsLogReader
 
+        binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
+        text = io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None)
         fromhex = bytes.fromhex
         isfinite = math.isfinite
-        for line in lines:
-            parts = line.split()
-            n = len(parts)
-            if n == 0:
-                continue
-            try:
-                if (n == 3 or (n == 4 and parts[3] in ("R", "T", "r", "t"))) and parts[0][:1] == "(":
-                    ts, channel, body = parts[0], parts[1], parts[2]
-                    i = body.find("#")
-                    if i > 0 and body[i + 1:i + 2] not in ("#", "R", "r") and ts[-1] == ")":
-                        can_id = int(body[:i], 16)
-                        if not can_id & _CAN_ERR_FLAG:
-                            hexdata = body[i + 1:]
-                            if len(hexdata) & 1:
-                                raise ValueError("odd number of hex digits (a line cut short?)")
-                            data = fromhex(hexdata)
-                            if len(data) > 8:
-                                raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
-                            t = float(ts[1:-1])
-                            if not isfinite(t):
-                                raise ValueError(f"time stamp {ts[1:-1]} is not a finite number")
-                            self.frames += 1
-                            yield Frame(t, can_id & 0x1FFFFFFF, data, i > 3, False, False, channel,
-                                        n == 3 or parts[3] in ("R", "r"))
-                            continue
-                msgs = list(CanutilsLogReader(file=io.StringIO(line)))
-            except Exception as exc:  # ValueError from int/float/fromhex, python-can's own errors
-                self._note(f"line {lines.line_no} {line.strip()[:60]!r}", exc)
-                self._check_not_garbage()
-                continue
-            for msg in msgs:
-                if msg.is_error_frame:
-                    self.error_frames += 1
+        plain = _CANDUMP_PLAIN.fullmatch
+        line_no = 0
+        try:
+            for line in text:
+                line_no += 1
+                m = plain(line)
+                if m is not None:  # nearly every line: checked by the pattern, nothing to validate but the flag
+                    ts, channel, ident, hexdata, direction = m.groups()
+                    can_id = int(ident, 16)
+                    if not can_id & _CAN_ERR_FLAG:
+                        t = float(ts)
+                        self.frames += 1
+                        can_id &= 0x1FFFFFFF
+                        if ids is not None and can_id not in ids:
+                            yield t, None
+                        else:
+                            yield t, Frame(t, can_id, fromhex(hexdata), len(ident) > 3, False, False, channel,
+                                           direction != "T" and direction != "t")
+                        continue
+                parts = line.split()
+                n = len(parts)
+                if n == 0:
                     continue
-                frame = _to_frame(msg)
-                if self._untimed(frame, f"line {lines.line_no} {line.strip()[:60]!r}"):
+                try:
+                    if (n == 3 or (n == 4 and parts[3] in ("R", "T", "r", "t"))) and parts[0][:1] == "(":
+                        ts, channel, body = parts[0], parts[1], parts[2]
+                        i = body.find("#")
+                        if i > 0 and body[i + 1:i + 2] not in ("#", "R", "r") and ts[-1] == ")":
+                            can_id = int(body[:i], 16)
+                            if not can_id & _CAN_ERR_FLAG:
+                                hexdata = body[i + 1:]
+                                if len(hexdata) & 1:
+                                    raise ValueError("odd number of hex digits (a line cut short?)")
+                                data = fromhex(hexdata)
+                                if len(data) > 8:
+                                    raise ValueError(f"{len(data)} data bytes in a classical CAN frame")
+                                t = float(ts[1:-1])
+                                if not isfinite(t):
+                                    raise ValueError(f"time stamp {ts[1:-1]} is not a finite number")
+                                self.frames += 1
+                                can_id &= 0x1FFFFFFF
+                                if ids is not None and can_id not in ids:
+                                    yield t, None
+                                else:
+                                    yield t, Frame(t, can_id, data, i > 3, False, False, channel,
+                                                   n == 3 or parts[3] in ("R", "r"))
+                                continue
+                    msgs = list(CanutilsLogReader(file=io.StringIO(line)))
+                except Exception as exc:  # ValueError from int/float/fromhex, python-can's own errors
+                    self._note(f"line {line_no} {line.strip()[:60]!r}", exc)
                     self._check_not_garbage()
                     continue
-                self.frames += 1
-                yield frame
+                for msg in msgs:
+                    if msg.is_error_frame:
+                        self.error_frames += 1
+                        continue
+                    frame = _to_frame(msg)
+                    if self._untimed(frame, f"line {line_no} {line.strip()[:60]!r}"):
+                        self._check_not_garbage()
+                        continue
+                    self.frames += 1
+                    yield frame.timestamp_s, (frame if ids is None or frame.arbitration_id in ids else None)
+        except (OSError, EOFError, zlib.error) as exc:  # gzip: not gzip, truncated, or a corrupt stream
+            raise LogFormatError(f"{self.path}: {_gzip_problem(exc)} after line {line_no} "
+                                 f"({self.frames} frames read)") from None
 
     def _iter_binary(self, raw: Any) -> Iterator[Frame]:
         import gzip
@@ -1032,12 +1080,46 @@ def _gzip_problem(exc: BaseException) -> str:
 
 #: candump's error-frame flag in the identifier (python-can's CAN_ERR_FLAG)
 _CAN_ERR_FLAG: Final = 0x20000000
+#: the plain candump -L line of a classical data frame: ``(SECONDS.FRACTION) CHANNEL ID#DATA`` with single spaces,
+#: 1-8 hex digits of identifier, 0-8 whole bytes of data, an optional direction R or T, nothing after it; exactly
+#: lines the general parser (split on whitespace) reads as such a frame, with the same fields: everything else
+#: goes to it
+_CANDUMP_PLAIN: Final = re.compile(
+    r"\(([0-9]+\.[0-9]+)\) (\S+) ([0-9A-Fa-f]{1,8})#((?:[0-9A-Fa-f]{2}){0,8})(?: ([RTrt]))?\s*")
+
+
+class _CandumpWriter:
+    """A candump ``-L`` log (``.log``) written straight from a frame's fields, byte for byte what python-can's
+    ``CanutilsLogWriter`` writes for a sent classical frame (the tests compare them), without a ``can.Message`` per
+    frame: ``(%f) CHANNEL ID#DATA T``, the identifier as 3 (11-bit) or 8 (29-bit) upper-case hex digits, a channel
+    that is a number written ``canN``, a time stamp before the first frame's written as the first frame's."""
+
+    def __init__(self, path: Path, channel: str | None) -> None:
+        import locale
+
+        ch = channel if channel is not None else "vcan0"  # python-can's default channel
+        self._channel = f"can{ch}" if ch.isdigit() else ch
+        self._first: float | None = None
+        self._fh = open(path, "w", encoding=locale.getpreferredencoding(False))
+
+    def write(self, t_s: float, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        """One frame sent at ``t_s``."""
+        first = self._first
+        if first is None:
+            first = self._first = t_s or 0.0
+        ident = f"{arbitration_id:08X}" if is_extended_id else f"{arbitration_id:03X}"
+        self._fh.write(f"({first if t_s < first else t_s:f}) {self._channel} {ident}#{data.hex().upper()} T\n")
+
+    def stop(self) -> None:
+        """Flush and close the file."""
+        self._fh.close()
 
 
 class LogPort:
     """A port without a bus, for offline replay (a :class:`PortLike`): every frame sent goes to a CAN log (or
     nowhere when ``log_path`` is None), stamped with :attr:`now_s`, the caller's time line (a replayed log's time
-    stamps); nothing is ever received. The format follows the suffix, as for :class:`Port`.
+    stamps); nothing is ever received. The format follows the suffix, as for :class:`Port` (a ``.log`` is written
+    by :class:`_CandumpWriter`, as python-can would, only faster).
 
     Args:
         log_path: where the sent frames go, or None.
@@ -1056,7 +1138,15 @@ class LogPort:
         self.channel = channel
         self.description = "replay"
         self.log_path = Path(log_path) if log_path is not None else None
-        self._writer = _open_writer(self.log_path) if self.log_path is not None else None
+        self._writer: MessageWriter | None = None
+        self._candump: _CandumpWriter | None = None
+        if self.log_path is not None and self.log_path.suffix.lower() == ".log":
+            try:
+                self._candump = _CandumpWriter(self.log_path, channel)
+            except OSError as exc:
+                raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+        elif self.log_path is not None:
+            self._writer = _open_writer(self.log_path)
         self.frames_sent: Counter[int] = Counter()
         self.frames_received: Counter[int] = Counter()
         self.now_s = 0.0
@@ -1069,17 +1159,19 @@ class LogPort:
         if len(data) > 8 or not 0 <= arbitration_id <= (0x1FFFFFFF if is_extended_id else 0x7FF):
             raise BusError(f"CAN bus {self.description}: invalid frame ID 0x{arbitration_id:X} with "
                            f"{len(data)} bytes (classical CAN: 11/29-bit ID, at most 8 bytes)")
-        msg = can.Message(
-            timestamp=self.now_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
-            is_rx=False, channel=self.channel, check=False,
-        )
+        data = bytes(data)
         self.frames_sent[arbitration_id] += 1
-        if self._writer is not None:
-            try:
-                self._writer.on_message_received(msg)
-            except Exception as exc:
-                raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
-        return _to_frame(msg)
+        try:
+            if self._candump is not None:
+                self._candump.write(self.now_s, arbitration_id, data, is_extended_id)
+            elif self._writer is not None:
+                self._writer.on_message_received(can.Message(
+                    timestamp=self.now_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended_id,
+                    is_rx=False, channel=self.channel, check=False,
+                ))
+        except Exception as exc:
+            raise LogFormatError(f"{self.log_path}: cannot write CAN log: {_one_line(exc)}") from None
+        return Frame(self.now_s, arbitration_id, data, is_extended_id, False, False, self.channel, False)
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """Nothing is ever received: None."""
@@ -1090,9 +1182,10 @@ class LogPort:
         if self._closed:
             return
         self._closed = True
-        if self._writer is not None:
+        writer = self._candump or self._writer
+        if writer is not None:
             try:
-                self._writer.stop()
+                writer.stop()
             except Exception as exc:
                 raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
 
