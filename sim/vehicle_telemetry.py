@@ -161,7 +161,8 @@ class VehicleTelemetry:
         if trace.count == self._rows_seen:
             return
         self._rows_seen = trace.count
-        row = trace.rows[-1]
+        row = trace.latest
+        assert row is not None
         t = row[0]
         for entity, cols in TRUTH_GROUPS:
             sink.scalars(entity, t, {name: row[i] for name, i in cols})
@@ -240,10 +241,9 @@ def log_trace(sink: SceneSink, trace: Trace, maneuver: Maneuver, params: Vehicle
     every = max(1, int(round(1.0 / (scene_hz * dt))))
     path_every = max(1, int(round(1.0 / (path_hz * dt))))
     x, y = trace["x_m"], trace["y_m"]
-    rows = trace.rows
-    n = len(rows)
-    for i in range(every - 1, n, every):
-        log_scene(sink, topdown, float(t[i]), rows[i])
+    n = len(t)
+    for i, row in zip(range(every - 1, n, every), trace.array()[every - 1::every].tolist()):
+        log_scene(sink, topdown, float(t[i]), row)
     for i in list(range(path_every - 1, n, path_every)) + ([n - 1] if (n - 1) % path_every != path_every - 1 else []):
         sink.strips(f"{TOPDOWN}/path", float(t[i]), [[_screen(float(a), float(b)) for a, b in
                                                       zip(x[: i + 1: 10], y[: i + 1: 10])] + [_screen(float(x[i]), float(y[i]))]],

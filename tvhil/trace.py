@@ -189,14 +189,19 @@ def open_row_writer(path: Path, columns: Sequence[str]) -> CsvRowWriter | Parque
 
 
 class Trace:
-    """A table with fixed columns, filled row by row (rows are tuples in column order).
+    """A table with fixed columns, filled row by row or block by block.
 
-    ``keep``: hold only the newest ``keep`` rows (a ring; None: every row). ``out``: also hand every row to this
-    writer as it is appended (:meth:`close` closes it). :attr:`count` is the number of rows appended in all,
-    ``len()`` the number held.
+    ``keep``: hold only the newest ``keep`` rows (a ring of tuples in column order; None: every row). ``out``: also
+    hand every row to this writer as it is appended (:meth:`close` closes it). :attr:`count` is the number of rows
+    appended in all, ``len()`` the number held.
+
+    A trace that holds every row keeps them in one float64 array (rows x columns, grown by doubling, or sized up
+    front by ``capacity`` when the number of rows is known): appending a block is one copy, a column is a view of
+    that array (read-only), and :attr:`rows`, the rows as tuples of floats, is built only when asked for.
     """
 
-    def __init__(self, columns: Sequence[str], *, keep: int | None = None, out: RowWriter | None = None) -> None:
+    def __init__(self, columns: Sequence[str], *, keep: int | None = None, out: RowWriter | None = None,
+                 capacity: int = 0) -> None:
         self.columns = list(columns)
         self._index = {c: i for i, c in enumerate(self.columns)}
         if len(self._index) != len(self.columns):
@@ -204,38 +209,69 @@ class Trace:
         if keep is not None and keep < 1:
             raise ValueError("keep must be >= 1 row")
         self.keep = keep
-        self.rows: list[tuple[float, ...]] | deque[tuple[float, ...]] = [] if keep is None else deque(maxlen=keep)
         self.count = 0
         self.out = out
+        self._ring: deque[tuple[float, ...]] | None = None if keep is None else deque(maxlen=keep)
+        #: every row held (keep None): the first ``count`` rows of this array
+        self._data: NDArray[np.float64] = np.empty((max(0, capacity) if keep is None else 0, len(self.columns)))
         self._arrays: dict[str, NDArray[np.float64]] | None = None
-        #: a trace that holds every row and got them all from :meth:`extend` keeps the blocks too (the column arrays
-        #: are then one concatenation instead of a conversion of every row); None once a row came another way
-        self._blocks: list[NDArray[np.float64]] | None = [] if keep is None else None
+        self._rows: list[tuple[float, ...]] | None = None
+
+    def _reserve(self, n: int) -> NDArray[np.float64]:
+        """Room for ``n`` more rows; the array's rows from ``count`` on."""
+        need = self.count + n
+        if need > len(self._data):
+            grown = np.empty((max(need, 2 * len(self._data), 1024), len(self.columns)))
+            grown[: self.count] = self._data[: self.count]
+            self._data = grown
+        self._arrays = None
+        self._rows = None
+        return self._data[self.count: need]
 
     def append(self, row: tuple[float, ...]) -> None:
         """Add one row (same order as ``columns``)."""
-        self.rows.append(row)
+        if self._ring is not None:
+            self._ring.append(row)
+        else:
+            self._reserve(1)[0] = row
         self.count += 1
-        self._arrays = None
-        self._blocks = None
         if self.out is not None:
             self.out.write(row)
 
     def extend(self, rows: NDArray[np.float64]) -> None:
-        """Add the rows of a 2-D float array (columns as ``columns``) at once: held as tuples of floats, as
-        :meth:`append` holds them, and handed to the writer as one block."""
-        self.rows.extend(map(tuple, rows.tolist()))
+        """Add the rows of a 2-D float array (columns as ``columns``) at once, as :meth:`append` of each would
+        (copied: callers reuse their buffers), and hand them to the writer as one block."""
+        if self._ring is not None:
+            self._ring.extend(map(tuple, rows.tolist()))
+        else:
+            self._reserve(len(rows))[:] = rows
         self.count += len(rows)
-        self._arrays = None
-        if self._blocks is not None:
-            self._blocks.append(np.array(rows, dtype=np.float64))  # a copy: callers reuse their buffers
         if self.out is not None:
             self.out.write_block(rows)
 
     @property
+    def rows(self) -> Sequence[tuple[float, ...]]:
+        """The rows held, oldest first, as tuples of floats (a ring's deque; else built on first use, cached)."""
+        if self._ring is not None:
+            return self._ring
+        if self._rows is None:
+            self._rows = list(map(tuple, self.array().tolist()))
+        return self._rows
+
+    def array(self) -> NDArray[np.float64]:
+        """The rows held as one 2-D float64 array (rows x columns, read-only; a ring's rows are copied)."""
+        if self._ring is not None:
+            return np.array(self._ring, dtype=np.float64).reshape(len(self._ring), len(self.columns))
+        data = self._data[: self.count]
+        data.flags.writeable = False
+        return data
+
+    @property
     def latest(self) -> tuple[float, ...] | None:
         """The newest row (None before the first)."""
-        return self.rows[-1] if self.rows else None
+        if self._ring is not None:
+            return self._ring[-1] if self._ring else None
+        return tuple(self._data[self.count - 1].tolist()) if self.count else None
 
     def close(self) -> None:
         """Close the streaming writer (if any): everything appended is then in its file."""
@@ -244,14 +280,11 @@ class Trace:
             out.close()
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return len(self._ring) if self._ring is not None else self.count
 
     def __getitem__(self, column: str) -> NDArray[np.float64]:
         if self._arrays is None:
-            if self._blocks:
-                data = np.concatenate(self._blocks)
-            else:
-                data = np.array(self.rows, dtype=np.float64).reshape(len(self.rows), len(self.columns))
+            data = self.array()
             self._arrays = {c: data[:, i] for c, i in self._index.items()}
         return self._arrays[column]
 
@@ -298,7 +331,10 @@ class Trace:
         """Write the rows held as CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow)."""
         w = open_row_writer(path, self.columns)
         try:
-            for row in self.rows:
-                w.write(row)
+            if self._ring is not None:
+                for row in self._ring:
+                    w.write(row)
+            elif self.count:
+                w.write_block(self.array())
         finally:
             w.close()
