@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from sim import PLANT_DT_S
 from sim.drivers import LongitudinalDriver
@@ -54,9 +55,9 @@ assert len(_REC_TO_TRACE) == kernel.NREC
 _CONST = np.array([_COL[c] for c in (
     "torque_sum_nm", "t_rl_cmd_nm", "t_rr_cmd_nm", "mu", "grade_rad", "wind_mps", *[f"brake_{w}_nm" for w in WHEELS],
     "mu_left", "mu_right", "distance_m", *CONTROL_COLUMNS)])
+_N_CONST = len(_CONST)
 _SW, _BETA = _COL["steer_wheel_rad"], _COL["beta_rad"]
 _OMEGA = np.array([_COL[f"omega_{w}_rps"] for w in WHEELS])
-_VX_VY = [kernel.REC_VX, kernel.REC_VY]
 _VX_VY_R_DELTA = [kernel.REC_VX, kernel.REC_VY, kernel.REC_R, kernel.REC_DELTA]
 #: rows a long-running car holds in memory (:func:`live_trace`): one 10 ms control period at the 1 kHz default
 LIVE_TRACE_ROWS = 10
@@ -66,6 +67,34 @@ def live_trace(out: Path | None) -> Trace:
     """The trace of a car that may run for hours (``tvhil sim``): the newest :data:`LIVE_TRACE_ROWS` rows in memory
     (what the live telemetry reads), every row streamed to ``out`` (``.csv`` or ``.parquet``) when given."""
     return Trace(TRACE_COLUMNS, keep=LIVE_TRACE_ROWS, out=None if out is None else open_row_writer(out, TRACE_COLUMNS))
+
+
+@njit(cache=True, error_model="numpy")
+def _fill_rows(rows: np.ndarray, rec: np.ndarray, m: int, rec_to_trace: np.ndarray, sws: np.ndarray, first: int,
+               n: int, every: int, sw_col: int, beta_col: int, v_min: float, const_cols: np.ndarray,
+               const: np.ndarray) -> None:
+    """The first ``m`` trace rows of a control period from the plant's records ``rec`` (one per recorded step):
+    the record's columns, the steering wheel's angle ``sws[j]`` of each recorded step ``j`` (those of the ``n``
+    steps for which ``first + j + 1`` is a multiple of ``every``), the sideslip angle atan2(vy, max(|vx|, v_min))
+    and the values ``const`` that hold over the period (in the columns ``const_cols``)."""
+    i = 0
+    for j in range(n):
+        if (first + j + 1) % every != 0:
+            continue
+        row = rows[i]
+        r = rec[i]
+        for c in range(rec_to_trace.shape[0]):
+            row[rec_to_trace[c]] = r[c]
+        row[sw_col] = sws[j]
+        den = abs(r[kernel.REC_VX])
+        if den < v_min:  # max(|vx|, v_min), a NaN speed kept as NaN
+            den = v_min
+        row[beta_col] = math.atan2(r[kernel.REC_VY], den)
+        for c in range(const_cols.shape[0]):
+            row[const_cols[c]] = const[c]
+        i += 1
+        if i == m:
+            return
 
 
 def _status_row(s: ControllerStatus) -> tuple[float, ...]:
@@ -116,6 +145,7 @@ class SimulatedVehicle:
         self.distance_m = 0.0
         mu_l, mu_r = self.mu.at(0.0, 0.0)
         self.env = Environment(mu_l, mu_r, self.grade(0.0), self.wind(0.0))
+        self._env_at = (0.0, 0.0)  # (time, distance) that env is of
         start = maneuver.start_speed_mps if maneuver.start_speed_mps is not None else speed_mps
         self.state = self.plant.initial_state(start, self.env)
         self.driver = LongitudinalDriver(
@@ -126,12 +156,12 @@ class SimulatedVehicle:
         self.sensors = SensorModel(sp, sp.seed if sensor_seed is None else sensor_seed, control_dt_s)
         if trace is not None and trace.columns != TRACE_COLUMNS:
             raise ValueError("the car's trace must have the columns TRACE_COLUMNS")
-        self.trace = trace if trace is not None else Trace(TRACE_COLUMNS)
+        self._n_steps = int(round(maneuver.duration_s / plant_dt_s))
+        self.trace = trace if trace is not None else Trace(TRACE_COLUMNS, capacity=self._n_steps // self.record_every)
         self.torque_sum_nm = 0.0
         self.brakes_nm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self.t_cmd = (0.0, 0.0)
         self._status_row = _status_row(ControllerStatus())
-        self._n_steps = int(round(maneuver.duration_s / plant_dt_s))
         self._k = 0
         self._ratio = params.steering_ratio
         self._max_sw = params.max_steer_wheel_deg * math.pi / 180.0
@@ -143,6 +173,7 @@ class SimulatedVehicle:
         self._sw = np.zeros(self.steps_per_cycle)
         self._rec = np.zeros((self.steps_per_cycle, kernel.NREC))  # the plant's records of one period
         self._rows = np.zeros((self.steps_per_cycle, len(TRACE_COLUMNS)))  # their trace rows
+        self._const = np.zeros(_N_CONST)  # the trace columns that hold over a period (_CONST)
 
     @property
     def t_s(self) -> float:
@@ -189,6 +220,10 @@ class SimulatedVehicle:
         ))
 
     def _update_env(self, t: float) -> None:
+        key = (t, self.distance_m)
+        if key == self._env_at:  # sense() and advance() of one period: the same time and distance
+            return
+        self._env_at = key
         env = self.env
         env.mu_left, env.mu_right = self.mu.at(t, self.distance_m)
         env.grade_rad = self.grade(t)
@@ -213,12 +248,12 @@ class SimulatedVehicle:
         self._update_env(k * dt)
         sw_start = self._prev_steer
         inv_ratio = 1.0 / self._ratio
+        steer = self.maneuver.steer
+        lim = self._max_sw
         sws = self._sw
         deltas = self._deltas
-        for j in range(n):
-            sw = self._steer((k + j) * dt)
-            sws[j] = sw
-            deltas[j] = sw * inv_ratio
+        sws[:n] = [max(-lim, min(lim, steer((k + j) * dt, st))) for j in range(n)]  # as _steer() at each step
+        np.multiply(sws[:n], inv_ratio, out=deltas[:n])
         vx0 = st.vx
         rec = self._rec
         m = plant.run_recorded(st, deltas[:n], t_rl_cmd_nm, t_rr_cmd_nm, self.env, self.brakes_nm, k,
@@ -236,19 +271,17 @@ class SimulatedVehicle:
         (:meth:`sim.plant.Plant.run_recorded`), appended in one go: the kernel's columns, the steering wheel's angle
         at each, the sideslip angle, and what stays the same over the period (driver, command, road, air, brakes,
         distance at its start, the controller's status)."""
-        rec = self._rec[:m]
-        rows = self._rows[:m]
-        rows[:, _REC_TO_TRACE] = rec
-        every = self.record_every
-        rows[:, _SW] = self._sw[[j for j in range(n) if (k + j + 1) % every == 0]]
-        vmin = V_SLIP_MIN_MPS
-        rows[:, _BETA] = [math.atan2(vy, max(abs(vx), vmin)) for vx, vy in rec[:, _VX_VY].tolist()]
+        env = self.env
+        t_cmd = self.t_cmd
+        self._const[:] = (self.torque_sum_nm, t_cmd[0], t_cmd[1], env.mu, env.grade_rad, env.wind_mps,
+                          *self.brakes_nm, env.mu_left, env.mu_right, self.distance_m, *self._status_row)
+        rows = self._rows
+        _fill_rows(rows, self._rec, m, _REC_TO_TRACE, self._sw, k, n, self.record_every, _SW, _BETA, V_SLIP_MIN_MPS,
+                   _CONST, self._const)
+        rows = rows[:m]
         if self.plant.linear:  # no wheel states: the free-rolling speeds over the rolling radius
             re = self.params.rolling_radius_m
             speeds = self.plant.free_rolling_speeds_mps
-            rows[:, _OMEGA] = [[v / re for v in speeds(vx, vy, r, d)] for vx, vy, r, d in rec[:, _VX_VY_R_DELTA].tolist()]
-        env = self.env
-        t_cmd = self.t_cmd
-        rows[:, _CONST] = (self.torque_sum_nm, t_cmd[0], t_cmd[1], env.mu, env.grade_rad, env.wind_mps,
-                           *self.brakes_nm, env.mu_left, env.mu_right, self.distance_m, *self._status_row)
+            rows[:, _OMEGA] = [[v / re for v in speeds(vx, vy, r, d)]
+                               for vx, vy, r, d in self._rec[:m, _VX_VY_R_DELTA].tolist()]
         self.trace.extend(rows)
