@@ -5,8 +5,9 @@ into what the car's sensor cluster reports, once per control cycle::
 
     measured = quantise(true(k - delay_cycles) + bias + sigma * z),   quantise(x) = round(x / q) * q  (q > 0)
 
-Noise comes from one ``numpy.random.Generator(PCG64(seed))``: every cycle one ``standard_normal`` call fills
-:data:`N_DRAWS` numbers in the fixed order of :data:`SIGNAL_ORDER` (whether or not a signal's sigma is zero), so a seed
+Noise comes from one ``numpy.random.Generator(PCG64(seed))``: every cycle takes :data:`N_DRAWS` standard normals in
+the fixed order of :data:`SIGNAL_ORDER` (whether or not a signal's sigma is zero; drawn :data:`BLOCK_CYCLES` cycles
+at a time, which gives the same numbers as one draw per cycle), so a seed
 reproduces the same sequence bit for bit, across processes and lockstep runs, and changing one sigma never shifts
 the noise of another signal. Only when every ``noise_std`` is zero is nothing drawn. Speeds are magnitudes (the DBC
 signals are unsigned), so the measured vehicle and wheel speeds are clamped at 0. ``t_s``, ``torque_sum_nm``,
@@ -32,6 +33,9 @@ SIGNAL_ORDER: tuple[str, ...] = (
 
 N_DRAWS = len(SIGNAL_ORDER)
 """Standard normals drawn per control cycle (0 when every noise_std is zero)."""
+
+BLOCK_CYCLES = 256
+"""Control cycles of noise drawn at once."""
 
 _SPEED_SLOTS = (2, 3, 4, 5, 6)  # indices of SIGNAL_ORDER that are magnitudes (>= 0)
 
@@ -65,8 +69,11 @@ class SensorModel:
         self._depth = max(self._delay) + 1
         # every signal delayed alike (the usual case): the delayed vector is one ring entry, no per-slot gather
         self._uniform_delay = len(set(self._delay)) == 1
-        self._buf: npt.NDArray[np.float64] = np.zeros(N_DRAWS, dtype=np.float64)
+        self._sigma_v: npt.NDArray[np.float64] = np.array(self._sigma, dtype=np.float64)
         self._zeros: list[float] = [0.0] * N_DRAWS
+        #: sigma * z of the cycles drawn ahead (one list of N_DRAWS per cycle) and the next one's index
+        self._noise: list[list[float]] = []
+        self._next = 0
         # (slot index, quantum) of the quantised slots
         self._quantised = tuple((i, q) for i, q in enumerate(self._quantum) if q > 0.0)
         self.seed = seed
@@ -85,6 +92,8 @@ class SensorModel:
         if seed is not None:
             self.seed = seed
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._noise = []
+        self._next = 0
         self._ring = []
         self._pos = 0
         self.cycles = 0
@@ -116,11 +125,16 @@ class SensorModel:
             else:
                 x = tuple([ring[(pos - delay[i]) % depth][i] for i in range(N_DRAWS)])
         if self._draws:
-            self._rng.standard_normal(out=self._buf)
-            z = cast(list[float], self._buf.tolist())
+            i = self._next
+            if i == len(self._noise):
+                z = self._rng.standard_normal((BLOCK_CYCLES, N_DRAWS))
+                self._noise = cast(list[list[float]], (z * self._sigma_v).tolist())
+                i = 0
+            self._next = i + 1
+            noise = self._noise[i]
         else:
-            z = self._zeros
-        m = [xi + b + s * zi for xi, b, s, zi in zip(x, self._bias, self._sigma, z)]
+            noise = self._zeros  # sigma * z with every sigma 0
+        m = [xi + b + e for xi, b, e in zip(x, self._bias, noise)]
         for i, q in self._quantised:
             m[i] = round(m[i] / q) * q
         for i in _SPEED_SLOTS:
