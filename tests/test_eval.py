@@ -7,10 +7,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tvhil import kpi
 from tvhil.cli import main
+from tvhil.control.reference import FirstOrderLowPass, YawReference
+from tvhil.params import VehicleParams
 from tvhil.telemetry import read_rrd
 
 KPI_FIELDS = {"case", "maneuver", "mu", "controller", "yaw_rate_rms_error_degps", "peak_sideslip_deg",
@@ -113,3 +116,21 @@ def test_progress_bar_on_a_terminal_and_lines_otherwise() -> None:
     q.update("a", None)
     q.update("b", False)
     assert plain.getvalue().splitlines() == ["eval: 1/2 a", "eval: 2/2 b FAIL"]
+
+
+@pytest.mark.parametrize("mu", [1.0, 0.3, 0.05])
+def test_reference_yaw_rate_is_the_controllers_law_sample_by_sample(params: VehicleParams, mu: float) -> None:
+    """:func:`tvhil.kpi.reference_yaw_rate` works on whole arrays; its numbers are, bit for bit, what the
+    controller's low-pass and :meth:`YawReference.reference` give sample by sample (saturated or not, both
+    signs, a standstill and a reversing speed clamped to 0.1 m/s)."""
+    rng = np.random.default_rng(4)
+    n = 3000
+    t = np.arange(n) * 0.001
+    delta = np.concatenate([0.2 * np.sin(np.linspace(0.0, 20.0, n - 3)), [0.0, -0.0, 0.3]])
+    vx = np.concatenate([rng.uniform(-2.0, 45.0, n - 3), [0.0, 0.1, 1e-3]])
+    ref = YawReference(params, 0.5 * params.understeer_gradient, 0.85)
+    lp = FirstOrderLowPass(0.05, 0.001)
+    want = np.array([ref.reference(max(float(v), 0.1), lp.step(float(d)), mu)[0] for d, v in zip(delta, vx)])
+    got = kpi.reference_yaw_rate(params, t, delta, vx, mu)
+    assert got.dtype == np.float64 and got.tobytes() == want.tobytes()
+    assert np.any(np.abs(want) >= 0.85 * mu * params.gravity_mps2 / np.maximum(vx, 0.1) * (1 - 1e-12))  # saturates

@@ -30,15 +30,18 @@ def reference_yaw_rate(
     params: VehicleParams, t_s: Array, delta_rad: Array, vx_mps: Array, mu: float,
     k_ref_ratio: float = 0.5, friction_fraction: float = 0.85, tau_s: float = 0.05,
 ) -> Array:
-    """r_ref along the run (the controller's reference law on the measured inputs), rad/s."""
+    """r_ref along the run (the controller's reference law on the measured inputs), rad/s: sample by sample what
+    :meth:`YawReference.reference` gives for the low-passed road-wheel angle at max(vx, 0.1 m/s), on whole arrays
+    (the same floating-point operations in the same order, so the same numbers)."""
     ref = YawReference(params, k_ref_ratio * params.understeer_gradient, friction_fraction)
     dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 0.01
     lp = FirstOrderLowPass(tau_s, dt)
-    out = np.empty_like(delta_rad)
-    for i in range(len(t_s)):
-        d = lp.step(float(delta_rad[i]))
-        out[i] = ref.reference(max(float(vx_mps[i]), 0.1), d, mu)[0]
-    return out
+    d = np.array([lp.step(u) for u in np.asarray(delta_rad, dtype=np.float64).tolist()], dtype=np.float64)
+    vx = np.asarray(vx_mps, dtype=np.float64)
+    vx = np.where(0.1 > vx, 0.1, vx)  # max(vx, 0.1), NaN kept
+    r = ref.gain(vx) * d  # type: ignore[arg-type]  # gain() is plain arithmetic: elementwise on arrays
+    r_max = friction_fraction * mu * params.gravity_mps2 / vx  # YawReference.r_max (vx > 0 here)
+    return np.where(np.abs(r) <= r_max, r, np.copysign(r_max, r))
 
 
 def _at(t: Array, y: Array, when: float) -> float:
