@@ -207,8 +207,8 @@ class SensorFaults:
         ss_noise, ss_drop = np.random.SeedSequence(self.seed).spawn(2)
         self._noise_rng = np.random.Generator(np.random.PCG64(ss_noise))
         self._drop_rng = np.random.Generator(np.random.PCG64(ss_drop))
-        self._z = np.empty((0, 9))
-        self._u = np.empty(0)
+        self._z: list[list[float]] = []
+        self._u: list[float] = []
         self._i = 0
         self._burst_left = 0
         self._consecutive = 0
@@ -219,12 +219,12 @@ class SensorFaults:
 
     def _draw(self) -> tuple[list[float], float]:
         if self._i >= len(self._u):
-            self._z = self._noise_rng.standard_normal((self._BLOCK, 9)) * self._sigma
-            self._u = self._drop_rng.random(self._BLOCK)
+            self._z = (self._noise_rng.standard_normal((self._BLOCK, 9)) * self._sigma).tolist()
+            self._u = self._drop_rng.random(self._BLOCK).tolist()
             self._i = 0
         i = self._i
         self._i += 1
-        return self._z[i].tolist(), float(self._u[i])
+        return self._z[i], self._u[i]
 
     def step(self, inputs: VehicleInputs) -> ControllerOutput:
         """Corrupt ``inputs`` (SI units) and run the controller (or hold its last command)."""
