@@ -27,7 +27,9 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 import time
+import warnings
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -284,8 +286,23 @@ def flatten_kpis(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    """Run one case and return its KPIs (flat; see :data:`sim.sweep_spec.KPIS`)."""
+#: the case parameters the passive comparison run depends on (car, maneuver, road, air, duration): not the
+#: controller, its friction prior and dotted keys, the noise, the dropouts or the seed
+_PASSIVE_KEYS = ("mass", "yaw_inertia", "tyre_stiffness", "cg_height", "maneuver", "speed_kph", "mu", "grade_pct",
+                 "wind_mps", "duration_s")
+
+
+def passive_key(params: Mapping[str, Any]) -> str:
+    """What identifies a case's passive comparison run (:func:`simulate_case`): cases with the same key share it."""
+    return canonical_json([params[k] for k in _PASSIVE_KEYS])
+
+
+def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int,
+                  passive_runs: dict[str, float] | None = None) -> dict[str, Any]:
+    """Run one case and return its KPIs (flat; see :data:`sim.sweep_spec.KPIS`).
+
+    ``passive_runs``: peak sideslip angles of passive comparison runs already made, by :func:`passive_key` (this
+    case's is looked up there and added when made here)."""
     p = params
     plant = vary_vehicle(ctx.vehicle, p["mass"], p["yaw_inertia"], p["tyre_stiffness"], p["cg_height"])
     ctrl_params = plant if ctx.knows_vehicle else ctx.vehicle
@@ -312,24 +329,39 @@ def simulate_case(ctx: SweepContext, params: Mapping[str, Any], seed: int) -> di
     kpis["dropout_fraction"] = wrapper.dropped / wrapper.cycles if wrapper is not None and wrapper.cycles else 0.0
     if ctx.compare_passive:
         beta = kpis["peak_sideslip_deg"]
+        key = passive_key(p)
         if p["controller"] == "off":
             passive = beta
-        else:  # the same car, road and sensor seed with the equal split
-            ptr = simulate(plant, sc.maneuver, sc.speed_mps, EqualSplit(plant), mu=sc.mu, grade=sc.grade,
-                           wind=sc.wind, control_dt_s=CONTROL_DT_S, sensor_seed=seed).trace
-            passive = peak_sideslip_deg(ptr) if len(ptr) else math.nan
+        elif passive_runs is not None and key in passive_runs:
+            passive = passive_runs[key]
+        else:
+            passive = passive_peak_sideslip_deg(plant, sc)
+            if passive_runs is not None:
+                passive_runs[key] = passive
         kpis["passive.peak_sideslip_deg"] = passive
         kpis["sideslip_vs_passive_ok"] = bool(not passive > PASSIVE_SIDESLIP_DEG or beta <= passive)
     return kpis
 
 
-def run_task(ctx: SweepContext, task: CaseTask) -> dict[str, Any]:
-    """Run one case; its record for the results log (a failing case records its error instead of KPIs)."""
+def passive_peak_sideslip_deg(plant: VehicleParams, sc: Scenario) -> float:
+    """Peak sideslip angle of the passive car (the equal split) on the scenario, deg (NaN without a trace).
+
+    The car's sensors are left out: the equal split reads only the driver's T_sum, which the sensors pass through
+    unchanged, so the run (and its result) is the same with them, for any sensor seed."""
+    car = plant.with_overrides(sensors=None)
+    tr = simulate(car, sc.maneuver, sc.speed_mps, EqualSplit(car), mu=sc.mu, grade=sc.grade, wind=sc.wind,
+                  control_dt_s=CONTROL_DT_S).trace
+    return peak_sideslip_deg(tr) if len(tr) else math.nan
+
+
+def run_task(ctx: SweepContext, task: CaseTask, passive_runs: dict[str, float] | None = None) -> dict[str, Any]:
+    """Run one case; its record for the results log (a failing case records its error instead of KPIs).
+    ``passive_runs``: as :func:`simulate_case`."""
     t0 = time.perf_counter()
     error: str | None = None
     kpis: dict[str, Any] = {}
     try:
-        kpis = simulate_case(ctx, task.params, task.seed)
+        kpis = simulate_case(ctx, task.params, task.seed, passive_runs)
     except Exception as exc:  # a case that fails is a result (recorded, reported, fails the sweep), not a crash
         error = f"{type(exc).__name__}: {exc}"
     return {
@@ -394,25 +426,95 @@ class BackendStats:
 _WORKER_CTX: SweepContext | None = None
 
 
-def _init_worker(ctx: SweepContext) -> None:
+#: simulated time of each run of :func:`warm_up`, s
+WARM_UP_S = 5 * CONTROL_DT_S
+
+
+def warm_up_tasks(tasks: Sequence[CaseTask]) -> list[CaseTask]:
+    """The first task of each controller in ``tasks``: what :func:`warm_up` runs."""
+    first: dict[str, CaseTask] = {}
+    for t in tasks:
+        first.setdefault(str(t.params["controller"]), t)
+    return list(first.values())
+
+
+def warm_up(ctx: SweepContext, tasks: Sequence[CaseTask]) -> None:
+    """Pay a worker process's one-time costs before its cases are timed: the controller modules imported on first
+    use, numba loading each compiled kernel from its cache on the kernel's first call, a controller's first
+    construction. Runs the first :data:`WARM_UP_S` of each of ``tasks`` (with its comparison run, if any) and
+    discards the results: a case is a pure function of its parameters and seed, so this changes no result. A
+    failure here is ignored (the case fails again, and is reported, when it runs)."""
+    for t in tasks:
+        try:
+            with warnings.catch_warnings(), np.errstate(all="ignore"):
+                warnings.simplefilter("ignore")
+                simulate_case(ctx, {**t.params, "duration_s": WARM_UP_S}, t.seed)
+        except Exception:
+            pass
+
+
+def _init_worker(ctx: SweepContext, warm: Sequence[CaseTask] = (), ready: Any = None) -> None:
     global _WORKER_CTX
     _WORKER_CTX = ctx
+    warm_up(ctx, warm)
+    if ready is not None:  # a barrier of all the pool's workers: none takes a task before all have warmed up
+        try:
+            ready.wait(timeout=600.0)
+        except threading.BrokenBarrierError:
+            pass
 
 
 def _ping() -> int:
     return os.getpid()
 
 
-def _pool_task(task: CaseTask) -> dict[str, Any]:
+#: at most this many cases share one unit of work (:func:`task_groups`)
+MAX_GROUP = 4
+
+
+def task_groups(tasks: Sequence[CaseTask], ctx: SweepContext, workers: int) -> list[list[CaseTask]]:
+    """The units of work a backend hands out, each run by :func:`run_group`: with ``compare_passive``, cases that
+    share a passive comparison run (:func:`passive_key`) together, up to :data:`MAX_GROUP` of them and fewer when
+    there are not 4 units per worker otherwise, in the order of their first case; else one case each."""
+    size = min(MAX_GROUP, len(tasks) // (4 * max(workers, 1))) if ctx.compare_passive else 1
+    if size <= 1:
+        return [[t] for t in tasks]
+    by_key: dict[str, list[CaseTask]] = {}
+    out: list[list[CaseTask]] = []
+    for t in tasks:
+        key = passive_key(t.params)
+        group = by_key.get(key)
+        if group is None or len(group) == size:
+            group = by_key[key] = []
+            out.append(group)
+        group.append(t)
+    return out
+
+
+def run_group(ctx: SweepContext, group: Sequence[CaseTask],
+              on_record: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Run the cases of ``group`` in order (sharing their passive comparison runs); their records, each also
+    handed to ``on_record`` as it is made."""
+    passive: dict[str, float] = {}
+    records = []
+    for t in group:
+        rec = run_task(ctx, t, passive)
+        if on_record is not None:
+            on_record(rec)
+        records.append(rec)
+    return records
+
+
+def _pool_group(group: list[CaseTask]) -> list[dict[str, Any]]:
     assert _WORKER_CTX is not None, "worker not initialised"
-    return run_task(_WORKER_CTX, task)
+    return run_group(_WORKER_CTX, group)
 
 
 def run_serial(tasks: Sequence[CaseTask], ctx: SweepContext, on_record: Callable[[dict[str, Any]], None]) -> BackendStats:
     """Every case in this process, in order."""
     t0 = time.perf_counter()
-    for t in tasks:
-        on_record(run_task(ctx, t))
+    for group in task_groups(tasks, ctx, 1):
+        run_group(ctx, group, on_record)
     return BackendStats("serial", 1, 0.0, time.perf_counter() - t0)
 
 
@@ -423,27 +525,43 @@ def run_local(tasks: Sequence[CaseTask], ctx: SweepContext, jobs: int,
         return run_serial(tasks, ctx, on_record)
     t0 = time.perf_counter()
     workers = min(jobs, len(tasks))
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker, initargs=(ctx,))
+    mp = multiprocessing.get_context("spawn")
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=_init_worker,
+                             initargs=(ctx, warm_up_tasks(tasks), mp.Barrier(workers)))
     ok = False
     try:
-        for ping in [ex.submit(_ping) for _ in range(workers)]:  # start the workers: start-up is timed apart
+        # start the workers and let them warm up (warm_up): start-up is timed apart
+        for ping in [ex.submit(_ping) for _ in range(workers)]:
             ping.result()
         startup = time.perf_counter() - t0
         t0 = time.perf_counter()
-        pending: set[Future[dict[str, Any]]] = {ex.submit(_pool_task, t) for t in tasks}
+        pending: set[Future[list[dict[str, Any]]]] = {ex.submit(_pool_group, g)
+                                                      for g in task_groups(tasks, ctx, workers)}
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in done:
-                on_record(f.result())
+                for rec in f.result():
+                    on_record(rec)
         ok = True
     finally:
         ex.shutdown(wait=ok, cancel_futures=True)
     return BackendStats("local", workers, startup, time.perf_counter() - t0)
 
 
-def _ray_task(ctx: SweepContext, task: CaseTask) -> dict[str, Any]:
-    return run_task(ctx, task)
+def _ray_group(ctx: SweepContext, group: list[CaseTask]) -> list[dict[str, Any]]:
+    return run_group(ctx, group)
+
+
+_RAY_WARMED = False
+
+
+def _ray_warm_up(ctx: SweepContext, tasks: Sequence[CaseTask]) -> int:
+    """:func:`warm_up` once per Ray worker process; its process id."""
+    global _RAY_WARMED
+    if not _RAY_WARMED:
+        warm_up(ctx, tasks)
+        _RAY_WARMED = True
+    return os.getpid()
 
 
 def ray_private_env(local: bool) -> None:
@@ -505,17 +623,21 @@ def run_ray(tasks: Sequence[CaseTask], ctx: SweepContext, address: str | None, j
             except Exception as exc:  # connection refused, bad address, ...: one line, not a traceback
                 raise UsageError(f"--ray {address}: cannot reach the Ray cluster: {exc}") from None
         own = True
-    startup = time.perf_counter() - t0
     try:
         workers = int(ray.cluster_resources().get("CPU", 1))
-        t1 = time.perf_counter()
         ctx_ref = ray.put(ctx)
-        remote = ray.remote(num_cpus=1)(_ray_task)
-        pending = [remote.remote(ctx_ref, t) for t in tasks]
+        # one warm-up per CPU slot, all at once (so on as many worker processes): start-up, timed apart
+        warm = ray.remote(num_cpus=1)(_ray_warm_up)
+        ray.get([warm.remote(ctx_ref, warm_up_tasks(tasks)) for _ in range(workers)])
+        startup = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        remote = ray.remote(num_cpus=1)(_ray_group)
+        pending = [remote.remote(ctx_ref, g) for g in task_groups(tasks, ctx, workers)]
         while pending:
             done, pending = ray.wait(pending, num_returns=min(len(pending), 8), timeout=0.5)
             for ref in done:
-                on_record(ray.get(ref))
+                for rec in ray.get(ref):
+                    on_record(rec)
         run_s = time.perf_counter() - t1
     finally:
         if own:

@@ -45,6 +45,12 @@ gates = ["yaw_rate_rms_error_degps < 3.0"]
 """
 
 
+def _toml(text: str) -> dict[str, Any]:
+    import tomllib
+
+    return tomllib.loads(text)
+
+
 def _write(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
     p = tmp_path / name
     p.write_text(text)
@@ -416,10 +422,10 @@ def test_a_case_that_raises_is_recorded_and_fails_the_sweep(tmp_path: Path, monk
 
     real = sim.sweep.simulate_case
 
-    def flaky(ctx: Any, params: Any, seed: int) -> dict[str, Any]:
+    def flaky(ctx: Any, params: Any, seed: int, *rest: Any) -> dict[str, Any]:
         if params["mu"] == 0.5:
             raise FloatingPointError("boom")
-        return real(ctx, params, seed)
+        return real(ctx, params, seed, *rest)
 
     monkeypatch.setattr(sim.sweep, "simulate_case", flaky)
     path = _write(tmp_path, '[sweep]\nduration_s = 2.0\n[axes]\nmaneuver = "step-steer"\nmu = [1.0, 0.5]\n')
@@ -429,3 +435,75 @@ def test_a_case_that_raises_is_recorded_and_fails_the_sweep(tmp_path: Path, monk
     table = (tmp_path / "out" / "results.csv").read_text()
     assert "FloatingPointError: boom" in table
     assert "FloatingPointError: boom" in (tmp_path / "out" / "report.md").read_text()
+
+
+# ------------------------------------------------------------------------------------------------- passive runs
+PASSIVE = """
+[sweep]
+seed = 11
+draws = 3
+duration_s = 1.5
+compare_passive = true
+
+[axes]
+maneuver = ["sine-with-dwell"]
+mu = [1.0, 0.5]
+controller = ["lqr", "off"]
+
+[noise]
+yaw_rate_degps = 0.3
+ay_mps2 = 0.15
+
+[faults]
+dropout = 0.05
+"""
+
+
+def test_the_passive_run_is_the_same_without_the_cars_sensors() -> None:
+    """The passive comparison run leaves out the car's sensor errors: the equal split reads only T_sum, which
+    they pass through, so its peak sideslip is bit for bit that of the run with them (any sensor seed)."""
+    from sim.batch import simulate
+    from sim.evaluate import peak_sideslip_deg
+    from sim.scenario import Scenario
+    from sim.sweep import CONTROL_DT_S, passive_peak_sideslip_deg
+    from tvhil.control.base import EqualSplit
+
+    spec = parse_spec({**_toml(PASSIVE), "axes": {"maneuver": "sine-with-dwell", "mu": 0.5}}, "<passive>")
+    ctx = build_context(spec)
+    assert ctx.vehicle.sensors is not None and not ctx.vehicle.sensors.is_ideal
+    sc = Scenario.from_options(ctx.vehicle, "sine-with-dwell", 80.0, mu="0.5", duration_s=1.5)
+    got = passive_peak_sideslip_deg(ctx.vehicle, sc)
+    for seed in (1, 12345):
+        tr = simulate(ctx.vehicle, sc.maneuver, sc.speed_mps, EqualSplit(ctx.vehicle), mu=sc.mu, grade=sc.grade,
+                      wind=sc.wind, control_dt_s=CONTROL_DT_S, sensor_seed=seed).trace
+        assert peak_sideslip_deg(tr) == got
+
+
+def test_cases_sharing_a_passive_run_give_what_each_gives_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With compare_passive the backends hand out cases that share a passive run (same car, maneuver, road,
+    duration) together and make that run once per group: every record is the one the case gives run alone."""
+    import sim.sweep
+    from sim.sweep import MAX_GROUP, passive_key, run_group, run_task, task_groups, tasks_for
+
+    spec = parse_spec(_toml(PASSIVE), "<passive>")
+    ctx = build_context(spec)
+    tasks = tasks_for(spec.cases(ctx.fingerprint))
+    assert len(tasks) == 12  # 2 roads x 2 controllers x 3 draws
+    groups = task_groups(tasks, ctx, workers=1)
+    assert sorted(t.case_id for g in groups for t in g) == sorted(t.case_id for t in tasks)
+    assert all(1 < len(g) <= MAX_GROUP and len({passive_key(t.params) for t in g}) == 1 for g in groups)
+    assert [[t.case_id for t in g] for g in task_groups(tasks, ctx, workers=2)] == [[t.case_id] for t in tasks]
+    calls: list[int] = []
+    real = sim.sweep.passive_peak_sideslip_deg
+
+    def counted(*a: Any) -> float:
+        calls.append(1)
+        return real(*a)
+
+    monkeypatch.setattr(sim.sweep, "passive_peak_sideslip_deg", counted)
+    grouped = {r["case_id"]: r for g in groups for r in run_group(ctx, g)}
+    assert len(calls) == sum(any(t.params["controller"] != "off" for t in g) for g in groups) < 6
+    alone = {t.case_id: run_task(ctx, t) for t in tasks}
+    for cid, rec in alone.items():
+        assert json.dumps(grouped[cid]["kpis"], sort_keys=True) == json.dumps(rec["kpis"], sort_keys=True)
+        assert "passive.peak_sideslip_deg" in rec["kpis"]
