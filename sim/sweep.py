@@ -11,9 +11,11 @@ reference is the controller's (the intended response of the base car at the assu
 
 Determinism: a case's result is a pure function of its parameters and seed: each case builds a fresh controller and
 fresh random generators (numpy PCG64 from the case seed), nothing depends on the process, the worker or the order
-in which cases finish. Results are appended to ``results.jsonl`` as each case finishes (the resume log); the tables
-(``results.csv``, ``results.parquet``) are always rebuilt from it in spec order, so the serial run, the process
-pool and Ray give byte-identical tables.
+in which cases finish. Results are appended to ``results.jsonl`` as each case finishes (the resume log; from a pool
+or Ray, as each unit of work finishes: one case, or with ``compare_passive`` up to :data:`MAX_GROUP` cases that share
+their passive run, see :func:`task_groups`); the tables (``results.csv``, ``results.parquet``) are always rebuilt
+from it in spec order, so the serial run, the process pool and Ray give byte-identical tables. Each worker warms up
+before the timed run (:func:`warm_up`): its one-time costs count as start-up, not as its first case's.
 """
 
 from __future__ import annotations
