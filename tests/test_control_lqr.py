@@ -126,3 +126,20 @@ def test_stable_with_motor_lag_and_one_period_delay(params: VehicleParams, dt: f
         f[3, 3] = 1.0
         f[4, 0], f[4, 1], f[4, 3] = -k[0], -k[1], -k[2]
         assert np.max(np.abs(np.linalg.eigvals(f))) < 1.0, v
+
+
+def test_a_schedule_is_solved_once_per_car_and_weights(params: VehicleParams) -> None:
+    """A sweep builds thousands of controllers for a few cars: the same (car, period, weights, grid) returns the
+    schedule already solved (it is immutable); another car or other weights solve their own."""
+    import dataclasses
+
+    from tvhil.control.lqr import LqrWeights, build_schedule, speed_grid
+
+    w = LqrWeights(0.5, 0.05, 0.05, 1000.0)
+    grid = speed_grid(5.0, 45.0, 5.0)
+    a = build_schedule(params, 0.01, w, grid)
+    assert build_schedule(params, 0.01, w, grid) is a
+    heavier = dataclasses.replace(params, mass_kg=params.mass_kg * 1.15)
+    b = build_schedule(heavier, 0.01, w, grid)
+    assert b is not a and b.gains != a.gains
+    assert build_schedule(params, 0.01, dataclasses.replace(w, r_err_rps=0.1), grid).gains != a.gains

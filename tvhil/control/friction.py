@@ -93,6 +93,10 @@ class FrictionEstimatorConfig:
             peak on the Magic Formula shape (C = 1.47). Without it, the lateral candidates' highest reading of the
             run, taken at the plough's onset, held the estimate at 0.45 on mu 0.3 through a whole ramp steer once
             torque vectoring kept the car from sliding.
+        plough_max_steer_rate_radps: ... and only while the driver holds the wheel, |d delta_f / dt| at most this,
+            rad/s at the road wheel (0.1: 80 deg/s at the steering wheel; the ramp steer turns it at 1.3 deg/s at the
+            wheel). After a sine with dwell's reversal the car's a_y lags the steering by its response time, and
+            the lag read as a plough at a low utilisation took the estimate on mu 0.5 down to 0.32.
         steer_response_tau_s: low-pass of the steering for that test, 0.15 s (the lateral-acceleration response
             time of a saloon at 80 km/h, ISO 7401 step steer: 0.1-0.2 s), so a fast steer is not a saturation.
         spin_slip: |kappa| beyond which a driven wheel spins (far past the peak): 0.3, about twice the peak slip of
@@ -154,6 +158,7 @@ class FrictionEstimatorConfig:
     q_use: float = 0.75
     q_use_car: float = 0.6
     q_plough: float = 0.5
+    plough_max_steer_rate_radps: float = 0.1
     steer_response_tau_s: float = 0.15
     spin_slip: float = 0.3
     sliding_ratio: float = 0.75
@@ -316,6 +321,7 @@ class FrictionEstimator:
         self._lb = 0.0
         self._lat_persist.reset()
         self._plough_s = 0.0
+        self._delta_f_prev: float | None = None
         for q in self._wheel_persist:
             q.reset()
         self._diag = FrictionDiagnostics(mu_car=self.mu0, mu_left=self.mu0, mu_right=self.mu0)
@@ -407,7 +413,10 @@ class FrictionEstimator:
         ay = self._ay.step(ay_mps2, dt_s)
         r = self._r.step(r_rps, dt_s)
         rdot = self._rdot.step(r_rps, dt_s)
+        delta_prev = self._delta_f_prev
         delta_f = self._delta.step(delta_rad, dt_s)
+        self._delta_f_prev = delta_f
+        steer_rate = (delta_f - delta_prev) / dt_s if delta_prev is not None else 0.0
         vx = vx_mps
         # the rear wheels: slip against the filtered yaw rate's hub speeds, the applied and the road's torque
         wheels = self._wheels.step(vx, r, wheel_speeds_mps, (t_rl_nm, t_rr_nm), dt_s)
@@ -501,7 +510,7 @@ class FrictionEstimator:
             # neutral car under torque vectoring): q = a_y / a_y,lin(delta_f)
             ay_lin = vx * steady_state_yaw_gain(p, vx) * delta_f
             q_ss = ay / ay_lin if ay * ay_lin > 0.0 else math.nan
-            plough = math.isfinite(q_ss) and q_ss < c.q_plough
+            plough = math.isfinite(q_ss) and q_ss < c.q_plough and abs(steer_rate) <= c.plough_max_steer_rate_radps
             if math.isfinite(q_ss) and q_ss < c.q_use_car:
                 q_min = min(q_min, q_ss)
                 frac = peak_fraction(q_ss, c.shape_lat)

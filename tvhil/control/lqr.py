@@ -145,12 +145,30 @@ def speed_grid(vx_min_mps: float, vx_max_mps: float, step_mps: float) -> tuple[f
     return tuple(float(v) for v in np.linspace(vx_min_mps, vx_max_mps, n + 1))
 
 
+#: schedules already solved, by (vehicle, period, weights, grid): a sweep builds thousands of controllers for a few
+#: cars (39 Riccati solves, 26 ms each time); a schedule is immutable, so controllers share it
+_SCHEDULES: dict[str, LqrSchedule] = {}
+_SCHEDULES_MAX = 32
+
+
 def build_schedule(p: VehicleParams, dt_s: float, weights: LqrWeights, grid_mps: tuple[float, ...]) -> LqrSchedule:
-    """Solve the LQR at every grid speed.
+    """Solve the LQR at every grid speed (or return the schedule already solved for the same arguments).
 
     Raises:
         SolverError: if a Riccati equation fails at some speed (the message names it).
     """
+    key = repr((p, dt_s, weights, tuple(grid_mps)))
+    hit = _SCHEDULES.get(key)
+    if hit is not None:
+        return hit
+    sched = _solve_schedule(p, dt_s, weights, grid_mps)
+    if len(_SCHEDULES) >= _SCHEDULES_MAX:
+        _SCHEDULES.pop(next(iter(_SCHEDULES)))
+    _SCHEDULES[key] = sched
+    return sched
+
+
+def _solve_schedule(p: VehicleParams, dt_s: float, weights: LqrWeights, grid_mps: tuple[float, ...]) -> LqrSchedule:
     q, r = weights.q_matrix(), weights.r_matrix()
     gains: list[tuple[float, float, float]] = []
     for v in grid_mps:
