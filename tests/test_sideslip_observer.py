@@ -234,3 +234,31 @@ def test_a_slow_steady_slide_at_low_speed_is_seen(params: VehicleParams, indicat
         assert moved >= 0.75 and ob.nonlinearity > 0.5, (moved, ob.indicators)
     else:
         assert abs(ob.vy_mps - vy_model) < 0.1, (moved, ob.indicators)
+
+
+@pytest.mark.parametrize("case", ["held", "steering", "reversed", "weak"])
+def test_a_slide_is_limit_evidence_only_in_a_held_turn(params: VehicleParams, case: str) -> None:
+    """The slow slide above (outward: vy falling in a left turn): after the persistence time it is evidence that the
+    tyres are at their limit (sliding_out) only while the driver holds the wheel, the slide points out of the turn
+    the car is in and that turn carries at least slide_min_ay_mps2; ``sliding`` (the indicator alone) says so in
+    every variant."""
+    ob = SideslipObserver(params)
+    v, r = 40.0 / 3.6, 0.4
+    delta = r * (params.wheelbase_m + params.understeer_gradient * v * v) / v
+    for _ in range(100):
+        ob.step(v, r, r * v, 0.0, delta, 0.3, 1.0, DT)
+    flags = []
+    for k in range(300):
+        # steering: a triangle at 0.5 rad/s at the wheel (400 deg/s at the steering wheel), 0.05 rad peak to peak
+        d = delta + (0.5 * DT * abs((k % 20) - 10) - 0.025 if case == "steering" else 0.0)
+        if case == "reversed":   # the same kinematic slide rate (-0.5 m/s^2), the lateral acceleration pointing right
+            ob.step(v, 0.0, -0.5, 0.0, delta, 0.3, 1.0, DT)
+        elif case == "weak":     # a turn carrying 0.6 m/s^2 only
+            ob.step(v, 0.1, 0.1 * v - 0.5, 0.0, delta / 4.0, 0.3, 1.0, DT)
+        else:
+            ob.step(v, r, r * v - 0.5, 0.0, d, 0.3, 1.0, DT)
+        flags.append((ob.sliding, ob.sliding_out))
+    assert any(s for s, _ in flags)
+    share_out = sum(o for _, o in flags) / len(flags)
+    # (the low-passed steering rate passes through zero at the triangle's corners for a cycle or two)
+    assert share_out > 0.5 if case == "held" else share_out < (0.2 if case == "steering" else 1e-9), share_out

@@ -50,8 +50,8 @@ class EstimationConfig:
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx, and while the
-    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx, and while the sideslip limiter acts on a car
-    sliding out of the turn |r_ref| <= |a_y| / vx - sideslip_yaw_gain_per_s x (its excess sideslip, rad); first-order
+    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx, and while the car slides out of the turn
+    beyond the sideslip limiter's bound |r_ref| <= |a_y| / vx - sideslip_yaw_gain_per_s x (that excess, rad); first-order
     steering filter with time
     constant steer_filter_tau_s; mu is the controller's prior friction (lowered by the online estimate)."""
 

@@ -13,12 +13,12 @@ One :meth:`TorqueVectoringController.step` per control period (``config.dt_s``):
            --> traction control: a slip bound per rear wheel                   (tvhil.control.traction)
            --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed), and while
                the tyres are saturated (or the observer reads a slide) |r_ref| <= (|a_y| + margin) / vx; while the
-               sideslip limiter acts on a car sliding out of the turn |r_ref| <= |a_y| / vx - gain x excess
+               car slides out of the turn beyond the limiter's sideslip |r_ref| <= |a_y| / vx - gain x excess
                (the reference yields, so the yaw-rate feedback does not cancel the limiter's moment)
            --> M_z = M_ff (steady state of the linear model at r_ref)
                    - K(vx) [vy - vy_ss, r - r_ref, integral(r - r_ref)]     (gain-scheduled LQR)
-                   + sideslip limiter (the integrator bleeds while it acts); outside the envelope blended into the
-                   stabilising moment; clipped to +-mz_max
+                   + sideslip limiter; outside the envelope blended into the stabilising moment (the integrator
+                   held); clipped to +-mz_max
            --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/traction/rate bounds
            --> anti-windup: conditional integration + back-calculation of the integral part
 
@@ -191,6 +191,7 @@ class TorqueVectoringController:
         self._r_cap = math.inf
         self._sliding = self._sliding_out = False
         self._beta_excess = 0.0
+        self._ref_sense = 0.0
         self.allocator.set_mz_weight_gain(1.0)
         self._integ = 0.0
         self._t_last = (0.0, 0.0)
@@ -353,7 +354,8 @@ class TorqueVectoringController:
                 env.step(vx, st.beta_est_rad, inputs.ay_mps2, r_meas, dt)
                 extra["envelope_index"] = env.index
                 extra["envelope_weight"] = env.weight
-            self._sliding = self.sideslip is not None and self.sideslip.sliding
+            fresh = self.sideslip is not None and not self.sideslip.held  # a held observer says nothing new
+            self._sliding = fresh and self.sideslip is not None and self.sideslip.sliding
             self._sliding_out = self._sliding and self.sideslip is not None and self.sideslip.sliding_out
             saturated = ((env is not None and env.left) or self._sliding
                          or (self.friction is not None and self.friction.saturated_recently))
@@ -376,6 +378,9 @@ class TorqueVectoringController:
             # ---- reference (filter runs in every usable mode)
             delta_f = self._steer_filter.step(delta)
             extra["delta_filtered_rad"] = delta_f
+            # the turn's sense for the sideslip excess: the uncapped reference's (the sign of delta_f),
+            # so a cap that takes |r_ref| to zero does not switch itself off
+            self._ref_sense = math.copysign(1.0, delta_f) if delta_f != 0.0 else 0.0
             if vx > 0.0:
                 r_ref, delta_ff, ref_sat = self.reference.reference(vx, delta_f, mu, self._r_cap)
                 st.r_ref_rps = r_ref
@@ -388,6 +393,8 @@ class TorqueVectoringController:
                 mode = Mode.DEGRADED
             self._integ = 0.0
             self._beta_excess = 0.0
+            if not usable:  # the slide flags describe the last usable cycle; they are no evidence after a gap
+                self._sliding = self._sliding_out = False
             self._consecutive_fallbacks = 0
             self.allocator.set_mz_weight_gain(1.0)
             if mode is Mode.DEGRADED:
@@ -449,18 +456,18 @@ class TorqueVectoringController:
         q_max = cfg.yaw_moment.mz_max_nm / k_i
         return _clip(q, -q_max, q_max)
 
-    def _sideslip_excess(self, beta_rad: float, vy_ss_mps: float, vx_mps: float, r_ref_rps: float,
-                         limit_deg_per_mu: float) -> float:
+    def _sideslip_excess(self, beta_rad: float, vy_ss_mps: float, vx_mps: float, limit_deg_per_mu: float) -> float:
         """The sideslip beyond the limiter's bound |beta_ss| + limit x mu, rad (<= 0 inside it).
 
         Also sets the excess the next cycle's reference yields to (:func:`~tvhil.control.reference.sideslip_yaw_cap`):
-        how far beta lies *outside* the turn from the steady state beta_ss (against the reference's sense) beyond
-        limit x mu. Signed, because at low speed beta_ss points into the turn (the kinematic l_r r / vx) while a
+        how far beta lies *outside* the turn from the steady state beta_ss (against the sense of the driver's
+        steering, the uncapped reference's) beyond limit x mu; the limiter's moment keeps its own measure (the
+        return value, |beta| - |beta_ss| - limit x mu). Signed, because at low speed beta_ss points into the turn (the kinematic l_r r / vx) while a
         sliding car's beta points out of it: |beta| - |beta_ss| would see 6 deg of slide from beta_ss = +1.5 deg
         as 3 deg."""
         beta_ss = math.atan2(vy_ss_mps, vx_mps)
         lim = math.radians(limit_deg_per_mu) * self._mu_eff
-        outward = -(beta_rad - beta_ss) * math.copysign(1.0, r_ref_rps) if r_ref_rps != 0.0 else 0.0
+        outward = -(beta_rad - beta_ss) * self._ref_sense
         self._beta_excess = max(0.0, outward - lim)
         return abs(beta_rad) - (abs(beta_ss) + lim)
 
@@ -481,7 +488,7 @@ class TorqueVectoringController:
         # sideslip limiter: beyond |beta_ss| + beta_lim(mu), a moment of the sign of beta (it turns the heading
         # towards the velocity, i.e. opposes the growth of |beta|)
         beta = st.beta_est_rad
-        excess = self._sideslip_excess(beta, vy_ss, vx, r_ref, ym.beta_limit_deg_per_mu)
+        excess = self._sideslip_excess(beta, vy_ss, vx, ym.beta_limit_deg_per_mu)
         limiter = excess > 0.0
         # torque vectoring acts while the driver turns or the car deviates beyond the deadband (hysteresis, ramped):
         # sensor errors and a gently curving road on a straight drive make no yaw moment, neither by the feedback
@@ -489,7 +496,7 @@ class TorqueVectoringController:
         env = self.envelope
         stabilising = env is not None and env.weight > 0.0
         weight = self.engagement.step(e_r, r_ref, limiter or stabilising)
-        if not self.engagement.engaged or stabilising or limiter:
+        if not self.engagement.engaged or stabilising:
             self._integ = self.engagement.leak(self._integ)
         mz_ff *= weight
         mz_fb = -weight * (k_vy * e_vy + k_r * e_r + k_i * self._integ)

@@ -393,7 +393,8 @@ class FrictionEstimator:
             t_rl_nm / t_rr_nm: the rear torques commanded last cycle (applied over the period just measured),
                 N m at the wheel.
             dt_s: time since the previous call, s (> 0).
-            limit_evidence: the car is outside its stability envelope (:mod:`tvhil.control.envelope`): the tyres
+            limit_evidence: the car is outside its stability envelope (:mod:`tvhil.control.envelope`) or the
+                sideslip observer has seen it slide out of a held turn (``SideslipObserver.sliding_out``): the tyres
                 are at their limit, so the utilisation is a candidate (``limit_fraction``).
 
         A non-finite input skips the cycle (the estimate holds; the hold timer runs).

@@ -359,7 +359,7 @@ class MpcController(TorqueVectoringController):
         self._consecutive_fallbacks = 0
         self._integ = 0.0   # the fallback LQR starts from a fresh integrator
         vy_ss, _mz_ss = self.reference.steady_state(vx, r_ref, delta_ff)
-        self._sideslip_excess(st.beta_est_rad, vy_ss, vx, r_ref, self.config.mpc.beta_limit_deg_per_mu)
+        self._sideslip_excess(st.beta_est_rad, vy_ss, vx, self.config.mpc.beta_limit_deg_per_mu)
         qp = self.qp
         ts = qp.ts
         u0_rl, u0_rr = float(sol.x[0]) * ts, float(sol.x[1]) * ts

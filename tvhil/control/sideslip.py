@@ -186,9 +186,13 @@ class SideslipObserverConfig:
             beyond any linear-range model error.
         slide_min_ay_mps2: :attr:`SideslipObserver.sliding_out` needs |a_y| at least this, m/s^2. 1.0: the friction
             estimate's own floor for its lateral test (10 x the accelerometer's bias); mu 0.2 still gives 1.7.
-        slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.3 s:
-            a slide of the ramp steer lasts seconds; the model's error in a dry-road sine with dwell at 40 km/h
-            passes the threshold for less (the friction estimate's own persistence is 0.2 s).
+        slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.2 s:
+            a slide of the ramp steer lasts seconds; the friction estimate's own persistence (0.3 s kept the ramp
+            steer on split mu at 80 km/h at 6.2 deg).
+        slide_max_steer_rate_radps: ... and the driver holding the wheel: the low-passed road-wheel angle's rate at
+            most this, rad/s. 0.1 (80 deg/s at the steering wheel; a ramp steer turns it at 1.3 deg/s at the wheel):
+            in a dry-road sine with dwell at 40 km/h the model's error after the reversal, with a_y still building
+            up, read as a slide at a low utilisation and took the friction estimate to 0.66-0.13.
         vx_tau_linear_s / vx_tau_nonlinear_s: correction of the kinematic vx to the measured speed in the linear
             range / at the limit, s. 0.05 s: the wheel speeds are right (free-rolling front wheels); 1.5 s: in a
             slide they read up to 3 m/s high, the integration of a_x (0.1 m/s^2 offset) drifts < 0.2 m/s in 2 s.
@@ -364,8 +368,8 @@ class SideslipObserver:
     @property
     def sliding_out(self) -> bool:
         """:attr:`sliding` for at least ``slide_persist_s``, the slide pointing out of the turn the car is in (the
-        window's vy against the lateral acceleration's sense) and that turn carrying at least ``slide_min_ay_mps2``:
-        the tyres are at their limit *now*. A violent transient at low speed (the tyres' relaxation lag, 55 ms at
+        window's vy against the lateral acceleration's sense), that turn carrying at least ``slide_min_ay_mps2`` and
+        the steering held (``slide_max_steer_rate_radps``): the tyres are at their limit *now*. A violent transient at low speed (the tyres' relaxation lag, 55 ms at
         40 km/h) makes the model briefly wrong by more than the threshold without any slide. After a reversal the window still holds the last turn's slide while a_y has changed sign or passes
         through zero; the utilisation then says nothing about the road's grip."""
         ay = self._ay_last
@@ -592,6 +596,8 @@ class SideslipObserver:
             self._lambda = 0.0
             self._since_rise_s = math.inf
             self._model_err = 0.0
+            self._n_err = 0.0
+            self._slide_s = 0.0
         self._correction = corr
 
         # ---- 5. vx: kinematic, corrected to the measured speed while the wheels can be trusted
