@@ -314,7 +314,8 @@ class TorqueVectoringController:
             if self.friction is not None:  # the prior friction, lowered by what the car is measured to get
                 mu = min(self.mu, self.friction.step(vx, r_meas, inputs.ax_mps2, inputs.ay_mps2, delta, ws,
                                                      self._t_last[0], self._t_last[1], dt,
-                                                     limit_evidence=(env is not None and env.left) or self._sliding_out))
+                                                     limit_evidence=(env is not None and env.left)
+                                                     or self._sliding_out))
             st.mu_est = mu
             self._mu_eff = mu
             fz = normal_loads(p, vx, inputs.ax_mps2, inputs.ay_mps2)
@@ -461,10 +462,10 @@ class TorqueVectoringController:
 
         Also sets the excess the next cycle's reference yields to (:func:`~tvhil.control.reference.sideslip_yaw_cap`):
         how far beta lies *outside* the turn from the steady state beta_ss (against the sense of the driver's
-        steering, the uncapped reference's) beyond limit x mu; the limiter's moment keeps its own measure (the
-        return value, |beta| - |beta_ss| - limit x mu). Signed, because at low speed beta_ss points into the turn (the kinematic l_r r / vx) while a
-        sliding car's beta points out of it: |beta| - |beta_ss| would see 6 deg of slide from beta_ss = +1.5 deg
-        as 3 deg."""
+        steering, the uncapped reference's) beyond limit x mu; the limiter's moment keeps its own measure (the return
+        value, |beta| - |beta_ss| - limit x mu). Signed, because at low speed beta_ss points into the turn (the
+        kinematic l_r r / vx) while a sliding car's beta points out of it: |beta| - |beta_ss| would see 6 deg of
+        slide from beta_ss = +1.5 deg as 3 deg."""
         beta_ss = math.atan2(vy_ss_mps, vx_mps)
         lim = math.radians(limit_deg_per_mu) * self._mu_eff
         outward = -(beta_rad - beta_ss) * self._ref_sense

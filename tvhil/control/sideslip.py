@@ -186,8 +186,8 @@ class SideslipObserverConfig:
             beyond any linear-range model error.
         slide_min_ay_mps2: :attr:`SideslipObserver.sliding_out` needs |a_y| at least this, m/s^2. 1.0: the friction
             estimate's own floor for its lateral test (10 x the accelerometer's bias); mu 0.2 still gives 1.7.
-        slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.2 s:
-            a slide of the ramp steer lasts seconds; the friction estimate's own persistence (0.3 s kept the ramp
+        slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.2 s,
+            the friction estimate's own persistence: a slide of the ramp steer lasts seconds (0.3 s left the ramp
             steer on split mu at 80 km/h at 6.2 deg).
         slide_max_steer_rate_radps: ... and the driver holding the wheel: the low-passed road-wheel angle's rate at
             most this, rad/s. 0.1 (80 deg/s at the steering wheel; a ramp steer turns it at 1.3 deg/s at the wheel):
@@ -369,9 +369,12 @@ class SideslipObserver:
     def sliding_out(self) -> bool:
         """:attr:`sliding` for at least ``slide_persist_s``, the slide pointing out of the turn the car is in (the
         window's vy against the lateral acceleration's sense), that turn carrying at least ``slide_min_ay_mps2`` and
-        the steering held (``slide_max_steer_rate_radps``): the tyres are at their limit *now*. A violent transient at low speed (the tyres' relaxation lag, 55 ms at
-        40 km/h) makes the model briefly wrong by more than the threshold without any slide. After a reversal the window still holds the last turn's slide while a_y has changed sign or passes
-        through zero; the utilisation then says nothing about the road's grip."""
+        the steering held (``slide_max_steer_rate_radps``): the tyres are at their limit *now*.
+
+        A violent transient at low speed (the tyres' relaxation lag, 55 ms at 40 km/h) makes the model briefly wrong
+        by more than the threshold without any slide; after a reversal the window still holds the last turn's slide
+        while a_y has changed sign or passes through zero, and the utilisation then says nothing about the road's
+        grip."""
         ay = self._ay_last
         cfg = self.config
         return (self._slide_s >= cfg.slide_persist_s and self._model_err * ay < 0.0
@@ -517,7 +520,8 @@ class SideslipObserver:
             model_rate = 0.0 if self._vy_model_prev is None else (vy_model - self._vy_model_prev) / dt
             self._vy_model_prev = vy_model
             # e. the model's sideslip error over the window: b. integrated with a leak, as an angle
-            err = (self._model_err + (kin_rate - self._drift - model_rate) * dt) * math.exp(-dt / cfg.model_error_window_s)
+            err = self._model_err + (kin_rate - self._drift - model_rate) * dt
+            err *= math.exp(-dt / cfg.model_error_window_s)
             self._model_err = err
             n_err = _ramp(abs(err) / v, cfg.model_error_lo_rad, cfg.model_error_hi_rad)
             self._kin_rate_f += ar * (kin_rate - self._drift - self._kin_rate_f)
