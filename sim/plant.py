@@ -401,7 +401,12 @@ class Plant:
 
 def compile_kernel() -> None:
     """Compile (or load from numba's cache) every kernel entry point the simulated car calls, by running each once:
-    what a process that must not compile later (a VM with a read-only source tree, a timed run) does first."""
+    what a process that must not compile later (a VM with a read-only source tree, a timed run) does first. That
+    includes the car's per-period trace rows (:mod:`sim.vehicle`): one control period of a car. A kernel left to
+    compile at a car's first period stalls that period by seconds under CPU emulation (the VM's vcan suite), long
+    enough for the controller across the bus to find its inputs stale."""
+    from sim.maneuvers import build_maneuver
+    from sim.vehicle import SimulatedVehicle
     from tvhil.params import load_vehicle
 
     params = load_vehicle()
@@ -414,3 +419,6 @@ def compile_kernel() -> None:
     plant.record_forces(st, env)
     plant.derivatives(st, env)
     plant.normal_loads(0.0, 0.0, 10.0, 0.0, 0.0)
+    car = SimulatedVehicle(params, build_maneuver("step-steer", params, 10.0), 10.0)
+    car.sense()
+    car.advance(0.0, 0.0)

@@ -279,6 +279,18 @@ def lockstep_session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     return s
 
 
+def first_difference(a: Path, b: Path) -> str:
+    """Where two trace CSVs part: the first row (its time) and the columns that differ there, with both values."""
+    la, lb = a.read_text().splitlines(), b.read_text().splitlines()
+    header = la[0].split(",")
+    for i, (ra, rb) in enumerate(zip(la, lb)):
+        if ra != rb:
+            va, vb = ra.split(","), rb.split(",")
+            cols = [f"{h}: {x} / {y}" for h, x, y in zip(header, va, vb) if x != y]
+            return f"row {i} (t {va[0]}): {'; '.join(cols[:6])}"
+    return f"rows {len(la)} / {len(lb)}"
+
+
 def test_lockstep_over_vcan_equals_virtual_bus(lockstep_session: Session) -> None:
     """Car and controller as two OS processes over socketcan/vcan0 in lockstep give the same truth trace, byte
     for byte, as both nodes in one process on python-can's virtual bus."""
@@ -291,7 +303,8 @@ def test_lockstep_over_vcan_equals_virtual_bus(lockstep_session: Session) -> Non
           f"controller {c['cycles']} cycles")
     assert v["misses"] == 0, f"the car advanced {v['misses']} times without the controller's answer"
     assert s.reference.read_bytes() == s.truth.read_bytes(), \
-        f"the two-process trace differs from the virtual-bus run ({v['arming_cycles']} arming cycles)"
+        (f"the two-process trace differs from the virtual-bus run ({v['arming_cycles']} arming cycles): "
+         f"{first_difference(s.reference, s.truth)}")
     assert v["fallback_events"] == 0 and v["cycles"] == 200
     assert not v["e2e_errors"] and not c["e2e_errors"], (v["e2e_errors"], c["e2e_errors"])
     # the controller listened before the car's first frame
