@@ -355,9 +355,9 @@ class TorqueVectoringController:
                 env.step(vx, st.beta_est_rad, inputs.ay_mps2, r_meas, dt)
                 extra["envelope_index"] = env.index
                 extra["envelope_weight"] = env.weight
-            fresh = self.sideslip is not None and not self.sideslip.held  # a held observer says nothing new
-            self._sliding = fresh and self.sideslip is not None and self.sideslip.sliding
-            self._sliding_out = self._sliding and self.sideslip is not None and self.sideslip.sliding_out
+            obs = self.sideslip  # a held observer (inputs not finite) says nothing new
+            self._sliding = obs is not None and not obs.held and obs.sliding
+            self._sliding_out = obs is not None and self._sliding and obs.sliding_out
             saturated = ((env is not None and env.left) or self._sliding
                          or (self.friction is not None and self.friction.saturated_recently))
             self._r_cap = measured_yaw_cap(vx, ay_f, cfg.reference.measured_ay_margin_mps2) if saturated else math.inf

@@ -298,6 +298,7 @@ class FrictionEstimator:
         self._wheels = RearWheelObserver(params, c.rate_filter_tau_s, c.slip_speed_floor_mps)
         self._lat_persist = _Persistent(c.lateral_persist_s)
         self._plough_s = 0.0
+        self._steer_rate = Derivative(0.0)  # of the low-passed road-wheel angle, rad/s
         self._wheel_persist = (_Persistent(c.lateral_persist_s, windowed=True),
                                _Persistent(c.lateral_persist_s, windowed=True))
         self.reset(mu0)
@@ -321,7 +322,7 @@ class FrictionEstimator:
         self._lb = 0.0
         self._lat_persist.reset()
         self._plough_s = 0.0
-        self._delta_f_prev: float | None = None
+        self._steer_rate.reset()
         for q in self._wheel_persist:
             q.reset()
         self._diag = FrictionDiagnostics(mu_car=self.mu0, mu_left=self.mu0, mu_right=self.mu0)
@@ -414,10 +415,8 @@ class FrictionEstimator:
         ay = self._ay.step(ay_mps2, dt_s)
         r = self._r.step(r_rps, dt_s)
         rdot = self._rdot.step(r_rps, dt_s)
-        delta_prev = self._delta_f_prev
         delta_f = self._delta.step(delta_rad, dt_s)
-        self._delta_f_prev = delta_f
-        steer_rate = (delta_f - delta_prev) / dt_s if delta_prev is not None else 0.0
+        steer_rate = self._steer_rate.step(delta_f, dt_s)
         vx = vx_mps
         # the rear wheels: slip against the filtered yaw rate's hub speeds, the applied and the road's torque
         wheels = self._wheels.step(vx, r, wheel_speeds_mps, (t_rl_nm, t_rr_nm), dt_s)

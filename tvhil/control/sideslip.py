@@ -111,6 +111,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from tvhil.control.filters import Derivative
 from tvhil.linear import steady_state_yaw_gain
 from tvhil.params import VehicleParams
 
@@ -307,8 +308,7 @@ class SideslipObserver:
         self._model_err = 0.0
         self._ay_last = 0.0
         self._slide_s = 0.0
-        self._steer_rate_f = 0.0
-        self._delta_prev: float | None = None
+        self._steer_rate = Derivative(self.config.rate_filter_tau_s)
         self._held = False
         self._drift = 0.0
 
@@ -377,8 +377,9 @@ class SideslipObserver:
         grip."""
         ay = self._ay_last
         cfg = self.config
+        steer_rate = self._steer_rate.lp.y  # the low-passed road-wheel angle rate of the last step, rad/s
         return (self._slide_s >= cfg.slide_persist_s and self._model_err * ay < 0.0
-                and abs(ay) >= cfg.slide_min_ay_mps2 and abs(self._steer_rate_f) <= cfg.slide_max_steer_rate_radps)
+                and abs(ay) >= cfg.slide_min_ay_mps2 and abs(steer_rate) <= cfg.slide_max_steer_rate_radps)
 
     @property
     def model_error_mps(self) -> float:
@@ -456,10 +457,7 @@ class SideslipObserver:
         ay = _clip(ay_mps2, -50.0, 50.0)
         ax = _clip(ax_mps2, -50.0, 50.0)
         self._ay_last = ay
-        if self._delta_prev is not None:
-            rate = (delta - self._delta_prev) / dt
-            self._steer_rate_f += _alpha(dt, cfg.rate_filter_tau_s) * (rate - self._steer_rate_f)
-        self._delta_prev = delta
+        self._steer_rate.step(delta, dt)
         vy_noslip = v_meas * self._kin * math.tan(delta)
 
         # ---- low speed: hold the no-slip kinematic value
