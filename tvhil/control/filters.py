@@ -1,44 +1,94 @@
-"""Small signal filters with a variable period (the estimators are called with the measured cycle time)."""
+"""Small signal filters with a variable period (the estimators are called with the measured cycle time).
+
+Each filter's state is a small float array, so the compiled estimators (:mod:`tvhil.control.records`) keep their
+filters in their state records and call the same compiled step functions the classes here call.
+"""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from tvhil.control.jit import jit
+
+#: a filter's state: [output y, initialised (0/1), previous input (NaN: none yet)]
+FILTER_Y, FILTER_INIT, FILTER_PREV = 0, 1, 2
+FILTER_SIZE = 3
+
+
+@jit
+def filter_reset(f: np.ndarray) -> None:
+    """Clear a filter state (``f``: a :data:`FILTER_SIZE` float array)."""
+    f[FILTER_Y] = 0.0
+    f[FILTER_INIT] = 0.0
+    f[FILTER_PREV] = math.nan
+
+
+@jit
+def lowpass_step(f: np.ndarray, u: float, tau_s: float, dt_s: float) -> float:
+    """First-order low-pass y += (1 - exp(-dt/tau)) (u - y), exact for an input held over the period; the first
+    sample initialises; ``tau_s`` 0 passes the input through. Returns y (units of the signal)."""
+    if f[FILTER_INIT] == 0.0:
+        f[FILTER_Y] = u
+        f[FILTER_INIT] = 1.0
+    elif tau_s > 0.0:
+        f[FILTER_Y] += (1.0 - math.exp(-dt_s / tau_s)) * (u - f[FILTER_Y])
+    else:
+        f[FILTER_Y] += u - f[FILTER_Y]
+    return f[FILTER_Y]
+
+
+@jit
+def derivative_step(f: np.ndarray, u: float, tau_s: float, dt_s: float) -> float:
+    """Low-passed backward difference (u - u_prev) / dt, units of the signal per second (the first sample gives
+    0)."""
+    prev = f[FILTER_PREV]
+    d = 0.0 if not math.isfinite(prev) else (u - prev) / dt_s
+    f[FILTER_PREV] = u
+    return lowpass_step(f, d, tau_s, dt_s)
+
+
+def new_filter() -> np.ndarray:
+    """A cleared filter state."""
+    f = np.zeros(FILTER_SIZE)
+    f[FILTER_PREV] = math.nan
+    return f
+
 
 class LowPass:
-    """First-order low-pass y += (1 - exp(-dt/tau)) (u - y), exact for an input held over the period; the first
-    sample initialises. Units of the signal; ``tau_s`` 0 passes the input through."""
+    """First-order low-pass (:func:`lowpass_step`). Units of the signal; ``tau_s`` 0 passes the input through."""
 
     def __init__(self, tau_s: float) -> None:
         self.tau_s = tau_s
-        self.y = 0.0
-        self.init = False
+        self.state = new_filter()
+
+    @property
+    def y(self) -> float:
+        """The output, units of the signal."""
+        return float(self.state[FILTER_Y])
 
     def reset(self) -> None:
-        self.y = 0.0
-        self.init = False
+        filter_reset(self.state)
 
     def step(self, u: float, dt_s: float) -> float:
-        if not self.init:
-            self.y = u
-            self.init = True
-        else:
-            self.y += (1.0 - math.exp(-dt_s / self.tau_s)) * (u - self.y) if self.tau_s > 0.0 else u - self.y
-        return self.y
+        return lowpass_step(self.state, u, self.tau_s, dt_s)
 
 
 class Derivative:
-    """Low-passed backward difference of a signal, units of the signal per second (the first sample gives 0)."""
+    """Low-passed backward difference of a signal (:func:`derivative_step`), units of the signal per second."""
 
     def __init__(self, tau_s: float) -> None:
-        self.lp = LowPass(tau_s)
-        self.prev = math.nan
+        self.tau_s = tau_s
+        self.state = new_filter()
+
+    @property
+    def y(self) -> float:
+        """The last output (the low-passed rate), units of the signal per second."""
+        return float(self.state[FILTER_Y])
 
     def reset(self) -> None:
-        self.lp.reset()
-        self.prev = math.nan
+        filter_reset(self.state)
 
     def step(self, u: float, dt_s: float) -> float:
-        d = 0.0 if not math.isfinite(self.prev) else (u - self.prev) / dt_s
-        self.prev = u
-        return self.lp.step(d, dt_s)
+        return derivative_step(self.state, u, self.tau_s, dt_s)

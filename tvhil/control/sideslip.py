@@ -377,7 +377,7 @@ class SideslipObserver:
         grip."""
         ay = self._ay_last
         cfg = self.config
-        steer_rate = self._steer_rate.lp.y  # the low-passed road-wheel angle rate of the last step, rad/s
+        steer_rate = self._steer_rate.y  # the low-passed road-wheel angle rate of the last step, rad/s
         return (self._slide_s >= cfg.slide_persist_s and self._model_err * ay < 0.0
                 and abs(ay) >= cfg.slide_min_ay_mps2 and abs(steer_rate) <= cfg.slide_max_steer_rate_radps)
 
