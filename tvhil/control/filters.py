@@ -36,7 +36,8 @@ def lowpass_step(f: np.ndarray, u: float, tau_s: float, dt_s: float) -> float:
         f[FILTER_Y] += (1.0 - math.exp(-dt_s / tau_s)) * (u - f[FILTER_Y])
     else:
         f[FILTER_Y] += u - f[FILTER_Y]
-    return f[FILTER_Y]
+    y: float = f[FILTER_Y]
+    return y
 
 
 @jit
