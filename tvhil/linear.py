@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tvhil.control.jit import jit
 from tvhil.params import VehicleParams
 
 Array = NDArray[np.float64]
@@ -69,6 +70,15 @@ def steady_state_yaw_gain(p: VehicleParams, vx_mps: float, k_rad_per_mps2: float
     """Steady-state r/delta = vx / (L + K vx^2), 1/s (``K`` defaults to the car's own understeer gradient)."""
     k = p.understeer_gradient if k_rad_per_mps2 is None else k_rad_per_mps2
     return vx_mps / (p.wheelbase_m + k * vx_mps * vx_mps)
+
+
+@jit
+def steady_state_yaw_gain_rec(vehicle: np.ndarray, vx_mps: float) -> float:
+    """:func:`steady_state_yaw_gain` with the car's own understeer gradient, from its record
+    (:func:`~tvhil.control.records.vehicle_record`), 1/s. The compiled estimators call this one."""
+    P = vehicle[0]
+    gain: float = vx_mps / (P["wheelbase_m"] + P["understeer_gradient"] * vx_mps * vx_mps)
+    return gain
 
 
 def expm(m: Array) -> Array:

@@ -27,23 +27,36 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from tvhil.control.jit import jit
+from tvhil.control.records import vehicle_record
 from tvhil.params import VehicleParams
 
 
-def normal_loads(p: VehicleParams, vx_mps: float, ax_mps2: float, ay_mps2: float) -> tuple[float, float, float, float]:
-    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring)."""
-    m, g, h, L = p.mass_kg, p.gravity_mps2, p.cg_height_m, p.wheelbase_m
-    f_aero = 0.5 * p.air_density_kgpm3 * p.drag_coefficient * p.frontal_area_m2 * vx_mps * vx_mps
-    fzf = (p.lr_m * m * g - h * m * ax_mps2 - p.aero_height_m * f_aero) / L
+@jit
+def normal_loads_rec(vehicle: np.ndarray, vx_mps: float, ax_mps2: float,
+                     ay_mps2: float) -> tuple[float, float, float, float]:
+    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring); ``vehicle`` the car's record
+    (:func:`~tvhil.control.records.vehicle_record`). The compiled estimators call this one."""
+    P = vehicle[0]
+    m, g, h, L = P["mass_kg"], P["gravity_mps2"], P["cg_height_m"], P["wheelbase_m"]
+    f_aero = 0.5 * P["air_density_kgpm3"] * P["drag_coefficient"] * P["frontal_area_m2"] * vx_mps * vx_mps
+    fzf = (P["lr_m"] * m * g - h * m * ax_mps2 - P["aero_height_m"] * f_aero) / L
     fzf = min(max(fzf, 0.0), m * g)
     fzr = m * g - fzf
     mx = h * m * ay_mps2
-    dzf = mx * p.lr_m / L / p.track_front_m
-    dzr = mx * p.lf_m / L / p.track_rear_m
+    dzf = mx * P["lr_m"] / L / P["track_front_m"]
+    dzr = mx * P["lf_m"] / L / P["track_rear_m"]
     hf, hr = 0.5 * fzf, 0.5 * fzr
     dzf = min(max(dzf, -hf), hf)
     dzr = min(max(dzr, -hr), hr)
     return hf - dzf, hf + dzf, hr - dzr, hr + dzr
+
+
+def normal_loads(p: VehicleParams, vx_mps: float, ax_mps2: float, ay_mps2: float) -> tuple[float, float, float, float]:
+    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring)."""
+    return normal_loads_rec(vehicle_record(p), vx_mps, ax_mps2, ay_mps2)
 
 
 def slip_angles(
@@ -115,10 +128,19 @@ class WheelBounds:
         return min(self.motor_hi[i], self.power[i], self.friction[i], self.traction_hi[i])
 
 
+@jit
+def power_bound_rec(vehicle: np.ndarray, wheel_speed_mps: float, omega_min_radps: float) -> float:
+    """P / max(|omega|, omega_min), N m; a non-finite wheel speed counts as 0 (the motor limit then rules);
+    ``vehicle`` the car's record. The compiled estimators call this one."""
+    P = vehicle[0]
+    w = abs(wheel_speed_mps) / P["rolling_radius_m"] if math.isfinite(wheel_speed_mps) else 0.0
+    bound: float = P["motor_power_limit_w"] / max(w, omega_min_radps)
+    return bound
+
+
 def power_bound(p: VehicleParams, wheel_speed_mps: float, omega_min_radps: float) -> float:
     """P / max(|omega|, omega_min), N m; a non-finite wheel speed counts as 0 (the motor limit then rules)."""
-    w = abs(wheel_speed_mps) / p.rolling_radius_m if math.isfinite(wheel_speed_mps) else 0.0
-    return p.motor.power_limit_w / max(w, omega_min_radps)
+    return power_bound_rec(vehicle_record(p), wheel_speed_mps, omega_min_radps)
 
 
 def friction_bound(p: VehicleParams, fz_n: float, fy_n: float, mu: float, lateral_budget: float = 1.0) -> float:
