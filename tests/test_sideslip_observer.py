@@ -262,3 +262,56 @@ def test_a_slide_is_limit_evidence_only_in_a_held_turn(params: VehicleParams, ca
     share_out = sum(o for _, o in flags) / len(flags)
     # (the low-passed steering rate passes through zero at the triangle's corners for a cycle or two)
     assert share_out > 0.5 if case == "held" else share_out < (0.2 if case == "steering" else 1e-9), share_out
+
+
+def test_a_non_finite_input_holds_the_state_for_one_cycle(params: VehicleParams) -> None:
+    """A NaN measurement (or dt <= 0) returns the last estimate and changes nothing: ``held`` says so for that cycle;
+    the next finite cycle continues as if the held one had not happened."""
+    ob, ref = SideslipObserver(params), SideslipObserver(params)
+    for k in range(60):
+        args = (20.0, 0.2, 4.0, 0.1, 0.03, 0.2 + 0.001 * k, 1.0, DT)
+        ob.step(*args, mu_est=0.8)
+        ref.step(*args, mu_est=0.8)
+    before = (ob.vy_mps, ob.vx_mps, ob.nonlinearity, ob.indicators, ob.model_error_mps, ob.drift_mps2)
+    for bad in ((math.nan, 0.2, 4.0, 0.1, 0.03, 0.2, 1.0, DT), (20.0, 0.2, 4.0, 0.1, 0.03, 0.2, 1.0, 0.0),
+                (20.0, 0.2, 4.0, 0.1, 0.03, 0.2, math.inf, DT)):
+        assert ob.step(*bad) == before[0]
+        assert ob.held
+        assert (ob.vy_mps, ob.vx_mps, ob.nonlinearity, ob.indicators, ob.model_error_mps, ob.drift_mps2) == before
+    args = (20.0, 0.2, 4.0, 0.1, 0.03, 0.3, 1.0, DT)
+    assert ob.step(*args, mu_est=0.8) == ref.step(*args, mu_est=0.8)
+    assert not ob.held and ob.indicators == ref.indicators
+
+
+def test_outputs_are_python_numbers(params: VehicleParams) -> None:
+    """The estimates and flags are plain floats and bools (the state is a numpy record underneath)."""
+    ob = SideslipObserver(params)
+    assert type(ob.step(20.0, 0.2, 4.0, 0.1, 0.03, 0.2, 1.0, DT, mu_est=0.5)) is float
+    for name in ("vy_mps", "vx_mps", "beta_rad", "beta_dot_rps", "drift_correction_mps", "drift_mps2", "nonlinearity",
+                 "model_error_mps", "ay_residual_mps2"):
+        assert type(getattr(ob, name)) is float, name
+    for name in ("sliding", "sliding_out", "straight", "low_speed", "held"):
+        assert type(getattr(ob, name)) is bool, name
+    assert all(type(x) is float for x in ob.indicators)
+
+
+def test_a_new_config_takes_effect(params: VehicleParams) -> None:
+    """Assigning ``config`` changes what the next step uses (the step reads the tuning's record)."""
+    ob = SideslipObserver(params)
+    ob.config = SideslipObserverConfig(min_speed_mps=30.0)
+    ob.step(20.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, DT)
+    assert ob.low_speed
+
+
+def test_hypot_is_cpythons() -> None:
+    """The compiled step's hypotenuse is CPython's ``math.hypot`` to the last bit (libm's differs for ~0.6 % of
+    inputs), including the specials and the subnormal range."""
+    from tvhil.control.sideslip import py_hypot
+
+    rng = np.random.default_rng(1)
+    xy = rng.normal(0.0, 1.0, (20000, 2)) * 10.0 ** rng.integers(-320, 300, (20000, 1))
+    specials = [0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0]
+    pairs = [(float(a), float(b)) for a, b in xy] + [(a, b) for a in specials for b in specials]
+    for a, b in pairs:
+        h = math.hypot(a, b)
+        assert py_hypot(a, b) == h or (math.isnan(h) and math.isnan(py_hypot(a, b))), (a, b)

@@ -103,16 +103,28 @@ model correction (the model is singular there); vx may pass through zero and bec
 backwards after a spin), beta then is the full-range atan2(vy, vx). Any non-finite input or dt leaves the state
 unchanged (one cycle held); estimates are bounded by ``max_speed_mps``.
 
-Plain floats (math only), one :meth:`SideslipObserver.step` per control cycle.
+One :meth:`SideslipObserver.step` per control cycle. The step is a compiled kernel (:func:`observer_step`, numba,
+:mod:`tvhil.control.jit`) on three one-element records (:mod:`tvhil.control.records`): the car's numbers, the
+tuning (:class:`SideslipObserverConfig` as :func:`~tvhil.control.records.config_record`) and the observer's state
+(:data:`STATE_DTYPE`, the steering-rate filter a sub-array of it); the class holds them and reads its properties
+from the state. The same source runs interpreted with ``NUMBA_DISABLE_JIT=1``. The hypotenuses are CPython's
+(:func:`py_hypot`, not libm's ``hypot``, which differs in the last bit for about 0.6 % of inputs), so the compiled
+and the interpreted step give the same numbers as the plain-Python observer did.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
+from typing import Any
 
-from tvhil.control.filters import Derivative
-from tvhil.linear import steady_state_yaw_gain
+import numpy as np
+
+from tvhil.control.filters import FILTER_SIZE, FILTER_Y, derivative_step, filter_reset
+from tvhil.control.jit import jit
+from tvhil.control.records import config_record, state_record, vehicle_record
+from tvhil.linear import steady_state_yaw_gain_rec
 from tvhil.params import VehicleParams
 
 
@@ -246,94 +258,497 @@ class SideslipObserverConfig:
     max_speed_mps: float = 100.0
 
 
+#: The observer's state, one record (:func:`~tvhil.control.records.state_record`; SI units). :func:`observer_reset`
+#: fills it, :func:`observer_step` advances it, the properties of :class:`SideslipObserver` read it.
+STATE_DTYPE = np.dtype([
+    ("vx_mps", np.float64),                     # the estimates at the CG, body axes
+    ("vy_mps", np.float64),
+    ("vy_linear_mps", np.float64),              # the linear single-track model's vy, driven by the measured r
+    ("residual_filtered_mps2", np.float64),     # indicator a.: low-passed |a_y - a_y,lin|
+    ("kin_rate_filtered_mps2", np.float64),     # indicator b.: low-passed a_y - r vx - drift
+    ("model_rate_filtered_mps2", np.float64),   # indicator b.: low-passed d(vy_model)/dt
+    ("vy_model_prev_mps", np.float64),          # the last step's model vy (NaN: none, no model rate yet)
+    ("r_linear_filtered_rps", np.float64),      # indicator c.: the linear steady-state yaw rate, lagged
+    ("model_error_mps", np.float64),            # indicator e.: the kinematic change of vy minus the model's, leaky
+    ("n_residual", np.float64),                 # the last step's five indicator ramps, each in [0, 1]
+    ("n_rate", np.float64),
+    ("n_yaw", np.float64),
+    ("n_util", np.float64),
+    ("n_model_error", np.float64),
+    ("nonlinearity", np.float64),               # lambda, the latched largest indicator
+    ("since_rise_s", np.float64),               # time since lambda last rose (inf: never since the last clear)
+    ("slide_s", np.float64),                    # how long indicator e. has read a slide
+    ("straight_s", np.float64),                 # how long the car has been straight and steady
+    ("drift_mps2", np.float64),                 # the learned drift of a_y - r vx
+    ("correction_mps", np.float64),             # the last step's pull of vy towards the model
+    ("beta_dot_rps", np.float64),               # the last step's kinematic sideslip rate
+    ("ay_last_mps2", np.float64),               # the last step's (clipped) lateral acceleration
+    ("steer_rate", np.float64, (FILTER_SIZE,)),  # the low-passed road-wheel angle rate (filters.Derivative)
+    ("initialised", np.bool_),                  # a step above the low-speed bound has started the estimates
+    ("straight", np.bool_),                     # the straight-and-steady bleed was active in the last step
+    ("low_speed", np.bool_),                    # the last step held the no-slip value
+    ("held", np.bool_),                         # the last step's inputs were not finite: nothing changed
+], align=True)
+
+
+def _record_fields(dtype: np.dtype) -> list[tuple[str, np.dtype, int]]:
+    """(name, field dtype, byte offset) of each field of a record dtype, in order."""
+    assert dtype.names is not None and dtype.fields is not None
+    return [(name, dtype.fields[name][0], dtype.fields[name][1]) for name in dtype.names]
+
+
+def _ctype(field: np.dtype) -> Any:
+    """The ctypes type of a record field (float64, bool, or a sub-array of them)."""
+    base = {np.dtype(np.float64): ctypes.c_double, np.dtype(np.bool_): ctypes.c_bool}[field.base]
+    return base * field.shape[0] if field.shape else base
+
+
+class _StateView(ctypes.Structure):
+    """A state record's memory seen as a ctypes structure with :data:`STATE_DTYPE`'s fields: the properties read its
+    attributes, Python floats and bools, in some 60 ns each (a numpy record's field item takes 400)."""
+
+    _fields_ = [(name, _ctype(field)) for name, field, _ in _record_fields(STATE_DTYPE)]
+
+
+assert ctypes.sizeof(_StateView) == STATE_DTYPE.itemsize and all(
+    getattr(_StateView, name).offset == offset for name, _, offset in _record_fields(STATE_DTYPE))
+
+#: The tuning record's dtype, one object for every observer: numba looks the compiled step up by its arguments'
+#: dtypes, and only for the very same dtype object is that fast (an equal new one, as every
+#: :func:`~tvhil.control.records.config_record` makes, costs some 2.5 us per call in the comparison of 38 fields).
+_TUNING_DTYPE = config_record(SideslipObserverConfig()).dtype
+
+
+def _tuning_record(config: SideslipObserverConfig) -> np.ndarray:
+    """``config`` as its record (:func:`~tvhil.control.records.config_record`) on :data:`_TUNING_DTYPE`."""
+    rec = config_record(config)
+    return rec.view(_TUNING_DTYPE) if rec.dtype == _TUNING_DTYPE else rec
+
+
+_VELTKAMP = 134217729.0  # 2**27 + 1: splits a double into a 26-bit upper and a 27-bit lower part
+_TWO_TO_MINUS_1024 = 5.562684646268003e-309  # below it frexp's exponent is < -1023: 2**-exponent overflows
+
+
+@jit
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 at or below ``lo``, 1 at or above ``hi``, linear between (dimensionless)."""
     if x <= lo:
         return 0.0
     if x >= hi:
         return 1.0
-    return (x - lo) / (hi - lo)
+    ramp: float = (x - lo) / (hi - lo)
+    return ramp
 
 
+@jit
 def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
+@jit
 def _alpha(dt_s: float, tau_s: float) -> float:
     """Exact first-order low-pass gain 1 - exp(-dt/tau) (1 for tau <= 0)."""
     return 1.0 if tau_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_s)
+
+
+@jit
+def _veltkamp_split(x: float) -> tuple[float, float]:
+    """x = hi + lo exactly, hi with the upper 26 bits of x's mantissa (so hi * hi and hi * lo are exact)."""
+    t = x * _VELTKAMP
+    hi = t - (t - x)
+    return hi, x - hi
+
+
+@jit
+def _compensated_add(total: float, lost: float, x: float) -> tuple[float, float]:
+    """``total + x`` and ``lost`` plus what that addition rounded off (|total| >= |x|: Neumaier's summation)."""
+    new_total = total + x
+    return new_total, lost + ((total - new_total) + x)
+
+
+@jit
+def py_hypot(x: float, y: float) -> float:
+    """sqrt(x^2 + y^2) as CPython 3.11's ``math.hypot`` computes it, bit for bit (units of x and y).
+
+    CPython's ``vector_norm`` (Modules/mathmodule.c, 3.11): a lossless power-of-two scaling, squares split exactly
+    (Veltkamp-Dekker), a compensated sum and a differential correction of the square root, operation by operation.
+    numba's ``math.hypot`` is libm's, which differs from it in the last bit for about 0.6 % of inputs. (CPython 3.12
+    changed the algorithm: re-check this against ``math.hypot`` on a new interpreter.)
+    """
+    ax = abs(x)
+    ay = abs(y)
+    if math.isinf(ax) or math.isinf(ay):
+        return math.inf
+    if math.isnan(ax) or math.isnan(ay):
+        return math.nan
+    big = max(ax, ay)
+    if big == 0.0:
+        return 0.0
+    csum = 1.0  # 1 + the sum of squares (so that |csum| >= every addend); what its additions lost in frac1..3
+    frac1 = 0.0
+    if big < _TWO_TO_MINUS_1024:  # the power-of-two scale would overflow: divided by the largest instead
+        for v in (ax, ay):
+            q = v / big
+            csum, frac1 = _compensated_add(csum, frac1, q * q)
+        tiny: float = big * math.sqrt(csum - 1.0 + frac1)
+        return tiny
+    scale = math.ldexp(1.0, -math.frexp(big)[1])  # big * scale in [0.5, 1)
+    frac2 = 0.0
+    frac3 = 0.0
+    for v in (ax, ay):
+        hi, lo = _veltkamp_split(v * scale)
+        csum, frac1 = _compensated_add(csum, frac1, hi * hi)
+        csum, frac2 = _compensated_add(csum, frac2, 2.0 * hi * lo)
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    # the differential correction h + (sum - h^2) / (2 h), sum - h^2 as exactly
+    hi, lo = _veltkamp_split(h)
+    csum, frac1 = _compensated_add(csum, frac1, -hi * hi)
+    csum, frac2 = _compensated_add(csum, frac2, -2.0 * hi * lo)
+    csum, frac3 = _compensated_add(csum, frac3, -lo * lo)
+    residual = csum - 1.0 + (frac1 + frac2 + frac3)
+    norm: float = (h + residual / (2.0 * h)) / scale
+    return norm
+
+
+@jit
+def _clear_indicators(state: np.ndarray) -> None:
+    """Every indicator, filter of the indicators and latch cleared (``state``: a :data:`STATE_DTYPE` record); the
+    estimates, the learned drift and the steering-rate filter kept."""
+    S = state[0]
+    S["residual_filtered_mps2"] = 0.0
+    S["kin_rate_filtered_mps2"] = 0.0
+    S["model_rate_filtered_mps2"] = 0.0
+    S["vy_model_prev_mps"] = math.nan
+    S["r_linear_filtered_rps"] = 0.0
+    S["model_error_mps"] = 0.0
+    S["n_residual"] = 0.0
+    S["n_rate"] = 0.0
+    S["n_yaw"] = 0.0
+    S["n_util"] = 0.0
+    S["n_model_error"] = 0.0
+    S["nonlinearity"] = 0.0
+    S["since_rise_s"] = math.inf
+    S["slide_s"] = 0.0
+    S["straight_s"] = 0.0
+    S["straight"] = False
+    S["low_speed"] = True
+    S["correction_mps"] = 0.0
+    S["beta_dot_rps"] = 0.0
+
+
+@jit
+def observer_reset(state: np.ndarray) -> None:
+    """Forget everything (``state``: a :data:`STATE_DTYPE` record): the next step starts from the measured speed
+    and the model's (or the no-slip) vy."""
+    _clear_indicators(state)
+    S = state[0]
+    S["vx_mps"] = 0.0
+    S["vy_mps"] = 0.0
+    S["vy_linear_mps"] = 0.0
+    S["initialised"] = False
+    S["drift_mps2"] = 0.0
+    S["ay_last_mps2"] = 0.0
+    filter_reset(S["steer_rate"])
+    S["held"] = False
+
+
+@jit
+def _hold_no_slip(state: np.ndarray, v_meas: float, vy_noslip: float) -> None:
+    """Low speed: the estimates at the measured speed and the no-slip vy, every indicator and latch cleared (the
+    learned drift and the steering-rate filter kept)."""
+    _clear_indicators(state)
+    S = state[0]
+    S["vx_mps"] = v_meas
+    S["vy_mps"] = vy_noslip
+    S["vy_linear_mps"] = vy_noslip
+    S["initialised"] = True
+
+
+@jit
+def observer_step(
+    vehicle: np.ndarray,
+    config: np.ndarray,
+    state: np.ndarray,
+    vx_mps: float,
+    r_rps: float,
+    ay_mps2: float,
+    ax_mps2: float,
+    delta_rad: float,
+    vy_model_mps: float,
+    model_confidence: float,
+    dt_s: float,
+    mu_est: float,
+) -> float:
+    """One control cycle of the observer (the module docstring's steps 1-5) on its records: ``vehicle`` the car's
+    (:func:`~tvhil.control.records.vehicle_record`), ``config`` the tuning's (:class:`SideslipObserverConfig` as
+    :func:`~tvhil.control.records.config_record`), ``state`` a :data:`STATE_DTYPE` record, advanced in place.
+
+    The measurements as :meth:`SideslipObserver.step` takes them (SI units); ``mu_est`` NaN: no friction estimate.
+    Returns the vy estimate, m/s (the state's ``vy_mps``); an input not finite, or ``dt_s <= 0``, holds the state.
+    """
+    P = vehicle[0]
+    C = config[0]
+    S = state[0]
+    S["held"] = False
+    finite = (math.isfinite(vx_mps) and math.isfinite(r_rps) and math.isfinite(ay_mps2) and math.isfinite(ax_mps2)
+              and math.isfinite(delta_rad) and math.isfinite(vy_model_mps) and math.isfinite(model_confidence)
+              and math.isfinite(dt_s))
+    if not finite or not dt_s > 0.0:
+        S["held"] = True
+        vy_held: float = S["vy_mps"]
+        return vy_held
+    dt = min(dt_s, 1.0)
+    conf = _clip(model_confidence, 0.0, 1.0)
+    vmax = C["max_speed_mps"]
+    v_meas = _clip(abs(vx_mps), 0.0, vmax)
+    vy_model = _clip(vy_model_mps, -vmax, vmax)
+    delta = _clip(delta_rad, -1.2, 1.2)
+    r = _clip(r_rps, -10.0, 10.0)
+    ay = _clip(ay_mps2, -50.0, 50.0)
+    ax = _clip(ax_mps2, -50.0, 50.0)
+    S["ay_last_mps2"] = ay
+    derivative_step(S["steer_rate"], delta, C["rate_filter_tau_s"], dt)
+    vy_noslip: float = v_meas * (P["lr_m"] / P["wheelbase_m"]) * math.tan(delta)
+
+    # ---- low speed: hold the no-slip kinematic value
+    speed_est = py_hypot(S["vx_mps"], S["vy_mps"]) if S["initialised"] else 0.0
+    if v_meas < C["min_speed_mps"] and speed_est < C["min_speed_mps"]:
+        _hold_no_slip(state, v_meas, vy_noslip)
+        return vy_noslip
+    if not S["initialised"]:
+        # first step above the low-speed bound: start from the measurement and the model
+        S["vx_mps"] = v_meas
+        vy_start = vy_model if conf > 0.0 else vy_noslip
+        S["vy_mps"] = vy_start
+        S["vy_linear_mps"] = vy_start
+        S["initialised"] = True
+    S["low_speed"] = False
+    model_ok = v_meas >= C["min_speed_mps"]  # the model (and the measured speed) describe the car
+
+    # ---- 1. kinematic prediction (velocity vector rotated by -r dt, plus the accelerations)
+    vx = S["vx_mps"]
+    vy = S["vy_mps"]
+    drift = S["drift_mps2"]  # (learned in step 4, after its use here)
+    c, s = math.cos(r * dt), math.sin(r * dt)
+    kin_rate = ay - r * vx
+    vx_p = c * vx + s * vy + ax * dt
+    vy_p = -s * vx + c * vy + (ay - drift) * dt
+    v2 = vx * vx + vy * vy
+    S["beta_dot_rps"] = (vx * ay - vy * ax) / v2 - r if v2 > 1e-6 else 0.0
+
+    # ---- 2. nonlinearity measures
+    n_res = n_rate = n_util = n_yaw = n_err = 0.0
+    if model_ok:
+        # a. linear single-track lateral model driven by the measured yaw rate (exact scalar ZOH)
+        v = v_meas
+        m, c_front, c_rear = P["mass_kg"], P["c_alpha_front_npr"], P["c_alpha_rear_npr"]
+        c_sum_per_m = (c_front + c_rear) / m
+        c_moment_per_m = (P["lf_m"] * c_front - P["lr_m"] * c_rear) / m
+        a11 = -c_sum_per_m / v
+        a12 = -c_moment_per_m / v - v
+        e1 = c_front / m
+        ea = math.exp(a11 * dt)
+        u = a12 * r + e1 * delta
+        vy_lin = S["vy_linear_mps"]
+        ay_lin = a11 * vy_lin + (a12 + v) * r + e1 * delta
+        S["vy_linear_mps"] = ea * vy_lin + (ea - 1.0) / a11 * u
+        res = abs(ay - ay_lin)
+        res_f = S["residual_filtered_mps2"]
+        res_f += _alpha(dt, C["residual_filter_tau_s"]) * (res - res_f)
+        S["residual_filtered_mps2"] = res_f
+        n_res = _ramp(res_f, C["residual_lo_mps2"], C["residual_hi_mps2"])
+        # b. kinematic rate against the model's rate
+        ar = _alpha(dt, C["rate_filter_tau_s"])
+        vy_model_prev = S["vy_model_prev_mps"]
+        model_rate = 0.0 if math.isnan(vy_model_prev) else (vy_model - vy_model_prev) / dt
+        S["vy_model_prev_mps"] = vy_model
+        # e. the model's sideslip error over the window: b. integrated with a leak, as an angle
+        err = S["model_error_mps"] + (kin_rate - drift - model_rate) * dt
+        err *= math.exp(-dt / C["model_error_window_s"])
+        S["model_error_mps"] = err
+        n_err = _ramp(abs(err) / v, C["model_error_lo_rad"], C["model_error_hi_rad"])
+        kin_rate_f = S["kin_rate_filtered_mps2"]
+        kin_rate_f += ar * (kin_rate - drift - kin_rate_f)
+        S["kin_rate_filtered_mps2"] = kin_rate_f
+        model_rate_f = S["model_rate_filtered_mps2"]
+        model_rate_f += ar * (model_rate - model_rate_f)
+        S["model_rate_filtered_mps2"] = model_rate_f
+        n_rate = _ramp(abs(kin_rate_f - model_rate_f), C["rate_lo_mps2"], C["rate_hi_mps2"])
+        # c. yaw-rate deviation from the linear steady state (lagged)
+        r_lin = steady_state_yaw_gain_rec(vehicle, v) * delta
+        r_lin_f = S["r_linear_filtered_rps"]
+        r_lin_f += _alpha(dt, C["yaw_lag_s"]) * (r_lin - r_lin_f)
+        S["r_linear_filtered_rps"] = r_lin_f
+        dev = abs(r - r_lin_f) / max(abs(r_lin_f), C["yaw_dev_floor_rps"])
+        n_yaw = _ramp(dev, C["yaw_dev_lo"], C["yaw_dev_hi"])
+    else:
+        S["vy_linear_mps"] = vy_noslip
+        S["vy_model_prev_mps"] = math.nan
+        S["model_error_mps"] = 0.0
+    if math.isfinite(mu_est) and mu_est > 0.0:
+        # d. friction utilisation
+        util = py_hypot(ax, ay) / (min(mu_est, 2.0) * P["gravity_mps2"])
+        n_util = _ramp(util, C["util_lo"], C["util_hi"])
+    S["n_residual"] = n_res
+    S["n_rate"] = n_rate
+    S["n_util"] = n_util
+    S["n_yaw"] = n_yaw
+    S["n_model_error"] = n_err
+    S["slide_s"] = S["slide_s"] + dt if n_err > 0.0 else 0.0
+    # lambda: rises at once, decays after release_hold_s with release_tau_s
+    target = max(n_res, n_rate, n_util, n_yaw, n_err)
+    lam_before = S["nonlinearity"]
+    if target >= lam_before:
+        if target > lam_before:
+            S["since_rise_s"] = 0.0
+        S["nonlinearity"] = target
+    else:
+        S["since_rise_s"] += dt
+        if S["since_rise_s"] > C["release_hold_s"]:
+            S["nonlinearity"] = max(target, lam_before - _alpha(dt, C["release_tau_s"]) * (lam_before - target))
+    lam = S["nonlinearity"]
+
+    # ---- 4. straight and steady (evaluated before the correction; clears the latch)
+    straight_now = (
+        model_ok
+        and abs(delta) < C["straight_max_steer_rad"]
+        and abs(r) < C["straight_max_yaw_rate_rps"]
+        and abs(ay) < C["straight_max_ay_mps2"]
+        and abs(kin_rate) < C["straight_max_rate_mps2"]
+    )
+    S["straight_s"] = S["straight_s"] + dt if straight_now else 0.0
+    straight = S["straight_s"] >= C["straight_settle_s"]
+    S["straight"] = straight
+    if straight:
+        learned = drift + _alpha(dt, C["drift_learn_tau_s"]) * (kin_rate - drift)
+        S["drift_mps2"] = _clip(learned, -C["drift_max_mps2"], C["drift_max_mps2"])
+
+    # ---- 3. drift correction towards the model
+    corr = 0.0
+    if model_ok and conf > 0.0:
+        tau = C["tau_linear_s"] * (C["tau_nonlinear_s"] / C["tau_linear_s"]) ** lam
+        corr = conf * _alpha(dt, tau) * (vy_model - vy_p)
+        if lam > 0.0:
+            # the cap fades in with lambda: none at 0, max_correction_nl at 1
+            cap = C["max_correction_nl_mps2"] * dt / lam
+            corr = _clip(corr, -cap, cap)
+        # what indicator e. reads is a slide, not drift (the window holds less than 0.5 deg of the drift
+        # learning leaves): the correction, whose cap is as large as a slow slide's rate, gives way to it
+        corr *= 1.0 - n_err
+    vy_new = vy_p + corr
+    share = n_err - lam_before
+    if share > 0.0:
+        # the slide indicator e. reads what the kinematics added over the window and the model missed; where it
+        # is the news (the estimate was closer to the model than it says, lambda before this step below it) and
+        # says more slip than the estimate (in the same sense), the estimate takes that share of it. Once the
+        # estimate integrates the kinematics itself (lambda near 1) it is the better of the two: the window's
+        # leak makes e lag a reversal
+        shadow = vy_model + S["model_error_mps"]
+        if abs(shadow - vy_model) > abs(vy_new - vy_model) and (shadow - vy_model) * (vy_new - vy_model) >= 0.0:
+            inject = share * (shadow - vy_new)
+            vy_new += inject
+            corr += inject
+    if straight:
+        target_vy = conf * vy_model + (1.0 - conf) * S["vy_linear_mps"]
+        bleed = _alpha(dt, C["straight_tau_s"]) * (target_vy - vy_new)
+        vy_new += bleed
+        corr += bleed
+        S["nonlinearity"] = 0.0
+        S["since_rise_s"] = math.inf
+        S["model_error_mps"] = 0.0
+        S["n_model_error"] = 0.0
+        S["slide_s"] = 0.0
+    S["correction_mps"] = corr
+
+    # ---- 5. vx: kinematic, corrected to the measured speed while the wheels can be trusted
+    if model_ok:
+        if C["front_wheel_speed"] != 0.0:
+            cd = math.cos(delta)
+            v_w = (v_meas - (vy_new + r * P["lf_m"]) * math.sin(delta)) / cd if cd > 0.1 else v_meas
+        else:
+            v_w = v_meas
+        beta_abs = abs(math.atan2(vy_new, abs(vx_p))) if (vx_p != 0.0 or vy_new != 0.0) else 0.0
+        slide = max(lam, _ramp(beta_abs, C["slide_beta_lo_rad"], C["slide_beta_hi_rad"]))
+        tau_vx = C["vx_tau_linear_s"] * (C["vx_tau_nonlinear_s"] / C["vx_tau_linear_s"]) ** slide
+        target_vx = math.copysign(v_w, vx_p) if vx_p < 0.0 and slide > 0.5 else v_w
+        vx_new = vx_p + _alpha(dt, tau_vx) * (target_vx - vx_p)
+    else:
+        vx_new = vx_p  # wheels near zero while the car slides: kinematics only
+    S["vx_mps"] = _clip(vx_new, -vmax, vmax)
+    vy_out = _clip(vy_new, -vmax, vmax)
+    S["vy_mps"] = vy_out
+    return vy_out
 
 
 class SideslipObserver:
     """Lateral (and longitudinal) velocity at the CG from the kinematics, drift-corrected by the model-based vy.
 
     See the module docstring for the method and its sources. One :meth:`step` per control cycle; the state after a
-    step is the estimate at the time the measurements describe.
+    step is the estimate at the time the measurements describe. The numbers live in three records (the car's, the
+    tuning's and the state, :data:`STATE_DTYPE`) that the compiled :func:`observer_step` works on.
     """
 
     def __init__(self, params: VehicleParams, config: SideslipObserverConfig | None = None) -> None:
         self.params = params
         self.config = config if config is not None else SideslipObserverConfig()
-        self._kin = params.lr_m / params.wheelbase_m
-        p = params
-        self._cf_m = p.c_alpha_front_npr / p.mass_kg
-        self._csum_m = (p.c_alpha_front_npr + p.c_alpha_rear_npr) / p.mass_kg
-        self._cmom_m = (p.lf_m * p.c_alpha_front_npr - p.lr_m * p.c_alpha_rear_npr) / p.mass_kg
+        self._state = state_record(STATE_DTYPE)
+        self._view: Any = _StateView.from_buffer(self._state.data)  # the same memory: the properties read it
+        # numba: compiled (or loaded from its cache) here on a scratch state, never in a control cycle
+        scratch = state_record(STATE_DTYPE)
+        observer_reset(scratch)
+        observer_step(self._vehicle, self._tuning, scratch, 10.0, 0.1, 1.0, 0.0, 0.01, 0.0, 1.0, 0.01, 1.0)
         self.reset()
+
+    @property
+    def params(self) -> VehicleParams:
+        """The car's parameters (their record, :func:`~tvhil.control.records.vehicle_record`, is what the step
+        reads)."""
+        return self._params
+
+    @params.setter
+    def params(self, params: VehicleParams) -> None:
+        self._params = params
+        self._vehicle = vehicle_record(params)
+
+    @property
+    def config(self) -> SideslipObserverConfig:
+        """The tuning (its record, :func:`~tvhil.control.records.config_record`, is what the step reads)."""
+        return self._config
+
+    @config.setter
+    def config(self, config: SideslipObserverConfig) -> None:
+        self._config = config
+        self._tuning = _tuning_record(config)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget everything: the next step starts from the measured speed and the model's (or no-slip) vy."""
-        self._vx = 0.0
-        self._vy = 0.0
-        self._vy_lin = 0.0
-        self._initialised = False
-        self._lambda = 0.0
-        self._since_rise_s = math.inf
-        self._residual_f = 0.0
-        self._kin_rate_f = 0.0
-        self._model_rate_f = 0.0
-        self._r_lin_f = 0.0
-        self._vy_model_prev: float | None = None
-        self._straight_s = 0.0
-        self._straight = False
-        self._low_speed = True
-        self._correction = 0.0
-        self._beta_dot = 0.0
-        self._n_residual = 0.0
-        self._n_rate = 0.0
-        self._n_util = 0.0
-        self._n_yaw = 0.0
-        self._n_err = 0.0
-        self._model_err = 0.0
-        self._ay_last = 0.0
-        self._slide_s = 0.0
-        self._steer_rate = Derivative(self.config.rate_filter_tau_s)
-        self._held = False
-        self._drift = 0.0
+        observer_reset(self._state)
 
     # ------------------------------------------------------------------ outputs
     @property
     def vy_mps(self) -> float:
         """Lateral velocity estimate at the CG, body axes (y left), m/s."""
-        return self._vy
+        return float(self._view.vy_mps)
 
     @property
     def vx_mps(self) -> float:
         """Longitudinal velocity estimate at the CG, body axes, m/s (negative: the car travels backwards)."""
-        return self._vx
+        return float(self._view.vx_mps)
 
     @property
     def beta_rad(self) -> float:
         """Sideslip angle atan2(vy, vx) at the CG, rad, in (-pi, pi] (0 at standstill)."""
-        if self._vx == 0.0 and self._vy == 0.0:
+        vx, vy = float(self._view.vx_mps), float(self._view.vy_mps)
+        if vx == 0.0 and vy == 0.0:
             return 0.0
-        return math.atan2(self._vy, self._vx)
+        return math.atan2(vy, vx)
 
     @property
     def beta_dot_rps(self) -> float:
         """Kinematic sideslip rate of the last step, (vx a_y - vy a_x)/(vx^2 + vy^2) - r, rad/s (0 at low speed)."""
-        return self._beta_dot
+        return float(self._view.beta_dot_rps)
 
     @property
     def drift_correction_mps(self) -> float:
@@ -341,29 +756,31 @@ class SideslipObserver:
 
         Divided by dt it is the correction rate (m/s^2); in a slide it is what the model is allowed to pull.
         """
-        return self._correction
+        return float(self._view.correction_mps)
 
     @property
     def drift_mps2(self) -> float:
         """The learned drift of the kinematic rate (a_y - r vx measured while the car cannot be sliding), m/s^2."""
-        return self._drift
+        return float(self._view.drift_mps2)
 
     @property
     def nonlinearity(self) -> float:
         """lambda in [0, 1]: 0 the model's range, 1 at or beyond the limit (the drift correction's schedule)."""
-        return self._lambda
+        return float(self._view.nonlinearity)
 
     @property
     def indicators(self) -> tuple[float, float, float, float, float]:
         """The last step's five nonlinearity ramps (tyre-force residual, rate mismatch, yaw-rate deviation,
         friction utilisation, the model's sideslip error over the window), each in [0, 1] before the latch."""
-        return self._n_residual, self._n_rate, self._n_yaw, self._n_util, self._n_err
+        s = self._view
+        return (float(s.n_residual), float(s.n_rate), float(s.n_yaw), float(s.n_util),
+                float(s.n_model_error))
 
     @property
     def sliding(self) -> bool:
         """Indicator e. read a slide in the last step: the kinematics added more sideslip over the window than the
         model can explain (more than ``model_error_lo_rad``), so the tyres are at their limit."""
-        return self._n_err > 0.0
+        return bool(self._view.n_model_error > 0.0)
 
     @property
     def sliding_out(self) -> bool:
@@ -375,36 +792,37 @@ class SideslipObserver:
         by more than the threshold without any slide; after a reversal the window still holds the last turn's slide
         while a_y has changed sign or passes through zero, and the utilisation then says nothing about the road's
         grip."""
-        ay = self._ay_last
-        cfg = self.config
-        steer_rate = self._steer_rate.y  # the low-passed road-wheel angle rate of the last step, rad/s
-        return (self._slide_s >= cfg.slide_persist_s and self._model_err * ay < 0.0
+        s = self._view
+        ay = float(s.ay_last_mps2)
+        cfg = self._config
+        steer_rate = float(s.steer_rate[FILTER_Y])  # the low-passed road-wheel angle rate of the last step, rad/s
+        return (float(s.slide_s) >= cfg.slide_persist_s and float(s.model_error_mps) * ay < 0.0
                 and abs(ay) >= cfg.slide_min_ay_mps2 and abs(steer_rate) <= cfg.slide_max_steer_rate_radps)
 
     @property
     def model_error_mps(self) -> float:
         """The kinematic change of vy minus the model's over the leak window (indicator e.), m/s."""
-        return self._model_err
+        return float(self._view.model_error_mps)
 
     @property
     def ay_residual_mps2(self) -> float:
         """Filtered |a_y - a_y,lin|: measured lateral acceleration against linear tyres at the measured r, m/s^2."""
-        return self._residual_f
+        return float(self._view.residual_filtered_mps2)
 
     @property
     def straight(self) -> bool:
         """The straight-and-steady bleed was active in the last step."""
-        return self._straight
+        return bool(self._view.straight)
 
     @property
     def low_speed(self) -> bool:
         """The last step held the no-slip kinematic value (low speed)."""
-        return self._low_speed
+        return bool(self._view.low_speed)
 
     @property
     def held(self) -> bool:
         """The last step's inputs were not finite (or dt <= 0): the state was held."""
-        return self._held
+        return bool(self._view.held)
 
     # ------------------------------------------------------------------ the step
     def step(
@@ -440,182 +858,6 @@ class SideslipObserver:
         Returns:
             The vy estimate, m/s (also :attr:`vy_mps`); the state is unchanged if an input is not finite.
         """
-        cfg = self.config
-        p = self.params
-        self._held = False
-        vals = (vx_mps, r_rps, ay_mps2, ax_mps2, delta_rad, vy_model_mps, model_confidence, dt_s)
-        if not all(math.isfinite(v) for v in vals) or not dt_s > 0.0:
-            self._held = True
-            return self._vy
-        dt = min(dt_s, 1.0)
-        conf = _clip(model_confidence, 0.0, 1.0)
-        vmax = cfg.max_speed_mps
-        v_meas = _clip(abs(vx_mps), 0.0, vmax)
-        vy_model = _clip(vy_model_mps, -vmax, vmax)
-        delta = _clip(delta_rad, -1.2, 1.2)
-        r = _clip(r_rps, -10.0, 10.0)
-        ay = _clip(ay_mps2, -50.0, 50.0)
-        ax = _clip(ax_mps2, -50.0, 50.0)
-        self._ay_last = ay
-        self._steer_rate.step(delta, dt)
-        vy_noslip = v_meas * self._kin * math.tan(delta)
-
-        # ---- low speed: hold the no-slip kinematic value
-        speed_est = math.hypot(self._vx, self._vy) if self._initialised else 0.0
-        if v_meas < cfg.min_speed_mps and speed_est < cfg.min_speed_mps:
-            self._vx = v_meas
-            self._vy = vy_noslip
-            self._vy_lin = vy_noslip
-            self._initialised = True
-            self._lambda = 0.0
-            self._since_rise_s = math.inf
-            self._residual_f = self._kin_rate_f = self._model_rate_f = 0.0
-            self._vy_model_prev = None
-            self._straight_s = 0.0
-            self._straight = False
-            self._low_speed = True
-            self._correction = 0.0
-            self._beta_dot = 0.0
-            self._n_residual = self._n_rate = self._n_util = self._n_yaw = self._n_err = 0.0
-            self._model_err = 0.0
-            self._slide_s = 0.0
-            self._r_lin_f = 0.0
-            return self._vy
-        if not self._initialised:
-            # first step above the low-speed bound: start from the measurement and the model
-            self._vx = v_meas
-            self._vy = self._vy_lin = vy_model if conf > 0.0 else vy_noslip
-            self._initialised = True
-        self._low_speed = False
-        model_ok = v_meas >= cfg.min_speed_mps  # the model (and the measured speed) describe the car
-
-        # ---- 1. kinematic prediction (velocity vector rotated by -r dt, plus the accelerations)
-        vx, vy = self._vx, self._vy
-        c, s = math.cos(r * dt), math.sin(r * dt)
-        kin_rate = ay - r * vx
-        vx_p = c * vx + s * vy + ax * dt
-        vy_p = -s * vx + c * vy + (ay - self._drift) * dt
-        v2 = vx * vx + vy * vy
-        self._beta_dot = (vx * ay - vy * ax) / v2 - r if v2 > 1e-6 else 0.0
-
-        # ---- 2. nonlinearity measures
-        n_res = n_rate = n_util = n_yaw = n_err = 0.0
-        if model_ok:
-            # a. linear single-track lateral model driven by the measured yaw rate (exact scalar ZOH)
-            v = v_meas
-            a11 = -self._csum_m / v
-            a12 = -self._cmom_m / v - v
-            e1 = self._cf_m
-            ea = math.exp(a11 * dt)
-            u = a12 * r + e1 * delta
-            ay_lin = a11 * self._vy_lin + (a12 + v) * r + e1 * delta
-            self._vy_lin = ea * self._vy_lin + (ea - 1.0) / a11 * u
-            res = abs(ay - ay_lin)
-            self._residual_f += _alpha(dt, cfg.residual_filter_tau_s) * (res - self._residual_f)
-            n_res = _ramp(self._residual_f, cfg.residual_lo_mps2, cfg.residual_hi_mps2)
-            # b. kinematic rate against the model's rate
-            ar = _alpha(dt, cfg.rate_filter_tau_s)
-            model_rate = 0.0 if self._vy_model_prev is None else (vy_model - self._vy_model_prev) / dt
-            self._vy_model_prev = vy_model
-            # e. the model's sideslip error over the window: b. integrated with a leak, as an angle
-            err = self._model_err + (kin_rate - self._drift - model_rate) * dt
-            err *= math.exp(-dt / cfg.model_error_window_s)
-            self._model_err = err
-            n_err = _ramp(abs(err) / v, cfg.model_error_lo_rad, cfg.model_error_hi_rad)
-            self._kin_rate_f += ar * (kin_rate - self._drift - self._kin_rate_f)
-            self._model_rate_f += ar * (model_rate - self._model_rate_f)
-            n_rate = _ramp(abs(self._kin_rate_f - self._model_rate_f), cfg.rate_lo_mps2, cfg.rate_hi_mps2)
-            # c. yaw-rate deviation from the linear steady state (lagged)
-            r_lin = steady_state_yaw_gain(p, v) * delta
-            self._r_lin_f += _alpha(dt, cfg.yaw_lag_s) * (r_lin - self._r_lin_f)
-            dev = abs(r - self._r_lin_f) / max(abs(self._r_lin_f), cfg.yaw_dev_floor_rps)
-            n_yaw = _ramp(dev, cfg.yaw_dev_lo, cfg.yaw_dev_hi)
-        else:
-            self._vy_lin = vy_noslip
-            self._vy_model_prev = None
-            self._model_err = 0.0
-        if mu_est is not None and math.isfinite(mu_est) and mu_est > 0.0:
-            util = math.hypot(ax, ay) / (min(mu_est, 2.0) * p.gravity_mps2)
-            n_util = _ramp(util, cfg.util_lo, cfg.util_hi)
-        self._n_residual, self._n_rate, self._n_util, self._n_yaw, self._n_err = n_res, n_rate, n_util, n_yaw, n_err
-        self._slide_s = self._slide_s + dt if n_err > 0.0 else 0.0
-        target = max(n_res, n_rate, n_util, n_yaw, n_err)
-        lam_before = self._lambda
-        if target >= self._lambda:
-            if target > self._lambda:
-                self._since_rise_s = 0.0
-            self._lambda = target
-        else:
-            self._since_rise_s += dt
-            if self._since_rise_s > cfg.release_hold_s:
-                self._lambda = max(target, self._lambda - _alpha(dt, cfg.release_tau_s) * (self._lambda - target))
-        lam = self._lambda
-
-        # ---- 4. straight and steady (evaluated before the correction; clears the latch)
-        straight_now = (
-            model_ok
-            and abs(delta) < cfg.straight_max_steer_rad
-            and abs(r) < cfg.straight_max_yaw_rate_rps
-            and abs(ay) < cfg.straight_max_ay_mps2
-            and abs(kin_rate) < cfg.straight_max_rate_mps2
-        )
-        self._straight_s = self._straight_s + dt if straight_now else 0.0
-        self._straight = self._straight_s >= cfg.straight_settle_s
-        if self._straight:
-            d = self._drift + _alpha(dt, cfg.drift_learn_tau_s) * (kin_rate - self._drift)
-            self._drift = _clip(d, -cfg.drift_max_mps2, cfg.drift_max_mps2)
-
-        # ---- 3. drift correction towards the model
-        corr = 0.0
-        if model_ok and conf > 0.0:
-            tau = cfg.tau_linear_s * (cfg.tau_nonlinear_s / cfg.tau_linear_s) ** lam
-            corr = conf * _alpha(dt, tau) * (vy_model - vy_p)
-            if lam > 0.0:
-                # the cap fades in with lambda: none at 0, max_correction_nl at 1
-                cap = cfg.max_correction_nl_mps2 * dt / lam
-                corr = _clip(corr, -cap, cap)
-            # what indicator e. reads is a slide, not drift (the window holds less than 0.5 deg of the drift
-            # learning leaves): the correction, whose cap is as large as a slow slide's rate, gives way to it
-            corr *= 1.0 - n_err
-        vy_new = vy_p + corr
-        share = n_err - lam_before
-        if share > 0.0:
-            # the slide indicator e. reads what the kinematics added over the window and the model missed; where it
-            # is the news (the estimate was closer to the model than it says, lambda before this step below it) and
-            # says more slip than the estimate (in the same sense), the estimate takes that share of it. Once the
-            # estimate integrates the kinematics itself (lambda near 1) it is the better of the two: the window's
-            # leak makes e lag a reversal
-            shadow = vy_model + self._model_err
-            if abs(shadow - vy_model) > abs(vy_new - vy_model) and (shadow - vy_model) * (vy_new - vy_model) >= 0.0:
-                inject = share * (shadow - vy_new)
-                vy_new += inject
-                corr += inject
-        if self._straight:
-            target_vy = conf * vy_model + (1.0 - conf) * self._vy_lin
-            bleed = _alpha(dt, cfg.straight_tau_s) * (target_vy - vy_new)
-            vy_new += bleed
-            corr += bleed
-            self._lambda = 0.0
-            self._since_rise_s = math.inf
-            self._model_err = 0.0
-            self._n_err = 0.0
-            self._slide_s = 0.0
-        self._correction = corr
-
-        # ---- 5. vx: kinematic, corrected to the measured speed while the wheels can be trusted
-        if model_ok:
-            if cfg.front_wheel_speed:
-                cd = math.cos(delta)
-                v_w = (v_meas - (vy_new + r * p.lf_m) * math.sin(delta)) / cd if cd > 0.1 else v_meas
-            else:
-                v_w = v_meas
-            beta_abs = abs(math.atan2(vy_new, abs(vx_p))) if (vx_p != 0.0 or vy_new != 0.0) else 0.0
-            slide = max(lam, _ramp(beta_abs, cfg.slide_beta_lo_rad, cfg.slide_beta_hi_rad))
-            tau_vx = cfg.vx_tau_linear_s * (cfg.vx_tau_nonlinear_s / cfg.vx_tau_linear_s) ** slide
-            target_vx = math.copysign(v_w, vx_p) if vx_p < 0.0 and slide > 0.5 else v_w
-            vx_new = vx_p + _alpha(dt, tau_vx) * (target_vx - vx_p)
-        else:
-            vx_new = vx_p  # wheels near zero while the car slides: kinematics only
-        self._vx = _clip(vx_new, -vmax, vmax)
-        self._vy = _clip(vy_new, -vmax, vmax)
-        return self._vy
+        vy = observer_step(self._vehicle, self._tuning, self._state, vx_mps, r_rps, ay_mps2, ax_mps2, delta_rad,
+                           vy_model_mps, model_confidence, dt_s, math.nan if mu_est is None else float(mu_est))
+        return float(vy)
