@@ -306,7 +306,7 @@ def test_a_new_config_takes_effect(params: VehicleParams) -> None:
 def test_hypot_is_cpythons() -> None:
     """The compiled step's hypotenuse is CPython's ``math.hypot`` to the last bit (libm's differs for ~0.6 % of
     inputs), including the specials and the subnormal range."""
-    from tvhil.control.sideslip import py_hypot
+    from tvhil.control.exact_math import py_hypot
 
     rng = np.random.default_rng(1)
     xy = rng.normal(0.0, 1.0, (20000, 2)) * 10.0 ** rng.integers(-320, 300, (20000, 1))

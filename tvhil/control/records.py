@@ -9,6 +9,7 @@ named tuple of the same thirty numbers takes three.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 from typing import Any
 
@@ -49,11 +50,21 @@ def vehicle_record(p: VehicleParams) -> np.ndarray:
     return rec
 
 
+_config_dtypes: dict[type, np.dtype] = {}
+
+
 def config_record(config: Any) -> np.ndarray:
-    """A frozen dataclass of numbers (a tuning) as a one-element read-only record with the same field names."""
-    names = [f.name for f in dataclasses.fields(config)]
-    rec = np.zeros(1, np.dtype([(n, np.float64) for n in names]))
-    for n in names:
+    """A frozen dataclass of numbers (a tuning) as a one-element read-only record with the same field names.
+
+    Every record of one dataclass type shares one dtype object: numba finds a compiled function for its arguments'
+    types by dtype, quickly only for the very same object (an equal new dtype costs a field-by-field comparison on
+    every call, 2.5 us for 38 fields)."""
+    dtype = _config_dtypes.get(type(config))
+    if dtype is None:
+        dtype = np.dtype([(f.name, np.float64) for f in dataclasses.fields(config)])
+        _config_dtypes[type(config)] = dtype
+    rec = np.zeros(1, dtype)
+    for n in dtype.names or ():
         rec[0][n] = float(getattr(config, n))
     rec.setflags(write=False)
     return rec
@@ -62,3 +73,31 @@ def config_record(config: Any) -> np.ndarray:
 def state_record(dtype: np.dtype) -> np.ndarray:
     """A zeroed one-element state record of ``dtype`` (the estimator's ``reset`` fills it)."""
     return np.zeros(1, dtype)
+
+
+_view_types: dict[np.dtype, type[ctypes.Structure]] = {}
+
+
+def _ctype(field: np.dtype) -> Any:
+    """The ctypes type of a record field (float64, int64, bool, or a fixed-size sub-array of them)."""
+    base = {np.dtype(np.float64): ctypes.c_double, np.dtype(np.int64): ctypes.c_int64,
+            np.dtype(np.bool_): ctypes.c_bool}[field.base]
+    return base * field.shape[0] if field.shape else base
+
+
+def state_view(state: np.ndarray) -> Any:
+    """The one-element record ``state`` seen as a ctypes structure over the same memory, for the estimators'
+    properties: its attributes are Python floats and bools, read in some 60 ns (a numpy record's field item takes
+    400 ns, which would eat much of what compiling a step saves). The record's dtype must be built with
+    ``align=True`` (C layout); the layout is checked once per dtype."""
+    dtype = state.dtype
+    view_type = _view_types.get(dtype)
+    if view_type is None:
+        assert dtype.names is not None and dtype.fields is not None
+        fields = [(name, _ctype(dtype.fields[name][0])) for name in dtype.names]
+        view_type = type("StateView", (ctypes.Structure,), {"_fields_": fields})
+        if ctypes.sizeof(view_type) != dtype.itemsize or any(
+                getattr(view_type, name).offset != dtype.fields[name][1] for name in dtype.names):
+            raise TypeError(f"state dtype {dtype} has no C layout (build it with align=True)")
+        _view_types[dtype] = view_type
+    return view_type.from_buffer(state.data)

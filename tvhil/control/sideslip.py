@@ -114,16 +114,15 @@ and the interpreted step give the same numbers as the plain-Python observer did.
 
 from __future__ import annotations
 
-import ctypes
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from tvhil.control.exact_math import py_hypot
 from tvhil.control.filters import FILTER_SIZE, FILTER_Y, derivative_step, filter_reset
 from tvhil.control.jit import jit
-from tvhil.control.records import config_record, state_record, vehicle_record
+from tvhil.control.records import config_record, state_record, state_view, vehicle_record
 from tvhil.linear import steady_state_yaw_gain_rec
 from tvhil.params import VehicleParams
 
@@ -291,44 +290,6 @@ STATE_DTYPE = np.dtype([
 ], align=True)
 
 
-def _record_fields(dtype: np.dtype) -> list[tuple[str, np.dtype, int]]:
-    """(name, field dtype, byte offset) of each field of a record dtype, in order."""
-    assert dtype.names is not None and dtype.fields is not None
-    return [(name, dtype.fields[name][0], dtype.fields[name][1]) for name in dtype.names]
-
-
-def _ctype(field: np.dtype) -> Any:
-    """The ctypes type of a record field (float64, bool, or a sub-array of them)."""
-    base = {np.dtype(np.float64): ctypes.c_double, np.dtype(np.bool_): ctypes.c_bool}[field.base]
-    return base * field.shape[0] if field.shape else base
-
-
-class _StateView(ctypes.Structure):
-    """A state record's memory seen as a ctypes structure with :data:`STATE_DTYPE`'s fields: the properties read its
-    attributes, Python floats and bools, in some 60 ns each (a numpy record's field item takes 400)."""
-
-    _fields_ = [(name, _ctype(field)) for name, field, _ in _record_fields(STATE_DTYPE)]
-
-
-assert ctypes.sizeof(_StateView) == STATE_DTYPE.itemsize and all(
-    getattr(_StateView, name).offset == offset for name, _, offset in _record_fields(STATE_DTYPE))
-
-#: The tuning record's dtype, one object for every observer: numba looks the compiled step up by its arguments'
-#: dtypes, and only for the very same dtype object is that fast (an equal new one, as every
-#: :func:`~tvhil.control.records.config_record` makes, costs some 2.5 us per call in the comparison of 38 fields).
-_TUNING_DTYPE = config_record(SideslipObserverConfig()).dtype
-
-
-def _tuning_record(config: SideslipObserverConfig) -> np.ndarray:
-    """``config`` as its record (:func:`~tvhil.control.records.config_record`) on :data:`_TUNING_DTYPE`."""
-    rec = config_record(config)
-    return rec.view(_TUNING_DTYPE) if rec.dtype == _TUNING_DTYPE else rec
-
-
-_VELTKAMP = 134217729.0  # 2**27 + 1: splits a double into a 26-bit upper and a 27-bit lower part
-_TWO_TO_MINUS_1024 = 5.562684646268003e-309  # below it frexp's exponent is < -1023: 2**-exponent overflows
-
-
 @jit
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 at or below ``lo``, 1 at or above ``hi``, linear between (dimensionless)."""
@@ -349,66 +310,6 @@ def _clip(x: float, lo: float, hi: float) -> float:
 def _alpha(dt_s: float, tau_s: float) -> float:
     """Exact first-order low-pass gain 1 - exp(-dt/tau) (1 for tau <= 0)."""
     return 1.0 if tau_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_s)
-
-
-@jit
-def _veltkamp_split(x: float) -> tuple[float, float]:
-    """x = hi + lo exactly, hi with the upper 26 bits of x's mantissa (so hi * hi and hi * lo are exact)."""
-    t = x * _VELTKAMP
-    hi = t - (t - x)
-    return hi, x - hi
-
-
-@jit
-def _compensated_add(total: float, lost: float, x: float) -> tuple[float, float]:
-    """``total + x`` and ``lost`` plus what that addition rounded off (|total| >= |x|: Neumaier's summation)."""
-    new_total = total + x
-    return new_total, lost + ((total - new_total) + x)
-
-
-@jit
-def py_hypot(x: float, y: float) -> float:
-    """sqrt(x^2 + y^2) as CPython 3.11's ``math.hypot`` computes it, bit for bit (units of x and y).
-
-    CPython's ``vector_norm`` (Modules/mathmodule.c, 3.11): a lossless power-of-two scaling, squares split exactly
-    (Veltkamp-Dekker), a compensated sum and a differential correction of the square root, operation by operation.
-    numba's ``math.hypot`` is libm's, which differs from it in the last bit for about 0.6 % of inputs. (CPython 3.12
-    changed the algorithm: re-check this against ``math.hypot`` on a new interpreter.)
-    """
-    ax = abs(x)
-    ay = abs(y)
-    if math.isinf(ax) or math.isinf(ay):
-        return math.inf
-    if math.isnan(ax) or math.isnan(ay):
-        return math.nan
-    big = max(ax, ay)
-    if big == 0.0:
-        return 0.0
-    csum = 1.0  # 1 + the sum of squares (so that |csum| >= every addend); what its additions lost in frac1..3
-    frac1 = 0.0
-    if big < _TWO_TO_MINUS_1024:  # the power-of-two scale would overflow: divided by the largest instead
-        for v in (ax, ay):
-            q = v / big
-            csum, frac1 = _compensated_add(csum, frac1, q * q)
-        tiny: float = big * math.sqrt(csum - 1.0 + frac1)
-        return tiny
-    scale = math.ldexp(1.0, -math.frexp(big)[1])  # big * scale in [0.5, 1)
-    frac2 = 0.0
-    frac3 = 0.0
-    for v in (ax, ay):
-        hi, lo = _veltkamp_split(v * scale)
-        csum, frac1 = _compensated_add(csum, frac1, hi * hi)
-        csum, frac2 = _compensated_add(csum, frac2, 2.0 * hi * lo)
-        frac3 += lo * lo
-    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
-    # the differential correction h + (sum - h^2) / (2 h), sum - h^2 as exactly
-    hi, lo = _veltkamp_split(h)
-    csum, frac1 = _compensated_add(csum, frac1, -hi * hi)
-    csum, frac2 = _compensated_add(csum, frac2, -2.0 * hi * lo)
-    csum, frac3 = _compensated_add(csum, frac3, -lo * lo)
-    residual = csum - 1.0 + (frac1 + frac2 + frac3)
-    norm: float = (h + residual / (2.0 * h)) / scale
-    return norm
 
 
 @jit
@@ -693,7 +594,7 @@ class SideslipObserver:
         self.params = params
         self.config = config if config is not None else SideslipObserverConfig()
         self._state = state_record(STATE_DTYPE)
-        self._view: Any = _StateView.from_buffer(self._state.data)  # the same memory: the properties read it
+        self._view = state_view(self._state)  # the same memory: the properties read it
         # numba: compiled (or loaded from its cache) here on a scratch state, never in a control cycle
         scratch = state_record(STATE_DTYPE)
         observer_reset(scratch)
@@ -719,7 +620,7 @@ class SideslipObserver:
     @config.setter
     def config(self, config: SideslipObserverConfig) -> None:
         self._config = config
-        self._tuning = _tuning_record(config)
+        self._tuning = config_record(config)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
