@@ -181,6 +181,35 @@ def test_peak_fraction_inverts_the_curve(shape: float, x: float) -> None:
     assert peak_fraction(1.0, shape) == 0.0 and peak_fraction(0.2, shape) == 1.0
 
 
+def test_wheel_persistence_is_the_highest_of_the_last_hold_down_to_the_shortest_period() -> None:
+    """A wheel's candidate counts once found in every cycle for ``lateral_persist_s``, then as the highest of its
+    readings of the last ``lateral_persist_s``; a miss starts the run again. The state record's ring buffer is
+    sized for periods down to MIN_PERIOD_S: checked against that definition at 1 ms and at the 10 ms period."""
+    from tvhil.control.friction import (
+        MIN_PERIOD_S,
+        _persistent_window_max,
+        friction_state_dtype,
+        window_capacity,
+    )
+
+    hold = FrictionEstimatorConfig().lateral_persist_s
+    rng = np.random.default_rng(0)
+    for dt in (MIN_PERIOD_S, DT):
+        state = np.zeros(1, friction_state_dtype(window_capacity(hold)))
+        run_s, readings = 0.0, []
+        for k in range(round(1.0 / dt)):
+            cand = math.nan if k == round(0.5 / dt) else float(rng.uniform(0.2, 1.2))
+            got = _persistent_window_max(state[0], 1, cand, dt, hold)
+            if math.isnan(cand):
+                run_s, readings = 0.0, []
+                assert math.isnan(got)
+                continue
+            run_s += dt
+            readings.append((run_s, cand))
+            want = (max(v for t, v in readings if t >= run_s - hold - 1e-9) if run_s >= hold - 1e-9 else math.nan)
+            assert got == want or (math.isnan(got) and math.isnan(want)), (dt, k)
+
+
 def test_prior_bounds_and_non_finite_inputs() -> None:
     p = _params()
     cfg = FrictionEstimatorConfig()

@@ -48,18 +48,33 @@ Bounds: every estimate lies in [``mu_min``, ``mu_max``] = [0.1, 1.2].
 
 Nothing here imports the simulator: the tyre shape numbers in :class:`FrictionEstimatorConfig` are the controller's
 own tyre data (``tvhil/data/tyre_mf52.tir``, the set the car is fitted with) and generic literature values.
+
+The per-cycle step is compiled with numba (:func:`friction_step`, through :func:`tvhil.control.jit.jit`; one source,
+which also runs interpreted with ``NUMBA_DISABLE_JIT=1``) on the car's record, the tuning's record and the estimator's
+state record (:func:`friction_state_dtype`: the filters, the rear wheels' observer of :mod:`tvhil.control.wheels`,
+the persistence runs and the last cycle's internals); :class:`FrictionEstimator` wraps it and keeps the checks that
+raise in Python.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections import deque
 from dataclasses import dataclass
 
-from tvhil.control.filters import Derivative, LowPass
-from tvhil.control.loads import normal_loads
-from tvhil.control.wheels import RearWheelObserver
-from tvhil.linear import steady_state_yaw_gain
+import numpy as np
+
+from tvhil.control.filters import (
+    FILTER_SIZE,
+    derivative_step,
+    filter_reset,
+    lowpass_step,
+)
+from tvhil.control.jit import jit
+from tvhil.control.loads import normal_loads_rec
+from tvhil.control.records import config_record, state_record, vehicle_record
+from tvhil.control.wheels import REAR_WHEEL_DTYPE, rear_wheels_step, reset_rear_wheels
+from tvhil.linear import steady_state_yaw_gain_rec
 from tvhil.params import VehicleParams
 
 
@@ -217,6 +232,69 @@ class FrictionDiagnostics:
     mu_right: float = 1.0
 
 
+#: Veltkamp's splitting constant, 2^27 + 1: x = hi + lo with hi, lo of 26 bits, so hi hi, hi lo, lo lo are exact
+_VELTKAMP = 134217729.0
+
+
+@jit
+def _compensated_add(total: float, error: float, x: float) -> tuple[float, float]:
+    """total + x, and the accumulated rounding error plus this addition's (exact while |total| >= |x|)."""
+    new_total = total + x
+    return new_total, error + ((total - new_total) + x)
+
+
+@jit
+def hypot(x: float, y: float) -> float:
+    """sqrt(x^2 + y^2) to the last bit of CPython 3.11's ``math.hypot``, compiled or not (numba's ``math.hypot`` is
+    the C library's, which differs from CPython's in the last bit for about 1 input in 800).
+
+    CPython's ``vector_norm`` for two coordinates: scaled by a power of two to the largest's binade, each square
+    taken exactly as the three parts of its Veltkamp split (hi^2, 2 hi lo, lo^2) and summed with their rounding
+    errors, the square root then corrected by one Newton step on the same exact residual; coordinates below
+    2^-1024 (subnormal; the scale would overflow) divided by the largest instead. Same operations in the same
+    order, so the same rounding: keep them so.
+    """
+    x, y = abs(x), abs(y)
+    largest = max(0.0, x, y)   # never a NaN (max keeps the first unless a later one is larger)
+    if math.isinf(largest):
+        return largest
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    if largest == 0.0:
+        return largest
+    exponent = math.frexp(largest)[1]
+    csum = 1.0
+    if exponent >= -1023:
+        scale = math.ldexp(1.0, -exponent)
+        err_hi = err_cross = err_lo = 0.0        # the errors of the hi^2, 2 hi lo and lo^2 parts
+        for v in (x, y):
+            v *= scale                           # lossless
+            t = v * _VELTKAMP
+            hi = t - (t - v)
+            lo = v - hi
+            csum, err_hi = _compensated_add(csum, err_hi, hi * hi)
+            csum, err_cross = _compensated_add(csum, err_cross, 2.0 * hi * lo)
+            err_lo += lo * lo
+        h = math.sqrt(csum - 1.0 + (err_hi + err_cross + err_lo))
+        # the residual (sum of squares) - h^2, exactly as above, and the Newton correction of h
+        t = h * _VELTKAMP
+        hi = t - (t - h)
+        lo = h - hi
+        csum, err_hi = _compensated_add(csum, err_hi, -hi * hi)
+        csum, err_cross = _compensated_add(csum, err_cross, -2.0 * hi * lo)
+        csum, err_lo = _compensated_add(csum, err_lo, -lo * lo)
+        residual = csum - 1.0 + (err_hi + err_cross + err_lo)
+        norm: float = (h + residual / (2.0 * h)) / scale
+        return norm
+    err = 0.0
+    for v in (x, y):
+        v /= largest
+        csum, err = _compensated_add(csum, err, v * v)
+    tiny: float = largest * math.sqrt(csum - 1.0 + err)
+    return tiny
+
+
+@jit
 def peak_fraction(q: float, shape: float) -> float:
     """Fraction of the peak force in use, f/f_peak, from q = force / (linear force at the same slip), -.
 
@@ -237,44 +315,365 @@ def peak_fraction(q: float, shape: float) -> float:
             lo = mid
         else:
             hi = mid
-    return math.sin(shape * math.atan(0.5 * (lo + hi)))
+    frac: float = math.sin(shape * math.atan(0.5 * (lo + hi)))
+    return frac
 
 
-class _Persistent:
-    """A candidate that counts only after it has been found in every cycle for ``hold_s``; then the highest value
-    of the run (the least severe reading of the evidence), or with ``windowed`` of its last ``hold_s`` only. NaN =
-    not found this cycle.
+# ---------------------------------------------------------------------------------------------- the state record
+#: the shortest control period the wheels' persistence windows are sized for, s (a tenth of the controller's 10 ms)
+MIN_PERIOD_S = 1e-3
+#: the windows' largest size, samples (a hold of 1 s at MIN_PERIOD_S)
+MAX_WINDOW_SAMPLES = 1002
 
-    The lateral candidates keep the run's highest: at a dry road's limit (ramp steer mu 1) the axle test reads for
-    seconds, and a window followed its low readings to 0.86. The wheels' are windowed: a spin-up's first readings
-    are inflated by the wheel's inertia (1.1 on a 0.3 road) and would hold for the rest of the spin."""
 
-    def __init__(self, hold_s: float, windowed: bool = False) -> None:
-        self.hold_s = hold_s
-        self.windowed = windowed
-        self.window: deque[tuple[float, float]] = deque()   # windowed: (run time at the sample, value)
-        self.reset()
+def window_capacity(hold_s: float) -> int:
+    """Samples a persistence window of ``hold_s`` (s) needs at periods of at least :data:`MIN_PERIOD_S`: the
+    ``hold_s / MIN_PERIOD_S`` periods it spans, plus its two ends, within [2, :data:`MAX_WINDOW_SAMPLES`] (so a
+    window holds all its samples while the periods over it average at least hold_s / (size - 2): 1 ms for the
+    default 0.2 s in 202 samples; the controller's period is 10 ms)."""
+    if not math.isfinite(hold_s):
+        return MAX_WINDOW_SAMPLES
+    return min(max(math.ceil(max(hold_s, 0.0) / MIN_PERIOD_S) + 2, 2), MAX_WINDOW_SAMPLES)
 
-    def reset(self) -> None:
-        self.run_s = 0.0
-        self.run_max = -math.inf
-        self.window.clear()
 
-    def step(self, cand: float, dt_s: float) -> float:
-        if not math.isfinite(cand):
-            if self.run_s:
-                self.reset()
-            return math.nan
-        self.run_s += dt_s
-        if self.windowed:
-            w = self.window
-            w.append((self.run_s, cand))
-            while w[0][0] < self.run_s - self.hold_s - 1e-9:
-                w.popleft()
-            best = max(v for _, v in w)
-        else:
-            self.run_max = best = max(self.run_max, cand)
-        return best if self.run_s >= self.hold_s - 1e-9 else math.nan
+@functools.cache
+def friction_state_dtype(window_samples: int) -> np.dtype:
+    """The estimator's state record (SI units, mu dimensionless), with persistence windows of ``window_samples``.
+    One dtype object per size: numba's dispatcher finds a record's compiled type fast only for a dtype object it
+    has seen (an equal new one costs it microseconds per call)."""
+    return np.dtype([
+        # filters (tvhil.control.filters states)
+        ("ax_filter", np.float64, (FILTER_SIZE,)),
+        ("ay_filter", np.float64, (FILTER_SIZE,)),
+        ("r_filter", np.float64, (FILTER_SIZE,)),
+        ("delta_filter", np.float64, (FILTER_SIZE,)),          # the steering, low-passed with steer_response_tau_s
+        ("rdot_filter", np.float64, (FILTER_SIZE,)),           # yaw acceleration, rad/s^2
+        ("steer_rate_filter", np.float64, (FILTER_SIZE,)),     # rate of the low-passed road-wheel angle, rad/s
+        ("wheels", REAR_WHEEL_DTYPE),                          # the rear wheels' observer
+        # the estimates and their clocks
+        ("mu0", np.float64),                                   # the prior
+        ("mu_car", np.float64),
+        ("mu_left", np.float64),
+        ("mu_right", np.float64),
+        ("since_saturated_s", np.float64),                     # since the last candidate (inf: never)
+        ("since_raw_s", np.float64),                           # since the last candidate or raw evidence
+        ("plough_s", np.float64),                              # how long the car has ploughed
+        # persistence: the lateral candidate's run and its highest reading
+        ("lateral_run_s", np.float64),
+        ("lateral_run_max", np.float64),
+        # ... and each rear wheel's (0 left, 1 right) run with its last hold_s of readings: a ring buffer of
+        # (run time at the sample, candidate), the oldest at window_start
+        ("wheel_run_s", np.float64, (2,)),
+        ("wheel_window_time_s", np.float64, (2, window_samples)),
+        ("wheel_window_value", np.float64, (2, window_samples)),
+        ("wheel_window_start", np.int64, (2,)),
+        ("wheel_window_len", np.int64, (2,)),
+        # the last cycle's internals (FrictionDiagnostics)
+        ("utilisation", np.float64),
+        ("lower_bound", np.float64),
+        ("excess_rad", np.float64),
+        ("q_lateral", np.float64),
+        ("mu_lateral", np.float64),
+        ("slip", np.float64, (2,)),                            # rear slip ratios (RL, RR)
+        ("force_per_load", np.float64, (2,)),                  # rear F_x / F_z
+        ("mu_wheel", np.float64, (2,)),                        # the rear wheels' candidates after persistence
+        ("saturated", np.bool_),
+        ("spin_left", np.bool_),
+        ("spin_right", np.bool_),
+    ])
+
+
+#: what :func:`friction_step` returns, in this order: the estimates (-), the clocks the properties need (s), the
+#: utilisation and its lower bound (-)
+FRICTION_OUTPUTS = ("mu_est", "mu_car", "mu_left", "mu_right", "since_saturated_s", "since_raw_s", "utilisation",
+                    "lower_bound")
+FrictionOutputs = tuple[float, float, float, float, float, float, float, float]
+
+
+@jit
+def friction_outputs(state: np.ndarray) -> FrictionOutputs:
+    """The state record's outputs (:data:`FRICTION_OUTPUTS`), Python floats also when interpreted."""
+    S = state[0]
+    mu_car, mu_left, mu_right = float(S["mu_car"]), float(S["mu_left"]), float(S["mu_right"])
+    return (min(mu_car, mu_left, mu_right), mu_car, mu_left, mu_right, float(S["since_saturated_s"]),
+            float(S["since_raw_s"]), float(S["utilisation"]), float(S["lower_bound"]))
+
+
+# ---------------------------------------------------------------------------------------------- the kernel's parts
+@jit
+def _persistent_run_max(S: np.void, cand: float, dt_s: float, hold_s: float) -> float:
+    """The lateral candidate's persistence: NaN until it has been found (finite) in every cycle for ``hold_s``,
+    then the highest value of the run (the least severe reading of the evidence); NaN = not found this cycle.
+
+    At a dry road's limit (ramp steer mu 1) the axle test reads for seconds, and a window followed its low readings
+    to 0.86: so the run's highest."""
+    if not math.isfinite(cand):
+        if S["lateral_run_s"] != 0.0:
+            S["lateral_run_s"] = 0.0
+            S["lateral_run_max"] = -math.inf
+        return math.nan
+    S["lateral_run_s"] = S["lateral_run_s"] + dt_s
+    best = max(S["lateral_run_max"], cand)
+    S["lateral_run_max"] = best
+    return best if S["lateral_run_s"] >= hold_s - 1e-9 else math.nan
+
+
+@jit
+def _persistent_window_max(S: np.void, wheel: int, cand: float, dt_s: float, hold_s: float) -> float:
+    """A rear wheel's (0 left, 1 right) candidate's persistence: NaN until it has been found in every cycle for
+    ``hold_s``, then the highest of its readings in the last ``hold_s`` (the samples at run times within hold_s
+    + 1e-9 of the newest); NaN = not found this cycle.
+
+    A spin-up's first readings are inflated by the wheel's inertia (1.1 on a 0.3 road) and would hold for the rest of
+    the spin: so a window. Its ring buffer (:func:`window_capacity`) holds every sample of a window while the
+    periods average at least :data:`MIN_PERIOD_S`; at shorter ones the oldest sample beyond its size goes (the
+    window then spans its size's last samples, less than ``hold_s``)."""
+    times = S["wheel_window_time_s"][wheel]
+    values = S["wheel_window_value"][wheel]
+    if not math.isfinite(cand):
+        if S["wheel_run_s"][wheel] != 0.0:
+            S["wheel_run_s"][wheel] = 0.0
+            S["wheel_window_start"][wheel] = 0
+            S["wheel_window_len"][wheel] = 0
+        return math.nan
+    run_s = S["wheel_run_s"][wheel] + dt_s
+    S["wheel_run_s"][wheel] = run_s
+    size = len(times)
+    start = S["wheel_window_start"][wheel]
+    n = S["wheel_window_len"][wheel]
+    while n > 0 and times[start] < run_s - hold_s - 1e-9:   # the samples older than the window
+        start = (start + 1) % size
+        n -= 1
+    if n == size:                                          # full: the oldest goes
+        start = (start + 1) % size
+        n -= 1
+    newest = (start + n) % size
+    times[newest] = run_s
+    values[newest] = cand
+    n += 1
+    S["wheel_window_start"][wheel] = start
+    S["wheel_window_len"][wheel] = n
+    best = -math.inf
+    for k in range(n):
+        best = max(best, values[(start + k) % size])
+    return best if run_s >= hold_s - 1e-9 else math.nan
+
+
+@jit
+def _rear_wheel_candidate(C: np.void, slip_speed_mps: float, kappa: float, f: float, fy_rear_per_load: float,
+                          ay_mps2: float, r_rps: float, vx_mps: float) -> tuple[float, bool]:
+    """A rear wheel's slip-curve candidate (NaN: none) and whether it spins, from its slip speed (m/s), slip ratio
+    and F_x / F_z ``f`` (method 3 of the module docstring); ``fy_rear_per_load`` its share of the rear axle's side
+    force per load."""
+    if abs(slip_speed_mps) < C["slip_speed_min_mps"] or f * kappa <= 0.0:
+        return math.nan, False
+    if abs(kappa) >= C["spin_slip"]:
+        # spinning: the sliding force, combined with the wheel's share of the rear axle's side force
+        f_comb = hypot(f, fy_rear_per_load)
+        return f_comb / (C["peak_long_per_mu"] * C["sliding_ratio"]), True
+    if abs(ay_mps2) < C["min_ay_mps2"] and abs(r_rps * vx_mps) < C["min_ay_mps2"]:
+        # the slip-curve inversion holds for pure longitudinal slip only (side slip lowers the slip stiffness
+        # through the combined-slip weighting): no lateral acceleration and no yaw (a_y passes through zero in a
+        # steering reversal while the tyres still slip sideways)
+        q = f / (C["slip_stiffness_per_load"] * kappa)
+        if q < C["q_use"]:
+            frac = peak_fraction(max(q, 0.0), C["shape_long"])
+            if frac > 0.0:
+                return abs(f) / (C["peak_long_per_mu"] * frac), False
+    return math.nan, False
+
+
+@jit
+def _updated_estimate(C: np.void, S: np.void, mu: float, cand: float, bound: float, k_fall: float, rise: float,
+                      dt_s: float) -> float:
+    """One estimate's update (4./5. of the module docstring): a candidate pulls it down, never below the proven
+    lower bound ``bound``; the bound above it pushes it up at most by ``rise``; with no candidate for ``hold_s`` it
+    returns to the prior. Within [mu_min, mu_max]."""
+    if math.isfinite(cand) and max(cand, bound) < mu:
+        mu += k_fall * (max(cand, bound, C["mu_min"]) - mu)
+    elif bound > mu:
+        mu = min(bound, mu + rise)
+    elif S["since_saturated_s"] > C["hold_s"] and mu < S["mu0"]:
+        mu = min(S["mu0"], mu + C["return_rate_per_s"] * dt_s)
+    limited: float = min(max(mu, C["mu_min"]), C["mu_max"])
+    return limited
+
+
+# ---------------------------------------------------------------------------------------------- the kernel
+@jit
+def friction_step(
+    vehicle: np.ndarray, config: np.ndarray, state: np.ndarray, vx_mps: float, r_rps: float, ax_mps2: float,
+    ay_mps2: float, delta_rad: float, w_fl_mps: float, w_fr_mps: float, w_rl_mps: float, w_rr_mps: float,
+    t_rl_nm: float, t_rr_nm: float, dt_s: float, limit_evidence: bool,
+) -> FrictionOutputs:
+    """One cycle of :class:`FrictionEstimator` on its records (in place); returns the outputs
+    (:data:`FRICTION_OUTPUTS`).
+
+    ``vehicle``: the car's record (:func:`~tvhil.control.records.vehicle_record`); ``config``: the tuning's
+    (:class:`FrictionEstimatorConfig` through :func:`~tvhil.control.records.config_record`); ``state``: the
+    estimator's (:func:`friction_state_dtype`). The measurements as :meth:`FrictionEstimator.step` takes them (the
+    four wheel speeds FL, FR, RL, RR one by one).
+    """
+    P = vehicle[0]
+    C = config[0]
+    S = state[0]
+    finite = (math.isfinite(vx_mps) and math.isfinite(r_rps) and math.isfinite(ax_mps2) and math.isfinite(ay_mps2)
+              and math.isfinite(delta_rad) and math.isfinite(t_rl_nm) and math.isfinite(t_rr_nm)
+              and math.isfinite(w_fl_mps) and math.isfinite(w_fr_mps) and math.isfinite(w_rl_mps)
+              and math.isfinite(w_rr_mps))
+    if not (dt_s > 0.0) or not finite:  # the estimate holds; the hold timers run
+        if dt_s > 0.0:
+            S["since_saturated_s"] = S["since_saturated_s"] + dt_s
+            S["since_raw_s"] = S["since_raw_s"] + dt_s
+        return friction_outputs(state)
+    g = P["gravity_mps2"]
+    m = P["mass_kg"]
+    # ---- filtered measurements
+    ax = lowpass_step(S["ax_filter"], ax_mps2, C["filter_tau_s"], dt_s)
+    ay = lowpass_step(S["ay_filter"], ay_mps2, C["filter_tau_s"], dt_s)
+    r = lowpass_step(S["r_filter"], r_rps, C["filter_tau_s"], dt_s)
+    rdot = derivative_step(S["rdot_filter"], r_rps, C["rate_filter_tau_s"], dt_s)
+    delta_f = lowpass_step(S["delta_filter"], delta_rad, C["steer_response_tau_s"], dt_s)
+    steer_rate = derivative_step(S["steer_rate_filter"], delta_f, 0.0, dt_s)
+    vx = vx_mps
+    # the rear wheels: slip against the filtered yaw rate's hub speeds, the applied (motor lag) and the road's torque
+    W = S["wheels"]
+    rear_wheels_step(vehicle, W, C["rate_filter_tau_s"], C["slip_speed_floor_mps"], vx, r, w_rl_mps, w_rr_mps,
+                     t_rl_nm, t_rr_nm, dt_s)
+    f_aero = 0.5 * P["air_density_kgpm3"] * P["drag_coefficient"] * P["frontal_area_m2"] * vx * abs(vx)
+    ax_tyre = ax + f_aero / m
+    fz_fl, fz_fr, fz_rl, fz_rr = normal_loads_rec(vehicle, max(vx, 0.0), ax, ay)
+
+    # ---- 1. utilisation lower bound
+    a_abs = hypot(ax_tyre, ay)
+    util = a_abs / g
+    # the tyres' peak per unit mu in the direction of |a|: the friction ellipse of the two peaks
+    if a_abs > 0.0:
+        cx, sy = ax_tyre / a_abs, ay / a_abs
+        c_dir = 1.0 / hypot(cx / C["peak_long_per_mu"], sy / C["peak_lat_per_mu"])
+    else:
+        c_dir = C["peak_long_per_mu"]
+    lb = max(a_abs - C["accel_margin_mps2"], 0.0) / (g * c_dir)
+    S["utilisation"] = util
+    S["lower_bound"] = lb
+
+    # ---- 3. (first) rear wheels: slip against the driven torque
+    re = P["rolling_radius_m"]
+    fy_rear_per_load = abs(m * ay * P["lf_m"] / P["wheelbase_m"]) / max(fz_rl + fz_rr, 1.0)
+    half_t = 0.5 * P["track_rear_m"]
+    f_rl = W["t_road_nm"][0] / re / max(fz_rl, 1.0)
+    f_rr = W["t_road_nm"][1] / re / max(fz_rr, 1.0)
+    cand_rl, spin_left = _rear_wheel_candidate(C, W["slip_speed_mps"][0], W["kappa"][0], f_rl, fy_rear_per_load,
+                                               ay, r, vx)
+    cand_rr, spin_right = _rear_wheel_candidate(C, W["slip_speed_mps"][1], W["kappa"][1], f_rr, fy_rear_per_load,
+                                                ay, r, vx)
+
+    # ---- 2. (second) lateral: axle saturation from the beta-free slip-angle difference
+    excess = math.nan
+    q_lat = math.nan
+    mu_lat = math.nan
+    q_min = math.inf
+    plough = False
+    if vx >= C["min_speed_lat_mps"] and abs(ay) >= C["min_ay_mps2"]:
+        L = P["wheelbase_m"]
+        iz = P["yaw_inertia_kgm2"]
+        # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL)
+        mz = half_t * (f_rr * fz_rr - f_rl * fz_rl)
+        fyf = (m * ay * P["lr_m"] + iz * rdot - mz) / L
+        fyr = (m * ay * P["lf_m"] - iz * rdot + mz) / L
+        cf, cr = P["c_alpha_front_npr"], P["c_alpha_rear_npr"]
+        d_meas = delta_rad - L * r / vx          # alpha_f - alpha_r, measured (kinematic)
+        d_lin = fyf / cf - fyr / cr              # the same with linear tyres
+        s = 1.0 if ay > 0.0 else -1.0
+        excess = s * (d_meas - d_lin)
+        fzf, fzr = fz_fl + fz_fr, fz_rl + fz_rr
+        f_axle = math.nan                        # the saturating axle's |F| / F_z
+        if excess > C["min_excess_rad"]:
+            # front saturating, rear taken as linear: alpha_f = d_meas + F_yr / C_r
+            alpha = s * (d_meas + fyr / cr)
+            lin = cf * alpha
+            q_lat = s * fyf / lin if lin > 0.0 else 0.0
+            f_axle = abs(fyf) / max(fzf, 1.0)
+        elif excess < -C["min_excess_rad"]:
+            # rear saturating, front linear: alpha_r = F_yf / C_f - d_meas; combined with the drive force
+            alpha = s * (fyf / cf - d_meas)
+            lin = cr * alpha
+            q_lat = s * fyr / lin if lin > 0.0 else 0.0
+            fxr = (W["t_applied_nm"][0] + W["t_applied_nm"][1]) / P["rolling_radius_m"]
+            f_axle = hypot(fyr, fxr) / max(fzr, 1.0)
+        if math.isfinite(q_lat):
+            q_min = q_lat
+        if math.isfinite(q_lat) and q_lat < C["q_use"]:
+            frac = peak_fraction(max(q_lat, 0.0), C["shape_lat"])
+            if frac > 0.0:
+                mu_lat = f_axle / (C["peak_lat_per_mu"] * frac)
+        # the car below the steady state the driver steers for (both axles saturated together, e.g. a neutral car
+        # under torque vectoring): q = a_y / a_y,lin(delta_f)
+        ay_lin = vx * steady_state_yaw_gain_rec(vehicle, vx) * delta_f
+        q_ss = ay / ay_lin if ay * ay_lin > 0.0 else math.nan
+        plough = (math.isfinite(q_ss) and q_ss < C["q_plough"]
+                  and abs(steer_rate) <= C["plough_max_steer_rate_radps"])
+        if math.isfinite(q_ss) and q_ss < C["q_use_car"]:
+            q_min = min(q_min, q_ss)
+            frac = peak_fraction(q_ss, C["shape_lat"])
+            if frac > 0.0:
+                cand_ss = util / (C["peak_lat_per_mu"] * frac)
+                mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
+
+    # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the run's
+    # for the lateral ones, the last 0.2 s for a wheel's); the raw evidence says at once that the tyres are near
+    # their limit (saturated_recently)
+    raw = (math.isfinite(mu_lat) and q_min < C["q_strong"]) or spin_left or spin_right
+    mu_lat = _persistent_run_max(S, mu_lat, dt_s, C["lateral_persist_s"])
+    # a spin too: traction control's torque pulses at walking pace wind the carcass up to a kinematic slip of
+    # 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
+    cand_rl = _persistent_window_max(S, 0, cand_rl, dt_s, C["lateral_persist_s"])
+    cand_rr = _persistent_window_max(S, 1, cand_rr, dt_s, C["lateral_persist_s"])
+    # the envelope: outside it the tyres deliver about their peak; so does a car that has ploughed for the
+    # persistence time
+    S["plough_s"] = S["plough_s"] + dt_s if plough else 0.0
+    if (limit_evidence or S["plough_s"] >= C["lateral_persist_s"]) and vx >= C["min_speed_lat_mps"]:
+        cand_env = util / (c_dir * C["limit_fraction"])
+        mu_lat = cand_env if not math.isfinite(mu_lat) else min(mu_lat, cand_env)
+    # ---- 4./5. update
+    saturated = math.isfinite(mu_lat) or math.isfinite(cand_rl) or math.isfinite(cand_rr)
+    S["since_saturated_s"] = 0.0 if saturated else S["since_saturated_s"] + dt_s
+    S["since_raw_s"] = 0.0 if (raw or saturated) else S["since_raw_s"] + dt_s
+    k_fall = 1.0 - math.exp(-dt_s / C["fall_tau_s"])
+    rise = C["rise_rate_per_s"] * dt_s
+    # the car's estimate: lateral candidate, and a spinning axle's mean (both rear wheels)
+    car_cand = mu_lat
+    if spin_left and spin_right and math.isfinite(cand_rl) and math.isfinite(cand_rr):
+        axle = 0.5 * (cand_rl + cand_rr)
+        car_cand = min(car_cand, axle) if math.isfinite(car_cand) else axle
+    S["mu_car"] = _updated_estimate(C, S, S["mu_car"], car_cand, lb, k_fall, rise, dt_s)
+    # the sides: their own wheel's candidate; their lower bound is their own force (a side's share of |a| is not
+    # known on split mu)
+    S["mu_left"] = _updated_estimate(C, S, S["mu_left"], cand_rl, abs(f_rl) / C["peak_long_per_mu"], k_fall, rise,
+                                     dt_s)
+    S["mu_right"] = _updated_estimate(C, S, S["mu_right"], cand_rr, abs(f_rr) / C["peak_long_per_mu"], k_fall,
+                                      rise, dt_s)
+
+    S["excess_rad"] = excess
+    S["q_lateral"] = q_lat
+    S["mu_lateral"] = mu_lat
+    S["slip"][0] = W["kappa"][0]
+    S["slip"][1] = W["kappa"][1]
+    S["force_per_load"][0] = f_rl
+    S["force_per_load"][1] = f_rr
+    S["mu_wheel"][0] = cand_rl
+    S["mu_wheel"][1] = cand_rr
+    S["saturated"] = saturated
+    S["spin_left"] = spin_left
+    S["spin_right"] = spin_right
+    return friction_outputs(state)
+
+
+# ---------------------------------------------------------------------------------------------- the class
+@functools.lru_cache(maxsize=16)
+def _config_record(config: FrictionEstimatorConfig) -> np.ndarray:
+    """The tuning's record, one per tuning (so one dtype object: see :func:`friction_state_dtype`)."""
+    return config_record(config)
 
 
 class FrictionEstimator:
@@ -289,21 +688,27 @@ class FrictionEstimator:
     def __init__(self, params: VehicleParams, config: FrictionEstimatorConfig | None = None, mu0: float = 1.0) -> None:
         self.params = params
         self.config = config if config is not None else FrictionEstimatorConfig()
-        c = self.config
-        self._ax = LowPass(c.filter_tau_s)
-        self._ay = LowPass(c.filter_tau_s)
-        self._r = LowPass(c.filter_tau_s)
-        self._delta = LowPass(c.steer_response_tau_s)
-        self._rdot = Derivative(c.rate_filter_tau_s)
-        self._wheels = RearWheelObserver(params, c.rate_filter_tau_s, c.slip_speed_floor_mps)
-        self._lat_persist = _Persistent(c.lateral_persist_s)
-        self._plough_s = 0.0
-        self._steer_rate = Derivative(0.0)  # of the low-passed road-wheel angle, rad/s
-        self._wheel_persist = (_Persistent(c.lateral_persist_s, windowed=True),
-                               _Persistent(c.lateral_persist_s, windowed=True))
+        self._vehicle = vehicle_record(params)
+        self._config = _config_record(self.config)
+        dtype = friction_state_dtype(window_capacity(self.config.lateral_persist_s))
+        self._state = state_record(dtype)
+        self._s = self._state[0]   # a view of the record, for the Python side
+        self._diag: FrictionDiagnostics | None = None
+        # compile (or load the cached machine code) now, on a scratch record, not in the first control cycle
+        friction_step(self._vehicle, self._config, state_record(dtype), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                      0.0, 0.0, 0.01, False)
         self.reset(mu0)
 
     # ------------------------------------------------------------------ state
+    @property
+    def mu0(self) -> float:
+        """The prior, -."""
+        return float(self._s["mu0"])
+
+    @mu0.setter
+    def mu0(self, value: float) -> None:
+        self._s["mu0"] = value
+
     def reset(self, mu0: float | None = None) -> None:
         """Forget everything; start every estimate at the prior ``mu0`` (default: the last prior), -."""
         c = self.config
@@ -311,27 +716,36 @@ class FrictionEstimator:
             if not (math.isfinite(mu0) and mu0 > 0.0):
                 raise ValueError(f"friction prior mu0 = {mu0!r} must be finite and > 0")
             self.mu0 = min(max(mu0, c.mu_min), c.mu_max)
-        for f in (self._ax, self._ay, self._r, self._delta):
-            f.reset()
-        self._rdot.reset()
-        self._wheels.reset()
-        self._mu_car = self._mu_left = self._mu_right = self.mu0
-        self._since_sat_s = math.inf
-        self._since_raw_s = math.inf
-        self._util = 0.0
-        self._lb = 0.0
-        self._lat_persist.reset()
-        self._plough_s = 0.0
-        self._steer_rate.reset()
-        for q in self._wheel_persist:
-            q.reset()
-        self._diag = FrictionDiagnostics(mu_car=self.mu0, mu_left=self.mu0, mu_right=self.mu0)
+        S = self._s
+        for name in ("ax_filter", "ay_filter", "r_filter", "delta_filter", "rdot_filter", "steer_rate_filter"):
+            filter_reset(S[name])
+        reset_rear_wheels(S["wheels"])
+        S["mu_car"] = S["mu_left"] = S["mu_right"] = S["mu0"]
+        S["since_saturated_s"] = S["since_raw_s"] = math.inf
+        S["plough_s"] = 0.0
+        S["lateral_run_s"], S["lateral_run_max"] = 0.0, -math.inf
+        for name in ("wheel_run_s", "wheel_window_time_s", "wheel_window_value", "wheel_window_start",
+                     "wheel_window_len"):
+            S[name] = 0
+        # the internals before the first cycle: FrictionDiagnostics' defaults at the prior
+        S["utilisation"] = S["lower_bound"] = 0.0
+        S["excess_rad"] = S["q_lateral"] = S["mu_lateral"] = math.nan
+        S["slip"] = S["force_per_load"] = 0.0
+        S["mu_wheel"] = math.nan
+        S["saturated"] = S["spin_left"] = S["spin_right"] = False
+        self._take(friction_outputs(self._state))
+        self._diag = None
+
+    def _take(self, outputs: FrictionOutputs) -> None:
+        """Keep the kernel's outputs (:data:`FRICTION_OUTPUTS`) for the properties."""
+        (self._mu_est, self._mu_car, self._mu_left, self._mu_right, self._since_saturated_s, self._since_raw_s,
+         self._utilisation, self._lower_bound) = outputs
 
     # ------------------------------------------------------------------ outputs
     @property
     def mu_est(self) -> float:
         """The friction estimate the controller should use: the lower of the car's and the two sides', -."""
-        return min(self._mu_car, self._mu_left, self._mu_right)
+        return self._mu_est
 
     @property
     def mu_left(self) -> float:
@@ -352,7 +766,7 @@ class FrictionEstimator:
     @property
     def utilisation(self) -> float:
         """Friction in use, |a|/g of the tyre forces (filtered, before the margin), -."""
-        return self._util
+        return self._utilisation
 
     @property
     def confidence(self) -> float:
@@ -360,13 +774,25 @@ class FrictionEstimator:
         after; at least the lower bound over the estimate (the share of the estimate the car has proven); 0 when the
         car never came near the limit (the estimate is then only the prior)."""
         c = self.config
-        sat = math.exp(-self._since_sat_s / c.confidence_tau_s) if math.isfinite(self._since_sat_s) else 0.0
-        proven = min(max(self._lb / self.mu_est, 0.0), 1.0)
+        since = self._since_saturated_s
+        sat = math.exp(-since / c.confidence_tau_s) if math.isfinite(since) else 0.0
+        proven = min(max(self._lower_bound / self._mu_est, 0.0), 1.0)
         return max(sat, proven)
 
     @property
     def diagnostics(self) -> FrictionDiagnostics:
-        """The last cycle's internals."""
+        """The last cycle's internals (built from the state record when asked for, once per cycle)."""
+        if self._diag is None:
+            S = self._s
+            self._diag = FrictionDiagnostics(
+                utilisation=float(S["utilisation"]), lower_bound=float(S["lower_bound"]),
+                excess_rad=float(S["excess_rad"]), q_lateral=float(S["q_lateral"]),
+                mu_lateral=float(S["mu_lateral"]), slip_rl=float(S["slip"][0]), slip_rr=float(S["slip"][1]),
+                f_rl=float(S["force_per_load"][0]), f_rr=float(S["force_per_load"][1]),
+                mu_rl=float(S["mu_wheel"][0]), mu_rr=float(S["mu_wheel"][1]), saturated=bool(S["saturated"]),
+                spin_left=bool(S["spin_left"]), spin_right=bool(S["spin_right"]),
+                mu_car=float(S["mu_car"]), mu_left=float(S["mu_left"]), mu_right=float(S["mu_right"]),
+            )
         return self._diag
 
     # ------------------------------------------------------------------ the step
@@ -400,171 +826,8 @@ class FrictionEstimator:
 
         A non-finite input skips the cycle (the estimate holds; the hold timer runs).
         """
-        vals = (vx_mps, r_rps, ax_mps2, ay_mps2, delta_rad, t_rl_nm, t_rr_nm, *wheel_speeds_mps)
-        if not (dt_s > 0.0) or not all(math.isfinite(v) for v in vals):
-            if dt_s > 0.0:
-                self._since_sat_s += dt_s
-                self._since_raw_s += dt_s
-            return self.mu_est
-        c = self.config
-        p = self.params
-        g = p.gravity_mps2
-        m = p.mass_kg
-        # ---- filtered measurements and the applied torque (motor first-order lag)
-        ax = self._ax.step(ax_mps2, dt_s)
-        ay = self._ay.step(ay_mps2, dt_s)
-        r = self._r.step(r_rps, dt_s)
-        rdot = self._rdot.step(r_rps, dt_s)
-        delta_f = self._delta.step(delta_rad, dt_s)
-        steer_rate = self._steer_rate.step(delta_f, dt_s)
-        vx = vx_mps
-        # the rear wheels: slip against the filtered yaw rate's hub speeds, the applied and the road's torque
-        wheels = self._wheels.step(vx, r, wheel_speeds_mps, (t_rl_nm, t_rr_nm), dt_s)
-        t_app = wheels.t_applied_nm
-        f_aero = 0.5 * p.air_density_kgpm3 * p.drag_coefficient * p.frontal_area_m2 * vx * abs(vx)
-        ax_tyre = ax + f_aero / m
-        fz = normal_loads(p, max(vx, 0.0), ax, ay)
-
-        # ---- 1. utilisation lower bound
-        a_abs = math.hypot(ax_tyre, ay)
-        util = a_abs / g
-        # the tyres' peak per unit mu in the direction of |a|: the friction ellipse of the two peaks
-        if a_abs > 0.0:
-            cx, sy = ax_tyre / a_abs, ay / a_abs
-            c_dir = 1.0 / math.hypot(cx / c.peak_long_per_mu, sy / c.peak_lat_per_mu)
-        else:
-            c_dir = c.peak_long_per_mu
-        lb = max(a_abs - c.accel_margin_mps2, 0.0) / (g * c_dir)
-        self._util = util
-        self._lb = lb
-
-        # ---- 3. (first) rear wheels: slip against the driven torque
-        re = p.rolling_radius_m
-        fy_rear_per_load = abs(m * ay * p.lf_m / p.wheelbase_m) / max(fz[2] + fz[3], 1.0)
-        half_t = 0.5 * p.track_rear_m
-        slips = [0.0, 0.0]
-        fs = [0.0, 0.0]
-        cands = [math.nan, math.nan]
-        spins = [False, False]
-        for i in range(2):
-            slip_speed = wheels.slip_speed_mps[i]
-            kappa = wheels.kappa[i]
-            fx = wheels.t_road_nm[i] / re
-            f = fx / max(fz[2 + i], 1.0)
-            slips[i] = kappa
-            fs[i] = f
-            if abs(slip_speed) < c.slip_speed_min_mps or f * kappa <= 0.0:
-                continue
-            if abs(kappa) >= c.spin_slip:
-                # spinning: the sliding force, combined with the wheel's share of the rear axle's side force
-                spins[i] = True
-                f_comb = math.hypot(f, fy_rear_per_load)
-                cands[i] = f_comb / (c.peak_long_per_mu * c.sliding_ratio)
-            elif abs(ay) < c.min_ay_mps2 and abs(r * vx) < c.min_ay_mps2:
-                # the slip-curve inversion holds for pure longitudinal slip only (side slip lowers the slip
-                # stiffness through the combined-slip weighting): no lateral acceleration and no yaw (a_y passes
-                # through zero in a steering reversal while the tyres still slip sideways)
-                q = f / (c.slip_stiffness_per_load * kappa)
-                if q < c.q_use:
-                    frac = peak_fraction(max(q, 0.0), c.shape_long)
-                    if frac > 0.0:
-                        cands[i] = abs(f) / (c.peak_long_per_mu * frac)
-
-        # ---- 2. (second) lateral: axle saturation from the beta-free slip-angle difference
-        excess = q_lat = mu_lat = math.nan
-        q_min = math.inf
-        plough = False
-        if vx >= c.min_speed_lat_mps and abs(ay) >= c.min_ay_mps2:
-            L = p.wheelbase_m
-            iz = p.yaw_inertia_kgm2
-            # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL)
-            mz = half_t * (fs[1] * fz[3] - fs[0] * fz[2])
-            fyf = (m * ay * p.lr_m + iz * rdot - mz) / L
-            fyr = (m * ay * p.lf_m - iz * rdot + mz) / L
-            cf, cr = p.c_alpha_front_npr, p.c_alpha_rear_npr
-            d_meas = delta_rad - L * r / vx          # alpha_f - alpha_r, measured (kinematic)
-            d_lin = fyf / cf - fyr / cr              # the same with linear tyres
-            s = 1.0 if ay > 0.0 else -1.0
-            excess = s * (d_meas - d_lin)
-            fzf, fzr = fz[0] + fz[1], fz[2] + fz[3]
-            if excess > c.min_excess_rad:
-                # front saturating, rear taken as linear: alpha_f = d_meas + F_yr / C_r
-                alpha = s * (d_meas + fyr / cr)
-                lin = cf * alpha
-                q_lat = s * fyf / lin if lin > 0.0 else 0.0
-                f_ax = abs(fyf) / max(fzf, 1.0)
-            elif excess < -c.min_excess_rad:
-                # rear saturating, front linear: alpha_r = F_yf / C_f - d_meas; combined with the drive force
-                alpha = s * (fyf / cf - d_meas)
-                lin = cr * alpha
-                q_lat = s * fyr / lin if lin > 0.0 else 0.0
-                fxr = (t_app[0] + t_app[1]) / p.rolling_radius_m
-                f_ax = math.hypot(fyr, fxr) / max(fzr, 1.0)
-            if math.isfinite(q_lat):
-                q_min = q_lat
-            if math.isfinite(q_lat) and q_lat < c.q_use:
-                frac = peak_fraction(max(q_lat, 0.0), c.shape_lat)
-                if frac > 0.0:
-                    mu_lat = f_ax / (c.peak_lat_per_mu * frac)
-            # the car below the steady state the driver steers for (both axles saturated together, e.g. a
-            # neutral car under torque vectoring): q = a_y / a_y,lin(delta_f)
-            ay_lin = vx * steady_state_yaw_gain(p, vx) * delta_f
-            q_ss = ay / ay_lin if ay * ay_lin > 0.0 else math.nan
-            plough = math.isfinite(q_ss) and q_ss < c.q_plough and abs(steer_rate) <= c.plough_max_steer_rate_radps
-            if math.isfinite(q_ss) and q_ss < c.q_use_car:
-                q_min = min(q_min, q_ss)
-                frac = peak_fraction(q_ss, c.shape_lat)
-                if frac > 0.0:
-                    cand_ss = util / (c.peak_lat_per_mu * frac)
-                    mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
-
-        # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the
-        # run's for the lateral ones, the last 0.2 s for a wheel's); the raw evidence says at once that the tyres
-        # are near their limit (saturated_recently)
-        raw = (math.isfinite(mu_lat) and q_min < c.q_strong) or spins[0] or spins[1]
-        mu_lat = self._lat_persist.step(mu_lat, dt_s)
-        for i in range(2):
-            # a spin too: traction control's torque pulses at walking pace wind the carcass up to a kinematic slip
-            # of 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
-            cands[i] = self._wheel_persist[i].step(cands[i], dt_s)
-        # the envelope: outside it the tyres deliver about their peak; so does a car that has ploughed for the
-        # persistence time
-        self._plough_s = self._plough_s + dt_s if plough else 0.0
-        if (limit_evidence or self._plough_s >= c.lateral_persist_s) and vx >= c.min_speed_lat_mps:
-            cand_env = util / (c_dir * c.limit_fraction)
-            mu_lat = cand_env if not math.isfinite(mu_lat) else min(mu_lat, cand_env)
-        # ---- 4./5. update
-        saturated = math.isfinite(mu_lat) or math.isfinite(cands[0]) or math.isfinite(cands[1])
-        self._since_sat_s = 0.0 if saturated else self._since_sat_s + dt_s
-        self._since_raw_s = 0.0 if (raw or saturated) else self._since_raw_s + dt_s
-        k_fall = 1.0 - math.exp(-dt_s / c.fall_tau_s)
-        rise = c.rise_rate_per_s * dt_s
-
-        def update(mu: float, cand: float, bound: float) -> float:
-            # a candidate pulls down, never below the proven lower bound
-            if math.isfinite(cand) and max(cand, bound) < mu:
-                mu += k_fall * (max(cand, bound, c.mu_min) - mu)
-            elif bound > mu:
-                mu = min(bound, mu + rise)
-            elif self._since_sat_s > c.hold_s and mu < self.mu0:
-                mu = min(self.mu0, mu + c.return_rate_per_s * dt_s)
-            return min(max(mu, c.mu_min), c.mu_max)
-
-        # the car's estimate: lateral candidate, and a spinning axle's mean (both rear wheels)
-        car_cand = mu_lat
-        if spins[0] and spins[1] and math.isfinite(cands[0]) and math.isfinite(cands[1]):
-            car_cand = min(car_cand, 0.5 * (cands[0] + cands[1])) if math.isfinite(car_cand) else 0.5 * (
-                cands[0] + cands[1])
-        self._mu_car = update(self._mu_car, car_cand, lb)
-        # the sides: their own wheel's candidate; their lower bound is their own force (a side's share of |a| is
-        # not known on split mu)
-        self._mu_left = update(self._mu_left, cands[0], abs(fs[0]) / c.peak_long_per_mu)
-        self._mu_right = update(self._mu_right, cands[1], abs(fs[1]) / c.peak_long_per_mu)
-
-        self._diag = FrictionDiagnostics(
-            utilisation=util, lower_bound=lb, excess_rad=excess, q_lateral=q_lat, mu_lateral=mu_lat,
-            slip_rl=slips[0], slip_rr=slips[1], f_rl=fs[0], f_rr=fs[1], mu_rl=cands[0], mu_rr=cands[1],
-            saturated=saturated, spin_left=spins[0], spin_right=spins[1],
-            mu_car=self._mu_car, mu_left=self._mu_left, mu_right=self._mu_right,
-        )
-        return self.mu_est
+        w_fl, w_fr, w_rl, w_rr = wheel_speeds_mps
+        self._diag = None
+        self._take(friction_step(self._vehicle, self._config, self._state, vx_mps, r_rps, ax_mps2, ay_mps2, delta_rad,
+                                 w_fl, w_fr, w_rl, w_rr, t_rl_nm, t_rr_nm, dt_s, bool(limit_evidence)))
+        return self._mu_est

@@ -10,6 +10,10 @@ yaw rate r:
     T_road,i = T_app,i - J dw_i/dt / r_e               the torque the tyre transmits (J the driven inertia at the wheel)
 
 Shared by the friction estimator (slip against the driven torque) and traction control (slip bound).
+
+The step is compiled (:func:`rear_wheels_step`, numba through :func:`tvhil.control.jit.jit`) on a state record of
+:data:`REAR_WHEEL_DTYPE`; the friction estimator keeps one such record inside its own state and calls the same
+kernel from its compiled step. :class:`RearWheelObserver` wraps it for traction control and the controller.
 """
 
 from __future__ import annotations
@@ -17,9 +21,25 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tvhil.control.filters import Derivative
-from tvhil.control.loads import power_bound
+import numpy as np
+
+from tvhil.control.filters import FILTER_SIZE, derivative_step, filter_reset
+from tvhil.control.jit import jit
+from tvhil.control.loads import power_bound_rec
+from tvhil.control.records import state_record, vehicle_record
 from tvhil.params import VehicleParams
+
+#: the rear wheels' state (index 0 = left, 1 = right): the motor model and the filters, and the last cycle's
+#: outputs (those of :class:`RearWheelState`), SI units
+REAR_WHEEL_DTYPE = np.dtype([
+    ("wdot_filter", np.float64, (2, FILTER_SIZE)),   # the wheel speeds' low-passed differentiators
+    ("t_applied_nm", np.float64, (2,)),              # the motor model's torque (its lag's state), N m
+    ("v_ref_mps", np.float64, (2,)),                 # free-rolling (hub) speed, m/s
+    ("slip_speed_mps", np.float64, (2,)),            # w - v_ref, m/s
+    ("kappa", np.float64, (2,)),                     # slip ratio, -
+    ("wdot_mps2", np.float64, (2,)),                 # filtered wheel acceleration, m/s^2
+    ("t_road_nm", np.float64, (2,)),                 # torque the road takes, N m
+])
 
 
 @dataclass(frozen=True)
@@ -34,48 +54,88 @@ class RearWheelState:
     t_road_nm: tuple[float, float]
 
 
+def reset_rear_wheels(wheels: np.void) -> None:
+    """Forget the filters and the motor model (torque 0) of a :data:`REAR_WHEEL_DTYPE` record (in place)."""
+    for i in range(2):
+        filter_reset(wheels["wdot_filter"][i])
+    for name in ("t_applied_nm", "v_ref_mps", "slip_speed_mps", "kappa", "wdot_mps2", "t_road_nm"):
+        wheels[name][:] = 0.0
+
+
+@jit
+def rear_wheels_step(vehicle: np.ndarray, wheels: np.void, rate_filter_tau_s: float, slip_speed_floor_mps: float,
+                     vx_mps: float, r_rps: float, w_rl_mps: float, w_rr_mps: float, t_cmd_rl_nm: float,
+                     t_cmd_rr_nm: float, dt_s: float) -> None:
+    """One cycle on the record ``wheels`` (:data:`REAR_WHEEL_DTYPE`, in place: the outputs land in its fields).
+
+    ``vehicle``: the car's record (:func:`~tvhil.control.records.vehicle_record`); ``rate_filter_tau_s``: low-pass
+    of dw/dt, s; ``slip_speed_floor_mps``: the slip ratio's denominator floor, m/s; vx, r: the reference speed (m/s)
+    and yaw rate (rad/s); the rear wheels' circumferential speeds, m/s; the commands applied over the period just
+    measured, N m; ``dt_s`` the period, s.
+    """
+    P = vehicle[0]
+    tau_m = P["motor_response_time_constant_s"]
+    k_m = 1.0 - math.exp(-dt_s / tau_m) if tau_m > 0.0 else 1.0
+    re = P["rolling_radius_m"]
+    j = P["wheels_driven_inertia_kgm2"]
+    half_t = 0.5 * P["track_rear_m"]
+    for i in range(2):
+        w = w_rl_mps if i == 0 else w_rr_mps
+        t_cmd = t_cmd_rl_nm if i == 0 else t_cmd_rr_nm
+        # the motor's own limits (torque, power P / |omega| with omega floored at 1 rad/s), then its lag
+        pw = power_bound_rec(vehicle, w, 1.0)
+        cmd = min(max(t_cmd, max(-P["motor_peak_regen_torque_nm"], -pw)), min(P["motor_peak_traction_torque_nm"], pw))
+        t_app = wheels["t_applied_nm"][i] + k_m * (cmd - wheels["t_applied_nm"][i])
+        v_i = vx_mps - r_rps * half_t if i == 0 else vx_mps + r_rps * half_t
+        wdot = derivative_step(wheels["wdot_filter"][i], w, rate_filter_tau_s, dt_s)
+        slip = w - v_i
+        wheels["v_ref_mps"][i] = v_i
+        wheels["slip_speed_mps"][i] = slip
+        wheels["kappa"][i] = slip / max(abs(v_i), slip_speed_floor_mps)
+        wheels["wdot_mps2"][i] = wdot
+        wheels["t_applied_nm"][i] = t_app
+        wheels["t_road_nm"][i] = t_app - j * wdot / re
+
+
+@jit
+def _observer_step(vehicle: np.ndarray, state: np.ndarray, rate_filter_tau_s: float, slip_speed_floor_mps: float,
+                   vx_mps: float, r_rps: float, w_rl_mps: float, w_rr_mps: float, t_cmd_rl_nm: float,
+                   t_cmd_rr_nm: float, dt_s: float) -> tuple[float, float, float, float, float, float,
+                                                             float, float, float, float, float, float]:
+    """:func:`rear_wheels_step` on ``state[0]``; returns its outputs, (left, right) of each of :class:`RearWheelState`'s
+    fields in turn (Python floats also when interpreted)."""
+    W = state[0]
+    rear_wheels_step(vehicle, W, rate_filter_tau_s, slip_speed_floor_mps, vx_mps, r_rps, w_rl_mps, w_rr_mps,
+                     t_cmd_rl_nm, t_cmd_rr_nm, dt_s)
+    return (float(W["v_ref_mps"][0]), float(W["v_ref_mps"][1]), float(W["slip_speed_mps"][0]),
+            float(W["slip_speed_mps"][1]), float(W["kappa"][0]), float(W["kappa"][1]), float(W["wdot_mps2"][0]),
+            float(W["wdot_mps2"][1]), float(W["t_applied_nm"][0]), float(W["t_applied_nm"][1]),
+            float(W["t_road_nm"][0]), float(W["t_road_nm"][1]))
+
+
 class RearWheelObserver:
     """See the module docstring. ``rate_filter_tau_s``: low-pass of dw/dt, s; ``slip_speed_floor_mps``: the slip
     ratio's denominator floor, m/s."""
 
     def __init__(self, params: VehicleParams, rate_filter_tau_s: float, slip_speed_floor_mps: float) -> None:
         self.params = params
+        self.rate_filter_tau_s = rate_filter_tau_s
         self.slip_speed_floor_mps = slip_speed_floor_mps
-        self._wdot = (Derivative(rate_filter_tau_s), Derivative(rate_filter_tau_s))
+        self._vehicle = vehicle_record(params)
+        self._state = state_record(REAR_WHEEL_DTYPE)
+        # compile (or load the cached machine code) now, on a scratch record, not in the first control cycle
+        _observer_step(self._vehicle, state_record(REAR_WHEEL_DTYPE), rate_filter_tau_s, slip_speed_floor_mps, 0.0, 0.0,
+                       0.0, 0.0, 0.0, 0.0, 0.01)
         self.reset()
 
     def reset(self) -> None:
         """Forget the filters and the motor model (torque 0)."""
-        for d in self._wdot:
-            d.reset()
-        self._t_app = (0.0, 0.0)
+        reset_rear_wheels(self._state[0])
 
     def step(self, vx_mps: float, r_rps: float, wheel_speeds_mps: tuple[float, float, float, float],
              t_cmd_nm: tuple[float, float], dt_s: float) -> RearWheelState:
         """One cycle: the commands applied over the period just measured (N m), the four wheel speeds (m/s)."""
-        p = self.params
-        mot = p.motor
-        tau_m = mot.response_time_constant_s
-        k_m = 1.0 - math.exp(-dt_s / tau_m) if tau_m > 0.0 else 1.0
-        re = p.rolling_radius_m
-        j = p.wheels.driven_inertia_kgm2
-        half_t = 0.5 * p.track_rear_m
-        v_ref, slip, kap, wdot, t_app, t_road = [], [], [], [], [], []
-        for i in range(2):
-            w = wheel_speeds_mps[2 + i]
-            # the motor's own limits (torque, power P / |omega| with omega floored at 1 rad/s), then its lag
-            pw = power_bound(p, w, 1.0)
-            cmd = min(max(t_cmd_nm[i], max(-mot.peak_regen_torque_nm, -pw)), min(mot.peak_traction_torque_nm, pw))
-            ta = self._t_app[i] + k_m * (cmd - self._t_app[i])
-            v_i = vx_mps - r_rps * half_t if i == 0 else vx_mps + r_rps * half_t
-            wd = self._wdot[i].step(w, dt_s)
-            s = w - v_i
-            v_ref.append(v_i)
-            slip.append(s)
-            kap.append(s / max(abs(v_i), self.slip_speed_floor_mps))
-            wdot.append(wd)
-            t_app.append(ta)
-            t_road.append(ta - j * wd / re)
-        self._t_app = (t_app[0], t_app[1])
-        return RearWheelState((v_ref[0], v_ref[1]), (slip[0], slip[1]), (kap[0], kap[1]), (wdot[0], wdot[1]),
-                              (t_app[0], t_app[1]), (t_road[0], t_road[1]))
+        (v_l, v_r, s_l, s_r, k_l, k_r, wd_l, wd_r, ta_l, ta_r, tr_l, tr_r) = _observer_step(
+            self._vehicle, self._state, self.rate_filter_tau_s, self.slip_speed_floor_mps, vx_mps, r_rps,
+            wheel_speeds_mps[2], wheel_speeds_mps[3], t_cmd_nm[0], t_cmd_nm[1], dt_s)
+        return RearWheelState((v_l, v_r), (s_l, s_r), (k_l, k_r), (wd_l, wd_r), (ta_l, ta_r), (tr_l, tr_r))
