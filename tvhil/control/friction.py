@@ -64,6 +64,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tvhil.control.exact_math import py_hypot
 from tvhil.control.filters import (
     FILTER_SIZE,
     derivative_step,
@@ -230,68 +231,6 @@ class FrictionDiagnostics:
     mu_car: float = 1.0
     mu_left: float = 1.0
     mu_right: float = 1.0
-
-
-#: Veltkamp's splitting constant, 2^27 + 1: x = hi + lo with hi, lo of 26 bits, so hi hi, hi lo, lo lo are exact
-_VELTKAMP = 134217729.0
-
-
-@jit
-def _compensated_add(total: float, error: float, x: float) -> tuple[float, float]:
-    """total + x, and the accumulated rounding error plus this addition's (exact while |total| >= |x|)."""
-    new_total = total + x
-    return new_total, error + ((total - new_total) + x)
-
-
-@jit
-def hypot(x: float, y: float) -> float:
-    """sqrt(x^2 + y^2) to the last bit of CPython 3.11's ``math.hypot``, compiled or not (numba's ``math.hypot`` is
-    the C library's, which differs from CPython's in the last bit for about 1 input in 800).
-
-    CPython's ``vector_norm`` for two coordinates: scaled by a power of two to the largest's binade, each square
-    taken exactly as the three parts of its Veltkamp split (hi^2, 2 hi lo, lo^2) and summed with their rounding
-    errors, the square root then corrected by one Newton step on the same exact residual; coordinates below
-    2^-1024 (subnormal; the scale would overflow) divided by the largest instead. Same operations in the same
-    order, so the same rounding: keep them so.
-    """
-    x, y = abs(x), abs(y)
-    largest = max(0.0, x, y)   # never a NaN (max keeps the first unless a later one is larger)
-    if math.isinf(largest):
-        return largest
-    if math.isnan(x) or math.isnan(y):
-        return math.nan
-    if largest == 0.0:
-        return largest
-    exponent = math.frexp(largest)[1]
-    csum = 1.0
-    if exponent >= -1023:
-        scale = math.ldexp(1.0, -exponent)
-        err_hi = err_cross = err_lo = 0.0        # the errors of the hi^2, 2 hi lo and lo^2 parts
-        for v in (x, y):
-            v *= scale                           # lossless
-            t = v * _VELTKAMP
-            hi = t - (t - v)
-            lo = v - hi
-            csum, err_hi = _compensated_add(csum, err_hi, hi * hi)
-            csum, err_cross = _compensated_add(csum, err_cross, 2.0 * hi * lo)
-            err_lo += lo * lo
-        h = math.sqrt(csum - 1.0 + (err_hi + err_cross + err_lo))
-        # the residual (sum of squares) - h^2, exactly as above, and the Newton correction of h
-        t = h * _VELTKAMP
-        hi = t - (t - h)
-        lo = h - hi
-        csum, err_hi = _compensated_add(csum, err_hi, -hi * hi)
-        csum, err_cross = _compensated_add(csum, err_cross, -2.0 * hi * lo)
-        csum, err_lo = _compensated_add(csum, err_lo, -lo * lo)
-        residual = csum - 1.0 + (err_hi + err_cross + err_lo)
-        norm: float = (h + residual / (2.0 * h)) / scale
-        return norm
-    err = 0.0
-    for v in (x, y):
-        v /= largest
-        csum, err = _compensated_add(csum, err, v * v)
-    tiny: float = largest * math.sqrt(csum - 1.0 + err)
-    return tiny
 
 
 @jit
@@ -469,7 +408,7 @@ def _rear_wheel_candidate(C: np.void, slip_speed_mps: float, kappa: float, f: fl
         return math.nan, False
     if abs(kappa) >= C["spin_slip"]:
         # spinning: the sliding force, combined with the wheel's share of the rear axle's side force
-        f_comb = hypot(f, fy_rear_per_load)
+        f_comb = py_hypot(f, fy_rear_per_load)
         return f_comb / (C["peak_long_per_mu"] * C["sliding_ratio"]), True
     if abs(ay_mps2) < C["min_ay_mps2"] and abs(r_rps * vx_mps) < C["min_ay_mps2"]:
         # the slip-curve inversion holds for pure longitudinal slip only (side slip lowers the slip stiffness
@@ -545,12 +484,12 @@ def friction_step(
     fz_fl, fz_fr, fz_rl, fz_rr = normal_loads_rec(vehicle, max(vx, 0.0), ax, ay)
 
     # ---- 1. utilisation lower bound
-    a_abs = hypot(ax_tyre, ay)
+    a_abs = py_hypot(ax_tyre, ay)
     util = a_abs / g
     # the tyres' peak per unit mu in the direction of |a|: the friction ellipse of the two peaks
     if a_abs > 0.0:
         cx, sy = ax_tyre / a_abs, ay / a_abs
-        c_dir = 1.0 / hypot(cx / C["peak_long_per_mu"], sy / C["peak_lat_per_mu"])
+        c_dir = 1.0 / py_hypot(cx / C["peak_long_per_mu"], sy / C["peak_lat_per_mu"])
     else:
         c_dir = C["peak_long_per_mu"]
     lb = max(a_abs - C["accel_margin_mps2"], 0.0) / (g * c_dir)
@@ -600,7 +539,7 @@ def friction_step(
             lin = cr * alpha
             q_lat = s * fyr / lin if lin > 0.0 else 0.0
             fxr = (W["t_applied_nm"][0] + W["t_applied_nm"][1]) / P["rolling_radius_m"]
-            f_axle = hypot(fyr, fxr) / max(fzr, 1.0)
+            f_axle = py_hypot(fyr, fxr) / max(fzr, 1.0)
         if math.isfinite(q_lat):
             q_min = q_lat
         if math.isfinite(q_lat) and q_lat < C["q_use"]:
@@ -670,12 +609,6 @@ def friction_step(
 
 
 # ---------------------------------------------------------------------------------------------- the class
-@functools.lru_cache(maxsize=16)
-def _config_record(config: FrictionEstimatorConfig) -> np.ndarray:
-    """The tuning's record, one per tuning (so one dtype object: see :func:`friction_state_dtype`)."""
-    return config_record(config)
-
-
 class FrictionEstimator:
     """Tyre-road friction estimate from the measured motion (see the module docstring).
 
@@ -689,7 +622,7 @@ class FrictionEstimator:
         self.params = params
         self.config = config if config is not None else FrictionEstimatorConfig()
         self._vehicle = vehicle_record(params)
-        self._config = _config_record(self.config)
+        self._config = config_record(self.config)
         dtype = friction_state_dtype(window_capacity(self.config.lateral_persist_s))
         self._state = state_record(dtype)
         self._s = self._state[0]   # a view of the record, for the Python side

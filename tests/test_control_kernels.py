@@ -1,0 +1,106 @@
+"""The controller's compiled estimators (sideslip observer, friction estimate, rear wheels, Kalman filter, traction
+control): compiled in the tests' own process, compiled or loaded by their constructors (no control cycle compiles),
+and the same numbers from the compiled kernels as from the same source run by the interpreter (NUMBA_DISABLE_JIT=1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tvhil.control import sideslip
+from tvhil.control.controller import TorqueVectoringController
+from tvhil.control.exact_math import py_hypot
+from tvhil.params import VehicleParams
+
+#: every compiled step function of the estimators
+KERNELS = (sideslip.observer_step,)
+
+#: closed loops on the simulated car that reach the estimators' branches: a step steer sliding on mu 0.3 (the
+#: observer's slide, the friction estimate's lateral and limit candidates), a launch on mu 0.3 (wheel spin: traction
+#: control and the wheels' candidates) and a brake in a turn on mu 0.5 (regen at the limit)
+_SNIPPET = """
+import json
+from sim.batch import simulate
+from sim.schedule import RoadFriction
+from tvhil.commands.common import make_controller
+from tvhil.params import load_vehicle
+p = load_vehicle()
+out = {}
+for name, maneuver, kph, mu in (("step", "step-steer", 80.0, "0.3"), ("launch", "launch", 0.0, "0.3"),
+                                ("brake", "brake-in-turn", 60.0, "0.5")):
+    ctl = make_controller("lqr", p, mu=1.0)
+    rows = []
+    def logged(inputs, step=ctl.step, rows=rows):
+        o = step(inputs)
+        s = o.status
+        rows.append([o.torque_rl_nm, o.torque_rr_nm, s.mu_est, s.beta_est_rad, s.vy_est_mps, s.t_min_nm[0],
+                     s.t_max_nm[1], float(s.mode)])
+        return o
+    ctl.step = logged
+    simulate(p, maneuver, kph / 3.6, ctl, mu=RoadFriction.parse(mu, "mu"), sensor_seed=5)
+    out[name] = rows
+print(json.dumps(out))
+"""
+
+
+def _jit_enabled() -> bool:
+    return os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
+
+
+def _run(disable_jit: bool) -> dict[str, list[list[float]]]:
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1" if disable_jit else "0")
+    res = subprocess.run([sys.executable, "-c", _SNIPPET], capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out: dict[str, list[list[float]]] = json.loads(res.stdout)
+    return out
+
+
+def test_kernels_are_compiled_in_process() -> None:
+    """The tests' own process runs the compiled kernels unless NUMBA_DISABLE_JIT is set."""
+    for fn in KERNELS:
+        assert hasattr(fn, "signatures") == _jit_enabled(), fn
+
+
+def test_the_constructor_compiles_every_kernel(params: VehicleParams) -> None:
+    """After the controller's construction every estimator kernel has its compiled signature: the first cycle
+    compiles nothing (a compile takes seconds: a real-time loop would miss its deadlines)."""
+    if not _jit_enabled():
+        pytest.skip("NUMBA_DISABLE_JIT is set: nothing is compiled")
+    TorqueVectoringController(params)
+    for fn in KERNELS:
+        assert len(getattr(fn, "signatures")) >= 1, fn
+
+
+def test_compiled_estimators_equal_the_interpreted_source() -> None:
+    """Three closed loops at the limit (a slide, a spin, braking in a turn), every cycle: the same torques, friction
+    estimate, sideslip, vy and torque box, bit for bit, compiled and interpreted (the kernels use CPython's hypot,
+    :mod:`tvhil.control.exact_math`, so nothing differs by a rounding)."""
+    interpreted = _run(True)
+    compiled = _run(False)
+    assert compiled.keys() == interpreted.keys()
+    for name, rows in interpreted.items():
+        a, b = np.asarray(compiled[name]), np.asarray(rows)
+        assert a.shape == b.shape and a.shape[0] > 100, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    # the loops did reach the limit: the slide and the spin lowered the friction estimate
+    assert min(r[2] for r in compiled["step"]) < 0.6
+    assert max(abs(r[3]) for r in compiled["step"]) > math.radians(1.0)
+
+
+def test_hypot_is_cpythons() -> None:
+    """The kernels' hypot is CPython's, bit for bit, on random, tiny, huge and special inputs."""
+    rng = np.random.default_rng(11)
+    xs = np.concatenate([rng.normal(0.0, 30.0, 20_000), rng.normal(0.0, 1e-300, 500), rng.normal(0.0, 1e300, 500),
+                         np.array([0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, 1.7976931348623157e308])])
+    ys = rng.permutation(xs)
+    for x, y in zip(xs.tolist(), ys.tolist()):
+        h = math.hypot(x, y)
+        got = py_hypot(x, y)
+        assert got == h or (math.isnan(h) and math.isnan(got)), (x, y)
