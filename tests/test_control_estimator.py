@@ -138,6 +138,16 @@ def test_low_speed_hold_is_kinematic(params: VehicleParams) -> None:
     assert r == 0.2 and not kf.running
 
 
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")   # numpy's scalars, interpreted (inf x 0)
+def test_an_infinite_speed_gives_nan_not_a_hang(params: VehicleParams) -> None:
+    """The ZOH of an infinite matrix is NaN (its scaling loop would never end), and so is the filter's estimate."""
+    ad, g = zoh_2x2(math.inf, 0.0, 0.0, 0.0, 0.01)
+    assert all(math.isnan(v) for v in ad + g)
+    kf = LateralKalmanFilter(params, _noise(), 0.01, 2.0)
+    vy, r = kf.step(math.inf, 0.1, 0.0, 0.0, 0.0, 0.0)
+    assert math.isnan(vy) and math.isnan(r) and kf.running
+
+
 def test_front_wheel_speed_cross_check(params: VehicleParams) -> None:
     v, r, d = 20.0, 0.3, 0.05
     vy = -0.2

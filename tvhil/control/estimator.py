@@ -40,15 +40,21 @@ Noise (defaults in ``tvhil/data/controller.toml`` [estimator], reasons there):
 Below ``min_speed_mps`` the linear model is singular (NOTES.md erratum 7): the filter is held at the kinematic
 (no tyre slip) sideslip vy = vx l_r tan(delta) / L, r = r_gyro, and its covariance is reset.
 
-Everything is plain floats (2 x 2 algebra written out), which is ~10x faster than numpy for this size.
+The 2 x 2 algebra is written out in plain floats (~10x faster than numpy for this size) and compiled with numba
+(:mod:`tvhil.control.jit`): :func:`kalman_step` updates the filter's state record (:data:`KALMAN_STATE_DTYPE`)
+in place, one call per cycle; :class:`LateralKalmanFilter` holds the records and reads its properties from them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from tvhil.control.jit import jit
+from tvhil.control.records import state_record, vehicle_record
 from tvhil.params import VehicleParams
 
 #: terms of the Horner series of phi1 in :func:`zoh_2x2`, and 1/(k+1)! for k = 0..N
@@ -64,11 +70,14 @@ def zoh_2x2(
 
     Then Bd = G B and Ed = G E. Method: phi1(M) = sum M^k/(k+1)! with M = A dt scaled by 2^-s so ||M|| <= 1/2
     (14-term Horner, truncation < 1e-17), then s doublings phi1(2M) = phi1(M) (2I + M phi1(M)) / 2, and
-    Ad = I + M phi1(M), G = dt phi1(A dt). Compiled (:mod:`tvhil.control.jit`): the Kalman filter calls it every
-    cycle.
+    Ad = I + M phi1(M), G = dt phi1(A dt). An infinite matrix gives NaN (Ad, G). Compiled
+    (:mod:`tvhil.control.jit`): the Kalman filter calls it every cycle.
     """
     m11, m12, m21, m22 = a11 * dt_s, a12 * dt_s, a21 * dt_s, a22 * dt_s
     norm = max(abs(m11) + abs(m12), abs(m21) + abs(m22))
+    if norm == math.inf:  # no exponential of an infinite matrix (the scaling below would never end)
+        nan = math.nan
+        return (nan, nan, nan, nan), (nan, nan, nan, nan)
     s = 0
     while norm > 0.5:
         norm *= 0.5
@@ -148,9 +157,43 @@ class KalmanNoise:
     r0_std_rps: float = 0.05
 
 
-_INF = math.inf
+#: the filter's state (:func:`~tvhil.control.records.state_record` of this): the estimate x = [vy m/s, r rad/s],
+#: its covariance P (symmetric; m^2/s^2, m rad/s^2, rad^2/s^2), the last update's innovation [r_meas - r_pred
+#: rad/s, a_y,meas - a_y,pred m/s^2], whether the filter has updated since its last reset, and whether that update
+#: saw a saturated tyre
+KALMAN_STATE_DTYPE = np.dtype([
+    ("x", np.float64, (2,)),
+    ("P", np.float64, (2, 2)),
+    ("innovation", np.float64, (2,)),
+    ("running", np.bool_),
+    ("saturated", np.bool_),
+])
+#: indices of x: lateral velocity vy, yaw rate r
+VY, R = 0, 1
+
+#: the filter's tuning record: :class:`KalmanNoise`'s fields and the filter's own settings (see
+#: :class:`LateralKalmanFilter`)
+_SETTINGS_FIELDS = ("dt_s", "min_speed_mps", "saturation_accel_fraction")
 
 
+def _tuning_record(noise: KalmanNoise, dt_s: float, min_speed_mps: float, saturating: bool,
+                   saturation_accel_fraction: float) -> np.ndarray:
+    """The read-only one-element record of the noise model (:class:`KalmanNoise`'s field names) and the settings
+    ``dt_s`` (s), ``min_speed_mps`` (m/s), ``saturating`` (bool), ``saturation_accel_fraction`` (-)."""
+    noise_fields = [f.name for f in dataclasses.fields(KalmanNoise)]
+    dtype = np.dtype([(n, np.float64) for n in noise_fields + list(_SETTINGS_FIELDS)] + [("saturating", np.bool_)])
+    rec = np.zeros(1, dtype)
+    for n in noise_fields:
+        rec[0][n] = float(getattr(noise, n))
+    rec[0]["dt_s"] = float(dt_s)
+    rec[0]["min_speed_mps"] = float(min_speed_mps)
+    rec[0]["saturation_accel_fraction"] = float(saturation_accel_fraction)
+    rec[0]["saturating"] = bool(saturating)
+    rec.setflags(write=False)
+    return rec
+
+
+@jit
 def _wheel_force(c_half: float, alpha: float, fx: float, cap: float) -> tuple[float, float]:
     """One tyre: (lateral force N, tangent stiffness -dF_y/dalpha N/rad).
 
@@ -167,11 +210,159 @@ def _wheel_force(c_half: float, alpha: float, fx: float, cap: float) -> tuple[fl
     return cap * f0 / n, c_half * cap * fx * fx / (n2 * n)
 
 
+@jit
+def _axle_forces(
+    vehicle: np.ndarray, vx: float, vy: float, r: float, delta: float, caps: tuple[float, float, float, float],
+    fx_rl: float, fx_rr: float,
+) -> tuple[float, float, float, float]:
+    """Single-track slip angles (as in the linear model), per-wheel forces summed per axle: (F_f, k_f, F_r, k_r),
+    N and N/rad. ``caps``: mu F_z per wheel (FL, FR, RL, RR), N (inf: linear); ``fx_rl``/``fx_rr``: the rear
+    drive forces, N; ``vehicle``: the car's record."""
+    P = vehicle[0]
+    a_f = (vy + P["lf_m"] * r) / vx - delta
+    a_r = (vy - P["lr_m"] * r) / vx
+    cf2, cr2 = 0.5 * P["c_alpha_front_npr"], 0.5 * P["c_alpha_rear_npr"]
+    f_fl, k_fl = _wheel_force(cf2, a_f, 0.0, caps[0])
+    f_fr, k_fr = _wheel_force(cf2, a_f, 0.0, caps[1])
+    f_rl, k_rl = _wheel_force(cr2, a_r, fx_rl, caps[2])
+    f_rr, k_rr = _wheel_force(cr2, a_r, fx_rr, caps[3])
+    return f_fl + f_fr, k_fl + k_fr, f_rl + f_rr, k_rl + k_rr
+
+
+@jit
+def kalman_reset(tuning: np.ndarray, state: np.ndarray, vy_mps: float, r_rps: float) -> None:
+    """Set the estimate to (``vy_mps``, ``r_rps``), the covariance to the initial one, not running (the
+    ``saturated`` flag is kept). ``tuning``: the filter's tuning record, ``state``: its state record."""
+    T = tuning[0]
+    S = state[0]
+    S["x"][VY] = vy_mps
+    S["x"][R] = r_rps
+    cov = S["P"]
+    cov[0, 0] = T["vy0_std_mps"] ** 2
+    cov[0, 1] = cov[1, 0] = 0.0
+    cov[1, 1] = T["r0_std_rps"] ** 2
+    S["running"] = False
+    S["innovation"][0] = 0.0
+    S["innovation"][1] = 0.0
+
+
+@jit
+def kalman_step(
+    vehicle: np.ndarray,
+    tuning: np.ndarray,
+    state: np.ndarray,
+    vx_mps: float,
+    r_meas_rps: float,
+    ay_meas_mps2: float,
+    delta_rad: float,
+    mz_prev_nm: float,
+    delta_prev_rad: float,
+    fz_n: tuple[float, float, float, float],
+    loads_known: bool,
+    fx_rear_n: tuple[float, float],
+    mu: float,
+    accel_mps2: float,
+) -> tuple[float, float]:
+    """One predict + update of the filter on its ``state`` record (:data:`KALMAN_STATE_DTYPE`), see
+    :meth:`LateralKalmanFilter.step` for the inputs (``loads_known`` False: ``fz_n`` is not used) and the module
+    docstring for the equations. ``vehicle``: the car's record; ``tuning``: the filter's. Returns (vy m/s, r rad/s).
+    """
+    P = vehicle[0]
+    T = tuning[0]
+    S = state[0]
+    x = S["x"]
+    cov = S["P"]
+    if not vx_mps >= T["min_speed_mps"]:
+        v = max(vx_mps, 0.0)
+        kinematic = P["lr_m"] / P["wheelbase_m"]
+        tan_delta = math.tan(delta_rad) if math.isfinite(delta_rad) else math.nan   # NaN as compiled, not raised
+        kalman_reset(tuning, state, v * kinematic * tan_delta, r_meas_rps)
+        return float(x[VY]), float(x[R])   # Python floats also when interpreted
+    dt = T["dt_s"]
+    vx = vx_mps
+    m, iz, lf, lr, g = P["mass_kg"], P["yaw_inertia_kgm2"], P["lf_m"], P["lr_m"], P["gravity_mps2"]
+    mu_k = max(mu, accel_mps2 / g)
+    if T["saturating"] and loads_known and accel_mps2 >= T["saturation_accel_fraction"] * mu_k * g:
+        caps = (mu_k * fz_n[0], mu_k * fz_n[1], mu_k * fz_n[2], mu_k * fz_n[3])
+    else:
+        caps = (math.inf, math.inf, math.inf, math.inf)
+    fx_rl, fx_rr = fx_rear_n
+    # --- predict: x+ = x + G(J dt) f(x, u_prev)
+    vy, r = x[VY], x[R]
+    ff, kf, fr, kr = _axle_forces(vehicle, vx, vy, r, delta_prev_rad, caps, fx_rl, fx_rr)
+    f1 = (ff + fr) / m - vx * r
+    f2 = (lf * ff - lr * fr + mz_prev_nm) / iz
+    j11 = -(kf + kr) / (m * vx)
+    j12 = -(lf * kf - lr * kr) / (m * vx) - vx
+    j21 = -(lf * kf - lr * kr) / (iz * vx)
+    j22 = -(lf * lf * kf + lr * lr * kr) / (iz * vx)
+    (d11, d12, d21, d22), (g11, g12, g21, g22) = zoh_2x2(j11, j12, j21, j22, dt)
+    vy_p = vy + g11 * f1 + g12 * f2
+    r_p = r + g21 * f1 + g22 * f2
+    p11, p12, p22 = cov[0, 0], cov[0, 1], cov[1, 1]
+    # Ad P Ad^T + Qd
+    t11 = d11 * p11 + d12 * p12
+    t12 = d11 * p12 + d12 * p22
+    t21 = d21 * p11 + d22 * p12
+    t22 = d21 * p12 + d22 * p22
+    p11 = t11 * d11 + t12 * d12 + T["q_vy"] * dt
+    p12 = t11 * d21 + t12 * d22
+    p22 = t21 * d21 + t22 * d22 + T["q_r"] * dt
+    # --- update: h = [r, (F_f + F_r)/m], H = [[0, 1], [c1, c2]]
+    ff, kf, fr, kr = _axle_forces(vehicle, vx, vy_p, r_p, delta_rad, caps, fx_rl, fx_rr)
+    S["saturated"] = kf < P["c_alpha_front_npr"] or kr < P["c_alpha_rear_npr"]
+    c1 = -(kf + kr) / (m * vx)
+    c2 = -(lf * kf - lr * kr) / (m * vx)
+    ra = T["yaw_rate_std_rps"] ** 2
+    rb = T["ay_std_mps2"] ** 2
+    # P H^T columns: PH[:,0] = P[:,1]; PH[:,1] = P [c1, c2]^T
+    pc11, pc21 = p12, p22
+    pc12 = p11 * c1 + p12 * c2
+    pc22 = p12 * c1 + p22 * c2
+    # S = H P H^T + R
+    s11 = p22 + ra
+    s12 = pc22
+    s22 = c1 * pc12 + c2 * pc22 + rb
+    det = s11 * s22 - s12 * s12
+    i11, i12, i22 = s22 / det, -s12 / det, s11 / det
+    # K = P H^T S^-1
+    k11 = pc11 * i11 + pc12 * i12
+    k12 = pc11 * i12 + pc12 * i22
+    k21 = pc21 * i11 + pc22 * i12
+    k22 = pc21 * i12 + pc22 * i22
+    nu1 = r_meas_rps - r_p
+    nu2 = ay_meas_mps2 - (ff + fr) / m
+    x[VY] = vy_p + k11 * nu1 + k12 * nu2
+    x[R] = r_p + k21 * nu1 + k22 * nu2
+    # Joseph form P = (I - KH) P (I - KH)^T + K R K^T
+    l11 = 1.0 - k12 * c1
+    l12 = -k11 - k12 * c2
+    l21 = -k22 * c1
+    l22 = 1.0 - k21 - k22 * c2
+    u11 = l11 * p11 + l12 * p12
+    u12 = l11 * p12 + l12 * p22
+    u21 = l21 * p11 + l22 * p12
+    u22 = l21 * p12 + l22 * p22
+    cov[0, 0] = u11 * l11 + u12 * l12 + k11 * k11 * ra + k12 * k12 * rb
+    cov[0, 1] = cov[1, 0] = u11 * l21 + u12 * l22 + k11 * k21 * ra + k12 * k22 * rb
+    cov[1, 1] = u21 * l21 + u22 * l22 + k21 * k21 * ra + k22 * k22 * rb
+    S["innovation"][0] = nu1
+    S["innovation"][1] = nu2
+    S["running"] = True
+    return float(x[VY]), float(x[R])
+
+
+#: the wheel loads passed to the kernel when the caller has none (not read: ``loads_known`` is False)
+_NO_LOADS = (math.nan, math.nan, math.nan, math.nan)
+
+
 class LateralKalmanFilter:
     """Kalman filter for [vy, r] on the linear model at the current speed (see the module docstring).
 
     ``saturating=False`` is the purely linear filter; ``True`` adds per-wheel tyre saturation (equal to the linear
-    filter until a tyre saturates). ``saturated`` tells whether the last update saw a saturated tyre.
+    filter until a tyre saturates). ``saturated`` tells whether the last update saw a saturated tyre. The step is
+    the compiled :func:`kalman_step` on the filter's state record :attr:`state` (:data:`KALMAN_STATE_DTYPE`);
+    the settings are read into its tuning record once, here.
     """
 
     def __init__(
@@ -189,41 +380,74 @@ class LateralKalmanFilter:
         self.min_speed_mps = min_speed_mps
         self.saturating = saturating
         self.saturation_accel_fraction = saturation_accel_fraction
-        self._kin = params.lr_m / params.wheelbase_m
-        self.saturated = False
-        zoh_2x2(0.0, 0.0, 0.0, 0.0, dt_s)   # numba: compiled (or loaded from its cache) here, not in a cycle
+        self._vehicle = vehicle_record(params)
+        self._tuning = _tuning_record(noise, dt_s, min_speed_mps, saturating, saturation_accel_fraction)
+        self.state = state_record(KALMAN_STATE_DTYPE)
+        self._x = self.state["x"][0]          # views of the record's fields, for the properties
+        self._cov = self.state["P"][0]
+        # numba: compiled (or loaded from its cache) here, not in a cycle; also the controller's speed estimate
+        kalman_step(self._vehicle, self._tuning, state_record(KALMAN_STATE_DTYPE), 10.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                    _NO_LOADS, False, (0.0, 0.0), 1.0, 0.0)
+        estimate_speed(10.0, (10.0, 10.0, 10.0, 10.0), 0.0, 0.0, 1.0, 1.0, 0.1)
         self.reset()
 
     def reset(self, vy_mps: float = 0.0, r_rps: float = 0.0) -> None:
         """Set the state and the initial covariance."""
-        self.vy = vy_mps
-        self.r = r_rps
-        n = self.noise
-        self.p11 = n.vy0_std_mps**2
-        self.p12 = 0.0
-        self.p22 = n.r0_std_rps**2
-        self.running = False
-        self.innovation = (0.0, 0.0)
+        kalman_reset(self._tuning, self.state, vy_mps, r_rps)
+
+    @property
+    def vy(self) -> float:
+        """Estimated lateral velocity, m/s."""
+        return float(self._x[VY])
+
+    @vy.setter
+    def vy(self, value: float) -> None:
+        self._x[VY] = value
+
+    @property
+    def r(self) -> float:
+        """Estimated yaw rate, rad/s."""
+        return float(self._x[R])
+
+    @r.setter
+    def r(self, value: float) -> None:
+        self._x[R] = value
+
+    @property
+    def p11(self) -> float:
+        """Variance of vy, m^2/s^2."""
+        return float(self._cov[0, 0])
+
+    @property
+    def p12(self) -> float:
+        """Covariance of vy and r, m rad/s^2."""
+        return float(self._cov[0, 1])
+
+    @property
+    def p22(self) -> float:
+        """Variance of r, rad^2/s^2."""
+        return float(self._cov[1, 1])
+
+    @property
+    def running(self) -> bool:
+        """The filter has updated since its last reset (False while held below ``min_speed_mps``)."""
+        return bool(self.state["running"][0])
+
+    @property
+    def saturated(self) -> bool:
+        """The last update saw a saturated tyre."""
+        return bool(self.state["saturated"][0])
+
+    @property
+    def innovation(self) -> tuple[float, float]:
+        """The last update's innovation (r_meas - r_pred rad/s, a_y,meas - a_y,pred m/s^2); zeros after a reset."""
+        nu = self.state["innovation"][0]
+        return float(nu[0]), float(nu[1])
 
     @property
     def vy_std_mps(self) -> float:
         """Posterior standard deviation of vy, m/s."""
         return math.sqrt(max(self.p11, 0.0))
-
-    def _forces(
-        self, vx: float, vy: float, r: float, delta: float, caps: tuple[float, float, float, float],
-        fx_rear: tuple[float, float],
-    ) -> tuple[float, float, float, float]:
-        """Single-track slip angles (as in the linear model), per-wheel forces: (F_f, k_f, F_r, k_r), N and N/rad."""
-        p = self.params
-        a_f = (vy + p.lf_m * r) / vx - delta
-        a_r = (vy - p.lr_m * r) / vx
-        cf2, cr2 = 0.5 * p.c_alpha_front_npr, 0.5 * p.c_alpha_rear_npr
-        f1, k1 = _wheel_force(cf2, a_f, 0.0, caps[0])
-        f2, k2 = _wheel_force(cf2, a_f, 0.0, caps[1])
-        f3, k3 = _wheel_force(cr2, a_r, fx_rear[0], caps[2])
-        f4, k4 = _wheel_force(cr2, a_r, fx_rear[1], caps[3])
-        return f1 + f2, k1 + k2, f3 + f4, k3 + k4
 
     def step(
         self,
@@ -242,82 +466,10 @@ class LateralKalmanFilter:
         measurements (``delta_rad`` enters the a_y row). ``fz_n`` (wheel loads, N), ``fx_rear_n`` (rear drive forces,
         N), ``mu`` (assumed friction) and ``accel_mps2`` (measured |a|) define the saturation; ignored when the filter
         is linear or ``fz_n`` is None. Returns (vy, r) estimates, m/s and rad/s."""
-        if not vx_mps >= self.min_speed_mps:
-            v = max(vx_mps, 0.0)
-            self.reset(v * self._kin * math.tan(delta_rad), r_meas_rps)
-            return self.vy, self.r
-        p = self.params
-        n = self.noise
-        dt = self.dt_s
-        vx = vx_mps
-        m, iz, lf, lr = p.mass_kg, p.yaw_inertia_kgm2, p.lf_m, p.lr_m
-        mu_k = max(mu, accel_mps2 / p.gravity_mps2)
-        if self.saturating and fz_n is not None and accel_mps2 >= self.saturation_accel_fraction * mu_k * p.gravity_mps2:
-            caps = (mu_k * fz_n[0], mu_k * fz_n[1], mu_k * fz_n[2], mu_k * fz_n[3])
-        else:
-            caps = (_INF, _INF, _INF, _INF)
-        # --- predict: x+ = x + G(J dt) f(x, u_prev)
-        vy, r = self.vy, self.r
-        ff, kf, fr, kr = self._forces(vx, vy, r, delta_prev_rad, caps, fx_rear_n)
-        f1 = (ff + fr) / m - vx * r
-        f2 = (lf * ff - lr * fr + mz_prev_nm) / iz
-        j11 = -(kf + kr) / (m * vx)
-        j12 = -(lf * kf - lr * kr) / (m * vx) - vx
-        j21 = -(lf * kf - lr * kr) / (iz * vx)
-        j22 = -(lf * lf * kf + lr * lr * kr) / (iz * vx)
-        (d11, d12, d21, d22), (g11, g12, g21, g22) = zoh_2x2(j11, j12, j21, j22, dt)
-        vy_p = vy + g11 * f1 + g12 * f2
-        r_p = r + g21 * f1 + g22 * f2
-        p11, p12, p22 = self.p11, self.p12, self.p22
-        # Ad P Ad^T + Qd
-        t11 = d11 * p11 + d12 * p12
-        t12 = d11 * p12 + d12 * p22
-        t21 = d21 * p11 + d22 * p12
-        t22 = d21 * p12 + d22 * p22
-        p11 = t11 * d11 + t12 * d12 + n.q_vy * dt
-        p12 = t11 * d21 + t12 * d22
-        p22 = t21 * d21 + t22 * d22 + n.q_r * dt
-        # --- update: h = [r, (F_f + F_r)/m], H = [[0, 1], [c1, c2]]
-        ff, kf, fr, kr = self._forces(vx, vy_p, r_p, delta_rad, caps, fx_rear_n)
-        self.saturated = kf < p.c_alpha_front_npr or kr < p.c_alpha_rear_npr
-        c1 = -(kf + kr) / (m * vx)
-        c2 = -(lf * kf - lr * kr) / (m * vx)
-        ra = n.yaw_rate_std_rps**2
-        rb = n.ay_std_mps2**2
-        # P H^T columns: PH[:,0] = P[:,1]; PH[:,1] = P [c1, c2]^T
-        pc11, pc21 = p12, p22
-        pc12 = p11 * c1 + p12 * c2
-        pc22 = p12 * c1 + p22 * c2
-        # S = H P H^T + R
-        s11 = p22 + ra
-        s12 = pc22
-        s22 = c1 * pc12 + c2 * pc22 + rb
-        det = s11 * s22 - s12 * s12
-        i11, i12, i22 = s22 / det, -s12 / det, s11 / det
-        # K = P H^T S^-1
-        k11 = pc11 * i11 + pc12 * i12
-        k12 = pc11 * i12 + pc12 * i22
-        k21 = pc21 * i11 + pc22 * i12
-        k22 = pc21 * i12 + pc22 * i22
-        nu1 = r_meas_rps - r_p
-        nu2 = ay_meas_mps2 - (ff + fr) / m
-        self.vy = vy_p + k11 * nu1 + k12 * nu2
-        self.r = r_p + k21 * nu1 + k22 * nu2
-        # Joseph form P = (I - KH) P (I - KH)^T + K R K^T
-        l11 = 1.0 - k12 * c1
-        l12 = -k11 - k12 * c2
-        l21 = -k22 * c1
-        l22 = 1.0 - k21 - k22 * c2
-        u11 = l11 * p11 + l12 * p12
-        u12 = l11 * p12 + l12 * p22
-        u21 = l21 * p11 + l22 * p12
-        u22 = l21 * p12 + l22 * p22
-        self.p11 = u11 * l11 + u12 * l12 + k11 * k11 * ra + k12 * k12 * rb
-        self.p12 = u11 * l21 + u12 * l22 + k11 * k21 * ra + k12 * k22 * rb
-        self.p22 = u21 * l21 + u22 * l22 + k21 * k21 * ra + k22 * k22 * rb
-        self.innovation = (nu1, nu2)
-        self.running = True
-        return self.vy, self.r
+        loads_known = fz_n is not None
+        return kalman_step(self._vehicle, self._tuning, self.state, vx_mps, r_meas_rps, ay_meas_mps2, delta_rad,
+                           mz_prev_nm, delta_prev_rad, fz_n if fz_n is not None else _NO_LOADS, loads_known,
+                           fx_rear_n, mu, accel_mps2)
 
 
 @dataclass(frozen=True)
@@ -329,6 +481,14 @@ class SpeedEstimate:
     plausible: bool
 
 
+@jit
+def _front_wheel_speed(ws_fl_mps: float, ws_fr_mps: float, delta_rad: float, r_rps: float, lf_m: float) -> float:
+    """:func:`front_wheel_speed` from the two front wheel speeds, m/s."""
+    mean = 0.5 * (ws_fl_mps + ws_fr_mps)
+    c = math.cos(delta_rad) if math.isfinite(delta_rad) else math.nan   # NaN as compiled, not raised: the mean
+    return (mean - r_rps * lf_m * math.sin(delta_rad)) / c if c > 0.1 else mean
+
+
 def front_wheel_speed(
     wheel_speeds_mps: tuple[float, float, float, float], delta_rad: float, r_rps: float, lf_m: float
 ) -> float:
@@ -338,9 +498,26 @@ def front_wheel_speed(
     +-r t_f/2 terms cancel in the mean). vy is left out on purpose (it is an estimate, and the cross-check must not
     depend on the estimator): the error is vy sin(delta), < 0.3 m/s for |beta| < 5 deg at delta = 0.2 rad.
     """
-    mean = 0.5 * (wheel_speeds_mps[0] + wheel_speeds_mps[1])
-    c = math.cos(delta_rad)
-    return (mean - r_rps * lf_m * math.sin(delta_rad)) / c if c > 0.1 else mean
+    return _front_wheel_speed(wheel_speeds_mps[0], wheel_speeds_mps[1], delta_rad, r_rps, lf_m)
+
+
+@jit
+def _speed_estimate(
+    speed_mps: float, ws_fl_mps: float, ws_fr_mps: float, delta_rad: float, r_rps: float, lf_m: float,
+    tol_abs_mps: float, tol_rel: float,
+) -> tuple[float, float, bool]:
+    """:func:`estimate_speed` as (vx m/s, front-wheel vx m/s, plausible)."""
+    vf = _front_wheel_speed(ws_fl_mps, ws_fr_mps, delta_rad, r_rps, lf_m)
+    s_ok = math.isfinite(speed_mps) and speed_mps >= 0.0
+    f_ok = math.isfinite(vf)
+    if s_ok and f_ok:
+        agree = abs(speed_mps - vf) <= max(tol_abs_mps, tol_rel * abs(speed_mps))
+        return speed_mps, vf, agree
+    if s_ok:
+        return speed_mps, vf, True
+    if f_ok:
+        return max(vf, 0.0), vf, True
+    return math.nan, vf, False
 
 
 def estimate_speed(
@@ -357,14 +534,6 @@ def estimate_speed(
     The speed signal is used when it is finite and >= 0; otherwise the front-wheel value is used. ``plausible`` is
     False when both are finite and differ by more than max(tol_abs, tol_rel * speed), or when neither is usable.
     """
-    vf = front_wheel_speed(wheel_speeds_mps, delta_rad, r_rps, lf_m)
-    s_ok = math.isfinite(speed_mps) and speed_mps >= 0.0
-    f_ok = math.isfinite(vf)
-    if s_ok and f_ok:
-        agree = abs(speed_mps - vf) <= max(tol_abs_mps, tol_rel * abs(speed_mps))
-        return SpeedEstimate(speed_mps, vf, agree)
-    if s_ok:
-        return SpeedEstimate(speed_mps, vf, True)
-    if f_ok:
-        return SpeedEstimate(max(vf, 0.0), vf, True)
-    return SpeedEstimate(math.nan, vf, False)
+    vx, vf, plausible = _speed_estimate(speed_mps, wheel_speeds_mps[0], wheel_speeds_mps[1], delta_rad, r_rps,
+                                        lf_m, tol_abs_mps, tol_rel)
+    return SpeedEstimate(vx, vf, plausible)
