@@ -28,6 +28,9 @@ Target: the Magic Formula tyre's slip at the peak force scales with mu (its slip
 moves in), 0.155 mu at the rear loads of the controller's tyre data (0.151-0.166 at 3-6 kN on mu 1, 0.046-0.051 on
 mu 0.3), and the curve is flat there (93 % of the peak at twice its slip, 88 % at half), so a target from the
 side's friction estimate holds the wheel within a few per cent of its peak even when the estimate is 2x off.
+
+The law is compiled with numba (:mod:`tvhil.control.jit`): :func:`traction_step` updates the state record
+(:data:`TRACTION_STATE_DTYPE`) of :class:`TractionControl` in place, one call per cycle.
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from tvhil.control.jit import jit
+from tvhil.control.records import config_record, state_record, vehicle_record
 from tvhil.control.wheels import RearWheelState
 from tvhil.params import VehicleParams
 
@@ -70,6 +77,19 @@ class TractionConfig:
     relax_speed_min_mps: float = 0.5
 
 
+#: traction control's state per rear wheel (RL, RR): the contact patch's relaxed slip (-), the braking and driving
+#: torque bounds (N m at the wheel, -inf / +inf when released), the target slip (-) and whether the law holds the
+#: wheel (at or beyond the target, driving or braking; 0/1, numba has no boolean sub-arrays)
+TRACTION_STATE_DTYPE = np.dtype([
+    ("kappa_relaxed", np.float64, (2,)),
+    ("lo_nm", np.float64, (2,)),
+    ("hi_nm", np.float64, (2,)),
+    ("target", np.float64, (2,)),
+    ("engaged", np.uint8, (2,)),
+])
+
+
+@jit
 def _bound(prev_nm: float, law_nm: float, engaged: bool, step_nm: float, release_nm: float) -> float:
     """One side's bound, driving sense (the braking bound is the same on negated torques), N m: while engaged the
     law's torque, rising at most ``step_nm`` per cycle and never below 0; released, the bound rises by ``step_nm``
@@ -82,64 +102,126 @@ def _bound(prev_nm: float, law_nm: float, engaged: bool, step_nm: float, release
     return math.inf
 
 
+@jit
+def traction_reset(config: np.ndarray, state: np.ndarray) -> None:
+    """Released (bounds +-inf), no slip, the target at ``kappa_max`` (``config``: :class:`TractionConfig`'s
+    record)."""
+    C = config[0]
+    S = state[0]
+    for i in range(2):
+        S["kappa_relaxed"][i] = 0.0
+        S["lo_nm"][i] = -math.inf
+        S["hi_nm"][i] = math.inf
+        S["target"][i] = C["kappa_max"]
+        S["engaged"][i] = False
+
+
+@jit
+def traction_step(
+    vehicle: np.ndarray, config: np.ndarray, state: np.ndarray, relaxation_length_m: float,
+    v_ref_rl_mps: float, v_ref_rr_mps: float, kappa_rl: float, kappa_rr: float, t_road_rl_nm: float,
+    t_road_rr_nm: float, ax_mps2: float, mu_left: float, mu_right: float, dt_s: float,
+) -> None:
+    """One cycle of the law (module docstring) on ``state`` (:data:`TRACTION_STATE_DTYPE`), per rear wheel from its
+    hub speed ``v_ref`` (m/s), its kinematic slip ``kappa`` (-) and the torque the road takes ``t_road`` (N m) of
+    :class:`~tvhil.control.wheels.RearWheelState`, the measured a_x (m/s^2) and each side's friction (-).
+    ``vehicle``: the car's record; ``config``: :class:`TractionConfig`'s; ``relaxation_length_m``: the tyre's
+    longitudinal relaxation length sigma_x, m."""
+    P = vehicle[0]
+    C = config[0]
+    S = state[0]
+    k_inertia = P["wheels_driven_inertia_kgm2"] / P["rolling_radius_m"]
+    sigma = relaxation_length_m
+    v_ref = (v_ref_rl_mps, v_ref_rr_mps)
+    kappa_wheel = (kappa_rl, kappa_rr)
+    t_road = (t_road_rl_nm, t_road_rr_nm)
+    mu_side = (mu_left, mu_right)
+    for i in range(2):
+        kt = min(max(C["peak_slip_per_mu"] * mu_side[i], C["kappa_min"]), C["kappa_max"])
+        v = max(abs(v_ref[i]), C["slip_speed_floor_mps"])
+        # the contact patch's slip: the wheel's kinematic slip through the tyre's own relaxation (sigma / v);
+        # at walking pace the wheel winds the carcass up and down without the patch sliding
+        v_rel = max(abs(v_ref[i]), C["relax_speed_min_mps"])
+        k_prev = S["kappa_relaxed"][i]
+        kap = (k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (kappa_wheel[i] - k_prev) if sigma > 0.0
+               else kappa_wheel[i])
+        tau = max(C["tau_s"], sigma / v_rel)   # no faster than the patch follows the wheel
+        # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
+        t_drive = t_road[i] + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
+        t_brake = t_road[i] + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
+        step = C["recover_nmps"] * dt_s
+        beyond = kt * (1.0 - C["engage_margin"])
+        drive = kap > beyond and math.isfinite(t_drive)
+        brake = kap < -beyond and math.isfinite(t_brake)
+        S["hi_nm"][i] = _bound(S["hi_nm"][i], t_drive, drive, step, P["motor_peak_traction_torque_nm"])
+        # braking is driving mirrored: the same law on the negated torques
+        S["lo_nm"][i] = -_bound(-S["lo_nm"][i], -t_brake, brake, step, P["motor_peak_regen_torque_nm"])
+        S["target"][i] = kt
+        S["engaged"][i] = drive or brake
+        S["kappa_relaxed"][i] = kap
+
+
 class TractionControl:
     """One :meth:`step` per control cycle; :attr:`lo_nm` / :attr:`hi_nm` the bounds (N m at the wheel, +-inf when
-    released). ``enabled`` False: never bounds (the bounds stay infinite)."""
+    released). ``enabled`` False: never bounds (the bounds stay infinite). The law is the compiled
+    :func:`traction_step` on the state record :attr:`state` (:data:`TRACTION_STATE_DTYPE`); the vehicle's numbers
+    and the tuning are read into records once, here."""
 
     def __init__(self, params: VehicleParams, config: TractionConfig | None = None, enabled: bool = True) -> None:
         self.params = params
         self.config = config if config is not None else TractionConfig()
         self.enabled = enabled
+        self._vehicle = vehicle_record(params)
+        self._config = config_record(self.config)
+        self._relaxation_length_m = float(params.tyre.relaxation_length_long_m)
+        self.state = state_record(TRACTION_STATE_DTYPE)
+        s = self.state[0]                     # views of the record's fields, for the properties
+        self._kappa_relaxed, self._lo, self._hi = s["kappa_relaxed"], s["lo_nm"], s["hi_nm"]
+        self._target, self._engaged = s["target"], s["engaged"]
+        # numba: compiled (or loaded from its cache) here, not in a cycle
+        traction_step(self._vehicle, self._config, state_record(TRACTION_STATE_DTYPE), self._relaxation_length_m,
+                      0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
         self.reset()
 
     def reset(self) -> None:
         """Released, no bound, no slip."""
-        self.kappa_relaxed = (0.0, 0.0)
-        self.lo_nm = (-math.inf, -math.inf)
-        self.hi_nm = (math.inf, math.inf)
-        self.target = (self.config.kappa_max, self.config.kappa_max)
-        self.engaged = (False, False)
+        traction_reset(self._config, self.state)
+
+    @property
+    def lo_nm(self) -> tuple[float, float]:
+        """The braking bounds (RL, RR), N m at the wheel (-inf: released)."""
+        rl, rr = self._lo.tolist()
+        return rl, rr
+
+    @property
+    def hi_nm(self) -> tuple[float, float]:
+        """The driving bounds (RL, RR), N m at the wheel (inf: released)."""
+        rl, rr = self._hi.tolist()
+        return rl, rr
+
+    @property
+    def target(self) -> tuple[float, float]:
+        """The target slip ratio of each rear wheel (RL, RR), -."""
+        rl, rr = self._target.tolist()
+        return rl, rr
+
+    @property
+    def engaged(self) -> tuple[bool, bool]:
+        """Whether the law holds each rear wheel (RL, RR): its slip at or beyond the target, driving or braking."""
+        rl, rr = self._engaged.tolist()
+        return rl != 0, rr != 0
+
+    @property
+    def kappa_relaxed(self) -> tuple[float, float]:
+        """The contact patch's slip ratio of each rear wheel (RL, RR), -."""
+        rl, rr = self._kappa_relaxed.tolist()
+        return rl, rr
 
     def step(self, wheels: RearWheelState, ax_mps2: float, mu_side: tuple[float, float], dt_s: float) -> None:
         """Update the bounds from this cycle's wheel state, the measured a_x (m/s^2) and each side's friction
         estimate (-)."""
         if not self.enabled:
             return
-        c = self.config
-        p = self.params
-        mot = p.motor
-        k_inertia = p.wheels.driven_inertia_kgm2 / p.rolling_radius_m
-        sigma = p.tyre.relaxation_length_long_m
-        krel: list[float] = []
-        lo: list[float] = []
-        hi: list[float] = []
-        tgt: list[float] = []
-        eng: list[bool] = []
-        for i in range(2):
-            kt = min(max(c.peak_slip_per_mu * mu_side[i], c.kappa_min), c.kappa_max)
-            v = max(abs(wheels.v_ref_mps[i]), c.slip_speed_floor_mps)
-            # the contact patch's slip: the wheel's kinematic slip through the tyre's own relaxation (sigma / v);
-            # at walking pace the wheel winds the carcass up and down without the patch sliding
-            v_rel = max(abs(wheels.v_ref_mps[i]), c.relax_speed_min_mps)
-            k_prev = self.kappa_relaxed[i]
-            kap = (k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (wheels.kappa[i] - k_prev) if sigma > 0.0
-                   else wheels.kappa[i])
-            krel.append(kap)
-            tau = max(c.tau_s, sigma / v_rel)   # no faster than the patch follows the wheel
-            # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
-            t_drive = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
-            t_brake = wheels.t_road_nm[i] + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
-            step = c.recover_nmps * dt_s
-            beyond = kt * (1.0 - c.engage_margin)
-            drive = kap > beyond and math.isfinite(t_drive)
-            brake = kap < -beyond and math.isfinite(t_brake)
-            hi.append(_bound(self.hi_nm[i], t_drive, drive, step, mot.peak_traction_torque_nm))
-            # braking is driving mirrored: the same law on the negated torques
-            lo.append(-_bound(-self.lo_nm[i], -t_brake, brake, step, mot.peak_regen_torque_nm))
-            tgt.append(kt)
-            eng.append(drive or brake)
-        self.lo_nm = (lo[0], lo[1])
-        self.hi_nm = (hi[0], hi[1])
-        self.target = (tgt[0], tgt[1])
-        self.engaged = (eng[0], eng[1])
-        self.kappa_relaxed = (krel[0], krel[1])
+        v_ref, kappa, t_road = wheels.v_ref_mps, wheels.kappa, wheels.t_road_nm
+        traction_step(self._vehicle, self._config, self.state, self._relaxation_length_m, v_ref[0], v_ref[1],
+                      kappa[0], kappa[1], t_road[0], t_road[1], ax_mps2, mu_side[0], mu_side[1], dt_s)
