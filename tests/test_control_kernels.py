@@ -14,13 +14,14 @@ import sys
 import numpy as np
 import pytest
 
-from tvhil.control import sideslip
+from tvhil.control import estimator, friction, sideslip, traction, wheels
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.control.exact_math import py_hypot
 from tvhil.params import VehicleParams
 
 #: every compiled step function of the estimators
-KERNELS = (sideslip.observer_step,)
+KERNELS = (sideslip.observer_step, friction.friction_step, wheels._observer_step, estimator.kalman_step,
+           estimator._speed_estimate, traction.traction_step)
 
 #: closed loops on the simulated car that reach the estimators' branches: a step steer sliding on mu 0.3 (the
 #: observer's slide, the friction estimate's lateral and limit candidates), a launch on mu 0.3 (wheel spin: traction
@@ -95,12 +96,12 @@ def test_compiled_estimators_equal_the_interpreted_source() -> None:
 
 
 def test_hypot_is_cpythons() -> None:
-    """The kernels' hypot is CPython's, bit for bit, on random, tiny, huge and special inputs."""
-    rng = np.random.default_rng(11)
-    xs = np.concatenate([rng.normal(0.0, 30.0, 20_000), rng.normal(0.0, 1e-300, 500), rng.normal(0.0, 1e300, 500),
-                         np.array([0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, 1.7976931348623157e308])])
-    ys = rng.permutation(xs)
-    for x, y in zip(xs.tolist(), ys.tolist()):
-        h = math.hypot(x, y)
-        got = py_hypot(x, y)
-        assert got == h or (math.isnan(h) and math.isnan(got)), (x, y)
+    """The compiled step's hypotenuse is CPython's ``math.hypot`` to the last bit (libm's differs for ~0.6 % of
+    inputs), including the specials and the subnormal range."""
+    rng = np.random.default_rng(1)
+    xy = rng.normal(0.0, 1.0, (20000, 2)) * 10.0 ** rng.integers(-320, 300, (20000, 1))
+    specials = [0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0]
+    pairs = [(float(a), float(b)) for a, b in xy] + [(a, b) for a in specials for b in specials]
+    for a, b in pairs:
+        h = math.hypot(a, b)
+        assert py_hypot(a, b) == h or (math.isnan(h) and math.isnan(py_hypot(a, b))), (a, b)

@@ -301,17 +301,3 @@ def test_a_new_config_takes_effect(params: VehicleParams) -> None:
     ob.config = SideslipObserverConfig(min_speed_mps=30.0)
     ob.step(20.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, DT)
     assert ob.low_speed
-
-
-def test_hypot_is_cpythons() -> None:
-    """The compiled step's hypotenuse is CPython's ``math.hypot`` to the last bit (libm's differs for ~0.6 % of
-    inputs), including the specials and the subnormal range."""
-    from tvhil.control.exact_math import py_hypot
-
-    rng = np.random.default_rng(1)
-    xy = rng.normal(0.0, 1.0, (20000, 2)) * 10.0 ** rng.integers(-320, 300, (20000, 1))
-    specials = [0.0, -0.0, math.inf, -math.inf, math.nan, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0]
-    pairs = [(float(a), float(b)) for a, b in xy] + [(a, b) for a in specials for b in specials]
-    for a, b in pairs:
-        h = math.hypot(a, b)
-        assert py_hypot(a, b) == h or (math.isnan(h) and math.isnan(py_hypot(a, b))), (a, b)

@@ -174,16 +174,17 @@ VY, R = 0, 1
 #: the filter's tuning record: :class:`KalmanNoise`'s fields and the filter's own settings (see
 #: :class:`LateralKalmanFilter`)
 _SETTINGS_FIELDS = ("dt_s", "min_speed_mps", "saturation_accel_fraction")
+_NOISE_FIELDS = tuple(f.name for f in dataclasses.fields(KalmanNoise))
+#: one dtype object for every filter (numba finds the compiled step fast only for a dtype object it has seen)
+_TUNING_DTYPE = np.dtype([(n, np.float64) for n in _NOISE_FIELDS + _SETTINGS_FIELDS] + [("saturating", np.bool_)])
 
 
 def _tuning_record(noise: KalmanNoise, dt_s: float, min_speed_mps: float, saturating: bool,
                    saturation_accel_fraction: float) -> np.ndarray:
     """The read-only one-element record of the noise model (:class:`KalmanNoise`'s field names) and the settings
     ``dt_s`` (s), ``min_speed_mps`` (m/s), ``saturating`` (bool), ``saturation_accel_fraction`` (-)."""
-    noise_fields = [f.name for f in dataclasses.fields(KalmanNoise)]
-    dtype = np.dtype([(n, np.float64) for n in noise_fields + list(_SETTINGS_FIELDS)] + [("saturating", np.bool_)])
-    rec = np.zeros(1, dtype)
-    for n in noise_fields:
+    rec = np.zeros(1, _TUNING_DTYPE)
+    for n in _NOISE_FIELDS:
         rec[0][n] = float(getattr(noise, n))
     rec[0]["dt_s"] = float(dt_s)
     rec[0]["min_speed_mps"] = float(min_speed_mps)
