@@ -221,3 +221,19 @@ def test_demo_summary_prints_a_time_without_samples_as_na() -> None:
     from tvhil.commands.demo import _us
 
     assert _us(None) == "n/a" and _us(float("nan")) == "n/a" and _us(1234.4) == "1234 us"
+
+
+def test_version_names_tvhil_and_its_libraries() -> None:
+    """``tvhil --version``: one line with the installed version (the package's and its metadata's agree) and the
+    versions of the libraries whose APIs matter in a bug report; exit 0, no subcommand imported."""
+    from importlib.metadata import version
+
+    import tvhil
+
+    res = subprocess.run([sys.executable, "-m", "tvhil.cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"tvhil {tvhil.__version__} (Python ")
+    assert version("tvhil") == tvhil.__version__
+    for lib in ("python-can", "cantools", "numpy", "numba", "osqp", "rerun-sdk"):
+        assert f"{lib} {version(lib)}" in lines[0]

@@ -46,9 +46,41 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+#: the libraries whose versions ``tvhil --version`` reports (a bug report needs them: their APIs change)
+_LIBRARIES = ("python-can", "cantools", "numpy", "numba", "osqp", "rerun-sdk")
+
+
+def version_line() -> str:
+    """``tvhil X.Y.Z (Python a.b.c; python-can ..., cantools ..., ...)``, from the installed distributions' metadata
+    (nothing is imported)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def of(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "not installed"
+
+    from tvhil import __version__
+
+    libs = ", ".join(f"{name} {of(name)}" for name in _LIBRARIES)
+    return f"tvhil {__version__} (Python {sys.version.split()[0]}; {libs})"
+
+
+class _Version(argparse.Action):
+    """``--version``: :func:`version_line` on stdout, unwrapped (argparse's own action rewraps it), exit 0."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        print(version_line())
+        parser.exit(0)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The parser with every (or only one) subcommand registered."""
+    """The parser with every (or only one) subcommand registered (``only=""``: none, for ``--version``)."""
     parser = _Parser(prog="tvhil", description="CAN-bus HIL torque-vectoring controller for a rear-drive EV")
+    parser.add_argument("--version", action=_Version, nargs=0,
+                        help="print the version of tvhil and of the libraries it uses, and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_text) in COMMANDS.items():
         if only is not None and name != only:
@@ -68,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``tvhil`` console script; returns the exit status."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     first = next((a for a in args_list if not a.startswith("-")), None)
-    only = first if first in COMMANDS else None
+    only = first if first in COMMANDS else ("" if first is None and "--version" in args_list else None)
     try:
         parser = build_parser(only)
         if not args_list:

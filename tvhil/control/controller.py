@@ -479,7 +479,6 @@ class TorqueVectoringController:
         """Yaw-moment demand, allocation and anti-windup for an ACTIVE cycle."""
         cfg = self.config
         ym = cfg.yaw_moment
-        dt = self.dt_s
         extra = st.extra
         k_vy, k_r, k_i = self.schedule.gains_at(vx)
         vy = st.vy_est_mps
