@@ -4,5 +4,9 @@ May import the shared pieces of :mod:`tvhil` (parameters, signals, codec); :mod:
 imports this package.
 """
 
+from tvhil.numba_cache import configure_numba_cache  # before the plant's modules import numba
+
+configure_numba_cache()
+
 #: the plant's integration step, s (a control period is a whole multiple of it)
 PLANT_DT_S = 0.001

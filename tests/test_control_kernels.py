@@ -10,10 +10,13 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from tvhil import numba_cache
 from tvhil.control import estimator, friction, sideslip, traction, wheels
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.control.exact_math import py_hypot
@@ -79,6 +82,62 @@ def test_the_constructor_compiles_every_kernel(params: VehicleParams) -> None:
         assert len(getattr(fn, "signatures")) >= 1, fn
 
 
+def _dispatchers() -> dict[str, Any]:
+    """Every numba-compiled function of the controller's modules, by qualified name."""
+    import importlib
+    import pkgutil
+
+    import tvhil.control
+    from numba.core.registry import CPUDispatcher
+
+    out: dict[str, Any] = {}
+    names = [f"tvhil.control.{m.name}" for m in pkgutil.iter_modules(tvhil.control.__path__)] + ["tvhil.linear"]
+    for name in names:
+        mod = importlib.import_module(name)
+        for attr, obj in vars(mod).items():
+            if isinstance(obj, CPUDispatcher):
+                out[f"{obj.py_func.__module__}.{obj.py_func.__qualname__}"] = obj
+    return out
+
+
+def signatures_after_cycles(estimates: str) -> tuple[dict[str, int], dict[str, int]]:
+    """Compiled signatures of every kernel after the controller's construction and after 300 cycles of a sine with
+    dwell beyond the limit (every estimator's path; ``estimates="off"``: as examples/controllers/estimates-off.toml).
+    Run in a fresh process (what an earlier test compiled would hide a miss)."""
+    from tvhil.control.bench import LinearVehicle, sine_with_dwell
+    from tvhil.control.config import load_controller_config
+    from tvhil.params import load_vehicle
+
+    params = load_vehicle()
+    cfg = load_controller_config()
+    if estimates == "off":
+        cfg = cfg.with_overrides({"estimation.friction": False, "estimation.sideslip_observer": False,
+                                  "estimation.envelope": False, "estimation.traction": False})
+    ctl = TorqueVectoringController(params, cfg)
+    before = {name: len(fn.signatures) for name, fn in _dispatchers().items()}
+    car = LinearVehicle(params, 25.0, 0.01, seed=2)
+    for k in range(300):
+        sw = sine_with_dwell(k * 0.01 - 0.2, math.radians(220.0))
+        out = ctl.step(car.measure(k * 0.01, sw, 800.0))
+        car.step(out.torque_rl_nm, out.torque_rr_nm, sw)
+    return before, {name: len(fn.signatures) for name, fn in _dispatchers().items()}
+
+
+@pytest.mark.parametrize("estimates", ["on", "off"])
+def test_no_control_cycle_compiles(estimates: str) -> None:
+    """In a fresh process, control cycles after the construction add no compiled signature to any kernel: nothing
+    compiles, and nothing loads from numba's cache, inside a control cycle (a compile stalls it for seconds)."""
+    if not _jit_enabled():
+        pytest.skip("NUMBA_DISABLE_JIT is set: nothing is compiled")
+    code = ("import json, tests.test_control_kernels as t; "
+            f"print(json.dumps(t.signatures_after_cycles({estimates!r})))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr[-2000:]
+    before, after = json.loads(res.stdout.splitlines()[-1])
+    assert after == before
+
+
 def test_compiled_estimators_equal_the_interpreted_source() -> None:
     """Three closed loops at the limit (a slide, a spin, braking in a turn), every cycle: the same torques, friction
     estimate, sideslip, vy and torque box, bit for bit, compiled and interpreted (the kernels use CPython's hypot,
@@ -105,3 +164,32 @@ def test_hypot_is_cpythons() -> None:
     for a, b in pairs:
         h = math.hypot(a, b)
         assert py_hypot(a, b) == h or (math.isnan(h) and math.isnan(py_hypot(a, b))), (a, b)
+
+
+def test_the_cache_folder_follows_every_kernel_source(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """numba checks a cached kernel against its own file only: the cache folder is named by all the kernels' sources,
+    so an edit of a callee's file (a filter the friction kernel calls) compiles afresh; the user's NUMBA_CACHE_DIR
+    wins; old folders are pruned to the last three."""
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "filters.py").write_text("x = 1\n")
+    (src / "friction.py").write_text("y = 2\n")
+    monkeypatch.setattr(numba_cache, "_SOURCES", (src,))
+    monkeypatch.setattr(numba_cache, "_writable_base", lambda: tmp_path / "cache")
+    before = numba_cache.source_fingerprint()
+    assert numba_cache.source_fingerprint() == before
+    os.utime(src / "filters.py", ns=(1, 1_000_000_000))
+    assert numba_cache.source_fingerprint() != before
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    numba_cache.configure_numba_cache()
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "mine")
+    folders = []
+    for k in range(6):
+        monkeypatch.delenv("NUMBA_CACHE_DIR")
+        (src / "filters.py").write_text(f"x = {k}{k}\n")
+        numba_cache.configure_numba_cache()
+        folders.append(Path(os.environ["NUMBA_CACHE_DIR"]))
+        os.utime(folders[-1], ns=(k * 10**9, k * 10**9))
+    assert len(set(folders)) == 6 and all(f.parent == tmp_path / "cache" for f in folders)
+    left = sorted(p.name for p in (tmp_path / "cache").iterdir())
+    assert folders[-1].name in left and len(left) == 4

@@ -184,7 +184,7 @@ def test_peak_fraction_inverts_the_curve(shape: float, x: float) -> None:
 def test_wheel_persistence_is_the_highest_of_the_last_hold_down_to_the_shortest_period() -> None:
     """A wheel's candidate counts once found in every cycle for ``lateral_persist_s``, then as the highest of its
     readings of the last ``lateral_persist_s``; a miss starts the run again. The state record's ring buffer is
-    sized for periods down to MIN_PERIOD_S: checked against that definition at 1 ms and at the 10 ms period."""
+    sized for periods down to MIN_PERIOD_S: checked against that definition at MIN_PERIOD_S and at the 10 ms period."""
     from tvhil.control.friction import (
         MIN_PERIOD_S,
         _persistent_window_max,

@@ -11,3 +11,7 @@ The controller side never imports :mod:`sim`; only CLI entry points that start t
 """
 
 __version__ = "0.1.0"
+
+from tvhil.numba_cache import configure_numba_cache  # noqa: E402  (before anything imports numba)
+
+configure_numba_cache()

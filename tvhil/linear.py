@@ -66,10 +66,17 @@ def critical_speed(p: VehicleParams) -> float:
     return math.sqrt(-p.wheelbase_m / k) if k < 0 else math.inf
 
 
+@jit
+def _yaw_gain(wheelbase_m: float, k_rad_per_mps2: float, vx_mps: float) -> float:
+    """vx / (L + K vx^2), 1/s."""
+    gain: float = vx_mps / (wheelbase_m + k_rad_per_mps2 * vx_mps * vx_mps)
+    return gain
+
+
 def steady_state_yaw_gain(p: VehicleParams, vx_mps: float, k_rad_per_mps2: float | None = None) -> float:
     """Steady-state r/delta = vx / (L + K vx^2), 1/s (``K`` defaults to the car's own understeer gradient)."""
     k = p.understeer_gradient if k_rad_per_mps2 is None else k_rad_per_mps2
-    return vx_mps / (p.wheelbase_m + k * vx_mps * vx_mps)
+    return _yaw_gain(p.wheelbase_m, k, vx_mps)
 
 
 @jit
@@ -77,8 +84,7 @@ def steady_state_yaw_gain_rec(vehicle: np.ndarray, vx_mps: float) -> float:
     """:func:`steady_state_yaw_gain` with the car's own understeer gradient, from its record
     (:func:`~tvhil.control.records.vehicle_record`), 1/s. The compiled estimators call this one."""
     P = vehicle[0]
-    gain: float = vx_mps / (P["wheelbase_m"] + P["understeer_gradient"] * vx_mps * vx_mps)
-    return gain
+    return _yaw_gain(P["wheelbase_m"], P["understeer_gradient"], vx_mps)
 
 
 def expm(m: Array) -> Array:

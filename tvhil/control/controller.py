@@ -50,7 +50,9 @@ from tvhil.control.engagement import FeedbackEngagement
 from tvhil.control.envelope import StabilityEnvelope
 from tvhil.control.estimator import KalmanNoise, LateralKalmanFilter, estimate_speed
 from tvhil.control.friction import FrictionEstimator
-from tvhil.control.loads import WheelBounds, lateral_forces, normal_loads, slip_angles, torque_bounds
+from tvhil.control.loads import (
+    WheelBounds, lateral_forces, normal_loads, power_bound, slip_angles, torque_bounds,
+)
 from tvhil.control.lqr import LqrSchedule, LqrWeights, build_schedule, speed_grid
 from tvhil.control.offsets import SensorOffsets
 from tvhil.control.qp import SolverCode
@@ -169,6 +171,10 @@ class TorqueVectoringController:
         self._fault_cycles = max(1, int(math.ceil(al.fault_after_s / self.dt_s - 1e-9)))
         self._steer_max_rad = math.radians(params.max_steer_wheel_deg)
         self._kin_beta = params.lr_m / params.wheelbase_m
+        # the compiled load functions the step calls from Python: compiled (or loaded from numba's cache) now, not
+        # in the first usable cycle (the estimators' constructors do the same for theirs)
+        normal_loads(params, 10.0, 0.0, 0.0)
+        power_bound(params, 10.0, 1.0)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -208,7 +214,7 @@ class TorqueVectoringController:
         again from it."""
         if not (0.0 < mu <= 2.0):
             raise ConfigError(f"assumed friction mu = {mu!r} is not physical (must be > 0 and <= 2)")
-        self.mu = mu
+        self.mu = float(mu)  # a float: an int would compile the kernels again for int64, in a cycle
         if self.friction is not None:
             self.friction.reset(mu)
 

@@ -1,7 +1,7 @@
 """Small signal filters with a variable period (the estimators are called with the measured cycle time).
 
-Each filter's state is a small float array, so the compiled estimators (:mod:`tvhil.control.records`) keep their
-filters in their state records and call the same compiled step functions the classes here call.
+Compiled step functions on a small float array per filter, which the compiled estimators keep in their state records
+(:mod:`tvhil.control.records`: a sub-array field of :data:`FILTER_SIZE`).
 """
 
 from __future__ import annotations
@@ -48,48 +48,3 @@ def derivative_step(f: np.ndarray, u: float, tau_s: float, dt_s: float) -> float
     d = 0.0 if not math.isfinite(prev) else (u - prev) / dt_s
     f[FILTER_PREV] = u
     return lowpass_step(f, d, tau_s, dt_s)
-
-
-def new_filter() -> np.ndarray:
-    """A cleared filter state."""
-    f = np.zeros(FILTER_SIZE)
-    f[FILTER_PREV] = math.nan
-    return f
-
-
-class LowPass:
-    """First-order low-pass (:func:`lowpass_step`). Units of the signal; ``tau_s`` 0 passes the input through."""
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = tau_s
-        self.state = new_filter()
-
-    @property
-    def y(self) -> float:
-        """The output, units of the signal."""
-        return float(self.state[FILTER_Y])
-
-    def reset(self) -> None:
-        filter_reset(self.state)
-
-    def step(self, u: float, dt_s: float) -> float:
-        return lowpass_step(self.state, u, self.tau_s, dt_s)
-
-
-class Derivative:
-    """Low-passed backward difference of a signal (:func:`derivative_step`), units of the signal per second."""
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = tau_s
-        self.state = new_filter()
-
-    @property
-    def y(self) -> float:
-        """The last output (the low-passed rate), units of the signal per second."""
-        return float(self.state[FILTER_Y])
-
-    def reset(self) -> None:
-        filter_reset(self.state)
-
-    def step(self, u: float, dt_s: float) -> float:
-        return derivative_step(self.state, u, self.tau_s, dt_s)

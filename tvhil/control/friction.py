@@ -259,17 +259,18 @@ def peak_fraction(q: float, shape: float) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- the state record
-#: the shortest control period the wheels' persistence windows are sized for, s (a tenth of the controller's 10 ms)
-MIN_PERIOD_S = 1e-3
+#: the shortest control period the wheels' persistence windows are sized for, s (a tenth of the fastest period tvhil
+#: runs, 1 ms; at shorter periods a window holds its last (size - 2) samples, less than hold_s)
+MIN_PERIOD_S = 1e-4
 #: the windows' largest size, samples (a hold of 1 s at MIN_PERIOD_S)
-MAX_WINDOW_SAMPLES = 1002
+MAX_WINDOW_SAMPLES = 10002
 
 
 def window_capacity(hold_s: float) -> int:
     """Samples a persistence window of ``hold_s`` (s) needs at periods of at least :data:`MIN_PERIOD_S`: the
     ``hold_s / MIN_PERIOD_S`` periods it spans, plus its two ends, within [2, :data:`MAX_WINDOW_SAMPLES`] (so a
-    window holds all its samples while the periods over it average at least hold_s / (size - 2): 1 ms for the
-    default 0.2 s in 202 samples; the controller's period is 10 ms)."""
+    window holds all its samples while the periods over it average at least hold_s / (size - 2): 0.1 ms for the
+    default 0.2 s in 2,002 samples; the controller's period is 10 ms, 1 ms at the fastest)."""
     if not math.isfinite(hold_s):
         return MAX_WINDOW_SAMPLES
     return min(max(math.ceil(max(hold_s, 0.0) / MIN_PERIOD_S) + 2, 2), MAX_WINDOW_SAMPLES)
@@ -619,8 +620,8 @@ class FrictionEstimator:
     """
 
     def __init__(self, params: VehicleParams, config: FrictionEstimatorConfig | None = None, mu0: float = 1.0) -> None:
-        self.params = params
-        self.config = config if config is not None else FrictionEstimatorConfig()
+        self._params = params
+        self._settings = config if config is not None else FrictionEstimatorConfig()
         self._vehicle = vehicle_record(params)
         self._config = config_record(self.config)
         dtype = friction_state_dtype(window_capacity(self.config.lateral_persist_s))
@@ -631,6 +632,17 @@ class FrictionEstimator:
         friction_step(self._vehicle, self._config, state_record(dtype), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                       0.0, 0.0, 0.01, False)
         self.reset(mu0)
+
+    @property
+    def params(self) -> VehicleParams:
+        """The car's parameters. Fixed at construction: the compiled step reads their record."""
+        return self._params
+
+    @property
+    def config(self) -> FrictionEstimatorConfig:
+        """The tuning. Fixed at construction: the compiled step reads its record and the state is sized from it
+        (build a new estimator to change it)."""
+        return self._settings
 
     # ------------------------------------------------------------------ state
     @property

@@ -282,7 +282,7 @@ STATE_DTYPE = np.dtype([
     ("correction_mps", np.float64),             # the last step's pull of vy towards the model
     ("beta_dot_rps", np.float64),               # the last step's kinematic sideslip rate
     ("ay_last_mps2", np.float64),               # the last step's (clipped) lateral acceleration
-    ("steer_rate", np.float64, (FILTER_SIZE,)),  # the low-passed road-wheel angle rate (filters.Derivative)
+    ("steer_rate", np.float64, (FILTER_SIZE,)),  # the low-passed road-wheel angle rate (filters.derivative_step)
     ("initialised", np.bool_),                  # a step above the low-speed bound has started the estimates
     ("straight", np.bool_),                     # the straight-and-steady bleed was active in the last step
     ("low_speed", np.bool_),                    # the last step held the no-slip value

@@ -168,8 +168,8 @@ class TractionControl:
     and the tuning are read into records once, here."""
 
     def __init__(self, params: VehicleParams, config: TractionConfig | None = None, enabled: bool = True) -> None:
-        self.params = params
-        self.config = config if config is not None else TractionConfig()
+        self._params = params
+        self._settings = config if config is not None else TractionConfig()
         self.enabled = enabled
         self._vehicle = vehicle_record(params)
         self._config = config_record(self.config)
@@ -182,6 +182,16 @@ class TractionControl:
         traction_step(self._vehicle, self._config, state_record(TRACTION_STATE_DTYPE), self._relaxation_length_m,
                       0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
         self.reset()
+
+    @property
+    def params(self) -> VehicleParams:
+        """The car's parameters. Fixed at construction: the compiled law reads their record."""
+        return self._params
+
+    @property
+    def config(self) -> TractionConfig:
+        """The tuning. Fixed at construction: the compiled law reads its record (build a new one to change it)."""
+        return self._settings
 
     def reset(self) -> None:
         """Released, no bound, no slip."""
