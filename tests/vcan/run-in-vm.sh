@@ -67,8 +67,9 @@ if [[ "${1:-}" == "--guest" ]]; then
     fi
     export PYTHONDONTWRITEBYTECODE=1 RERUN_ANALYTICS=0 TELEMETRY_ENABLED=false MPLBACKEND=Agg
     export TVHIL_VCAN_EMULATED="$emulated"
-    # The plant's numba kernel: compiled on the host for a generic x86-64 CPU into $out (the root is read-only
-    # here, and compiling under CPU emulation would take minutes in every process); the same settings find it.
+    # The numba kernels (plant, controllers): compiled on the host for a generic x86-64 CPU into $out (the root is
+    # read-only here, and compiling under CPU emulation would take minutes in every process); the same settings find
+    # them.
     export NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$out/numba-cache"
     # Under CPU emulation every import costs: no third-party pytest plugins (hypothesis alone takes ~40 s to
     # import there) and not tests/conftest.py (its fixtures are unused here; its session hook starts the Rerun
@@ -203,10 +204,17 @@ fi
 if [[ -z "$out" ]]; then out="$(mktemp -d -t tvhil-vcan-XXXXXX)"; fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
-# the plant's kernel for the guest (see the guest part): compiled here at native speed, for any x86-64 CPU
-say "compiling the plant's kernel for the guest (numba, generic x86-64) into $out/numba-cache"
-NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$out/numba-cache" "$py" -c 'from sim.plant import compile_kernel; compile_kernel()' \
-    || die "the plant's kernel does not compile (numba)"
+# the plant's and the controllers' kernels for the guest (see the guest part): compiled here at native speed, for
+# any x86-64 CPU (each controller's constructor compiles every kernel its cycles call)
+say "compiling the plant's and the controllers' kernels for the guest (numba, generic x86-64) into $out/numba-cache"
+NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$out/numba-cache" "$py" -c '
+from sim.plant import compile_kernel
+from tvhil.commands.common import make_controller
+from tvhil.params import load_vehicle
+compile_kernel()
+for name in ("lqr", "mpc"):
+    make_controller(name, load_vehicle())
+' || die "the plant's or a controller's kernels do not compile (numba)"
 
 # byte-compile the project on the host: the guest's root is read-only, and compiling there costs minutes
 "$py" -m compileall -q -j 0 "$repo/tvhil" "$repo/sim" "$repo/dbc" "$repo/tests" >/dev/null 2>&1 || true
