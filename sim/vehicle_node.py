@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from sim.inverter_safety import InverterLimits, Violation, check_command, violation_names
+from sim.plant import compile_kernel
 from sim.vehicle import SimulatedVehicle
 from sim.vehicle_telemetry import VehicleTelemetry
 from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
@@ -83,6 +84,9 @@ class VehicleNodeReport:
     fallback_events: int = 0
     misses: int = 0
     arming_cycles: int = 0
+    #: real time: periods skipped after an overrun of more than a period (the loop re-bases its schedule instead of
+    #: sending the late periods' frames back to back, which a controller ignores as too early)
+    skipped_periods: int = 0
     bus_errors: int = 0
     run_wall_s: float = 0.0
     run_cpu_s: float = 0.0
@@ -158,6 +162,7 @@ class VehicleNode:
         self._reported: tuple[tuple[float, float], int] = ((0.0, 0.0), -1)
         self._ctrl_status = ControllerStatus(mode=Mode.OFF)
         self._armed = False
+        self._armed_at = 0.0  # the node's clock when the last arming trigger was sent, s
         self._heard = False
         self._t0 = 0.0
         self.telemetry = VehicleTelemetry(self.sink, car)
@@ -355,6 +360,7 @@ class VehicleNode:
         while time.perf_counter() < t_end and not should_stop():
             s = self.car.sense()
             t_sent = time.perf_counter()
+            self._armed_at = self.clock.now()
             echo = self._send_sensors(s)
             self.report.arming_cycles += 1
             self._collect(echo, t_sent + max(self.period_s, 0.05), t_sent)
@@ -428,13 +434,27 @@ class VehicleNode:
             self.clock.advance(self.period_s)
         elif not self.lockstep:
             collect_young(self._cycle)  # in the slack before the next period
+            late = self.clock.now() - (self._t0 + self._cycle * self.period_s)
+            if late > self.period_s:  # overran by more than a period: those periods are gone, not caught up
+                skip = int(late // self.period_s)
+                self._t0 += skip * self.period_s
+                self.report.skipped_periods += skip
             self.clock.sleep_until(self._t0 + self._cycle * self.period_s)
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> VehicleNodeReport:
         """Arm, then run the maneuver to its end (or until ``should_stop()``)."""
+        if not isinstance(self.clock, LogicalClock):
+            # every kernel the car calls, compiled (or loaded from numba's cache) before the first period: left to the
+            # first period it stalls it by 0.1 s to seconds, and a real-time loop would start by missing
+            compile_kernel()
         with frozen_heap():
             self._arm(should_stop)
             self._t0 = self.clock.now()
+            if self._armed and not self.lockstep and not isinstance(self.clock, LogicalClock):
+                # real time: the first period starts one period after the arming trigger the controller answered
+                # (a trigger within half a period of the last is EARLY to it, ignored: the first cycles missed)
+                self._t0 = max(self._t0, self._armed_at + self.period_s)
+                self.clock.sleep_until(self._t0)
             w0, c0 = time.perf_counter(), time.process_time()
             while not self.car.done and not should_stop():
                 self.run_cycle()
@@ -451,6 +471,7 @@ class VehicleNode:
             cycles=rep.cycles, commands_applied=rep.commands_applied,
             commands_rejected=dict(rep.commands_rejected), fallback_cycles=rep.fallback_cycles,
             fallback_events=rep.fallback_events, misses=rep.misses, arming_cycles=rep.arming_cycles,
+            skipped_periods=rep.skipped_periods,
             latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
             bus_errors=rep.bus_errors, missing_starts=rep.missing_starts, fallback_starts=rep.fallback_starts,
             takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),

@@ -145,3 +145,40 @@ def test_unknown_interface_is_one_line_error(params: VehicleParams) -> None:
     with pytest.raises(UsageError) as ei:  # bad input (exit status 2), not a bus that failed to open
         open_bus(BusConfig("no_such_interface", "x"))
     assert "no_such_interface" in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_a_real_time_overrun_skips_periods_instead_of_bursting(params: VehicleParams) -> None:
+    """Real time: the car's plant stalls 0.15 s once (a page fault, a compile, a loaded host). The loop skips the
+    periods it lost and re-bases its schedule, as a real-time task does; it does not send those periods' sensor
+    frames back to back, which the controller would ignore as EARLY (within half a period of the last trigger) and
+    the link would miss for as long as the catch-up lasted. The first period also starts a period after the arming
+    trigger, so the start is not EARLY either."""
+    import time
+
+    sc = _scenario(params, duration=1.0)
+    stalled: list[bool] = []
+
+    def stall_once(advance):  # type: ignore[no-untyped-def]
+        def wrapped(*args, **kwargs):  # type: ignore[no-untyped-def]
+            if len(stalled) == 0 and wrapped.calls == 30:
+                stalled.append(True)
+                time.sleep(0.15)  # the stimulus: a stalled period
+            wrapped.calls += 1
+            return advance(*args, **kwargs)
+        wrapped.calls = 0
+        return wrapped
+
+    real_vehicle = sc.vehicle
+
+    def vehicle_with_stall(*args, **kwargs):  # type: ignore[no-untyped-def]
+        car = real_vehicle(*args, **kwargs)
+        car.advance = stall_once(car.advance)
+        return car
+
+    sc.vehicle = vehicle_with_stall  # type: ignore[method-assign]
+    run = run_in_process(sc, EqualSplit(params), lockstep=False)
+    v, c = run.vehicle.report, run.controller.report
+    assert stalled
+    assert v.skipped_periods >= 12, v.skipped_periods   # 0.15 s lost at 10 ms: 14 periods, less the slack
+    assert c.ignored_triggers.get("EARLY", 0) <= 1, dict(c.ignored_triggers)
+    assert v.misses <= 3, (v.misses, v.missing_starts)

@@ -342,8 +342,10 @@ def run(args: argparse.Namespace) -> int:
     lat = vs["latency"]
     print(f"  round-trip latency (sensor frame out -> matching command in): p50 {_us(lat['p50_us'])}, "
           f"p99 {_us(lat['p99_us'])}, max {_us(lat['max_us'])} over {lat['n']} cycles")
+    skipped = vs.get("skipped_periods", 0)
     print(f"  misses {vs['misses']}; inverter fallbacks {vs['fallback_events']} ({vs['fallback_cycles']} cycles); "
-          f"controller safe-state entries {cs['degraded_events']}")
+          f"controller safe-state entries {cs['degraded_events']}"
+          + (f"; periods skipped after car overruns {skipped}" if skipped else ""))
     st = cs["step_time"]
     print(f"  controller step time p50 {_us(st['p50'])}, p99 {_us(st['p99'])}")
     if kpis is None:
