@@ -84,8 +84,8 @@ class VehicleNodeReport:
     fallback_events: int = 0
     misses: int = 0
     arming_cycles: int = 0
-    #: real time: periods skipped after an overrun of more than a period (the loop re-bases its schedule instead of
-    #: sending the late periods' frames back to back, which a controller ignores as too early)
+    #: real time: whole periods lost to overruns (a cycle more than half a period late moves the schedule to now
+    #: instead of catching up with triggers closer than half a period, which a controller ignores as too early)
     skipped_periods: int = 0
     bus_errors: int = 0
     run_wall_s: float = 0.0
@@ -435,10 +435,12 @@ class VehicleNode:
         elif not self.lockstep:
             collect_young(self._cycle)  # in the slack before the next period
             late = self.clock.now() - (self._t0 + self._cycle * self.period_s)
-            if late > self.period_s:  # overran by more than a period: those periods are gone, not caught up
-                skip = int(late // self.period_s)
-                self._t0 += skip * self.period_s
-                self.report.skipped_periods += skip
+            if late > 0.5 * self.period_s:
+                # overran by more than half a period: the schedule moves to now (the next period starts at once and
+                # the later ones a period apart); catching up would send triggers closer than half a period, which
+                # the controller ignores as EARLY
+                self._t0 += late
+                self.report.skipped_periods += int(late // self.period_s)
             self.clock.sleep_until(self._t0 + self._cycle * self.period_s)
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> VehicleNodeReport:
