@@ -173,7 +173,10 @@ class TorqueVectoringController:
         self._kin_beta = params.lr_m / params.wheelbase_m
         # the compiled load functions the step calls from Python: compiled (or loaded from numba's cache) now, not
         # in the first usable cycle (the estimators' constructors do the same for theirs)
-        normal_loads(params, 10.0, 0.0, 0.0)
+        fz = normal_loads(params, 10.0, 0.0, 0.0)
+        lateral_forces(params, slip_angles(params, 10.0, 0.0, 0.0, 0.0), fz, 1.0)
+        torque_bounds(params, (10.0, 10.0), (fz[2], fz[3]), (0.0, 0.0), 1.0, (0.0, 0.0), self.dt_s,
+                      cfg.allocation.omega_min_radps, cfg.allocation.lateral_budget_fraction)
         power_bound(params, 10.0, 1.0)
         self.reset()
 

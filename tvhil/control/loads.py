@@ -59,37 +59,55 @@ def normal_loads(p: VehicleParams, vx_mps: float, ax_mps2: float, ay_mps2: float
     return normal_loads_rec(vehicle_record(p), vx_mps, ax_mps2, ay_mps2)
 
 
+@jit
+def slip_angles_rec(vehicle: np.ndarray, vx_mps: float, vy_mps: float, r_rps: float,
+                    delta_rad: float) -> tuple[float, float, float, float]:
+    """:func:`slip_angles` on the car's record, rad (FL, FR, RL, RR)."""
+    P = vehicle[0]
+    lf, lr = P["lf_m"], P["lr_m"]
+    tf2, tr2 = 0.5 * P["track_front_m"], 0.5 * P["track_rear_m"]
+    c, s = math.cos(delta_rad), math.sin(delta_rad)
+    vyf = vy_mps + r_rps * lf
+    vyr = vy_mps - r_rps * lr
+    alphas = [0.0, 0.0, 0.0, 0.0]
+    for i in range(4):
+        half_track = tf2 if i < 2 else tr2
+        vxi = vx_mps - r_rps * half_track if i % 2 == 0 else vx_mps + r_rps * half_track
+        vyi = vyf if i < 2 else vyr
+        if i < 2:  # the front wheels steer delta
+            vxw, vyw = vxi * c + vyi * s, -vxi * s + vyi * c
+        else:
+            vxw, vyw = vxi, vyi
+        alphas[i] = math.atan2(vyw, vxw) if vxw > 0.0 else 0.0
+    return alphas[0], alphas[1], alphas[2], alphas[3]
+
+
 def slip_angles(
     p: VehicleParams, vx_mps: float, vy_mps: float, r_rps: float, delta_rad: float
 ) -> tuple[float, float, float, float]:
     """alpha_i = atan2(v_y', v_x') per wheel (FL, FR, RL, RR), rad (NOTES.md items 1-3; front wheels steer delta)."""
-    lf, lr = p.lf_m, p.lr_m
-    tf2, tr2 = 0.5 * p.track_front_m, 0.5 * p.track_rear_m
-    c, s = math.cos(delta_rad), math.sin(delta_rad)
-    vyf = vy_mps + r_rps * lf
-    vyr = vy_mps - r_rps * lr
-    out: list[float] = []
-    for vxi, vyi, steer in ((vx_mps - r_rps * tf2, vyf, True), (vx_mps + r_rps * tf2, vyf, True),
-                            (vx_mps - r_rps * tr2, vyr, False), (vx_mps + r_rps * tr2, vyr, False)):
-        if steer:
-            vxw, vyw = vxi * c + vyi * s, -vxi * s + vyi * c
-        else:
-            vxw, vyw = vxi, vyi
-        out.append(math.atan2(vyw, vxw) if vxw > 0.0 else 0.0)
-    return out[0], out[1], out[2], out[3]
+    return slip_angles_rec(vehicle_record(p), vx_mps, vy_mps, r_rps, delta_rad)
+
+
+@jit
+def lateral_forces_rec(vehicle: np.ndarray, alphas: tuple[float, float, float, float],
+                       fz: tuple[float, float, float, float], mu: float) -> tuple[float, float, float, float]:
+    """:func:`lateral_forces` on the car's record, N (FL, FR, RL, RR)."""
+    P = vehicle[0]
+    cf2, cr2 = 0.5 * P["c_alpha_front_npr"], 0.5 * P["c_alpha_rear_npr"]
+    forces = [0.0, 0.0, 0.0, 0.0]
+    for i in range(4):
+        f = -(cf2 if i < 2 else cr2) * alphas[i]
+        lim = mu * fz[i]
+        forces[i] = min(max(f, -lim), lim)
+    return forces[0], forces[1], forces[2], forces[3]
 
 
 def lateral_forces(
     p: VehicleParams, alphas: tuple[float, float, float, float], fz: tuple[float, float, float, float], mu: float
 ) -> tuple[float, float, float, float]:
     """F_y,i = -(C_axle/2) alpha_i saturated at +-mu F_z,i, N (wheel frame)."""
-    cf2, cr2 = 0.5 * p.c_alpha_front_npr, 0.5 * p.c_alpha_rear_npr
-    out: list[float] = []
-    for i, a in enumerate(alphas):
-        f = -(cf2 if i < 2 else cr2) * a
-        lim = mu * fz[i]
-        out.append(min(max(f, -lim), lim))
-    return out[0], out[1], out[2], out[3]
+    return lateral_forces_rec(vehicle_record(p), alphas, fz, float(mu))
 
 
 @dataclass(frozen=True)
@@ -143,6 +161,16 @@ def power_bound(p: VehicleParams, wheel_speed_mps: float, omega_min_radps: float
     return power_bound_rec(vehicle_record(p), wheel_speed_mps, omega_min_radps)
 
 
+@jit
+def friction_bound_rec(vehicle: np.ndarray, fz_n: float, fy_n: float, mu: float, lateral_budget: float) -> float:
+    """:func:`friction_bound` on the car's record, N m."""
+    cap = mu * fz_n
+    lim = lateral_budget * cap
+    fy = lim if fy_n > lim else -lim if fy_n < -lim else fy_n
+    bound: float = vehicle[0]["rolling_radius_m"] * math.sqrt(max(cap * cap - fy * fy, 0.0))
+    return bound
+
+
 def friction_bound(p: VehicleParams, fz_n: float, fy_n: float, mu: float, lateral_budget: float = 1.0) -> float:
     """r_e sqrt(max((mu F_z)^2 - F_y^2, 0)) with |F_y| counted at most ``lateral_budget`` mu F_z, N m.
 
@@ -151,10 +179,40 @@ def friction_bound(p: VehicleParams, fz_n: float, fy_n: float, mu: float, latera
     reference caps a_y at k mu g), and rotating the saturated force vector to use that capacity costs at most
     (1 - k) mu F_z of lateral force while the torque difference it allows is what brings the car back.
     """
-    cap = mu * fz_n
-    lim = lateral_budget * cap
-    fy = lim if fy_n > lim else -lim if fy_n < -lim else fy_n
-    return p.rolling_radius_m * math.sqrt(max(cap * cap - fy * fy, 0.0))
+    return friction_bound_rec(vehicle_record(p), fz_n, fy_n, mu, lateral_budget)
+
+
+@jit
+def _torque_box(
+    vehicle: np.ndarray, w_rl_mps: float, w_rr_mps: float, fz_rl_n: float, fz_rr_n: float, fy_rl_n: float,
+    fy_rr_n: float, mu: float, t_last_rl_nm: float, t_last_rr_nm: float, dt_s: float, omega_min_radps: float,
+    lateral_budget: float, traction_lo_rl_nm: float, traction_lo_rr_nm: float, traction_hi_rl_nm: float,
+    traction_hi_rr_nm: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float, bool, bool]:
+    """:func:`torque_bounds`' numbers per rear wheel (RL, RR): power, friction, rate low / high, box low / high
+    (N m) and whether the rate limit won (each quantity's two wheels in turn)."""
+    P = vehicle[0]
+    step = P["motor_torque_rate_limit_nmps"] * dt_s
+    regen, traction = P["motor_peak_regen_torque_nm"], P["motor_peak_traction_torque_nm"]
+    out = np.empty(12)
+    rec = [False, False]
+    for i in range(2):
+        w = w_rl_mps if i == 0 else w_rr_mps
+        pb = power_bound_rec(vehicle, w, omega_min_radps)
+        fb = friction_bound_rec(vehicle, fz_rl_n if i == 0 else fz_rr_n, fy_rl_n if i == 0 else fy_rr_n, mu,
+                                lateral_budget)
+        lo_s = max(-regen, -pb, -fb, traction_lo_rl_nm if i == 0 else traction_lo_rr_nm)
+        hi_s = min(traction, pb, fb, traction_hi_rl_nm if i == 0 else traction_hi_rr_nm)
+        t_last = t_last_rl_nm if i == 0 else t_last_rr_nm
+        lo_r, hi_r = t_last - step, t_last + step
+        lo, hi = max(lo_s, lo_r), min(hi_s, hi_r)
+        if lo > hi:  # the static box moved out of the rate box's reach: the rate limit wins
+            rec[i] = True
+            lo = hi = hi_r if hi_r < lo_s else lo_r
+        out[i], out[2 + i], out[4 + i], out[6 + i], out[8 + i], out[10 + i] = pb, fb, lo_r, hi_r, lo, hi
+    return (float(out[0]), float(out[1]), float(out[2]), float(out[3]), float(out[4]), float(out[5]),
+            float(out[6]), float(out[7]), float(out[8]), float(out[9]), float(out[10]), float(out[11]),
+            rec[0], rec[1])
 
 
 def torque_bounds(
@@ -178,43 +236,21 @@ def torque_bounds(
     the reachable point nearest the static box (T_last -+ rate dt), flagged in ``rate_reconciled``. The motor cannot
     move faster anyway, and a command it cannot follow would make the achieved-moment bookkeeping wrong.
     """
+    (pw_l, pw_r, fr_l, fr_r, rlo_l, rlo_r, rhi_l, rhi_r, lo_l, lo_r, hi_l, hi_r, rec_l, rec_r) = _torque_box(
+        vehicle_record(p), rear_wheel_speeds_mps[0], rear_wheel_speeds_mps[1], fz_rear_n[0], fz_rear_n[1],
+        fy_rear_n[0], fy_rear_n[1], mu, t_last_nm[0], t_last_nm[1], dt_s, omega_min_radps, lateral_budget,
+        traction_lo_nm[0], traction_lo_nm[1], traction_hi_nm[0], traction_hi_nm[1])
     mot = p.motor
-    step = mot.torque_rate_limit_nmps * dt_s
-    pw: list[float] = []
-    fr: list[float] = []
-    rlo: list[float] = []
-    rhi: list[float] = []
-    tmin: list[float] = []
-    tmax: list[float] = []
-    rec: list[bool] = []
-    for i in range(2):
-        pb = power_bound(p, rear_wheel_speeds_mps[i], omega_min_radps)
-        fb = friction_bound(p, fz_rear_n[i], fy_rear_n[i], mu, lateral_budget)
-        lo_s = max(-mot.peak_regen_torque_nm, -pb, -fb, traction_lo_nm[i])
-        hi_s = min(mot.peak_traction_torque_nm, pb, fb, traction_hi_nm[i])
-        lo_r, hi_r = t_last_nm[i] - step, t_last_nm[i] + step
-        lo, hi = max(lo_s, lo_r), min(hi_s, hi_r)
-        reconciled = False
-        if lo > hi:
-            reconciled = True
-            lo = hi = hi_r if hi_r < lo_s else lo_r
-        pw.append(pb)
-        fr.append(fb)
-        rlo.append(lo_r)
-        rhi.append(hi_r)
-        tmin.append(lo)
-        tmax.append(hi)
-        rec.append(reconciled)
     return WheelBounds(
         motor_lo=(-mot.peak_regen_torque_nm, -mot.peak_regen_torque_nm),
         motor_hi=(mot.peak_traction_torque_nm, mot.peak_traction_torque_nm),
-        power=(pw[0], pw[1]),
-        friction=(fr[0], fr[1]),
-        rate_lo=(rlo[0], rlo[1]),
-        rate_hi=(rhi[0], rhi[1]),
-        t_min=(tmin[0], tmin[1]),
-        t_max=(tmax[0], tmax[1]),
-        rate_reconciled=(rec[0], rec[1]),
+        power=(pw_l, pw_r),
+        friction=(fr_l, fr_r),
+        rate_lo=(rlo_l, rlo_r),
+        rate_hi=(rhi_l, rhi_r),
+        t_min=(lo_l, lo_r),
+        t_max=(hi_l, hi_r),
+        rate_reconciled=(rec_l, rec_r),
         traction_lo=traction_lo_nm,
         traction_hi=traction_hi_nm,
     )
