@@ -621,15 +621,15 @@ class FrictionEstimator:
 
     def __init__(self, params: VehicleParams, config: FrictionEstimatorConfig | None = None, mu0: float = 1.0) -> None:
         self._params = params
-        self._settings = config if config is not None else FrictionEstimatorConfig()
+        self._config = config if config is not None else FrictionEstimatorConfig()
         self._vehicle = vehicle_record(params)
-        self._config = config_record(self.config)
+        self._tuning = config_record(self.config)
         dtype = friction_state_dtype(window_capacity(self.config.lateral_persist_s))
         self._state = state_record(dtype)
         self._s = self._state[0]   # a view of the record, for the Python side
         self._diag: FrictionDiagnostics | None = None
         # compile (or load the cached machine code) now, on a scratch record, not in the first control cycle
-        friction_step(self._vehicle, self._config, state_record(dtype), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        friction_step(self._vehicle, self._tuning, state_record(dtype), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                       0.0, 0.0, 0.01, False)
         self.reset(mu0)
 
@@ -642,7 +642,7 @@ class FrictionEstimator:
     def config(self) -> FrictionEstimatorConfig:
         """The tuning. Fixed at construction: the compiled step reads its record and the state is sized from it
         (build a new estimator to change it)."""
-        return self._settings
+        return self._config
 
     # ------------------------------------------------------------------ state
     @property
@@ -773,6 +773,6 @@ class FrictionEstimator:
         """
         w_fl, w_fr, w_rl, w_rr = wheel_speeds_mps
         self._diag = None
-        self._take(friction_step(self._vehicle, self._config, self._state, vx_mps, r_rps, ax_mps2, ay_mps2, delta_rad,
+        self._take(friction_step(self._vehicle, self._tuning, self._state, vx_mps, r_rps, ax_mps2, ay_mps2, delta_rad,
                                  w_fl, w_fr, w_rl, w_rr, t_rl_nm, t_rr_nm, dt_s, bool(limit_evidence)))
         return self._mu_est

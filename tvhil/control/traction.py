@@ -169,17 +169,17 @@ class TractionControl:
 
     def __init__(self, params: VehicleParams, config: TractionConfig | None = None, enabled: bool = True) -> None:
         self._params = params
-        self._settings = config if config is not None else TractionConfig()
+        self._config = config if config is not None else TractionConfig()
         self.enabled = enabled
         self._vehicle = vehicle_record(params)
-        self._config = config_record(self.config)
+        self._tuning = config_record(self.config)
         self._relaxation_length_m = float(params.tyre.relaxation_length_long_m)
         self.state = state_record(TRACTION_STATE_DTYPE)
         s = self.state[0]                     # views of the record's fields, for the properties
         self._kappa_relaxed, self._lo, self._hi = s["kappa_relaxed"], s["lo_nm"], s["hi_nm"]
         self._target, self._engaged = s["target"], s["engaged"]
         # numba: compiled (or loaded from its cache) here, not in a cycle
-        traction_step(self._vehicle, self._config, state_record(TRACTION_STATE_DTYPE), self._relaxation_length_m,
+        traction_step(self._vehicle, self._tuning, state_record(TRACTION_STATE_DTYPE), self._relaxation_length_m,
                       0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
         self.reset()
 
@@ -191,11 +191,11 @@ class TractionControl:
     @property
     def config(self) -> TractionConfig:
         """The tuning. Fixed at construction: the compiled law reads its record (build a new one to change it)."""
-        return self._settings
+        return self._config
 
     def reset(self) -> None:
         """Released, no bound, no slip."""
-        traction_reset(self._config, self.state)
+        traction_reset(self._tuning, self.state)
 
     @property
     def lo_nm(self) -> tuple[float, float]:
@@ -233,5 +233,5 @@ class TractionControl:
         if not self.enabled:
             return
         v_ref, kappa, t_road = wheels.v_ref_mps, wheels.kappa, wheels.t_road_nm
-        traction_step(self._vehicle, self._config, self.state, self._relaxation_length_m, v_ref[0], v_ref[1],
+        traction_step(self._vehicle, self._tuning, self.state, self._relaxation_length_m, v_ref[0], v_ref[1],
                       kappa[0], kappa[1], t_road[0], t_road[1], ax_mps2, mu_side[0], mu_side[1], dt_s)
