@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Callable, NamedTuple
 
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 #: share of the friction-brake torque on the front axle. Typical passenger-car brake balance is 65-75 % front
 #: (Bosch Automotive Handbook, 10th ed., "Braking systems": brake-force distribution); 0.7 is its middle.

@@ -1,6 +1,6 @@
 """The rear inverters' own check of every torque command, on the car's side of the bus (issue 19 item 6).
 
-The controller clips its own commands (:mod:`tvhil.safety`), but a command on the bus may not come from it: E2E
+The controller clips its own commands (:mod:`tvhil.node.safety`), but a command on the bus may not come from it: E2E
 protects against faults, not against a node that knows the DBC and the data IDs. As panda checks every command
 openpilot sends against limits of its own, the inverters check every E2E-valid, in-range TVC_TORQUE_CMD
 independently (this module shares no code with the controller's safety layer) before they apply it:
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from enum import IntFlag
 from typing import Sequence
 
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 class Violation(IntFlag):

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Callable
 
 from sim.drivers import pure_pursuit_delta
 from tvhil.errors import UsageError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 if TYPE_CHECKING:  # the maneuvers only read the state's pose and speed: no need to load the plant
     from sim.plant import PlantState

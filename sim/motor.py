@@ -12,7 +12,7 @@ import math
 
 from numba import njit
 
-from tvhil.params import MotorLimits
+from tvhil.config.vehicle import MotorLimits
 
 #: wheel speed below which the power limit is not applied (the torque limit binds first), rad/s
 OMEGA_MIN_RPS = 1.0

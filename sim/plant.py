@@ -20,7 +20,7 @@ from sim import plant_kernel as k
 from sim.motor import MotorModel
 from sim.plant_kernel import V_SLIP_MIN_MPS
 from sim.tyre import coefficient_array
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 __all__ = ["Environment", "Plant", "PlantState", "V_SLIP_MIN_MPS"]
 
@@ -407,7 +407,7 @@ def compile_kernel() -> None:
     enough for the controller across the bus to find its inputs stale."""
     from sim.maneuvers import build_maneuver
     from sim.vehicle import SimulatedVehicle
-    from tvhil.params import load_vehicle
+    from tvhil.config.vehicle import load_vehicle
 
     params = load_vehicle()
     plant = Plant(params)

@@ -10,13 +10,13 @@ from typing import TYPE_CHECKING
 from sim import PLANT_DT_S
 from sim.maneuvers import Maneuver, build_maneuver
 from sim.schedule import RoadFriction, Schedule
-from tvhil import bounds
+from tvhil.config import bounds
 from tvhil.errors import UsageError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 if TYPE_CHECKING:  # parsing a scenario does not load the plant
     from sim.vehicle import SimulatedVehicle
-    from tvhil.trace import Trace
+    from tvhil.telemetry.trace import Trace
 
 
 @dataclass
@@ -48,7 +48,7 @@ class Scenario:
         wind_mps: str = "0",
         duration_s: float | None = None,
     ) -> "Scenario":
-        """Parse and check the options against :mod:`tvhil.bounds` (``--speed`` km/h within the DBC's VEH_SPEED
+        """Parse and check the options against :mod:`tvhil.config.bounds` (``--speed`` km/h within the DBC's VEH_SPEED
         range, ``--mu`` as :meth:`RoadFriction.parse`, ``--grade`` percent, ``--wind`` m/s, ``--duration`` s); a bad
         one is a :class:`UsageError` naming the option and the value."""
         why = bounds.speed_kph().problem(speed_kph)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import bisect
 import math
 
-from tvhil.bounds import MU_MAX, Range, named
+from tvhil.config.bounds import MU_MAX, Range, named
 from tvhil.errors import UsageError
 
 

@@ -21,7 +21,7 @@ from typing import cast
 import numpy as np
 import numpy.typing as npt
 
-from tvhil.sensor_params import SensorParams, SignalError
+from tvhil.config.sensors import SensorParams, SignalError
 from tvhil.signals import VehicleInputs
 
 SIGNAL_ORDER: tuple[str, ...] = (
@@ -49,7 +49,7 @@ class SensorModel:
     """Sensor errors of the simulated car, applied once per control cycle of ``control_dt_s`` seconds.
 
     Args:
-        params: the error model of every signal, SI units (:class:`~tvhil.sensor_params.SensorParams`).
+        params: the error model of every signal, SI units (:class:`~tvhil.config.sensors.SensorParams`).
         seed: seed of the noise generator (PCG64); ``params.seed`` is only the configured default.
         control_dt_s: control period, s (a delay of N cycles is N * control_dt_s seconds).
     """

@@ -5,7 +5,7 @@ The equations are those of MF-Tyre 5.2 (TNO MF-Tyre 5.2 equation manual; Pacejka
 every scale factor lambda = 1 except the friction scales LMUX = LMUY = mu (the road's friction relative to the
 test surface), and no turn slip. Equation numbers in the comments are those of Pacejka, 3rd ed. 2012, sec. 4.3.2
 (written for MF 6.1); where 6.1 differs the MF 5.2 form is used: Kya without the camber-stiffness terms (PKY4 = 2),
-SVx and SVy scaled by LMUX and LMUY directly, Bxa and Byk without the RBX3/RBY4 camber terms. Coefficients are a float64 array in :data:`tvhil.tir.MF52_KEYS` order
+SVx and SVy scaled by LMUX and LMUY directly, Bxa and Byk without the RBX3/RBY4 camber terms. Coefficients are a float64 array in :data:`tvhil.config.tir.MF52_KEYS` order
 (:func:`coefficient_array`); the index constants below (``PKY1`` ...) address it.
 
 Sign convention: the file's own, TNO/ISO-W as in published ``.tir`` files. Wheel axes: x forward along the wheel
@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping, TypeVar, cast
 import numpy as np
 from numba import njit
 
-from tvhil.tir import MF52_KEYS
+from tvhil.config.tir import MF52_KEYS
 
 __all__ = [
     "coefficient_array",
@@ -59,14 +59,14 @@ def _jit(fn: _F) -> _F:
     RBY1, RBY2, RBY3, RCY1, REY1, REY2, RHY1, RHY2, RVY1, RVY2, RVY4, RVY5, RVY6,
 ) = range(47)
 if len(MF52_KEYS) != 47 or MF52_KEYS[PKY1] != "PKY1" or MF52_KEYS[RVY6] != "RVY6":
-    raise ImportError("sim.tyre's coefficient indices do not match tvhil.tir.MF52_KEYS")
+    raise ImportError("sim.tyre's coefficient indices do not match tvhil.config.tir.MF52_KEYS")
 
 #: Guard against division by zero (the MF's epsilon): added to denominators that vanish only at zero load.
 EPS = 1e-9
 
 
 def coefficient_array(coeffs: Mapping[str, float]) -> np.ndarray:
-    """The coefficients as a float64 array in :data:`~tvhil.tir.MF52_KEYS` order; a missing name is 0.0."""
+    """The coefficients as a float64 array in :data:`~tvhil.config.tir.MF52_KEYS` order; a missing name is 0.0."""
     unknown = set(coeffs) - set(MF52_KEYS)
     if unknown:
         raise KeyError(f"not MF 5.2 coefficients tvhil uses: {', '.join(sorted(unknown))}")

@@ -21,10 +21,10 @@ from sim import plant_kernel as kernel
 from sim.plant import Environment, Plant, V_SLIP_MIN_MPS
 from sim.schedule import RoadFriction, Schedule
 from sim.sensors import SensorModel
-from tvhil.params import VehicleParams
-from tvhil.sensor_params import SensorParams
+from tvhil.config.vehicle import VehicleParams
+from tvhil.config.sensors import SensorParams
 from tvhil.signals import ControllerStatus, VehicleInputs
-from tvhil.trace import Trace, open_row_writer
+from tvhil.telemetry.trace import Trace, open_row_writer
 
 WHEELS = ("fl", "fr", "rl", "rr")
 

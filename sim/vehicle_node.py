@@ -9,14 +9,14 @@ in range (INITIAL frames only resynchronise), it answers one of the last ``echo_
 (its ECHO_COUNTER; an older answer, such as a replayed command that the 4-bit E2E counter cannot tell from a new one,
 is STALE_ECHO) and it passes the inverters' own safety check
 (:mod:`sim.inverter_safety`: |M_z| bound, T_sum against the driver's request, rate limit). A command refused for
-its content leaves the E2E state as it was (:meth:`tvhil.codec.Codec.reject`), so a forged frame does not get the
+its content leaves the E2E state as it was (:meth:`tvhil.can.codec.Codec.reject`), so a forged frame does not get the
 genuine command after it rejected. When no valid command arrived for ``fallback_after_cycles`` cycles in a row the
 inverters fall back to an equal split of the driver's T_sum (M_z = 0) until valid commands return; in between, the
 last valid command is held. Every rejected frame, fallback cycle and fallback event is counted; VEH_MOTOR_STATUS
 carries the count of rejected commands, the count of commands the safety check refused and the checks they failed.
 
 Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
-:class:`~tvhil.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
+:class:`~tvhil.node.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
 what is applied. ``lockstep`` advances only after the command that echoes the latest VEH_IMU counter arrives (or after
 ``command_timeout_s``, counted as a miss; once the inverters have fallen back only ``dead_timeout_s`` until the
 controller answers again, and ``status_grace_s`` after the controller's status frame of the cycle when its command
@@ -25,8 +25,8 @@ run. Real time paces cycles by the wall clock; sensors go out on schedule whatev
 matching command later than one period is a deadline miss; once the cycle's command is in, the plant advances at
 once and the node sleeps to the next period (frames that come after it are read in the next cycle). A lockstep
 node under a real-time scheduling policy (``chrt -f``) polls the bus for up to 1 ms before it blocks
-(:func:`tvhil.clock.lockstep_spin_s`); the run loop keeps the garbage collector to chosen moments
-(:func:`tvhil.clock.frozen_heap`). Before the maneuver starts, the node arms: it sends
+(:func:`tvhil.node.clock.lockstep_spin_s`); the run loop keeps the garbage collector to chosen moments
+(:func:`tvhil.node.clock.frozen_heap`). Before the maneuver starts, the node arms: it sends
 cycle-0 sensors every period (time frozen) until a valid command answers, so the start does not depend on which
 process came up first.
 """
@@ -42,8 +42,8 @@ from sim.inverter_safety import InverterLimits, Violation, check_command, violat
 from sim.plant import compile_kernel
 from sim.vehicle import SimulatedVehicle
 from sim.vehicle_telemetry import VehicleTelemetry
-from tvhil.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
-from tvhil.codec import (
+from tvhil.node.clock import Clock, LogicalClock, collect_young, frozen_heap, lockstep_spin_s
+from tvhil.can.codec import (
     Codec,
     DriverFrame,
     ImuFrame,
@@ -56,13 +56,13 @@ from tvhil.codec import (
     WheelSpeedsFrame,
 )
 from tvhil.control.base import equal_split
-from tvhil.e2e import E2EStatus
+from tvhil.can.e2e import E2EStatus
 from tvhil.errors import BusError
-from tvhil.linkreport import CycleTimes, latency_summary, node_summary
+from tvhil.node.linkreport import CycleTimes, latency_summary, node_summary
 from tvhil.signals import ControllerStatus, Mode, VehicleInputs
-from tvhil.sink import NullSink, TelemetrySink
+from tvhil.telemetry.sink import NullSink, TelemetrySink
 from tvhil.stats import LogHistogram, latency_histogram
-from tvhil.transport import PortLike
+from tvhil.can.transport import PortLike
 
 _APPLY = frozenset({E2EStatus.OK, E2EStatus.OK_SOME_LOST})
 #: E2E statuses whose command goes through the safety check (an INITIAL one only resynchronises if it passes)
@@ -129,7 +129,7 @@ class VehicleNode:
         self.fallback_after = fallback_after_cycles
         self.command_timeout_s = command_timeout_s
         self.dead_timeout_s = dead_timeout_s
-        #: polling before blocking in lockstep under a real-time scheduler (tvhil.clock.lockstep_spin_s)
+        #: polling before blocking in lockstep under a real-time scheduler (tvhil.node.clock.lockstep_spin_s)
         self.spin_s = 0.0 if not lockstep else lockstep_spin_s(True) if spin_s is None else spin_s
         self.status_grace_s = status_grace_s
         self.start_timeout_s = start_timeout_s

@@ -1,6 +1,6 @@
 """The simulated car's telemetry: truth signals, CAN health and the top-down view, through any telemetry sink.
 
-Entity layout (what :func:`tvhil.telemetry.default_blueprint` shows), SI units in each name:
+Entity layout (what :func:`tvhil.telemetry.rerun_sink.default_blueprint` shows), SI units in each name:
 
 - ``vehicle/driver/{steer_wheel_rad, torque_sum_nm}``; ``vehicle/state/{vx_mps, vy_mps, r_rps, beta_rad, delta_rad,
   ax_mps2, ay_mps2, x_m, y_m, psi_rad}``; ``vehicle/motor/{t_rl_cmd_nm, t_rr_cmd_nm, t_rl_nm, t_rr_nm, mz_rear_nm}``
@@ -28,9 +28,9 @@ from typing import TYPE_CHECKING, Sequence
 
 from sim.maneuvers import Maneuver
 from sim.vehicle import CONTROL_COLUMNS, TRUTH_COLUMNS, WHEELS, SimulatedVehicle
-from tvhil.params import VehicleParams
-from tvhil.sink import NullSink, Point2, SceneSink, TelemetrySink
-from tvhil.trace import Trace
+from tvhil.config.vehicle import VehicleParams
+from tvhil.telemetry.sink import NullSink, Point2, SceneSink, TelemetrySink
+from tvhil.telemetry.trace import Trace
 
 if TYPE_CHECKING:
     from sim.vehicle_node import VehicleNode
@@ -118,7 +118,7 @@ class VehicleTelemetry:
     """Per-cycle telemetry of a :class:`~sim.vehicle_node.VehicleNode` (one :meth:`on_cycle` call per cycle).
 
     ``can_every``: cycles between CAN counter samples (rates are averaged over them); ``path_every``: cycles between
-    updates of the driven path (the whole path so far, one strip). A :class:`~tvhil.sink.NullSink` costs nothing.
+    updates of the driven path (the whole path so far, one strip). A :class:`~tvhil.telemetry.sink.NullSink` costs nothing.
     """
 
     def __init__(self, sink: TelemetrySink, car: SimulatedVehicle, *, can_every: int = 10, path_every: int = 10) -> None:

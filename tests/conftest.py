@@ -10,7 +10,7 @@ import pytest
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("TELEMETRY_ENABLED", "false")
 
-from tvhil.params import VehicleParams, load_vehicle  # noqa: E402
+from tvhil.config.vehicle import VehicleParams, load_vehicle  # noqa: E402
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
@@ -39,8 +39,8 @@ def seed_params() -> VehicleParams:
     seed model, for the tests of the seed's equations."""
     from dataclasses import replace
 
-    from tvhil.params import TyreParams
-    from tvhil.sensor_params import SensorParams
+    from tvhil.config.vehicle import TyreParams
+    from tvhil.config.sensors import SensorParams
 
     return replace(load_vehicle(), tyre=TyreParams("linear"), sensors=SensorParams.ideal())
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
 
 

@@ -17,13 +17,13 @@ from typing import Any
 
 import pytest
 
-from sim.batch import simulate
-from sim.evaluate import SUITE_MANEUVERS, Case, case_kpis
+from tvhil.lab.batch import simulate
+from tvhil.lab.evaluate import SUITE_MANEUVERS, Case, case_kpis
 from sim.scenario import Scenario
-from sim.sweep_spec import mu_min
+from tvhil.lab.sweep.spec import mu_min
 from tvhil.commands.common import make_controller
 from tvhil.commands.eval import gate_failures
-from tvhil.params import load_vehicle
+from tvhil.config.vehicle import load_vehicle
 
 ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "split": "0.3/1.0"}
 

@@ -1,4 +1,4 @@
-"""The closed-loop benchmarks (``tvhil bench`` sections ``link`` and ``realtime``, :mod:`sim.bench_link`): they run
+"""The closed-loop benchmarks (``tvhil bench`` sections ``link`` and ``realtime``, :mod:`tvhil.lab.bench.link`): they run
 and report their figures. No timing is asserted (targets are printed by ``tvhil bench``, not checked here)."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ from typing import Any
 
 import pytest
 
-from sim import bench_link
+from tvhil.lab.bench import link as bench_link
 from tests.netns import require_netns
 from tvhil.cli import main
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 def test_lockstep_batch_and_in_process_report_their_figures() -> None:
@@ -71,7 +71,7 @@ def test_bench_command_runs_the_link_section_and_writes_json(tmp_path: Path, mon
 def test_the_1khz_loop_runs_the_trigger_and_command_every_period(params: VehicleParams) -> None:
     """What the 1 kHz figures measure: VEH_IMU and TVC_TORQUE_CMD every 1 ms period, the other messages (and
     TVC_STATUS) at their 10 ms DBC cycle times, and the controller's freshness counted against that."""
-    from sim.link import run_in_process
+    from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
     from tvhil.commands.common import make_controller
 

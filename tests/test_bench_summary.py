@@ -1,4 +1,4 @@
-"""``tvhil bench``'s summary (tvhil/bench_summary.py) and run structure: rows and pass/fail from given figures, the
+"""``tvhil bench``'s summary (tvhil/lab/bench/summary.py) and run structure: rows and pass/fail from given figures, the
 ``--quick`` section list, the summary printed first. Structural only: no figure of this machine is asserted."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from tvhil import bench_summary
-from tvhil.bench_summary import QUICK_SECTIONS, REFERENCE_US, ROWS, format_summary, summary_rows
+from tvhil.lab.bench import summary as bench_summary
+from tvhil.lab.bench.summary import QUICK_SECTIONS, REFERENCE_US, ROWS, format_summary, summary_rows
 from tvhil.cli import main
 from tvhil.commands import bench
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from tvhil.cli import main
-from tvhil.params import default_vehicle_path
+from tvhil.config.vehicle import default_vehicle_path
 
 
 def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -112,7 +112,7 @@ def test_controller_side_never_imports_sim() -> None:
     """The controller side must run against a real car: importing it must not pull in ``sim``."""
     code = (
         "import sys, importlib\n"
-        "for m in ['tvhil.cli', 'tvhil.params', 'tvhil.linear', 'tvhil.signals', 'tvhil.control.base', 'tvhil.commands.common']:\n"
+        "for m in ['tvhil.cli', 'tvhil.config.vehicle', 'tvhil.control.linear', 'tvhil.signals', 'tvhil.control.base', 'tvhil.commands.common']:\n"
         "    importlib.import_module(m)\n"
         "assert not any(k == 'sim' or k.startswith('sim.') for k in sys.modules), sorted(k for k in sys.modules if k.startswith('sim'))\n"
     )

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import pytest
 
-from sim.evaluate import Case, evaluate_case
-from tvhil.params import VehicleParams
+from tvhil.lab.evaluate import Case, evaluate_case
+from tvhil.config.vehicle import VehicleParams
 
 
 def _kpis(params: VehicleParams, maneuver: str, mu: float, controller: str) -> dict[str, object]:

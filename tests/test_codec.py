@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tvhil.codec import (
+from tvhil.can.codec import (
     MESSAGE_NAMES,
     SCHEMA,
     UNITS,
@@ -34,7 +34,7 @@ from tvhil.codec import (
     load_database,
     sample_record,
 )
-from tvhil.e2e import E2EStatus, protect
+from tvhil.can.e2e import E2EStatus, protect
 from tvhil.errors import CodecError, DbcError
 from tvhil.signals import Mode
 

@@ -14,7 +14,7 @@ from tvhil.control.config import load_controller_config
 from tvhil.control.loads import torque_bounds
 from tvhil.control.qp import SolverCode, objective, solve_box_qp_exact
 from tvhil.control.solver import OsqpBoxQP, OsqpSettings, osqp_status_to_code
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 TOL_NM = 0.5  # the design's bound on |T_osqp - T_exact|
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from tvhil.control.bench import bench_allocation, bench_controller, run_all, sine_with_dwell
-from tvhil.params import VehicleParams
+from tvhil.lab.bench.controller import bench_allocation, bench_controller, run_all, sine_with_dwell
+from tvhil.config.vehicle import VehicleParams
 
 
 def test_sine_with_dwell_shape() -> None:

@@ -11,7 +11,7 @@ import pytest
 from tvhil.control.config import ControllerConfig, default_controller_path, load_controller_config
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.errors import ConfigError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 def _write(tmp_path: Path, text: str) -> Path:

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from tvhil.control.base import Controller
-from tvhil.control.bench import LinearVehicle, sine_with_dwell
+from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
 from tvhil.control.config import load_controller_config
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.control.qp import BoxQPSolution, SolverCode
-from tvhil.linear import discretize, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import discretize, linearize
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import Fault, Mode, VehicleInputs
 
 
@@ -304,7 +304,7 @@ def test_reset_forgets_everything(params: VehicleParams) -> None:
 def test_fmvss126_sine_with_dwell_on_the_plant(params: VehicleParams) -> None:
     """6.5 A sine with dwell at 80 km/h, mu = 1 (nonlinear plant): passive the car spins out; with torque vectoring
     FMVSS 126 S5.2 holds: yaw rate 1.0 s after completion of steer <= 35 % of its first peak, 1.75 s after <= 20 %."""
-    batch = pytest.importorskip("sim.batch")
+    batch = pytest.importorskip("tvhil.lab.batch")
     from tvhil.control.base import EqualSplit
 
     out = {}

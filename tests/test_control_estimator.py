@@ -20,8 +20,8 @@ from tvhil.control.estimator import (
     zoh_2x2,
 )
 from tvhil.control.loads import normal_loads
-from tvhil.linear import discretize, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import discretize, linearize
+from tvhil.config.vehicle import VehicleParams
 
 
 def _noise() -> KalmanNoise:
@@ -186,7 +186,7 @@ class _Passive:
 
 
 def _plant_run(params: VehicleParams, maneuver, kmh: float, passive: bool, mu: float = 1.0, saturating: bool = True):  # type: ignore[no-untyped-def]
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.schedule import Schedule
     from tvhil.control.controller import TorqueVectoringController
 
@@ -259,7 +259,7 @@ def test_sideslip_estimate_on_the_real_car_at_the_limit(params: VehicleParams) -
     observer, envelope, traction control) meets it: 0.05 deg RMS, 0.12 deg peak (measured), and it keeps the car
     at 0.8 deg of sideslip, so this shows the estimate of a car held near the linear range, not of a slide
     (tests/test_sideslip_observer.py measures the observer in a slide)."""
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.schedule import Schedule
     from tvhil.control.controller import TorqueVectoringController
 

@@ -20,7 +20,7 @@ from tvhil import numba_cache
 from tvhil.control import estimator, friction, sideslip, traction, wheels
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.control.exact_math import py_hypot
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 #: every compiled step function of the estimators
 KERNELS = (sideslip.observer_step, friction.friction_step, wheels._observer_step, estimator.kalman_step,
@@ -31,10 +31,10 @@ KERNELS = (sideslip.observer_step, friction.friction_step, wheels._observer_step
 #: control and the wheels' candidates) and a brake in a turn on mu 0.5 (regen at the limit)
 _SNIPPET = """
 import json
-from sim.batch import simulate
+from tvhil.lab.batch import simulate
 from sim.schedule import RoadFriction
 from tvhil.commands.common import make_controller
-from tvhil.params import load_vehicle
+from tvhil.config.vehicle import load_vehicle
 p = load_vehicle()
 out = {}
 for name, maneuver, kph, mu in (("step", "step-steer", 80.0, "0.3"), ("launch", "launch", 0.0, "0.3"),
@@ -91,7 +91,7 @@ def _dispatchers() -> dict[str, Any]:
     from numba.core.registry import CPUDispatcher
 
     out: dict[str, Any] = {}
-    names = [f"tvhil.control.{m.name}" for m in pkgutil.iter_modules(tvhil.control.__path__)] + ["tvhil.linear"]
+    names = [f"tvhil.control.{m.name}" for m in pkgutil.iter_modules(tvhil.control.__path__)] + ["tvhil.control.linear"]
     for name in names:
         mod = importlib.import_module(name)
         for attr, obj in vars(mod).items():
@@ -104,9 +104,9 @@ def signatures_after_cycles(estimates: str) -> tuple[dict[str, int], dict[str, i
     """Compiled signatures of every kernel after the controller's construction and after 300 cycles of a sine with
     dwell beyond the limit (every estimator's path; ``estimates="off"``: as examples/controllers/estimates-off.toml).
     Run in a fresh process (what an earlier test compiled would hide a miss)."""
-    from tvhil.control.bench import LinearVehicle, sine_with_dwell
+    from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
     from tvhil.control.config import load_controller_config
-    from tvhil.params import load_vehicle
+    from tvhil.config.vehicle import load_vehicle
 
     params = load_vehicle()
     cfg = load_controller_config()

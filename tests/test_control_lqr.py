@@ -17,8 +17,8 @@ from tvhil.control.lqr import (
     speed_grid,
 )
 from tvhil.errors import SolverError
-from tvhil.linear import expm, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import expm, linearize
+from tvhil.config.vehicle import VehicleParams
 
 
 def _weights() -> LqrWeights:

@@ -15,19 +15,19 @@ import pytest
 from tests.doubles import ESTIMATES_OFF
 from tvhil.commands.common import CONTROLLERS, make_controller
 from tvhil.control.base import Controller
-from tvhil.control.bench import LinearVehicle, sine_with_dwell
-from tvhil.control.bench_mpc import bench_mpc
+from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
+from tvhil.lab.bench.mpc import bench_mpc
 from tvhil.control.config import load_controller_config
 from tvhil.control.controller import TorqueVectoringController
 from tvhil.control.mpc import MpcController
 from tvhil.control.qp import SolverCode
 from tvhil.control.solver import SparseQPSolution
 from tvhil.errors import ConfigError
-from tvhil.params import VehicleParams, load_vehicle
+from tvhil.config.vehicle import VehicleParams, load_vehicle
 from tvhil.signals import ControllerOutput, Fault, Mode, VehicleInputs
 
-pytest.importorskip("sim.evaluate")
-from sim.evaluate import Case, evaluate_case  # noqa: E402
+pytest.importorskip("tvhil.lab.evaluate")
+from tvhil.lab.evaluate import Case, evaluate_case  # noqa: E402
 
 #: the MPC must beat the LQR by at least this factor on sine with dwell at mu 0.5 (see the test's docstring)
 MARGIN = 0.9
@@ -35,7 +35,7 @@ MARGIN = 0.9
 
 @pytest.fixture(scope="module")
 def swd_mu05(params: VehicleParams) -> dict[str, tuple[dict[str, Any], Any]]:
-    """Sine with dwell, 80 km/h, mu 0.5, through sim/evaluate.py for the three controllers."""
+    """Sine with dwell, 80 km/h, mu 0.5, through tvhil/lab/evaluate.py for the three controllers."""
     return {c: evaluate_case((params, Case("sine-with-dwell", 0.5, c), None)) for c in ("off", "lqr", "mpc")}
 
 
@@ -319,9 +319,9 @@ def test_maneuver_stream_replays_the_suites_runs(params: VehicleParams) -> None:
     """The benchmark's maneuver stream: the suite's runs in order at 80 then 100 km/h, each exactly as
     ``simulate`` runs it (fresh controller state, the prior friction of its configuration), and the same outputs
     after a reset."""
-    from sim.batch import simulate
-    from sim.evaluate import SUITE_MANEUVERS, SUITE_MU
-    from sim.mpc_stream import make_maneuver_stream, stream_runs
+    from tvhil.lab.batch import simulate
+    from tvhil.lab.evaluate import SUITE_MANEUVERS, SUITE_MU
+    from tvhil.lab.bench.mpc_stream import make_maneuver_stream, stream_runs
     from sim.scenario import Scenario
 
     runs = stream_runs()
@@ -368,9 +368,9 @@ def test_bench_command_times_the_mpc_on_both_streams(tmp_path: Path, monkeypatch
     import json
 
     from tvhil.cli import main
-    from tvhil.control import bench_mpc as bm
+    from tvhil.lab.bench import mpc as bm
 
-    import sim.mpc_stream as ms
+    import tvhil.lab.bench.mpc_stream as ms
 
     made: list[float] = []
     make = ms.make_maneuver_stream
@@ -397,7 +397,7 @@ def test_bench_command_times_the_mpc_on_both_streams(tmp_path: Path, monkeypatch
 def _ramp_steps(params: VehicleParams, controller: str, overrides: dict[str, Any] | None = None) -> tuple[float, float]:
     """Ramp steer mu 1 at 80 km/h (the car at its limit after 11.5 s): RMS and largest cycle-to-cycle change of the
     T_RR command after 11.5 s, N m."""
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.scenario import Scenario
 
     sc = Scenario.from_options(params, "ramp-steer", 80.0, mu="1.0")
@@ -413,7 +413,7 @@ def test_model_refresh_makes_no_step_in_the_command(params: VehicleParams) -> No
     with the model frozen (5 m/s): RMS 0.73 N m both, largest step 0.87 N m (6.0 N m without the bumpless refresh)."""
     from dataclasses import replace
 
-    from tvhil.sensor_params import SensorParams
+    from tvhil.config.sensors import SensorParams
 
     ideal = replace(params, sensors=SensorParams.ideal())
     rms, worst = _ramp_steps(ideal, "mpc")

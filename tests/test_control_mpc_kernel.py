@@ -17,14 +17,14 @@ from tvhil.control import mpc_kernel
 from tvhil.control.estimator import zoh_2x2
 from tvhil.control.loads import WheelBounds
 from tvhil.control.mpc import MpcController
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 #: a closed loop of the MPC beyond the friction limit of the linear car (bounds, slack and extrapolation active)
 _SNIPPET = """
 import json, math
-from tvhil.control.bench import LinearVehicle, sine_with_dwell
+from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
 from tvhil.control.mpc import MpcController
-from tvhil.params import load_vehicle
+from tvhil.config.vehicle import load_vehicle
 p = load_vehicle()
 ctl = MpcController(p, horizon=12)
 car = LinearVehicle(p, 22.0, 0.01, seed=3)

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from tvhil.control.bench import LinearVehicle, sine_with_dwell
+from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
 from tvhil.control.lqr import dlqr, solve_dare
 from tvhil.control.mpc import MpcController, discrete_model, terminal_schedule
 from tvhil.control.mpc_qp import S_R, S_VY, MpcQp, MpcStageData, MpcWeights
 from tvhil.control.qp import SolverCode
 from tvhil.control.solver import OsqpSettings, OsqpSparseQP
 from tvhil.errors import SolverError
-from tvhil.linear import discretize, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import discretize, linearize
+from tvhil.config.vehicle import VehicleParams
 
 scipy_optimize = pytest.importorskip("scipy.optimize")
 
@@ -184,7 +184,7 @@ def test_osqp_equals_kkt_solve_without_active_constraints(params: VehicleParams)
 # ---------------------------------------------------------------------------------------------- the prediction
 @pytest.mark.parametrize("tight", [True, False])
 def test_predicted_states_reproduce_the_linear_model(params: VehicleParams, tight: bool) -> None:
-    """Simulate x+ = Ad x + Bd c (T_RR - T_RL) + Ed delta + w (tvhil.linear.discretize, an independent ZOH) with the
+    """Simulate x+ = Ad x + Bd c (T_RR - T_RL) + Ed delta + w (tvhil.control.linear.discretize, an independent ZOH) with the
     solution's torques from x0: it reproduces the QP's predicted states (exactly for a tight solve; within the
     accumulated primal tolerance for the controller's own solve)."""
     ctl = _closed_loop(params, 20, 150.0, 1.2)
@@ -385,7 +385,7 @@ def test_wrapper_maps_osqp_failures_and_never_prints(capfd: pytest.CaptureFixtur
                      np.zeros(2), (np.array([1.0]), np.array([0], dtype=np.int64), np.array([0, 1, 1], dtype=np.int64)),
                      np.zeros(1), np.ones(1))
     # a whole closed-loop run of the controller is silent too
-    from tvhil.params import load_vehicle
+    from tvhil.config.vehicle import load_vehicle
 
     _closed_loop(load_vehicle(), 20, 250.0, 2.5)
     out, err = capfd.readouterr()

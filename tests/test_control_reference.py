@@ -9,8 +9,8 @@ import pytest
 
 from tvhil.control.loads import friction_bound, lateral_forces, normal_loads, power_bound, slip_angles, torque_bounds
 from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap, sideslip_yaw_cap
-from tvhil.linear import linearize, steady_state_yaw_gain
-from tvhil.params import VehicleParams
+from tvhil.control.linear import linearize, steady_state_yaw_gain
+from tvhil.config.vehicle import VehicleParams
 
 
 @pytest.fixture()

@@ -11,9 +11,9 @@ import cantools
 import canmatrix.formats
 import pytest
 
-from tvhil.busload import STANDARD_BITRATES, bus_load, frame_bits_worst_case
+from tvhil.can.busload import STANDARD_BITRATES, bus_load, frame_bits_worst_case
 from tvhil.cli import main
-from tvhil.codec import MESSAGE_NAMES, Codec, default_dbc_path, load_database, read_message_info
+from tvhil.can.codec import MESSAGE_NAMES, Codec, default_dbc_path, load_database, read_message_info
 from tvhil.commands import vcan
 from tvhil.errors import BusError
 from tvhil.signals import Fault, Mode

@@ -17,9 +17,9 @@ import pytest
 
 from tests.netns import REPO_ROOT, require_netns, run_in_netns
 from tvhil.cli import main
-from tvhil.codec import load_database
-from tvhil.trace import Trace
-from tvhil.transport import Frame, read_log
+from tvhil.can.codec import load_database
+from tvhil.telemetry.trace import Trace
+from tvhil.can.transport import Frame, read_log
 
 #: the controller's messages (what the car's log receives from the other process)
 TVC_MESSAGES = ("TVC_TORQUE_CMD", "TVC_STATUS")

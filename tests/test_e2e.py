@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tvhil.e2e import (
+from tvhil.can.e2e import (
     COUNTER_MODULO,
     E2EReceiver,
     E2ESender,

@@ -11,7 +11,7 @@ from tvhil.control.envelope import EnvelopeConfig, StabilityEnvelope
 from tvhil.control.loads import torque_bounds
 from tvhil.control.traction import TractionConfig, TractionControl
 from tvhil.control.wheels import RearWheelObserver, RearWheelState
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 DT = 0.01
 V = 22.0

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tvhil import kpi
+from tvhil.lab import kpi
 from tvhil.cli import main
 from tvhil.control.reference import FirstOrderLowPass, YawReference
-from tvhil.params import VehicleParams
-from tvhil.telemetry import read_rrd
+from tvhil.config.vehicle import VehicleParams
+from tvhil.telemetry.rerun_sink import read_rrd
 
 KPI_FIELDS = {"case", "maneuver", "mu", "controller", "yaw_rate_rms_error_degps", "peak_sideslip_deg",
               "torque_change_energy_nm2"}
@@ -122,7 +122,7 @@ def test_progress_bar_on_a_terminal_and_lines_otherwise() -> None:
 
 @pytest.mark.parametrize("mu", [1.0, 0.3, 0.05])
 def test_reference_yaw_rate_is_the_controllers_law_sample_by_sample(params: VehicleParams, mu: float) -> None:
-    """:func:`tvhil.kpi.reference_yaw_rate` works on whole arrays; its numbers are, bit for bit, what the
+    """:func:`tvhil.lab.kpi.reference_yaw_rate` works on whole arrays; its numbers are, bit for bit, what the
     controller's low-pass and :meth:`YawReference.reference` give sample by sample (saturated or not, both
     signs, a standstill and a reversing speed clamped to 0.1 m/s)."""
     rng = np.random.default_rng(4)

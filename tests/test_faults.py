@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sim.link import LinkRun, run_in_process
+from tvhil.lab.link import LinkRun, run_in_process
 from sim.scenario import Scenario
-from tvhil.controller_node import NodeConfig
-from tvhil.e2e import E2EStatus
-from tvhil.faults import FaultKind, FaultPlan, FaultRule, parse_rule
-from tvhil.params import VehicleParams
+from tvhil.node.controller_node import NodeConfig
+from tvhil.can.e2e import E2EStatus
+from tvhil.can.faults import FaultKind, FaultPlan, FaultRule, parse_rule
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import Fault, Mode
 
 from tests.doubles import FixedMz
@@ -226,9 +226,9 @@ def test_bus_gone_at_the_controller(params: VehicleParams) -> None:
 def test_silent_car_controller_degrades_on_missed_triggers(params: VehicleParams) -> None:
     """The car goes silent (process killed): the controller's real-time deadline path runs the cycle without a
     trigger; at the 3rd it is DEGRADED (checked by driving the node's cycle as its run loop does)."""
-    from tvhil.clock import LogicalClock
-    from tvhil.codec import Codec
-    from tvhil.controller_node import ControllerNode
+    from tvhil.node.clock import LogicalClock
+    from tvhil.can.codec import Codec
+    from tvhil.node.controller_node import ControllerNode
 
     class _Sink:
         def __init__(self) -> None:

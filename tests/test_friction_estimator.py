@@ -43,11 +43,11 @@ import numpy as np
 import pytest
 
 from tvhil.control.friction import FrictionEstimator, FrictionEstimatorConfig, peak_fraction
-from tvhil.params import VehicleParams, load_vehicle
+from tvhil.config.vehicle import VehicleParams, load_vehicle
 
-pytest.importorskip("sim.batch", reason="the simulated car (sim/) is not available")
+pytest.importorskip("tvhil.lab.batch", reason="the simulated car (sim/) is not available")
 
-from sim.batch import simulate  # noqa: E402
+from tvhil.lab.batch import simulate  # noqa: E402
 from sim.schedule import RoadFriction  # noqa: E402
 
 MANEUVERS = ("sine-with-dwell", "ramp-steer", "double-lane-change", "step-steer", "launch")

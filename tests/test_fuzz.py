@@ -10,12 +10,12 @@ from hypothesis import strategies as st
 
 from sim.scenario import Scenario
 from sim.vehicle_node import VehicleNode
-from tvhil.clock import LogicalClock
-from tvhil.codec import Codec, TorqueCmdFrame
-from tvhil.controller_node import ControllerNode, NodeConfig
-from tvhil.params import VehicleParams, load_vehicle
+from tvhil.node.clock import LogicalClock
+from tvhil.can.codec import Codec, TorqueCmdFrame
+from tvhil.node.controller_node import ControllerNode, NodeConfig
+from tvhil.config.vehicle import VehicleParams, load_vehicle
 from tvhil.signals import Mode
-from tvhil.transport import Frame
+from tvhil.can.transport import Frame
 
 from tests.doubles import FixedMz
 
@@ -110,9 +110,9 @@ numbers_as_text = st.one_of(
 @given(speed=numbers_as_text, grade=numbers_as_text, wind=numbers_as_text)
 def test_scenario_numbers_are_in_range_or_one_usage_error_naming_the_option(speed: str, grade: str, wind: str) -> None:
     """Any ``--speed`` / ``--grade`` / ``--wind`` text either gives a scenario whose numbers lie within
-    :mod:`tvhil.bounds` (speed within the DBC's VEH_SPEED range: what the car can report) or one UsageError that
+    :mod:`tvhil.config.bounds` (speed within the DBC's VEH_SPEED range: what the car can report) or one UsageError that
     starts with the option and its value; never NaN in a scenario, never another exception."""
-    from tvhil import bounds
+    from tvhil.config import bounds
     from tvhil.errors import UsageError
 
     try:

@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.attacker import Attack, AttackKind
+from tvhil.lab.attacker import Attack, AttackKind
 from sim.inverter_safety import InverterLimits, Violation, check_command, violation_names
-from sim.link import LinkRun, run_in_process
+from tvhil.lab.link import LinkRun, run_in_process
 from sim.scenario import Scenario
 from sim.vehicle import TRUTH_COLUMNS
-from tvhil.codec import Codec, MotorStatusFrame
+from tvhil.can.codec import Codec, MotorStatusFrame
 from tvhil.commands.common import make_controller
-from tvhil.params import VehicleParams
-from tvhil.transport import read_log
+from tvhil.config.vehicle import VehicleParams
+from tvhil.can.transport import read_log
 
 DURATION_S = 3.3  # the steady left turn of the issue: 0.3 g from t = 1.5 s
 
@@ -176,7 +176,7 @@ def test_the_checks_one_by_one(params: VehicleParams) -> None:
 
 
 def test_the_inverter_check_is_independent_of_the_controllers_safety_layer() -> None:
-    """As panda is of openpilot: no shared code path (sim/inverter_safety.py imports no tvhil.safety)."""
+    """As panda is of openpilot: no shared code path (sim/inverter_safety.py imports no tvhil.node.safety)."""
     import ast
 
     from tests.test_layers import REPO
@@ -184,4 +184,4 @@ def test_the_inverter_check_is_independent_of_the_controllers_safety_layer() -> 
     tree = ast.parse((REPO / "sim" / "inverter_safety.py").read_text())
     modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     modules |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    assert not any(m and (m.startswith("tvhil.safety") or m.startswith("tvhil.control")) for m in modules), modules
+    assert not any(m and (m.startswith("tvhil.node.safety") or m.startswith("tvhil.control")) for m in modules), modules

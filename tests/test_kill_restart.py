@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 
 from tests.netns import REPO_ROOT, require_netns, run_in_netns
-from tvhil.params import VehicleParams
-from tvhil.trace import Trace
+from tvhil.config.vehicle import VehicleParams
+from tvhil.telemetry.trace import Trace
 
 
 def test_kill_and_restart(tmp_path: Path, params: VehicleParams) -> None:

@@ -10,10 +10,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: outside library -> the one module allowed to import it
 ADAPTERS = {
-    "can": "tvhil/transport.py",
-    "cantools": "tvhil/codec.py",
+    "can": "tvhil/can/transport.py",
+    "cantools": "tvhil/can/codec.py",
     "osqp": "tvhil/control/solver.py",
-    "rerun": "tvhil/telemetry.py",
+    "rerun": "tvhil/telemetry/rerun_sink.py",
 }
 #: command modules that start the simulated car (or, ``model``, evaluate its tyre) and so may import ``sim`` (inside
 #: functions only)
@@ -49,7 +49,7 @@ def test_each_outside_library_behind_one_adapter() -> None:
 
 
 def test_control_code_is_pure() -> None:
-    for path in _sources("tvhil/control") + [REPO / "tvhil/linear.py", REPO / "tvhil/params.py"]:
+    for path in _sources("tvhil/control") + [REPO / "tvhil/control/linear.py", REPO / "tvhil/config/vehicle.py"]:
         for mod, _ in _imports(path):
             assert mod not in {"can", "cantools", "rerun", "sim"}, f"{path.name} imports {mod}"
 

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from sim.plant import Environment, Plant
-from tvhil.linear import (
+from tvhil.control.linear import (
     characteristic_speed,
     discretize,
     expm,
     linearize,
     steady_state_yaw_gain,
 )
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 def _f(plant: Plant, vx: float, vy: float, r: float, delta: float, mz: float) -> np.ndarray:

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.link import run_in_process
+from tvhil.lab.link import run_in_process
 from sim.scenario import Scenario
 from sim.vehicle import TRUTH_COLUMNS
-from tvhil.clock import LogicalClock
-from tvhil.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
+from tvhil.node.clock import LogicalClock
+from tvhil.can.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
 from tvhil.control.base import EqualSplit
-from tvhil.controller_node import ControllerNode, NodeConfig
-from tvhil.params import VehicleParams
-from tvhil.transport import BusConfig, read_log, open_bus
+from tvhil.node.controller_node import ControllerNode, NodeConfig
+from tvhil.config.vehicle import VehicleParams
+from tvhil.can.transport import BusConfig, read_log, open_bus
 
 from tests.doubles import FixedMz
 

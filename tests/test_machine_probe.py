@@ -1,4 +1,4 @@
-"""The machine baselines printed beside the benchmark figures (tvhil/machine_probe.py): their shape and invariants,
+"""The machine baselines printed beside the benchmark figures (tvhil/lab/bench/machine_probe.py): their shape and invariants,
 never their values (those are the machine's)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tvhil.machine_probe import StealMeter, cpu_times, loop_misses_over_floor, python_reference_us, timer_wakeup
+from tvhil.lab.bench.machine_probe import StealMeter, cpu_times, loop_misses_over_floor, python_reference_us, timer_wakeup
 
 
 def test_timer_wakeup_reports_lateness_percentiles_in_order() -> None:
@@ -34,10 +34,10 @@ def test_steal_share_is_a_percentage_of_cpu_time() -> None:
 
 def test_python_reference_is_positive_and_the_probe_runs_as_a_command() -> None:
     assert python_reference_us(repeats=2, number=100) > 0.0
-    out = subprocess.run([sys.executable, "-m", "tvhil.machine_probe", "wakeup", "20", "0.001"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "tvhil.lab.bench.machine_probe", "wakeup", "20", "0.001"], capture_output=True,
                          text=True, check=True)
     assert json.loads(out.stdout)["n"] == 20
-    bad = subprocess.run([sys.executable, "-m", "tvhil.machine_probe", "nonsense"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, "-m", "tvhil.lab.bench.machine_probe", "nonsense"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.startswith("usage:")
 
 

@@ -19,7 +19,7 @@ from sim.drivers import (
 from sim.maneuvers import MANEUVERS, CircleFollower, build_maneuver, steer_wheel_for_ay
 from sim.scenario import Scenario
 from tvhil.errors import UsageError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 V80 = 80.0 / 3.6
 

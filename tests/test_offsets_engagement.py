@@ -13,7 +13,7 @@ import pytest
 from tvhil.control.config import load_controller_config
 from tvhil.control.engagement import EngagementConfig, FeedbackEngagement
 from tvhil.control.offsets import OffsetConfig, SensorOffsets
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 DEG = math.pi / 180.0
 DT = 0.01
@@ -107,7 +107,7 @@ def test_straight_driving_with_sensor_errors_makes_no_yaw_moment(params: Vehicle
     and its median under 50 N m (without the deadband the feed-forward of the unlearned 1 deg steering offset alone
     was 38 N m throughout), and the heading changes by less than 0.2 deg (the passive car's: 0.0).
     Noise bursts may engage the feedback for a moment; the hysteresis and the ramp keep it short and small."""
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.maneuvers import constant
     from tvhil.commands.common import make_controller
 

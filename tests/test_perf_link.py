@@ -11,17 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim import bench_link
+from tvhil.lab.bench import link as bench_link
 from sim import plant_kernel as k
-from sim.link import run_in_process
+from tvhil.lab.link import run_in_process
 from sim.plant import Environment, Plant
 from sim.scenario import Scenario
 from sim.vehicle import TRACE_COLUMNS, _status_row
 from tests.netns import require_netns, run_in_netns, tvhil
 from tvhil.commands.common import make_controller
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerStatus
-from tvhil.trace import CsvRowWriter, ParquetRowWriter, Trace
+from tvhil.telemetry.trace import CsvRowWriter, ParquetRowWriter, Trace
 
 
 def _reference_rows(params: VehicleParams, man: str, every: int, cycles: int) -> tuple[list[tuple[float, ...]], Trace]:

@@ -10,13 +10,13 @@ import random
 import numpy as np
 import pytest
 
-from sim.batch import simulate
+from tvhil.lab.batch import simulate
 from sim.maneuvers import constant
 from sim.motor import MotorModel, torque_limits_nm
 from sim.plant import V_SLIP_MIN_MPS, Environment, Plant, PlantState
 from sim.plant_kernel import VX
-from tvhil.linear import steady_state_yaw_gain
-from tvhil.params import VehicleParams
+from tvhil.control.linear import steady_state_yaw_gain
+from tvhil.config.vehicle import VehicleParams
 
 
 @pytest.fixture()

@@ -16,15 +16,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.batch import simulate
+from tvhil.lab.batch import simulate
 from sim.maneuvers import Maneuver, ramp_steer
 from sim.plant import Environment, Plant
 from sim.plant_kernel import R, VY
 from sim.schedule import RoadFriction
 from sim.tyre import coefficient_array, cornering_stiffness_npr, mf_fy0, peak_slip_angle_rad, peak_slip_ratio
-from tvhil.linear import linearize
-from tvhil.params import VehicleParams
-from tvhil.sensor_params import SensorParams
+from tvhil.control.linear import linearize
+from tvhil.config.vehicle import VehicleParams
+from tvhil.config.sensors import SensorParams
 
 G = 9.81
 
@@ -250,10 +250,10 @@ def test_crawling_at_full_lock_stays_finite(car: VehicleParams, speed_mps: float
 _SNIPPET = """
 import json, numpy as np
 from dataclasses import replace
-from sim.batch import simulate
+from tvhil.lab.batch import simulate
 from sim.schedule import RoadFriction
-from tvhil.params import load_vehicle
-from tvhil.sensor_params import SensorParams
+from tvhil.config.vehicle import load_vehicle
+from tvhil.config.sensors import SensorParams
 p = replace(load_vehicle(), sensors=SensorParams.ideal())
 res = simulate(p, "sine-with-dwell", 80 / 3.6, mu=RoadFriction.parse("0.5/0.9", "mu"), record_every=100)
 tr = res.trace

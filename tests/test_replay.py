@@ -20,12 +20,12 @@ import pytest
 
 from tests.netns import require_netns, run_in_netns
 from tvhil.cli import main
-from tvhil.codec import Codec, ForeignDecoder, TorqueCmdFrame, TvStatusFrame
-from tvhil.e2e import E2EStatus
-from tvhil.params import load_vehicle
-from tvhil.replay import CSV_COLUMNS, prepare, replay_benchmark, run_replay
-from tvhil.signalmap import load_signal_map
-from tvhil.transport import Frame, LogSource, write_log
+from tvhil.can.codec import Codec, ForeignDecoder, TorqueCmdFrame, TvStatusFrame
+from tvhil.can.e2e import E2EStatus
+from tvhil.config.vehicle import load_vehicle
+from tvhil.replay.log_replay import CSV_COLUMNS, prepare, replay_benchmark, run_replay
+from tvhil.replay.signalmap import load_signal_map
+from tvhil.can.transport import Frame, LogSource, write_log
 
 RAV4_DIR = "data/real-logs/toyota_rav4_2017"
 RAV4_LOG = "rav4_2017_comma2k19_seg40_bus0.log"
@@ -81,7 +81,7 @@ def test_candump_reader_equals_python_can(rav4: Path, rav4_frames: list[Frame]) 
     """The fast candump parser yields exactly python-can's frames (53,800 of them)."""
     import can
 
-    from tvhil.transport import _to_frame
+    from tvhil.can.transport import _to_frame
 
     ref = [_to_frame(m) for m in can.LogReader(rav4 / RAV4_LOG)]
     assert len(rav4_frames) == len(ref) == 53_800
@@ -105,7 +105,7 @@ def test_candump_plain_line_pattern_changes_nothing(tmp_path: Path, monkeypatch:
     """The pattern that takes nearly every candump line is only a short cut: frames, malformed lines (counted and
     quoted) and error frames are what the general parser gives for the same lines; and ``stamped(ids)`` gives the
     same time stamps and counts, with None for the identifiers outside ``ids``."""
-    from tvhil import transport
+    from tvhil.can import transport
 
     log = tmp_path / "lines.log"
     log.write_text("".join(_CANDUMP_LINES))
@@ -268,7 +268,7 @@ def test_yaw_rate_is_consistent_with_the_bicycle_model(rav4: Path, replayed: dic
 
 def test_decoy_signal_is_flagged(rav4: Path, tmp_path: Path) -> None:
     """A map that takes the decoy STEER_ANGLE of STEER_TORQUE_SENSOR (0x260, always 0) replays, with a warning."""
-    text = (Path(__file__).resolve().parents[1] / "tvhil/maps/toyota_rav4_2017.toml").read_text()
+    text = (Path(__file__).resolve().parents[1] / "tvhil/replay/maps/toyota_rav4_2017.toml").read_text()
     text = text.replace('message = "STEER_ANGLE_SENSOR"\nsignals = ["STEER_ANGLE", "STEER_FRACTION"]',
                         'message = "STEER_TORQUE_SENSOR"\nsignal = "STEER_ANGLE"')
     decoy = tmp_path / "decoy.toml"
@@ -606,7 +606,7 @@ def test_non_finite_time_stamps_are_skipped_and_never_paced(mini: dict[str, Path
     equals that of the log without those lines; under ``--realtime`` the pacing only ever waits for finite log
     times (inf used to raise OverflowError in the wall clock, nan to make it spin for ever). The wall clock's
     sleep is replaced by a recorder: nothing here waits."""
-    from tvhil.clock import WallClock
+    from tvhil.node.clock import WallClock
 
     lines = mini["log"].read_text().splitlines(keepends=True)[:60]
     bad = {0: "nan", 10: "inf", 31: "nan"}
@@ -633,7 +633,7 @@ def test_wall_clock_refuses_non_finite_targets_and_sleeps_far_ones_in_steps(monk
     """``sleep_until(nan)`` would spin for ever and ``sleep_until(inf)`` overflow ``time.sleep``: both are a
     ValueError; a far target (1e12 s: beyond time.sleep's range) is slept towards in steps of at most MAX_SLEEP_S
     (a fake monotonic clock that the fake sleep advances: nothing waits)."""
-    import tvhil.clock as clock_mod
+    import tvhil.node.clock as clock_mod
 
     now = [0.0]
     slept: list[float] = []
@@ -753,7 +753,7 @@ def test_progress_bar_draws_and_erases() -> None:
     import io
 
     from tvhil.commands.replay import _ProgressBar
-    from tvhil.replay import ReplayProgress
+    from tvhil.replay.log_replay import ReplayProgress
 
     buf = io.StringIO()
     bar = _ProgressBar(buf)
@@ -782,7 +782,7 @@ def test_replay_benchmark_reports_its_figures(rav4: Path, rav4_frames: list[Fram
 def test_replay_telemetry_on_the_log_time_line(mini: dict[str, Path]) -> None:
     """``--rerun save=FILE.rrd``: the replay loop's scalars (replay/inputs, replay/outputs) land on ``log_time``."""
     pytest.importorskip("rerun")
-    from tvhil.telemetry import read_rrd
+    from tvhil.telemetry.rerun_sink import read_rrd
 
     rrd = mini["dir"] / "replay.rrd"
     rc, _, _ = _replay(mini, mini["log"], "--rerun", f"save={rrd}", tag="rrd")
@@ -824,7 +824,7 @@ def _packages(modules: set[str], *names: str) -> list[str]:
 
 
 #: never on the replay path: the simulator, telemetry (unless --rerun asks for it), plotting, Arrow
-_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry")
+_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry.rerun_sink")
 #: the other commands' modules
 _OTHER_COMMANDS = tuple(f"tvhil.commands.{c}" for c in ("simulate", "model", "dbc", "vcan", "sim", "run",
                                                          "run_mapped", "demo", "bench", "eval", "sweep"))
@@ -845,7 +845,7 @@ def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
     )
     assert "tvhil.commands.replay" in parsed
     assert _packages(parsed, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
-    assert _packages(parsed, "tvhil.replay", "tvhil.control.controller", "can", "cantools", "numpy", "numba", "osqp",
+    assert _packages(parsed, "tvhil.replay.log_replay", "tvhil.control.controller", "can", "cantools", "numpy", "numba", "osqp",
                      "scipy") == []
     out = mini["dir"] / "imports"
     out.mkdir(exist_ok=True)
@@ -855,7 +855,7 @@ def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
         f"'--csv', {str(out / 'cycles.csv')!r}, '--out', {str(out / 'cmds.log')!r}])\n"
         "assert rc == 0, rc\n"
     )
-    assert {"tvhil.replay", "tvhil.control.controller", "cantools"} <= ran  # it did replay, with the lqr controller
+    assert {"tvhil.replay.log_replay", "tvhil.control.controller", "cantools"} <= ran  # it did replay, with the lqr controller
     assert _packages(ran, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS) == []
     # without a control law (equal split) none of the controller's libraries either
     plain = _modules_after(
@@ -864,7 +864,7 @@ def test_replay_imports_only_what_it_uses(mini: dict[str, Path]) -> None:
         f"'--controller', 'off', '--csv', {str(out / 'off.csv')!r}])\n"
         "assert rc == 0, rc\n"
     )
-    assert "tvhil.replay" in plain
+    assert "tvhil.replay.log_replay" in plain
     assert _packages(plain, *_NOT_ON_THE_REPLAY_PATH, *_OTHER_COMMANDS, "tvhil.control.controller", "numpy", "numba",
                      "osqp", "scipy") == []
 
@@ -1020,7 +1020,7 @@ def test_an_inputs_own_stale_limit_overrides_the_maps(mini: dict[str, Path]) -> 
 
 # ------------------------------------------------------------------------------------------------ channels
 def test_channel_names_and_numbers_match_across_formats() -> None:
-    from tvhil.mapped import channel_matches
+    from tvhil.replay.mapped import channel_matches
 
     assert channel_matches("can1", "can1") and channel_matches("can1", 1) and channel_matches("1", "can1")
     assert channel_matches("can0", 0) and not channel_matches("can1", 0) and not channel_matches("can1", "vcan1")

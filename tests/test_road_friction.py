@@ -8,9 +8,9 @@ import pytest
 
 from sim.scenario import Scenario
 from sim.schedule import RoadFriction, Schedule
-from sim.sweep_spec import mu_min, parse_spec
+from tvhil.lab.sweep.spec import mu_min, parse_spec
 from tvhil.errors import ConfigError, UsageError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 def _parse(text: str) -> RoadFriction:

@@ -6,8 +6,8 @@ import itertools
 import math
 
 
-from tvhil.params import VehicleParams
-from tvhil.safety import OutputSafety, SafetyLimits
+from tvhil.config.vehicle import VehicleParams
+from tvhil.node.safety import OutputSafety, SafetyLimits
 
 
 def test_exhaustive_sweep_keeps_every_limit(params: VehicleParams) -> None:

@@ -1,4 +1,4 @@
-"""Sensor error model of the simulated car (sim/sensors.py) and its TOML parameters (tvhil/sensor_params.py)."""
+"""Sensor error model of the simulated car (sim/sensors.py) and its TOML parameters (tvhil/config/sensors.py)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ from scipy import stats
 
 from sim.sensors import N_DRAWS, SIGNAL_ORDER, SensorModel
 from tvhil.errors import ConfigError
-from tvhil.params import default_vehicle_path
-from tvhil.sensor_params import DEFAULT_SENSORS, SensorParams, SignalError, load_sensor_params
+from tvhil.config.vehicle import default_vehicle_path
+from tvhil.config.sensors import DEFAULT_SENSORS, SensorParams, SignalError, load_sensor_params
 from tvhil.signals import VehicleInputs
-from tvhil.tomlconf import Section, load_toml
+from tvhil.config.toml import Section, load_toml
 
 DT = 0.01
 N = 20_000  # samples for the statistics tests
@@ -217,7 +217,7 @@ def test_same_seed_same_sequence_different_seed_different() -> None:
 
 
 def test_same_seed_same_sequence_across_processes() -> None:
-    code = ("from sim.sensors import SensorModel; from tvhil.sensor_params import DEFAULT_SENSORS;"
+    code = ("from sim.sensors import SensorModel; from tvhil.config.sensors import DEFAULT_SENSORS;"
             "from tests.test_sensors import TRUE, vec; m = SensorModel(DEFAULT_SENSORS, 5, 0.01);"
             "print(repr([vec(m.measure(TRUE)) for _ in range(20)]))")
     root = Path(__file__).resolve().parents[1]

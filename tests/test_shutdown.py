@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from tests.netns import REPO_ROOT, require_netns, run_in_netns
-from tvhil.trace import Trace
-from tvhil.transport import read_log
+from tvhil.telemetry.trace import Trace
+from tvhil.can.transport import read_log
 
 
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])

@@ -10,7 +10,7 @@ dwell on mu 0.3 peaks at 0.8 deg). Traction control (``estimation.traction``, on
 bounds from the assumed mu 1.0: it changes how the LQR slides (the figures below are with it; with it off they are
 those measured before it, e.g. LQR sine with dwell on mu 0.3: 0.74 / 1.84 deg, the car past 80 deg).
 
-Alignment: ``sim.batch.simulate`` records a trace row at the *end* of each control cycle (row k: t = (k + 1) dt), the
+Alignment: ``tvhil.lab.batch.simulate`` records a trace row at the *end* of each control cycle (row k: t = (k + 1) dt), the
 controller's inputs of cycle i are sampled at t_i = i dt; so the truth for cycle i is row i - 1 (checked below).
 Errors are counted over the cycles with a true vx > 3 m/s (as the issue's target). Deterministic: the sensor noise
 is seeded by the vehicle file.
@@ -26,10 +26,10 @@ import pytest
 
 from tvhil.control.config import load_controller_config
 from tvhil.control.sideslip import SideslipObserver, SideslipObserverConfig
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, VehicleInputs
 
-pytest.importorskip("sim.batch", reason="the simulated car (sim/) is not available")
+pytest.importorskip("tvhil.lab.batch", reason="the simulated car (sim/) is not available")
 
 DT = 0.01
 #: the controller that does not know the road: no online estimates, its vy the Kalman filter's
@@ -65,7 +65,7 @@ class _Observed:
 
 def _errors(params: VehicleParams, maneuver: str, kmh: float, mu: str, ctrl: str) -> dict[str, float]:
     """RMS and peak sideslip errors, deg, of the observer and of the Kalman filter."""
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.schedule import RoadFriction
     from tvhil.control.controller import TorqueVectoringController
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from tvhil.errors import ConfigError
-from tvhil.signalmap import load_signal_map, lookup_unit
+from tvhil.replay.signalmap import load_signal_map, lookup_unit
 
 DBC = """VERSION ""
 

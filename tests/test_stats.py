@@ -90,7 +90,7 @@ def test_the_nodes_latency_and_step_times_do_not_grow_with_the_run(report: str) 
     """Issue 19 item 2: an hour at 1 kHz is 3.6 M cycles; the car's round-trip latencies and the controller's step
     times are counted in bounded histograms, not kept (an array of them grew 8 bytes a cycle)."""
     from sim.vehicle_node import VehicleNodeReport
-    from tvhil.controller_node import ControllerNodeReport
+    from tvhil.node.controller_node import ControllerNodeReport
 
     rec = VehicleNodeReport().latency_s if report == "car" else ControllerNodeReport().step_time_us
     unit = 1e-6 if report == "car" else 1.0  # s and us

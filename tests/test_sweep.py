@@ -12,11 +12,11 @@ from pathlib import Path
 from typing import Any
 import pytest
 
-from sim.sweep import RESULTS_LOG, SensorFaults, build_context, run_sweep, simulate_case, vary_vehicle
-from sim.sweep_spec import FaultSpec, NoiseSpec, load_spec, parse_spec
+from tvhil.lab.sweep.engine import RESULTS_LOG, SensorFaults, build_context, run_sweep, simulate_case, vary_vehicle
+from tvhil.lab.sweep.spec import FaultSpec, NoiseSpec, load_spec, parse_spec
 from tvhil.cli import main
 from tvhil.errors import ConfigError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, VehicleInputs
 
 TINY = """
@@ -233,7 +233,7 @@ def test_hold_mode_repeats_the_last_command_like_the_node() -> None:
 
 
 def test_without_noise_a_case_equals_the_plain_suite_run(params: VehicleParams) -> None:
-    from sim.evaluate import Case, case_kpis, run_case
+    from tvhil.lab.evaluate import Case, case_kpis, run_case
 
     spec = parse_spec({"axes": {"maneuver": "step-steer", "mu": 0.5}}, "<plain>")
     ctx = build_context(spec)
@@ -391,7 +391,7 @@ def test_every_shipped_example_spec_is_valid() -> None:
 def test_progress_bar_only_on_a_terminal(tmp_path: Path) -> None:
     import io
 
-    from sim.sweep import Progress
+    from tvhil.lab.sweep.engine import Progress
 
     buf = io.StringIO()
     bar = Progress(3, 0, None, buf)  # StringIO is not a TTY
@@ -418,16 +418,16 @@ def test_a_controller_setting_combination_it_rejects_fails_at_once(tmp_path: Pat
 
 def test_a_case_that_raises_is_recorded_and_fails_the_sweep(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    import sim.sweep
+    import tvhil.lab.sweep.engine
 
-    real = sim.sweep.simulate_case
+    real = tvhil.lab.sweep.engine.simulate_case
 
     def flaky(ctx: Any, params: Any, seed: int, *rest: Any) -> dict[str, Any]:
         if params["mu"] == 0.5:
             raise FloatingPointError("boom")
         return real(ctx, params, seed, *rest)
 
-    monkeypatch.setattr(sim.sweep, "simulate_case", flaky)
+    monkeypatch.setattr(tvhil.lab.sweep.engine, "simulate_case", flaky)
     path = _write(tmp_path, '[sweep]\nduration_s = 2.0\n[axes]\nmaneuver = "step-steer"\nmu = [1.0, 0.5]\n')
     rc = main(["sweep", str(path), "--out", str(tmp_path / "out"), "--jobs", "1", "--no-plots"])
     cap = capsys.readouterr()
@@ -462,10 +462,10 @@ dropout = 0.05
 def test_the_passive_run_is_the_same_without_the_cars_sensors() -> None:
     """The passive comparison run leaves out the car's sensor errors: the equal split reads only T_sum, which
     they pass through, so its peak sideslip is bit for bit that of the run with them (any sensor seed)."""
-    from sim.batch import simulate
-    from sim.evaluate import peak_sideslip_deg
+    from tvhil.lab.batch import simulate
+    from tvhil.lab.evaluate import peak_sideslip_deg
     from sim.scenario import Scenario
-    from sim.sweep import CONTROL_DT_S, passive_peak_sideslip_deg
+    from tvhil.lab.sweep.engine import CONTROL_DT_S, passive_peak_sideslip_deg
     from tvhil.control.base import EqualSplit
 
     spec = parse_spec({**_toml(PASSIVE), "axes": {"maneuver": "sine-with-dwell", "mu": 0.5}}, "<passive>")
@@ -482,8 +482,8 @@ def test_the_passive_run_is_the_same_without_the_cars_sensors() -> None:
 def test_cases_sharing_a_passive_run_give_what_each_gives_alone(monkeypatch: pytest.MonkeyPatch) -> None:
     """With compare_passive the backends hand out cases that share a passive run (same car, maneuver, road,
     duration) together and make that run once per group: every record is the one the case gives run alone."""
-    import sim.sweep
-    from sim.sweep import MAX_GROUP, passive_key, run_group, run_task, task_groups, tasks_for
+    import tvhil.lab.sweep.engine
+    from tvhil.lab.sweep.engine import MAX_GROUP, passive_key, run_group, run_task, task_groups, tasks_for
 
     spec = parse_spec(_toml(PASSIVE), "<passive>")
     ctx = build_context(spec)
@@ -494,13 +494,13 @@ def test_cases_sharing_a_passive_run_give_what_each_gives_alone(monkeypatch: pyt
     assert all(1 < len(g) <= MAX_GROUP and len({passive_key(t.params) for t in g}) == 1 for g in groups)
     assert [[t.case_id for t in g] for g in task_groups(tasks, ctx, workers=2)] == [[t.case_id] for t in tasks]
     calls: list[int] = []
-    real = sim.sweep.passive_peak_sideslip_deg
+    real = tvhil.lab.sweep.engine.passive_peak_sideslip_deg
 
     def counted(*a: Any) -> float:
         calls.append(1)
         return real(*a)
 
-    monkeypatch.setattr(sim.sweep, "passive_peak_sideslip_deg", counted)
+    monkeypatch.setattr(tvhil.lab.sweep.engine, "passive_peak_sideslip_deg", counted)
     grouped = {r["case_id"]: r for g in groups for r in run_group(ctx, g)}
     assert len(calls) == sum(any(t.params["controller"] != "off" for t in g) for g in groups) < 6
     alone = {t.case_id: run_task(ctx, t) for t in tasks}

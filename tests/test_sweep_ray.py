@@ -14,8 +14,8 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'tvhil[ray]'); CI installs it")
 
-from sim.sweep import run_sweep, start_local_ray  # noqa: E402
-from sim.sweep_spec import load_spec  # noqa: E402
+from tvhil.lab.sweep.engine import run_sweep, start_local_ray  # noqa: E402
+from tvhil.lab.sweep.spec import load_spec  # noqa: E402
 
 SPEC = """
 [sweep]

@@ -12,17 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.link import run_in_process
+from tvhil.lab.link import run_in_process
 from sim.scenario import Scenario
-from sim.batch import simulate
+from tvhil.lab.batch import simulate
 from sim.vehicle import TRUTH_COLUMNS
 from sim.vehicle_telemetry import TRUTH_GROUPS, log_trace
-from tvhil import telemetry as tm
+from tvhil.telemetry import rerun_sink as tm
 from tvhil.cli import main
 from tvhil.commands.common import make_controller
-from tvhil.params import VehicleParams
-from tvhil.sink import NullSink, RestampSink, SceneSink
-from tvhil.telemetry import RerunSink, RerunTarget, parse_rerun_target, read_rrd
+from tvhil.config.vehicle import VehicleParams
+from tvhil.telemetry.sink import NullSink, RestampSink, SceneSink
+from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, parse_rerun_target, read_rrd
 
 #: every entity the default blueprint plots (its contents) plus the top-down view's
 BLUEPRINT_ENTITIES = sorted(set(
@@ -90,7 +90,7 @@ def live(tmp_path_factory: pytest.TempPathFactory, params: VehicleParams):  # ty
     test compares what the controller logged with the car's truth, so only the DBC's resolution may differ."""
     from dataclasses import replace
 
-    from tvhil.sensor_params import SensorParams
+    from tvhil.config.sensors import SensorParams
 
     params = replace(params, sensors=SensorParams.ideal())
     path = tmp_path_factory.mktemp("rrd") / "live.rrd"
@@ -282,7 +282,7 @@ def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
     figure: the kill happens at a cycle, not at a time, so the machine's load cannot change the outcome."""
     import subprocess
 
-    from tvhil.telemetry import spawn_viewer
+    from tvhil.telemetry.rerun_sink import spawn_viewer
 
     port = free_port()
     started: list[subprocess.Popen[bytes]] = []
@@ -361,7 +361,7 @@ def test_rerun_runs_in_a_logging_process_only() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "only.rrd"
-        code = ("import sys; from pathlib import Path; from tvhil.telemetry import RerunSink, RerunTarget; "
+        code = ("import sys; from pathlib import Path; from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget; "
                 "s = RerunSink(RerunTarget('save', path=Path(sys.argv[1]))); s.scalars('tvc', 0.0, {'x': 1.0}); "
                 "s.close(); print(sorted(m for m in sys.modules if m.split('.')[0] in "
                 "('rerun', 'rerun_bindings', 'pyarrow'))); print(s.stats.rows_sent, s.stats.errors)")
@@ -395,7 +395,7 @@ def test_owner_killed_leaves_no_orphan_and_a_complete_file(tmp_path: Path) -> No
 
     path = tmp_path / "killed.rrd"
     code = (
-        "import os, signal, sys, time; from pathlib import Path; from tvhil.telemetry import RerunSink, RerunTarget\n"
+        "import os, signal, sys, time; from pathlib import Path; from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget\n"
         "s = RerunSink(RerunTarget('save', path=Path(sys.argv[1])), recording_id='killed', flush_interval_s=0.05)\n"
         "for k in range(500): s.scalars('tvc', k * 0.01, {'x': float(k)})\n"
         "t_end = time.monotonic() + 30\n"

@@ -14,16 +14,16 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import pytest
 
-from sim.link import run_in_process
+from tvhil.lab.link import run_in_process
 from sim.scenario import Scenario
 from sim.vehicle import LIVE_TRACE_ROWS, TRACE_COLUMNS, SimulatedVehicle, live_trace
-from tvhil.clock import LogicalClock
+from tvhil.node.clock import LogicalClock
 from tvhil.cli import main
-from tvhil.codec import Codec
-from tvhil.controller_node import ControllerNode, NodeConfig
-from tvhil.params import VehicleParams
-from tvhil.trace import CsvRowWriter, ParquetRowWriter, Trace
-from tvhil.transport import BusConfig, open_bus
+from tvhil.can.codec import Codec
+from tvhil.node.controller_node import ControllerNode, NodeConfig
+from tvhil.config.vehicle import VehicleParams
+from tvhil.telemetry.trace import CsvRowWriter, ParquetRowWriter, Trace
+from tvhil.can.transport import BusConfig, open_bus
 
 from tests.doubles import FixedMz
 
@@ -31,7 +31,7 @@ _channels = itertools.count()
 
 
 def _old_writer(path: Path, columns: Sequence[str], rows: Sequence[Sequence[float]]) -> None:
-    """The in-memory trace writer before streaming (``tvhil.trace.write_csv`` until issue 19): the format to keep."""
+    """The in-memory trace writer before streaming (``tvhil.telemetry.trace.write_csv`` until issue 19): the format to keep."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(columns)

@@ -9,11 +9,11 @@ from pathlib import Path
 import can
 import pytest
 
-from tvhil import transport
-from tvhil.codec import Codec, ImuFrame, SteeringFrame, TorqueCmdFrame
-from tvhil.e2e import E2EStatus
+from tvhil.can import transport
+from tvhil.can.codec import Codec, ImuFrame, SteeringFrame, TorqueCmdFrame
+from tvhil.can.e2e import E2EStatus
 from tvhil.errors import BusError, LogFormatError, UsageError
-from tvhil.transport import BusConfig, Frame, Port, open_bus, read_log, resolve_config
+from tvhil.can.transport import BusConfig, Frame, Port, open_bus, read_log, resolve_config
 
 _names = itertools.count()
 

@@ -21,16 +21,16 @@ from sim.maneuvers import constant
 from sim.scenario import Scenario
 from sim.vehicle import TRUTH_COLUMNS, SimulatedVehicle
 from sim.vehicle_node import VehicleNode
-from tvhil.clock import LogicalClock
-from tvhil.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
+from tvhil.node.clock import LogicalClock
+from tvhil.can.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
 from tvhil.commands.common import make_controller
 from tvhil.control.base import Controller
-from tvhil.controller_node import ControllerNode, NodeConfig
-from tvhil.e2e import E2EStatus
-from tvhil.params import VehicleParams
-from tvhil.sensor_params import SensorParams
+from tvhil.node.controller_node import ControllerNode, NodeConfig
+from tvhil.can.e2e import E2EStatus
+from tvhil.config.vehicle import VehicleParams
+from tvhil.config.sensors import SensorParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
-from tvhil.transport import BusConfig, Frame, PortLike, PortWrapper, open_bus
+from tvhil.can.transport import BusConfig, Frame, PortLike, PortWrapper, open_bus
 
 from tests.doubles import CapturePort
 

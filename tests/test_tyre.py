@@ -1,4 +1,4 @@
-"""The MF 5.2 tyre (sim/tyre.py), its .tir reader (tvhil/tir.py) and ``tvhil model tyre``."""
+"""The MF 5.2 tyre (sim/tyre.py), its .tir reader (tvhil/config/tir.py) and ``tvhil model tyre``."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pytest
 from sim import tyre
 from tvhil.cli import main
 from tvhil.errors import ConfigError
-from tvhil.params import load_vehicle
-from tvhil.tir import MF52_KEYS, coefficients_from_table, default_tir_path, read_tir
+from tvhil.config.vehicle import load_vehicle
+from tvhil.config.tir import MF52_KEYS, coefficients_from_table, default_tir_path, read_tir
 
 #: The default car's tyres: the shipped .tir with the vehicle file's [tyre.front] / [tyre.rear] overrides, its static
 #: wheel loads and its per-tyre cornering stiffness C_alpha / 2 (the controller's design values).
@@ -210,7 +210,7 @@ def test_jit_and_interpreted_agree(tmp_path: Path) -> None:
     snippet = (
         "import sys, numpy as np\n"
         "from sim import tyre\n"
-        "from tvhil.tir import read_tir, default_tir_path\n"
+        "from tvhil.config.tir import read_tir, default_tir_path\n"
         "c = tyre.coefficient_array(read_tir(default_tir_path()).coefficients)\n"
         "assert not hasattr(tyre.mf_combined, 'py_func'), 'JIT not disabled'\n"
         "g = [(fz, k, a, mu) for fz in (1900.0, 3800.0, 7600.0) for k in (-0.5, -0.05, 0.0, 0.08, 0.6)"

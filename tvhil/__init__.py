@@ -2,9 +2,9 @@
 
 Layers (imports point inwards only):
 
-* pure model and control code (numpy only): :mod:`tvhil.params`, :mod:`tvhil.linear`, :mod:`tvhil.control`;
-* adapters, one per outside library: :mod:`tvhil.transport` (python-can), :mod:`tvhil.codec` (cantools),
-  :mod:`tvhil.control.solver` (osqp), :mod:`tvhil.telemetry` (rerun);
+* pure model and control code (numpy only): :mod:`tvhil.config.vehicle`, :mod:`tvhil.control.linear`, :mod:`tvhil.control`;
+* adapters, one per outside library: :mod:`tvhil.can.transport` (python-can), :mod:`tvhil.can.codec` (cantools),
+  :mod:`tvhil.control.solver` (osqp), :mod:`tvhil.telemetry.rerun_sink` (rerun);
 * nodes and the command line.
 
 The controller side never imports :mod:`sim`; only CLI entry points that start the simulated car do, lazily.

@@ -3,7 +3,7 @@
 numba checks a cached kernel against its own file's time stamp only, not against the files of the kernels it calls
 (numba issue #1833): after an edit of ``tvhil/control/filters.py`` (or a ``git pull`` into an editable install), the
 friction estimate's cached machine code would go on running the old filter, without a warning. So the cache folder
-is named by a fingerprint of every file that holds compiled code (``tvhil/control/``, ``tvhil/linear.py``,
+is named by a fingerprint of every file that holds compiled code (``tvhil/control/``,
 ``sim/``: path, size and modification time): any change there compiles afresh into a new folder. The three most
 recent folders are kept. ``NUMBA_CACHE_DIR`` set by the user wins.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 _PACKAGE = Path(__file__).resolve().parent
 #: the files whose compiled functions may call each other (every module with numba kernels lives here)
-_SOURCES = (_PACKAGE / "control", _PACKAGE / "linear.py", _PACKAGE.parent / "sim")
+_SOURCES = (_PACKAGE / "control", _PACKAGE.parent / "sim")
 #: cache folders kept besides the current one
 _KEEP = 3
 

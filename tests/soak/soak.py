@@ -5,7 +5,7 @@ Not part of the default test run.
     sudo python tests/soak/soak.py [--minutes 60] [--fifo] [--trace] [--out DIR]
 
 From :data:`BARE_START_S` after the start to the end of the run, a third, bare process sleeps to the same 10 ms
-deadlines under the same scheduling policy (:func:`tvhil.machine_probe.timer_wakeup`): its wake-ups later than one
+deadlines under the same scheduling policy (:func:`tvhil.lab.bench.machine_probe.timer_wakeup`): its wake-ups later than one
 period are the misses the machine itself imposes on any loop of that period. It starts late so that it does not
 count the wake-ups the nodes' start-up (two interpreters importing on these cores) delays: the car's misses are
 counted from its arming, after that start-up. Reported (and written to DIR/soak.json):
@@ -13,7 +13,7 @@ counted from its arming, after that start-up. Reported (and written to DIR/soak.
 - memory: VmRSS of both processes sampled every 5 s; growth from the end of the first minute to the end, and to the
   highest sample after it;
 - ``loop_misses_over_floor``: the car's deadline misses (commands later than one period) minus the bare process's
-  late wake-ups scaled to the car's number of periods (:func:`tvhil.machine_probe.loop_misses_over_floor`, the
+  late wake-ups scaled to the car's number of periods (:func:`tvhil.lab.bench.machine_probe.loop_misses_over_floor`, the
   definition ``tvhil bench`` uses too);
 - round-trip latency percentiles, and the CPU time the hypervisor stole (``/proc/stat``, every second) against the
   times of the miss streaks.
@@ -39,7 +39,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-from tvhil.machine_probe import cpu_times, loop_misses_over_floor  # noqa: E402  (the repository's own, run as a script)
+from tvhil.lab.bench.machine_probe import cpu_times, loop_misses_over_floor  # noqa: E402  (the repository's own, run as a script)
 
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 PERIOD_S = 0.01
@@ -75,7 +75,7 @@ def inside(minutes: float, out: Path, fifo: bool, trace: bool) -> int:
     bare: subprocess.Popen[str] | None = None
     try:
         time.sleep(BARE_START_S)
-        bare = subprocess.Popen([sys.executable, "-m", "tvhil.machine_probe", "wakeup", str(n_periods),
+        bare = subprocess.Popen([sys.executable, "-m", "tvhil.lab.bench.machine_probe", "wakeup", str(n_periods),
                                  str(PERIOD_S)], stdout=subprocess.PIPE, text=True)
         return _watch(minutes, out, fifo, trace, tvc, car, bare, t_launch)
     finally:

@@ -210,7 +210,7 @@ say "compiling the plant's and the controllers' kernels for the guest (numba, ge
 NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$out/numba-cache" "$py" -c '
 from sim.plant import compile_kernel
 from tvhil.commands.common import make_controller
-from tvhil.params import load_vehicle
+from tvhil.config.vehicle import load_vehicle
 compile_kernel()
 for name in ("lqr", "mpc"):
     make_controller(name, load_vehicle())

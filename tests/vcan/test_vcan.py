@@ -34,7 +34,7 @@ from pathlib import Path
 import pytest
 
 from tvhil.cli import main
-from tvhil.codec import (
+from tvhil.can.codec import (
     Codec,
     DriverFrame,
     ImuFrame,
@@ -45,11 +45,11 @@ from tvhil.codec import (
     TvStatusFrame,
     WheelSpeedsFrame,
 )
-from tvhil.e2e import E2EStatus
+from tvhil.can.e2e import E2EStatus
 from tvhil.errors import BusError
 from tvhil.signals import Mode
-from tvhil.trace import Trace
-from tvhil.transport import BusConfig, Port, open_bus, read_log, write_log
+from tvhil.telemetry.trace import Trace
+from tvhil.can.transport import BusConfig, Port, open_bus, read_log, write_log
 
 REPO = Path(__file__).resolve().parents[2]
 CH = "vcan0"
@@ -65,7 +65,7 @@ RUN_S = 600.0 if EMULATED else 120.0
 
 RAV4_LOG = REPO.parent / "shared/data/real-logs/toyota_rav4_2017/rav4_2017_comma2k19_seg40_bus0.log"
 RAV4_DBC = RAV4_LOG.parent / "toyota_new_mc_pt_generated.dbc"
-RAV4_MAP = REPO / "tvhil/maps/toyota_rav4_2017.toml"
+RAV4_MAP = REPO / "tvhil/replay/maps/toyota_rav4_2017.toml"
 #: frames of the RAV4 log played onto vcan0 (the log has 53,800 in 60 s)
 RAV4_FRAMES = 4000 if EMULATED else 9000
 

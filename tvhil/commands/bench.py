@@ -1,14 +1,14 @@
 """``tvhil bench [--quick] [--json FILE]``: every benchmark in one run, each figure beside its baseline.
 
-It prints a summary first (:mod:`tvhil.bench_summary`: one row per target with the figure, its baseline from the
+It prints a summary first (:mod:`tvhil.lab.bench.summary`: one row per target with the figure, its baseline from the
 same run, the target and pass/fail), then every section's figures. Sections: the plant alone and a batch maneuver
 (simulated seconds per wall second), the controller step and the allocation QP against the exact 2-variable
 solution, the MPC, and the codec against cantools; the closed loop over the bus (``link``: lockstep simulated s per
 wall s, batch vs one process vs two processes; ``realtime``: 100 Hz and 1 kHz between two processes under both
-scheduling policies, against a bare process's late wake-ups; both in :mod:`sim.bench_link`), telemetry, replay and
+scheduling policies, against a bare process's late wake-ups; both in :mod:`tvhil.lab.bench.link`), telemetry, replay and
 the sweep. Each section records the interpreter reference time measured right before it
 (``python_reference_us``: the CPU-bound rows' baseline) and the CPU time stolen while it ran. ``--quick`` runs only
-the summary's sections (:data:`tvhil.bench_summary.QUICK_SECTIONS`) with shorter runs: under 2 minutes. Timing
+the summary's sections (:data:`tvhil.lab.bench.summary.QUICK_SECTIONS`) with shorter runs: under 2 minutes. Timing
 targets live here and in the summary, not in the tests.
 """
 
@@ -43,9 +43,9 @@ def bench_plant(quick: bool) -> dict[str, Any]:
 
     from dataclasses import replace
 
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.plant import Environment, Plant
-    from tvhil.params import TyreParams, load_vehicle
+    from tvhil.config.vehicle import TyreParams, load_vehicle
 
     p = load_vehicle()
     n_periods = 300 if quick else 2000
@@ -100,7 +100,7 @@ def bench_plant(quick: bool) -> dict[str, Any]:
 
 
 def _controller_section(quick: bool) -> dict[str, Any]:
-    from tvhil.control import bench as control_bench
+    from tvhil.lab.bench import controller as control_bench
 
     return control_bench.run_all(quick=quick)
 
@@ -108,13 +108,13 @@ def _controller_section(quick: bool) -> dict[str, Any]:
 def _mpc_section(quick: bool) -> dict[str, Any]:
     """MPC update + solve vs N over the maneuver suite on the plant (the target) and the linear stress stream;
     ``quick``: N = 20 on the maneuver stream only (the summary's row), 2,000 cycles, one run."""
-    from sim.mpc_stream import make_maneuver_stream
-    from tvhil.control import bench_mpc
+    from tvhil.lab.bench.mpc_stream import make_maneuver_stream
+    from tvhil.lab.bench import mpc as bench_mpc
 
     if not quick:
         return bench_mpc.run_all(quick=False, maneuvers=make_maneuver_stream)
     from tvhil.control.config import load_controller_config
-    from tvhil.params import load_vehicle
+    from tvhil.config.vehicle import load_vehicle
 
     p, n = load_vehicle(), 2000
     return {"maneuvers": bench_mpc.bench_mpc(p, load_controller_config(), horizons=(20,), n_cycles=n, repeats=1,
@@ -122,7 +122,7 @@ def _mpc_section(quick: bool) -> dict[str, Any]:
 
 
 def _codec_section(quick: bool) -> dict[str, Any]:
-    from tvhil.codec import benchmark_codec
+    from tvhil.can.codec import benchmark_codec
 
     return benchmark_codec(n=2000 if quick else 20000)
 
@@ -143,13 +143,13 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     import subprocess
     import tempfile
 
-    from sim.link import run_in_process
+    from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
     from tvhil.commands.common import make_controller
-    from tvhil.params import load_vehicle
-    from tvhil.sink import NullSink, TelemetrySink
+    from tvhil.config.vehicle import load_vehicle
+    from tvhil.telemetry.sink import NullSink, TelemetrySink
     from tvhil.stats import percentiles
-    from tvhil.telemetry import RerunSink, RerunTarget, spawn_viewer
+    from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, spawn_viewer
 
     p = load_vehicle()
     load_before = os.getloadavg()
@@ -255,7 +255,7 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
 def _link_section(quick: bool) -> dict[str, Any]:
     """Lockstep over the bus (issue 10): simulated s per wall s, batch (no bus) vs one process vs two processes;
     ``quick``: two processes only (the summary's row), one 5 s run."""
-    from sim import bench_link
+    from tvhil.lab.bench import link as bench_link
 
     if not quick:
         return bench_link.bench_link_section(False)
@@ -267,7 +267,7 @@ def _link_section(quick: bool) -> dict[str, Any]:
 def _realtime_section(quick: bool) -> dict[str, Any]:
     """Real-time loops at 100 Hz and 1 kHz between two processes under both policies, each against a bare
     process's late wake-ups (issue 20): latency, misses, CPU."""
-    from sim.bench_link import bench_realtime_section
+    from tvhil.lab.bench.link import bench_realtime_section
 
     return bench_realtime_section(quick)
 
@@ -275,14 +275,14 @@ def _realtime_section(quick: bool) -> dict[str, Any]:
 def _replay_section(quick: bool) -> dict[str, Any]:
     """Offline replay of the real 60 s RAV4 log, its decoding against cantools alone (issue 7), and ``tvhil replay``
     as a fresh process against the bare python-can + cantools loop, start-up included (issue 18)."""
-    from tvhil.replay import replay_benchmark
+    from tvhil.replay.log_replay import replay_benchmark
 
     return replay_benchmark(quick=quick)
 
 
 def _sweep_section(quick: bool) -> dict[str, Any]:
     """A 40-case sweep of 10 s maneuvers (10 with --quick): cases/s and cases/s/core, local pool and Ray."""
-    from sim.sweep import bench_sweep_section
+    from tvhil.lab.sweep.engine import bench_sweep_section
 
     return bench_sweep_section(quick)
 
@@ -319,14 +319,14 @@ def _fmt(v: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the sections (progress on stderr), then print the summary and every section's figures."""
-    from tvhil.bench_summary import QUICK_SECTIONS, format_summary, summary_rows
+    from tvhil.lab.bench.summary import QUICK_SECTIONS, format_summary, summary_rows
     from tvhil.errors import UsageError
 
     names = section_names(args.only, args.quick)
     for n in names:
         if n not in SECTIONS:
             raise UsageError(f"unknown section {n!r}; known: {', '.join(SECTIONS)}")
-    from tvhil.machine_probe import StealMeter, machine_summary, python_reference_us
+    from tvhil.lab.bench.machine_probe import StealMeter, machine_summary, python_reference_us
 
     t_start = time.perf_counter()
     machine = {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
@@ -372,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
 
 def section_names(only: str | None, quick: bool) -> list[str]:
     """The sections a run covers: ``only``, else the summary's with ``quick``, else all."""
-    from tvhil.bench_summary import QUICK_SECTIONS
+    from tvhil.lab.bench.summary import QUICK_SECTIONS
 
     if only is not None:
         return [only]

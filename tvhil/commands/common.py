@@ -8,18 +8,18 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-from tvhil import bounds
-from tvhil.bounds import Range, shown
+from tvhil.config import bounds
+from tvhil.config.bounds import Range, shown
 from tvhil.errors import UsageError
-from tvhil.params import VehicleParams, load_vehicle
+from tvhil.config.vehicle import VehicleParams, load_vehicle
 
 if TYPE_CHECKING:
-    from tvhil.clock import Clock
+    from tvhil.node.clock import Clock
     from tvhil.control.base import Controller
-    from tvhil.codec import Codec
+    from tvhil.can.codec import Codec
     from tvhil.control.config import ControllerConfig
-    from tvhil.faults import FaultPlan, FaultyPort
-    from tvhil.transport import BusConfig, Port
+    from tvhil.can.faults import FaultPlan, FaultyPort
+    from tvhil.can.transport import BusConfig, Port
 
 CONTROLLERS = ("off", "lqr", "mpc")
 
@@ -32,7 +32,7 @@ def _float(text: str) -> float:
 
 
 def number_in(accepted: Range | Callable[[], Range]) -> Callable[[str], float]:
-    """argparse type: a number inside ``accepted`` (a :class:`~tvhil.bounds.Range`, or a function giving one,
+    """argparse type: a number inside ``accepted`` (a :class:`~tvhil.config.bounds.Range`, or a function giving one,
     called only when an option is parsed: the DBC-derived ranges); a refused one is one error line ``tvhil: error:
     --OPTION VALUE: must be in [lo, hi] unit (reason)``."""
 
@@ -79,7 +79,7 @@ recover_after = integer_in(Range(1, math.inf, "cycles", "with 0 the safe state w
 
 
 def period_type(step_s: float | None = None) -> Callable[[str], float]:
-    """argparse type of ``--period``, s: inside :func:`tvhil.bounds.period_s`; with ``step_s`` (the simulated
+    """argparse type of ``--period``, s: inside :func:`tvhil.config.bounds.period_s`; with ``step_s`` (the simulated
     plant's integration step) also a whole multiple of it."""
     inside = number_in(bounds.period_s)
 
@@ -136,8 +136,8 @@ def vehicle_from(args: argparse.Namespace) -> VehicleParams:
     """The vehicle parameters named by ``--vehicle``, with ``--tyre`` on all four wheels and ``--sensors``."""
     from dataclasses import replace
 
-    from tvhil.params import with_tyre_file
-    from tvhil.sensor_params import SensorParams
+    from tvhil.config.vehicle import with_tyre_file
+    from tvhil.config.sensors import SensorParams
 
     path: Path | None = getattr(args, "vehicle", None)
     params = load_vehicle(path)
@@ -191,8 +191,8 @@ def add_bus_options(parser: argparse.ArgumentParser, default_interface: str | No
 
 
 def bus_config_from(args: argparse.Namespace) -> BusConfig:
-    """The :class:`~tvhil.transport.BusConfig` named by the bus options."""
-    from tvhil.transport import BusConfig
+    """The :class:`~tvhil.can.transport.BusConfig` named by the bus options."""
+    from tvhil.can.transport import BusConfig
 
     return BusConfig(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
 
@@ -280,7 +280,7 @@ def write_json(path: Path | None, data: object) -> None:
 
 
 def add_fault_options(parser: argparse.ArgumentParser) -> None:
-    """``--faults FILE``, ``--fault SPEC`` (repeatable) and ``--fault-seed N`` (see :mod:`tvhil.faults`)."""
+    """``--faults FILE``, ``--fault SPEC`` (repeatable) and ``--fault-seed N`` (see :mod:`tvhil.can.faults`)."""
     parser.add_argument("--faults", type=Path, default=None, metavar="FILE", help="fault-injection plan (TOML)")
     parser.add_argument("--fault", action="append", default=None, metavar="SPEC",
                         help="inject a fault: KIND[:MESSAGE][,p=P,start=S,end=S,delay=N,bits=N,node=car|tvc]")
@@ -288,8 +288,8 @@ def add_fault_options(parser: argparse.ArgumentParser) -> None:
 
 
 def fault_plan_from(args: argparse.Namespace) -> FaultPlan:
-    """The :class:`~tvhil.faults.FaultPlan` named by the fault options."""
-    from tvhil.faults import plan_from_options
+    """The :class:`~tvhil.can.faults.FaultPlan` named by the fault options."""
+    from tvhil.can.faults import plan_from_options
 
     return plan_from_options(args.faults, args.fault, args.fault_seed)
 
@@ -298,21 +298,21 @@ def wrap_faults(port: Port, plan: FaultPlan, codec: Codec, clock: Clock, period_
     """``port`` behind a fault injector when ``plan`` has rules, else ``port`` itself."""
     if not plan:
         return port
-    from tvhil.faults import FaultyPort
+    from tvhil.can.faults import FaultyPort
 
     return FaultyPort(port, plan, codec, clock.now, period_s)
 
 
 # ------------------------------------------------------------------------------------------ telemetry (Rerun)
 if TYPE_CHECKING:
-    from tvhil.rerun_target import RerunTarget
-    from tvhil.sink import TelemetrySink
+    from tvhil.telemetry.target import RerunTarget
+    from tvhil.telemetry.sink import TelemetrySink
 
 
 def rerun_target_arg(text: str) -> RerunTarget:
-    """argparse type of ``--rerun``: a :class:`~tvhil.rerun_target.RerunTarget` (neither Rerun nor
-    :mod:`tvhil.telemetry` is imported until a sink is made)."""
-    from tvhil.rerun_target import parse_rerun_target
+    """argparse type of ``--rerun``: a :class:`~tvhil.telemetry.target.RerunTarget` (neither Rerun nor
+    :mod:`tvhil.telemetry.rerun_sink` is imported until a sink is made)."""
+    from tvhil.telemetry.target import parse_rerun_target
 
     try:
         target = parse_rerun_target(text)
@@ -335,14 +335,14 @@ def add_rerun_options(parser: argparse.ArgumentParser) -> None:
 
 def telemetry_sink_from(args: argparse.Namespace, *, timeline: str = "sim_time", time_kind: str = "duration",
                         wall_time: bool = False) -> "TelemetrySink":
-    """The telemetry sink named by ``--rerun`` (a :class:`~tvhil.sink.NullSink` when off); ``timeline`` and
+    """The telemetry sink named by ``--rerun`` (a :class:`~tvhil.telemetry.sink.NullSink` when off); ``timeline`` and
     ``time_kind`` say what the times given to it are (``log_time`` and ``timestamp`` for a CAN log's stamps)."""
-    from tvhil.sink import NullSink
+    from tvhil.telemetry.sink import NullSink
 
     target = getattr(args, "rerun", None)
     if target is None or not target.enabled:
         return NullSink()
-    from tvhil.telemetry import RerunSink
+    from tvhil.telemetry.rerun_sink import RerunSink
 
     return RerunSink(target, recording_id=getattr(args, "recording_id", None), timeline=timeline,
                      time_kind=time_kind, wall_time=wall_time)

@@ -11,8 +11,8 @@ import argparse
 import math
 from pathlib import Path
 
-from tvhil.busload import DEFAULT_LIMIT_PCT, STANDARD_BITRATES, BusLoad, bus_load
-from tvhil.codec import Codec, MessageInfo
+from tvhil.can.busload import DEFAULT_LIMIT_PCT, STANDARD_BITRATES, BusLoad, bus_load
+from tvhil.can.codec import Codec, MessageInfo
 from tvhil.commands.common import bitrate
 from tvhil.errors import UsageError
 

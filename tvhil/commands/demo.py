@@ -17,7 +17,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from tvhil import bounds
+from tvhil.config import bounds
 from tvhil.commands.common import (
     add_controller_options,
     add_fault_options,
@@ -57,14 +57,14 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _in_process(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str, Any], dict[str, Any], Any]:
-    from sim.link import run_in_process
+    from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
 
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period,
                                  mu=args.controller_mu)
-    from tvhil.faults import for_node
+    from tvhil.can.faults import for_node
 
     plan = fault_plan_from(args)
     from tvhil.commands.common import telemetry_sink_from
@@ -205,8 +205,8 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
     import json
 
     from sim.scenario import Scenario
-    from tvhil.trace import Trace
-    from tvhil.transport import BusConfig, resolve_config
+    from tvhil.telemetry.trace import Trace
+    from tvhil.can.transport import BusConfig, resolve_config
 
     resolve_config(BusConfig(args.interface, args.channel, args.bitrate))  # an unknown interface, a bad channel
     Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
@@ -243,7 +243,7 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
         vs = json.loads((tmp / "vehicle.json").read_text())
         cs = json.loads((tmp / "tvc.json").read_text())
         if merge is not None:
-            from tvhil.telemetry import merge_rrd
+            from tvhil.telemetry.rerun_sink import merge_rrd
 
             merge_rrd(merge[0], merge[1])
         return vs, cs, Trace.read(trace)
@@ -274,7 +274,7 @@ def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctr
         ctrl_cmd += ["--rerun", f"save={parts[1]}", *ids]
         return parts, target.path
     if target.mode == "spawn":
-        from tvhil.telemetry import spawn_viewer
+        from tvhil.telemetry.rerun_sink import spawn_viewer
 
         spawn_viewer(target.port)
         spec = f"connect=127.0.0.1:{target.port}"
@@ -286,7 +286,7 @@ def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctr
 
 
 def _kpis(args: argparse.Namespace, trace: Any) -> dict[str, Any]:
-    from sim.evaluate import Case, trace_kpis
+    from tvhil.lab.evaluate import Case, trace_kpis
     from sim.scenario import Scenario
 
     params = vehicle_from(args)
@@ -329,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
         vs, cs, car = _two_processes(args, stop)
     cut_by, signum = stop.signal_name, stop.signum
     kpis = None if cut_by else _kpis(args, car)
-    from tvhil.linkreport import format_frames_table
+    from tvhil.node.linkreport import format_frames_table
 
     mode = "lockstep" if args.lockstep else "real time"
     print(f"tvhil demo: {args.maneuver} at {args.speed:g} km/h, mu {args.mu}, controller {args.controller}, {mode}, {where}")

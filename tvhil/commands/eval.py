@@ -4,7 +4,7 @@ exit status to gate on.
 Suite: step steer (ISO 7401), sine with dwell (FMVSS 126), slowly increasing steer (ISO 4138 ramp), double lane
 change (ISO 3888-2), each on mu 1.0 and 0.5, for each controller (``off``, ``lqr`` and ``mpc`` when the build has
 it); ``--quick`` runs step steer and sine with dwell only (CI). Each run is simulated in batch lockstep (the controller
-called every 10 ms on the plant's sensor values, :func:`sim.evaluate.evaluate_case`) in a process pool; results are
+called every 10 ms on the plant's sensor values, :func:`tvhil.lab.evaluate.evaluate_case`) in a process pool; results are
 put in suite order, whatever order the pool finishes them in.
 
 The controllers start from their configuration's prior friction and estimate the road's online (no oracle);
@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from tvhil import bounds
+from tvhil.config import bounds
 from tvhil.commands.common import CONTROLLERS, add_vehicle_option, at_least_one, friction, speed_kph, vehicle_from
 from tvhil.errors import UsageError
 from tvhil.strict_json import dumps, finite_or_none
@@ -66,7 +66,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------------------ one run
 def run_one(task: tuple[Any, Any, Path | None, Path, bool, bool]) -> dict[str, Any]:
     """Pool entry point: simulate and score one case, write its plot and recording; JSON-able result."""
-    from sim.evaluate import evaluate_case
+    from tvhil.lab.evaluate import evaluate_case
 
     params, case, cfg, out_dir, plots, recordings = task
     t0 = time.perf_counter()
@@ -93,7 +93,7 @@ def run_one(task: tuple[Any, Any, Path | None, Path, bool, bool]) -> dict[str, A
 
 def _record(params: Any, case: Any, res: Any, path: Path) -> None:
     from sim.vehicle_telemetry import log_trace
-    from tvhil.telemetry import RerunSink, RerunTarget, default_blueprint
+    from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, default_blueprint
 
     sink = RerunSink(RerunTarget("save", path=path), recording_id=f"tvhil-eval-{case.name}", max_queue=None,
                      blueprint=default_blueprint(window_s=None), recording_name=case.name)
@@ -110,7 +110,7 @@ def _plot(params: Any, case: Any, res: Any, kpis: dict[str, Any], path: Path) ->
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from tvhil import kpi
+    from tvhil.lab import kpi
 
     tr = res.trace
     t = tr["t_s"]
@@ -379,7 +379,7 @@ def write_reports(out: Path, runs: Sequence[dict[str, Any]], meta: dict[str, Any
 
 def run(args: argparse.Namespace) -> int:
     """Run the suite, write the reports; exit status 1 when a gated run fails FMVSS 126."""
-    from sim.evaluate import SUITE_MANEUVERS, SUITE_MU, suite
+    from tvhil.lab.evaluate import SUITE_MANEUVERS, SUITE_MU, suite
     from sim.maneuvers import MANEUVERS
 
     params = vehicle_from(args)

@@ -56,7 +56,7 @@ def run_params(args: argparse.Namespace) -> int:
 
 def run_linearize(args: argparse.Namespace) -> int:
     """Print the linear model."""
-    from tvhil.linear import characteristic_speed, critical_speed, discretize, linearize, steady_state_yaw_gain
+    from tvhil.control.linear import characteristic_speed, critical_speed, discretize, linearize, steady_state_yaw_gain
 
     params = vehicle_from(args)
     lm = linearize(params, args.vx)

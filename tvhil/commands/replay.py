@@ -1,10 +1,10 @@
 """``tvhil replay LOG``: the controller run open loop on a recorded CAN log (the log is the car).
 
 ``tvhil replay LOG --dbc CAR.dbc --map CAR.toml`` decodes another car's traffic through its own DBC and a signal
-map (:mod:`tvhil.signalmap`; ``--map toyota_rav4_2017`` names the shipped example); without them the log must be in
+map (:mod:`tvhil.replay.signalmap`; ``--map toyota_rav4_2017`` names the shipped example); without them the log must be in
 tvhil's own DBC (``tvhil sim --log``, ``tvhil demo --log``). Outputs: ``--out FILE`` the torque commands and status
 frames the controller would have sent (tvhil's DBC, time stamps = log time, format by suffix), ``--csv FILE`` one row
-per control cycle (:data:`tvhil.replay.CSV_COLUMNS`), ``--rerun TARGET`` telemetry on the ``log_time`` time line
+per control cycle (:data:`tvhil.replay.log_replay.CSV_COLUMNS`), ``--rerun TARGET`` telemetry on the ``log_time`` time line
 (``replay/inputs``, ``replay/outputs``). The summary goes to stdout; a progress bar to stderr when it
 is a terminal. Never imports the simulator.
 """
@@ -28,7 +28,7 @@ from tvhil.commands.common import (
 )
 
 if TYPE_CHECKING:  # the replay machinery (codec, controller, python-can) is imported by run(), not by parsing
-    from tvhil.replay import ReplayProgress
+    from tvhil.replay.log_replay import ReplayProgress
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -83,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
     """Replay the log; print the summary. Exit 0, or 2 with one error line when the log had to be abandoned
     (everything before the bad part is replayed and written)."""
     from tvhil.errors import LogFormatError, UsageError
-    from tvhil.replay import prepare, run_replay
-    from tvhil.transport import log_format
+    from tvhil.replay.log_replay import prepare, run_replay
+    from tvhil.can.transport import log_format
 
     log_format(args.log)  # an unknown suffix is refused before anything is loaded
     if not args.log.is_file():

@@ -53,17 +53,17 @@ def run(args: argparse.Namespace) -> int:
         from tvhil.commands.run_mapped import run_mapped
 
         return run_mapped(args)
-    from tvhil.clock import LogicalClock, WallClock
-    from tvhil.codec import Codec
-    from tvhil.controller_node import ControllerNode, NodeConfig
-    from tvhil.transport import open_bus
+    from tvhil.node.clock import LogicalClock, WallClock
+    from tvhil.can.codec import Codec
+    from tvhil.node.controller_node import ControllerNode, NodeConfig
+    from tvhil.can.transport import open_bus
 
     params = vehicle_from(args)
     controller = make_controller(args.controller, params, args.controller_config, dt_s=args.period, mu=args.controller_mu)
     codec = Codec()
     stop = stop_on_signals(stdin=args.stdin_control)
     cfg = NodeConfig(period_s=args.period, lockstep=args.lockstep, recover_after_cycles=args.recover_after)
-    from tvhil.faults import for_node
+    from tvhil.can.faults import for_node
 
     plan = for_node(fault_plan_from(args), "tvc")
     port = open_bus(bus_config_from(args), log_path=args.log)

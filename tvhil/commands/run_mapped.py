@@ -1,7 +1,7 @@
 """``tvhil run --dbc CAR.dbc --map CAR.toml``: the controller live on another car's bus (its traffic decoded through
-its own DBC and a signal map, :mod:`tvhil.mapped`), instead of tvhil's own frames.
+its own DBC and a signal map, :mod:`tvhil.replay.mapped`), instead of tvhil's own frames.
 
-The same cycle code as ``tvhil replay`` (:class:`~tvhil.mapped.MappedCarState`), so a log played onto a bus gives
+The same cycle code as ``tvhil replay`` (:class:`~tvhil.replay.mapped.MappedCarState`), so a log played onto a bus gives
 the commands its offline replay gives (tests/test_replay.py checks it over udp_multicast). Always real time: a
 production car does not wait for the controller (``--lockstep`` and ``--period`` do not apply; the map's
 ``[control]`` sets the period and the trigger). Never imports the simulator.
@@ -34,12 +34,12 @@ def add_map_options(parser: argparse.ArgumentParser) -> None:
 
 def run_mapped(args: argparse.Namespace) -> int:
     """Serve a foreign car's bus until SIGINT/SIGTERM (or ``--duration``); print the counters as one JSON line."""
-    from tvhil.clock import WallClock
-    from tvhil.codec import Codec, TorqueCmdFrame, TvStatusFrame
-    from tvhil.controller_node import NodeConfig
-    from tvhil.mapped import MappedControllerNode
-    from tvhil.signalmap import load_signal_map
-    from tvhil.transport import open_bus
+    from tvhil.node.clock import WallClock
+    from tvhil.can.codec import Codec, TorqueCmdFrame, TvStatusFrame
+    from tvhil.node.controller_node import NodeConfig
+    from tvhil.replay.mapped import MappedControllerNode
+    from tvhil.replay.signalmap import load_signal_map
+    from tvhil.can.transport import open_bus
 
     if args.map is None:
         raise UsageError("--dbc needs --map FILE.toml: the map says which of the DBC's signals are the controller's "

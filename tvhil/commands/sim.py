@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from tvhil import bounds, strict_json
+from tvhil import strict_json
+from tvhil.config import bounds
 from tvhil.commands.common import (
     add_bus_options,
     add_rerun_options,
@@ -30,7 +31,7 @@ from tvhil.commands.common import (
 )
 
 if TYPE_CHECKING:
-    from tvhil.transport import Port
+    from tvhil.can.transport import Port
 
 
 def add_scenario_options(parser: argparse.ArgumentParser) -> None:
@@ -91,15 +92,15 @@ def run(args: argparse.Namespace) -> int:
     from sim.scenario import Scenario
     from sim.vehicle import live_trace
     from sim.vehicle_node import VehicleNode
-    from tvhil.clock import LogicalClock, WallClock
-    from tvhil.codec import Codec
-    from tvhil.transport import open_bus
+    from tvhil.node.clock import LogicalClock, WallClock
+    from tvhil.can.codec import Codec
+    from tvhil.can.transport import open_bus
 
     params = vehicle_from(args)
     sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
     codec = Codec()
     stop = stop_on_signals(stdin=args.stdin_control)
-    from tvhil.faults import for_node
+    from tvhil.can.faults import for_node
 
     plan = for_node(fault_plan_from(args), "car")
     port = open_bus(bus_config_from(args), log_path=args.log)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from tvhil import bounds
+from tvhil.config import bounds
 from tvhil.commands.common import (
     add_controller_options,
     add_rerun_options,
@@ -45,7 +45,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and print the summary."""
-    from sim.batch import simulate
+    from tvhil.lab.batch import simulate
     from sim.scenario import Scenario
 
     params = vehicle_from(args)
@@ -77,7 +77,7 @@ def _log_rerun(args: argparse.Namespace, res, params) -> str | None:  # type: ig
     if not args.rerun.enabled:
         return None
     from sim.vehicle_telemetry import log_trace
-    from tvhil.telemetry import RerunSink
+    from tvhil.telemetry.rerun_sink import RerunSink
 
     sink = RerunSink(args.rerun, recording_id=args.recording_id, max_queue=None, blueprint=True,
                      recording_name=f"simulate {res.maneuver.name} {res.controller}")

@@ -1,7 +1,7 @@
 """``tvhil sweep SPEC.toml [--out DIR] [--jobs N] [--ray [ADDRESS]] [--quick]``: run every case of a sweep spec in
 lockstep batch mode (no bus; the same controller code) and write a results table and a report.
 
-The spec format is documented in :mod:`sim.sweep_spec`; the runner in :mod:`sim.sweep`. Exit status: 0 when every
+The spec format is documented in :mod:`tvhil.lab.sweep.spec`; the runner in :mod:`tvhil.lab.sweep.engine`. Exit status: 0 when every
 gate passes, 1 when a gate fails or a case raised (the first failing cases are named on stderr), 2 for a bad spec
 or option. The simulator is imported only inside :func:`run` (``tvhil run`` never imports it).
 """
@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from tvhil.bounds import Range
+from tvhil.config.bounds import Range
 from tvhil.commands.common import at_least_one, integer_in
 from tvhil.errors import UsageError
 
@@ -41,9 +41,9 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the sweep; 1 when a gate fails or a case raised."""
-    from sim.sweep import run_sweep
-    from sim.sweep_report import case_label
-    from sim.sweep_spec import load_spec
+    from tvhil.lab.sweep.engine import run_sweep
+    from tvhil.lab.sweep.report import case_label
+    from tvhil.lab.sweep.spec import load_spec
 
     if args.ray is not None and args.ray.endswith(".toml"):
         raise UsageError(f"--ray {args.ray}: that looks like the spec; put it first: tvhil sweep SPEC.toml --ray [ADDRESS]")

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace, runner: Runner = _default_runner) -> int:
             detail = " ".join((done.stderr or done.stdout or "").split()) or "no output"
             hint = ""
             if cmd[0] == "modprobe" or cmd[:3] == ["ip", "link", "add"]:  # what fails on a kernel without vcan
-                from tvhil.transport import NO_KERNEL_CAN_HINT
+                from tvhil.can.transport import NO_KERNEL_CAN_HINT
 
                 hint = f" (if this kernel has no vcan: {NO_KERNEL_CAN_HINT})"
             raise BusError(f"vcan {args.action}: `{text}` failed (exit {done.returncode}): {detail}{hint}")

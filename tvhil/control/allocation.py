@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 from tvhil.control.qp import BoxQPSolution, SolverCode, solve_box_qp_exact
 from tvhil.control.solver import OsqpBoxQP, OsqpSettings
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

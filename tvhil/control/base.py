@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Mode, VehicleInputs
 
 

@@ -68,7 +68,7 @@ from tvhil.control.solver import OsqpSettings
 from tvhil.control.traction import TractionControl
 from tvhil.control.wheels import RearWheelObserver
 from tvhil.errors import ConfigError
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
 
 #: plausibility limits of the decoded inputs (beyond them: Fault.INPUT_RANGE, mode DEGRADED)

@@ -3,8 +3,8 @@
 Lateral Kalman filter
 ---------------------
 State x = [vy (m/s), r (rad/s)], known inputs u = [M_z (N m), delta (rad)]. The model is the controller's linear
-single-track model (:mod:`tvhil.linear`) at the *current* speed, discretised every cycle by the exact zero-order hold
-(:func:`zoh_2x2`, plain floats; it equals :func:`tvhil.linear.discretize` to rounding, see the tests)::
+single-track model (:mod:`tvhil.control.linear`) at the *current* speed, discretised every cycle by the exact zero-order hold
+(:func:`zoh_2x2`, plain floats; it equals :func:`tvhil.control.linear.discretize` to rounding, see the tests)::
 
     x[k+1] = Ad x[k] + Bd M_z[k] + Ed delta[k] + w[k]
 
@@ -55,7 +55,7 @@ import numpy as np
 
 from tvhil.control.jit import jit
 from tvhil.control.records import state_record, vehicle_record
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 #: terms of the Horner series of phi1 in :func:`zoh_2x2`, and 1/(k+1)! for k = 0..N
 _ZOH_TERMS = 14
@@ -120,7 +120,7 @@ def zoh_2x2(
 
 
 def model_coefficients(p: VehicleParams, vx_mps: float) -> tuple[float, float, float, float, float, float, float]:
-    """(A11, A12, A21, A22, B2, E1, E2) of the linear model at ``vx_mps`` as floats (same as :func:`tvhil.linear.linearize`)."""
+    """(A11, A12, A21, A22, B2, E1, E2) of the linear model at ``vx_mps`` as floats (same as :func:`tvhil.control.linear.linearize`)."""
     m, iz = p.mass_kg, p.yaw_inertia_kgm2
     lf, lr = p.lf_m, p.lr_m
     cf, cr = p.c_alpha_front_npr, p.c_alpha_rear_npr

@@ -75,8 +75,8 @@ from tvhil.control.jit import jit
 from tvhil.control.loads import normal_loads_rec
 from tvhil.control.records import config_record, state_record, vehicle_record
 from tvhil.control.wheels import REAR_WHEEL_DTYPE, rear_wheels_step, reset_rear_wheels
-from tvhil.linear import steady_state_yaw_gain_rec
-from tvhil.params import VehicleParams
+from tvhil.control.linear import steady_state_yaw_gain_rec
+from tvhil.config.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ import numpy as np
 
 from tvhil.control.jit import jit
 from tvhil.control.records import vehicle_record
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 @jit

@@ -5,7 +5,7 @@ Augmented error state (discrete, period dt)::
     z = [vy_err, r_err, q]      vy_err = vy - vy_ss (m/s), r_err = r - r_ref (rad/s), q = sum(r_err dt) (rad)
     z[k+1] = Az z[k] + Bz dMz[k],   Az = [[Ad, 0], [0, dt, 1]],  Bz = [Bd; 0]
 
-where (Ad, Bd) is the exact ZOH of the linear model at the grid speed (:func:`tvhil.linear.discretize`) and dMz the
+where (Ad, Bd) is the exact ZOH of the linear model at the grid speed (:func:`tvhil.control.linear.discretize`) and dMz the
 yaw moment beyond the steady-state feedforward, N m. The feedback is dMz = -K z with K = (R + Bz'XBz)^-1 Bz'X Az and X
 the stabilising solution of the discrete algebraic Riccati equation, solved by the structure-preserving doubling
 algorithm (Chu, Fan, Lin, Wang, "Structure-preserving algorithms for periodic discrete-time algebraic Riccati
@@ -23,8 +23,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tvhil.errors import SolverError
-from tvhil.linear import discretize, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import discretize, linearize
+from tvhil.config.vehicle import VehicleParams
 
 Array = NDArray[np.float64]
 

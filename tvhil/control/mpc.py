@@ -56,8 +56,8 @@ from tvhil.control.mpc_qp import S_R, S_VY, Array, MpcQp, MpcStageData, MpcWeigh
 from tvhil.control.qp import SolverCode
 from tvhil.control.solver import OsqpSettings, OsqpSparseQP, SparseQPSolution
 from tvhil.errors import SolverError
-from tvhil.linear import discretize, linearize
-from tvhil.params import VehicleParams
+from tvhil.control.linear import discretize, linearize
+from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerOutput, ControllerStatus, Fault, Mode, VehicleInputs
 
 _OK = (SolverCode.SOLVED, SolverCode.SOLVED_INACCURATE)
@@ -68,7 +68,7 @@ _ON_BOUND_NM = 1.0
 def discrete_model(p: VehicleParams, vx_mps: float, dt_s: float) -> tuple[tuple[float, float, float, float], tuple[float, float], tuple[float, float]]:
     """Exact ZOH of the linear model at ``vx_mps``: (Ad row-major, Bd, Ed) as floats (Bd per N m, Ed per rad).
 
-    Same numbers as :func:`tvhil.linear.discretize` (to rounding), computed with the estimator's 2 x 2 routine.
+    Same numbers as :func:`tvhil.control.linear.discretize` (to rounding), computed with the estimator's 2 x 2 routine.
     """
     a11, a12, a21, a22, b2, e1, e2 = model_coefficients(p, vx_mps)
     ad, g = zoh_2x2(a11, a12, a21, a22, dt_s)

@@ -22,8 +22,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tvhil.linear import steady_state_yaw_gain
-from tvhil.params import VehicleParams
+from tvhil.control.linear import steady_state_yaw_gain
+from tvhil.config.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
-#: the vehicle's numbers the controller's kernels use, SI units, named as on :class:`~tvhil.params.VehicleParams`
+#: the vehicle's numbers the controller's kernels use, SI units, named as on :class:`~tvhil.config.vehicle.VehicleParams`
 #: (``motor_``, ``wheels_`` prefix the nested groups)
 VEHICLE_FIELDS = (
     "mass_kg", "yaw_inertia_kgm2", "wheelbase_m", "lf_m", "lr_m", "track_front_m", "track_rear_m", "cg_height_m",

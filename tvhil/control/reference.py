@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 from tvhil.control.estimator import model_coefficients
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 class FirstOrderLowPass:

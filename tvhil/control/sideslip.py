@@ -123,8 +123,8 @@ from tvhil.control.exact_math import py_hypot
 from tvhil.control.filters import FILTER_SIZE, FILTER_Y, derivative_step, filter_reset
 from tvhil.control.jit import jit
 from tvhil.control.records import config_record, state_record, state_view, vehicle_record
-from tvhil.linear import steady_state_yaw_gain_rec
-from tvhil.params import VehicleParams
+from tvhil.control.linear import steady_state_yaw_gain_rec
+from tvhil.config.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ import numpy as np
 from tvhil.control.jit import jit
 from tvhil.control.records import config_record, state_record, vehicle_record
 from tvhil.control.wheels import RearWheelState
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from tvhil.control.filters import FILTER_SIZE, derivative_step, filter_reset
 from tvhil.control.jit import jit
 from tvhil.control.loads import power_bound_rec
 from tvhil.control.records import state_record, vehicle_record
-from tvhil.params import VehicleParams
+from tvhil.config.vehicle import VehicleParams
 
 #: the rear wheels' state (index 0 = left, 1 = right): the motor model and the filters, and the last cycle's
 #: outputs (those of :class:`RearWheelState`), SI units

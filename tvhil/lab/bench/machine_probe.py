@@ -1,0 +1,124 @@
+"""What the machine itself allows, measured beside every benchmark figure (``tvhil bench``, the soak).
+
+Timing figures depend on the machine at least as much as on the code, and on a virtual machine on what the
+hypervisor does meanwhile. Three baselines make figures from different machines and runs comparable:
+
+* :func:`python_reference_us`: the time of a fixed pure-Python workload (``sum(range(1000))``, best of repeats): the
+  interpreter's speed on this CPU. Per-cycle figures of Python code scale with it.
+* :class:`StealMeter`: the share of CPU time the hypervisor gave to other guests while a figure was measured (the
+  ``steal`` column of ``/proc/stat``). Real-time figures degrade with it: a stolen vCPU stops every process on it.
+* :func:`timer_wakeup`: how late a bare process wakes from a periodic sleep (a ``cyclictest`` in Python): the floor
+  of any real-time loop's latency and deadline misses on this machine, under the same scheduling policy.
+
+``python -m tvhil.lab.bench.machine_probe wakeup N PERIOD_S`` prints :func:`timer_wakeup` as JSON (run it under ``chrt -f``
+for the SCHED_FIFO baseline).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import timeit
+from pathlib import Path
+from typing import Any
+
+#: the reference workload of :func:`python_reference_us`
+REFERENCE_STMT = "sum(range(1000))"
+
+
+def python_reference_us(repeats: int = 7, number: int = 2000) -> float:
+    """Best time of ``sum(range(1000))`` in this interpreter, microseconds (about 10 on a 4 GHz desktop core)."""
+    best = min(timeit.repeat(REFERENCE_STMT, number=number, repeat=repeats))
+    return best / number * 1e6
+
+
+def cpu_times() -> tuple[int, int] | None:
+    """(all CPU time, stolen CPU time) since boot in clock ticks, from ``/proc/stat``; None where not readable."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(x) for x in fields[1:]]
+    # user nice system idle iowait irq softirq steal [guest guest_nice: already inside user/nice]
+    return sum(ticks[:8]), ticks[7]
+
+
+class StealMeter:
+    """Stolen share of the CPU time between construction (or :meth:`restart`) and :meth:`percent`."""
+
+    def __init__(self) -> None:
+        self._t0 = cpu_times()
+
+    def restart(self) -> None:
+        """Measure from now."""
+        self._t0 = cpu_times()
+
+    def percent(self) -> float | None:
+        """Stolen CPU time as a percentage of all CPU time since the start; None where ``/proc/stat`` is missing."""
+        t1 = cpu_times()
+        if self._t0 is None or t1 is None:
+            return None
+        total = t1[0] - self._t0[0]
+        return 100.0 * (t1[1] - self._t0[1]) / total if total > 0 else 0.0
+
+
+def timer_wakeup(n: int, period_s: float) -> dict[str, float]:
+    """Sleep to ``n`` absolute deadlines ``period_s`` apart and measure how late each wake-up is, microseconds:
+    p50, p99, p99.9, max, and how many are later than 0.5 / 1 / 5 ms and than one period (``over_period``: the
+    misses a loop of this period would have on this machine if its own work took no time). Nothing else runs in
+    this process."""
+    late: list[float] = []
+    t_next = time.perf_counter()
+    for _ in range(n):
+        t_next += period_s
+        while True:
+            left = t_next - time.perf_counter()
+            if left <= 0.0:
+                break
+            time.sleep(left)
+        late.append(time.perf_counter() - t_next)
+    late.sort()
+
+    def pct(q: float) -> float:
+        return late[min(len(late) - 1, int(q * len(late)))] * 1e6
+
+    return {
+        "p50_us": pct(0.5), "p99_us": pct(0.99), "p999_us": pct(0.999), "max_us": late[-1] * 1e6, "n": float(n),
+        "over_0_5ms": float(sum(x > 0.5e-3 for x in late)), "over_1ms": float(sum(x > 1e-3 for x in late)),
+        "over_5ms": float(sum(x > 5e-3 for x in late)), "over_period": float(sum(x > period_s for x in late)),
+    }
+
+
+def loop_misses_over_floor(misses: float, cycles: float, bare_late: float, bare_n: float) -> float:
+    """A real-time loop's deadline misses beyond what the machine itself imposes: ``misses`` (of ``cycles``
+    periods) minus the bare process's wake-ups later than one period (``bare_late`` of ``bare_n``, same period and
+    scheduling policy, :func:`timer_wakeup`'s ``over_period``) scaled to the loop's number of periods. ``<= 0``:
+    the loop misses no more deadlines than a process doing nothing would. The one definition of the bench
+    (``tvhil bench``, section ``realtime``) and the soak (``tests/soak/soak.py``)."""
+    return misses - scaled_floor(bare_late, bare_n, cycles)
+
+
+def scaled_floor(bare_late: float, bare_n: float, cycles: float) -> float:
+    """The bare process's late wake-ups (``bare_late`` of ``bare_n``) scaled to a loop's ``cycles`` periods."""
+    return bare_late * cycles / max(bare_n, 1.0)
+
+
+def machine_summary() -> dict[str, Any]:
+    """The interpreter reference time (see the module docstring)."""
+    return {"python_reference_us": python_reference_us(), "python_reference": REFERENCE_STMT}
+
+
+def main(argv: list[str]) -> int:
+    """``python -m tvhil.lab.bench.machine_probe wakeup N PERIOD_S``: :func:`timer_wakeup` as one JSON line."""
+    if argv[:1] == ["wakeup"] and len(argv) == 3:
+        print(json.dumps(timer_wakeup(int(argv[1]), float(argv[2]))))
+        return 0
+    print("usage: python -m tvhil.lab.bench.machine_probe wakeup N PERIOD_S", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
