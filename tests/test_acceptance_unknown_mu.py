@@ -21,7 +21,7 @@ from tvhil.lab.batch import simulate
 from tvhil.lab.evaluate import SUITE_MANEUVERS, Case, case_kpis
 from sim.scenario import Scenario
 from tvhil.lab.sweep.spec import mu_min
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.commands.eval import gate_failures
 from tvhil.config.vehicle import load_vehicle
 

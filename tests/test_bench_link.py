@@ -73,7 +73,7 @@ def test_the_1khz_loop_runs_the_trigger_and_command_every_period(params: Vehicle
     TVC_STATUS) at their 10 ms DBC cycle times, and the controller's freshness counted against that."""
     from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
 
     sc = Scenario.from_options(params, "sine-with-dwell", 80.0, duration_s=0.5)
     link = run_in_process(sc, make_controller("lqr", params, dt_s=0.001, mu=1.0), period_s=0.001)

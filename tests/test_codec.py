@@ -26,15 +26,14 @@ from tvhil.can.codec import (
     TorqueCmdFrame,
     TvStatusFrame,
     WheelSpeedsFrame,
-    benchmark_codec,
     compile_plans,
     decode_raw_fast,
     default_dbc_path,
     encode_raw_fast,
     load_database,
-    sample_record,
 )
 from tvhil.can.e2e import E2EStatus, protect
+from tvhil.lab.bench.codec import benchmark_codec, sample_record
 from tvhil.errors import CodecError, DbcError
 from tvhil.signals import Mode
 

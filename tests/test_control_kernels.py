@@ -33,7 +33,7 @@ _SNIPPET = """
 import json
 from tvhil.lab.batch import simulate
 from sim.schedule import RoadFriction
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import load_vehicle
 p = load_vehicle()
 out = {}

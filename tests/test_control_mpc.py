@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tests.doubles import ESTIMATES_OFF
-from tvhil.commands.common import CONTROLLERS, make_controller
+from tvhil.control.factory import CONTROLLERS, make_controller
 from tvhil.control.base import Controller
 from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
 from tvhil.lab.bench.mpc import bench_mpc

@@ -16,7 +16,7 @@ from tvhil.lab.link import LinkRun, run_in_process
 from sim.scenario import Scenario
 from sim.vehicle import TRUTH_COLUMNS
 from tvhil.can.codec import Codec, MotorStatusFrame
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import VehicleParams
 from tvhil.can.transport import read_log
 

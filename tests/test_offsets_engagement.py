@@ -109,7 +109,7 @@ def test_straight_driving_with_sensor_errors_makes_no_yaw_moment(params: Vehicle
     Noise bursts may engage the feedback for a moment; the hysteresis and the ramp keep it short and small."""
     from tvhil.lab.batch import simulate
     from sim.maneuvers import constant
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
 
     v = 80 / 3.6
     res = simulate(params, constant(params, v, amplitude_deg=0.0, duration_s=20.0), v,

@@ -18,7 +18,7 @@ from sim.plant import Environment, Plant
 from sim.scenario import Scenario
 from sim.vehicle import TRACE_COLUMNS, _status_row
 from tests.netns import require_netns, run_in_netns, tvhil
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import VehicleParams
 from tvhil.signals import ControllerStatus
 from tvhil.telemetry.trace import CsvRowWriter, ParquetRowWriter, Trace

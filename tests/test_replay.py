@@ -23,7 +23,8 @@ from tvhil.cli import main
 from tvhil.can.codec import Codec, ForeignDecoder, TorqueCmdFrame, TvStatusFrame
 from tvhil.can.e2e import E2EStatus
 from tvhil.config.vehicle import load_vehicle
-from tvhil.replay.log_replay import CSV_COLUMNS, prepare, replay_benchmark, run_replay
+from tvhil.lab.bench.replay import replay_benchmark
+from tvhil.replay.log_replay import CSV_COLUMNS, prepare, run_replay
 from tvhil.replay.signalmap import load_signal_map
 from tvhil.can.transport import Frame, LogSource, write_log
 

@@ -19,7 +19,7 @@ from sim.vehicle import TRUTH_COLUMNS
 from sim.vehicle_telemetry import TRUTH_GROUPS, log_trace
 from tvhil.telemetry import rerun_sink as tm
 from tvhil.cli import main
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import VehicleParams
 from tvhil.telemetry.sink import NullSink, RestampSink, SceneSink
 from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, parse_rerun_target, read_rrd

@@ -23,7 +23,7 @@ from sim.vehicle import TRUTH_COLUMNS, SimulatedVehicle
 from sim.vehicle_node import VehicleNode
 from tvhil.node.clock import LogicalClock
 from tvhil.can.codec import Codec, DriverFrame, ImuFrame, SpeedFrame, SteeringFrame, TorqueCmdFrame, WheelSpeedsFrame
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.control.base import Controller
 from tvhil.node.controller_node import ControllerNode, NodeConfig
 from tvhil.can.e2e import E2EStatus

@@ -122,7 +122,7 @@ def _mpc_section(quick: bool) -> dict[str, Any]:
 
 
 def _codec_section(quick: bool) -> dict[str, Any]:
-    from tvhil.can.codec import benchmark_codec
+    from tvhil.lab.bench.codec import benchmark_codec
 
     return benchmark_codec(n=2000 if quick else 20000)
 
@@ -145,7 +145,7 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
 
     from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
     from tvhil.config.vehicle import load_vehicle
     from tvhil.telemetry.sink import NullSink, TelemetrySink
     from tvhil.stats import percentiles
@@ -275,7 +275,7 @@ def _realtime_section(quick: bool) -> dict[str, Any]:
 def _replay_section(quick: bool) -> dict[str, Any]:
     """Offline replay of the real 60 s RAV4 log, its decoding against cantools alone (issue 7), and ``tvhil replay``
     as a fresh process against the bare python-can + cantools loop, start-up included (issue 18)."""
-    from tvhil.replay.log_replay import replay_benchmark
+    from tvhil.lab.bench.replay import replay_benchmark
 
     return replay_benchmark(quick=quick)
 

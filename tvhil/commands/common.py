@@ -15,13 +15,13 @@ from tvhil.config.vehicle import VehicleParams, load_vehicle
 
 if TYPE_CHECKING:
     from tvhil.node.clock import Clock
-    from tvhil.control.base import Controller
     from tvhil.can.codec import Codec
-    from tvhil.control.config import ControllerConfig
     from tvhil.can.faults import FaultPlan, FaultyPort
     from tvhil.can.transport import BusConfig, Port
 
-CONTROLLERS = ("off", "lqr", "mpc")
+from tvhil.control.factory import CONTROLLERS, make_controller
+
+__all__ = ["CONTROLLERS", "make_controller"]
 
 
 def _float(text: str) -> float:
@@ -151,34 +151,6 @@ def vehicle_from(args: argparse.Namespace) -> VehicleParams:
     if getattr(args, "sensors", "default") == "ideal":
         params = replace(params, sensors=SensorParams.ideal())
     return params
-
-
-def _controller_config(config: Path | ControllerConfig | None) -> ControllerConfig:
-    from tvhil.control.config import ControllerConfig, load_controller_config
-
-    return config if isinstance(config, ControllerConfig) else load_controller_config(config)
-
-
-def make_controller(
-    name: str, params: VehicleParams, config_path: Path | ControllerConfig | None = None, dt_s: float = 0.01,
-    mu: float | None = None,
-) -> Controller:
-    """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds, configured by the TOML
-    file ``config_path`` (or a loaded configuration; default: the shipped one); ``mu`` overrides its prior friction
-    (default: its configuration's)."""
-    if name == "off":
-        from tvhil.control.base import EqualSplit
-
-        return EqualSplit(params)
-    if name == "lqr":
-        from tvhil.control.controller import TorqueVectoringController
-
-        return TorqueVectoringController(params, _controller_config(config_path), dt_s=dt_s, mu=mu)
-    if name == "mpc":
-        from tvhil.control.mpc import MpcController
-
-        return MpcController(params, _controller_config(config_path), dt_s=dt_s, mu=mu)
-    raise UsageError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 
 def add_bus_options(parser: argparse.ArgumentParser, default_interface: str | None = None) -> None:

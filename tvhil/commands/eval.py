@@ -167,7 +167,7 @@ def _list(text: str | None, default: Sequence[str]) -> list[str]:
 
 def available_controllers(params: Any) -> list[str]:
     """The controllers ``make_controller`` can build here (``mpc`` only when the build has it)."""
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
 
     out = []
     for name in CONTROLLERS:

@@ -53,7 +53,7 @@ def suite(maneuvers: Iterable[str] = SUITE_MANEUVERS, mus: Iterable[float] = SUI
 def run_case(params: VehicleParams, case: Case, controller_config: Any = None, sensor_seed: int | None = None) -> SimResult:
     """Simulate one case (batch lockstep: the controller is called every 10 ms on the car's sensor values, their
     noise seeded by ``sensor_seed``, default the vehicle file's)."""
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
 
     sc = Scenario.from_options(params, case.maneuver, case.speed_kph, mu=f"{case.mu:g}")
     ctrl = make_controller(case.controller, params, controller_config, mu=case.controller_mu)

@@ -103,7 +103,7 @@ def lockstep_batch(duration_s: float, reps: int) -> dict[str, Any]:
     """The batch simulation (controller called directly, no bus, trace recorded): simulated s per wall s."""
     from tvhil.lab.batch import simulate
     from sim.scenario import Scenario
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
     from tvhil.config.vehicle import load_vehicle
 
     p = load_vehicle()
@@ -121,7 +121,7 @@ def lockstep_in_process(duration_s: float, reps: int) -> dict[str, Any]:
     """Both nodes in one process on the virtual bus (two threads), lockstep: the car's simulated s per wall s."""
     from tvhil.lab.link import run_in_process
     from sim.scenario import Scenario
-    from tvhil.commands.common import make_controller
+    from tvhil.control.factory import make_controller
     from tvhil.config.vehicle import load_vehicle
 
     p = load_vehicle()

@@ -18,7 +18,7 @@ Baselines ("from the same run"):
 * the Ray sweep: the local pool's cases/s per core of the same run (the target is their ratio);
 * the replay (start-up included): the wall time of a fresh process running the bare python-can + cantools
   decoding loop over the same log, interleaved with the replay's runs (``replay.startup_included_bare_wall_s``;
-  the figure is already their ratio, :func:`tvhil.replay.log_replay.startup_included`).
+  the figure is already their ratio, :func:`tvhil.lab.bench.replay.startup_included`).
 
 A row whose figure is missing (section not run, skipped, Ray not installed) has ``pass`` None, printed ``n/a``.
 """

@@ -160,7 +160,7 @@ def vary_vehicle(base: VehicleParams, mass: float = 1.0, yaw_inertia: float = 1.
 def make_case_controller(name: str, params: VehicleParams, config: ControllerConfig, mu: float | None) -> Controller:
     """A fresh controller ``name`` (off | lqr | mpc) for ``params`` with ``config`` and the prior friction ``mu``
     (None: the configuration's; the controller estimates the road's), run
-    every :data:`CONTROL_DT_S` (as :func:`tvhil.commands.common.make_controller`, but from a configuration object
+    every :data:`CONTROL_DT_S` (as :func:`tvhil.control.factory.make_controller`, but from a configuration object
     so dotted keys can be laid over it)."""
     if name == "off":
         return EqualSplit(params)
