@@ -14,7 +14,7 @@ from tvhil.lab import kpi
 from tvhil.cli import main
 from tvhil.control.reference import FirstOrderLowPass, YawReference
 from tvhil.config.vehicle import VehicleParams
-from tvhil.telemetry.rerun_sink import read_rrd
+from tvhil.telemetry.recording import read_rrd
 
 KPI_FIELDS = {"case", "maneuver", "mu", "controller", "yaw_rate_rms_error_degps", "peak_sideslip_deg",
               "torque_change_energy_nm2"}

@@ -783,7 +783,7 @@ def test_replay_benchmark_reports_its_figures(rav4: Path, rav4_frames: list[Fram
 def test_replay_telemetry_on_the_log_time_line(mini: dict[str, Path]) -> None:
     """``--rerun save=FILE.rrd``: the replay loop's scalars (replay/inputs, replay/outputs) land on ``log_time``."""
     pytest.importorskip("rerun")
-    from tvhil.telemetry.rerun_sink import read_rrd
+    from tvhil.telemetry.recording import read_rrd
 
     rrd = mini["dir"] / "replay.rrd"
     rc, _, _ = _replay(mini, mini["log"], "--rerun", f"save={rrd}", tag="rrd")
@@ -825,7 +825,8 @@ def _packages(modules: set[str], *names: str) -> list[str]:
 
 
 #: never on the replay path: the simulator, telemetry (unless --rerun asks for it), plotting, Arrow
-_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry.rerun_sink")
+_NOT_ON_THE_REPLAY_PATH = ("sim", "rerun", "matplotlib", "pyarrow", "tvhil.telemetry.rerun_sink",
+                           "tvhil.telemetry.logger_process", "tvhil.telemetry.recording")
 #: the other commands' modules
 _OTHER_COMMANDS = tuple(f"tvhil.commands.{c}" for c in ("simulate", "model", "dbc", "vcan", "sim", "run",
                                                          "run_mapped", "demo", "bench", "eval", "sweep"))

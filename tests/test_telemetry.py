@@ -17,12 +17,14 @@ from sim.scenario import Scenario
 from tvhil.lab.batch import simulate
 from sim.vehicle import TRUTH_COLUMNS
 from sim.vehicle_telemetry import TRUTH_GROUPS, log_trace
-from tvhil.telemetry import rerun_sink as tm
+from tvhil.telemetry import blueprint as tm
 from tvhil.cli import main
 from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import VehicleParams
 from tvhil.telemetry.sink import NullSink, RestampSink, SceneSink
-from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, parse_rerun_target, read_rrd
+from tvhil.telemetry.recording import read_rrd
+from tvhil.telemetry.rerun_sink import RerunSink
+from tvhil.telemetry.target import RerunTarget, parse_rerun_target
 
 #: every entity the default blueprint plots (its contents) plus the top-down view's
 BLUEPRINT_ENTITIES = sorted(set(
@@ -282,7 +284,7 @@ def test_killed_viewer_never_stops_the_loop(params: VehicleParams) -> None:
     figure: the kill happens at a cycle, not at a time, so the machine's load cannot change the outcome."""
     import subprocess
 
-    from tvhil.telemetry.rerun_sink import spawn_viewer
+    from tvhil.telemetry.viewer import spawn_viewer
 
     port = free_port()
     started: list[subprocess.Popen[bytes]] = []

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tvhil.cli import main
-from tvhil.telemetry.rerun_sink import screenshot
+from tvhil.telemetry.viewer import screenshot
 
 
 def _display_reason() -> str | None:

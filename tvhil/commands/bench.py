@@ -149,7 +149,9 @@ def bench_telemetry(quick: bool) -> dict[str, Any]:
     from tvhil.config.vehicle import load_vehicle
     from tvhil.telemetry.sink import NullSink, TelemetrySink
     from tvhil.stats import percentiles
-    from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, spawn_viewer
+    from tvhil.telemetry.rerun_sink import RerunSink
+    from tvhil.telemetry.target import RerunTarget
+    from tvhil.telemetry.viewer import spawn_viewer
 
     p = load_vehicle()
     load_before = os.getloadavg()

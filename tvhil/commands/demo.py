@@ -243,7 +243,7 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
         vs = json.loads((tmp / "vehicle.json").read_text())
         cs = json.loads((tmp / "tvc.json").read_text())
         if merge is not None:
-            from tvhil.telemetry.rerun_sink import merge_rrd
+            from tvhil.telemetry.viewer import merge_rrd
 
             merge_rrd(merge[0], merge[1])
         return vs, cs, Trace.read(trace)
@@ -274,7 +274,7 @@ def _rerun_children(args: argparse.Namespace, tmp: Path, sim_cmd: list[str], ctr
         ctrl_cmd += ["--rerun", f"save={parts[1]}", *ids]
         return parts, target.path
     if target.mode == "spawn":
-        from tvhil.telemetry.rerun_sink import spawn_viewer
+        from tvhil.telemetry.viewer import spawn_viewer
 
         spawn_viewer(target.port)
         spec = f"connect=127.0.0.1:{target.port}"

@@ -93,7 +93,9 @@ def run_one(task: tuple[Any, Any, Path | None, Path, bool, bool]) -> dict[str, A
 
 def _record(params: Any, case: Any, res: Any, path: Path) -> None:
     from sim.vehicle_telemetry import log_trace
-    from tvhil.telemetry.rerun_sink import RerunSink, RerunTarget, default_blueprint
+    from tvhil.telemetry.blueprint import default_blueprint
+    from tvhil.telemetry.rerun_sink import RerunSink
+    from tvhil.telemetry.target import RerunTarget
 
     sink = RerunSink(RerunTarget("save", path=path), recording_id=f"tvhil-eval-{case.name}", max_queue=None,
                      blueprint=default_blueprint(window_s=None), recording_name=case.name)

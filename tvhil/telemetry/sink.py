@@ -1,12 +1,6 @@
-"""The telemetry sink interface that nodes take as an argument (Rerun lives behind :mod:`tvhil.telemetry.rerun_sink`).
+"""The telemetry sink protocols nodes take as an argument (``TelemetrySink``, ``SceneSink``) and ``NullSink``.
 
-Nodes hand data to the sink and never wait for it: a sink must return quickly and never raise into the loop.
-
-:class:`TelemetrySink` is all a node needs (named scalars on a time line). :class:`SceneSink` adds 2-D geometry
-(the simulated car's top-down view) and whole columns at once (batch recordings of a finished trace); a producer
-that has such data checks ``isinstance(sink, SceneSink)`` and skips it otherwise, so any object with ``scalars``
-and ``close`` stays a valid sink.
-"""
+Design notes: docs/design/telemetry.md."""
 
 from __future__ import annotations
 

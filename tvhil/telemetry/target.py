@@ -1,8 +1,4 @@
-"""The ``--rerun`` option: where a run's telemetry goes (:class:`RerunTarget`, :func:`parse_rerun_target`).
-
-Apart from :mod:`tvhil.telemetry.rerun_sink` (which re-exports both) so that parsing a command line imports neither Rerun
-nor the telemetry machinery: every command has the option, most runs leave it ``off``.
-"""
+"""The ``--rerun`` option: where a run's telemetry goes (parsed without importing Rerun)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,6 @@
-"""Column-wise time series: append rows cheaply, export numpy arrays, and write them as CSV (or Parquet when pyarrow
-exists), either all at once at the end of a batch run or streamed row by row while a long run goes.
+"""Column-wise time series: cheap row appends, numpy export, CSV (or Parquet) written at the end or streamed.
 
-A batch run keeps every row in memory (:class:`Trace` with ``keep=None``). A long-running node keeps a bounded ring
-of the newest rows (``keep=N``) and streams every row to a :class:`RowWriter` (``out=``), so its memory stays flat
-however long it runs; the streamed file is byte for byte what :meth:`Trace.write` writes of the same rows.
-"""
+Design notes: docs/design/telemetry.md."""
 
 from __future__ import annotations
 
