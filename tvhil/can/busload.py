@@ -1,15 +1,5 @@
-"""Worst-case CAN bus load of a set of periodic messages. Pure: no cantools, no python-can.
-
-Frame length with worst-case bit stuffing, classical CAN (Davis, Burns, Bril, Lukkien, "Controller Area Network
-(CAN) schedulability analysis: refuted, revisited and revised", Real-Time Systems 35, 2007, eq. 1-2), for a
-payload of ``s`` bytes:
-
-* 11-bit identifier: ``47 + 8 s + floor((34 + 8 s - 1) / 4)`` bits;
-* 29-bit identifier: ``67 + 8 s + floor((54 + 8 s - 1) / 4)`` bits.
-
-The fixed part includes the 3-bit inter-frame space; ``34`` (``54``) bits of the header and CRC are subject to
-stuffing. Load = sum over messages of frame bits times rate, divided by the bit rate.
-"""
+"""Worst-case CAN bus load of a set of periodic messages (classical CAN, worst-case bit stuffing). Pure Python.
+Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 

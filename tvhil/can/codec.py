@@ -1,22 +1,5 @@
-"""Frames <-> typed records in SI units, from ``dbc/tvhil.dbc``. The only module of tvhil that imports cantools.
-
-The DBC is the single source of truth: identifiers, lengths, bit layouts, scalings, ranges, units, cycle times and
-E2E data IDs (attribute ``E2EDataId``) are all read from it. The SI conversion of each signal is derived from its
-DBC unit (``deg`` -> rad, ``km/h`` -> m/s, ``us`` -> s, ...), and the codec refuses a unit of the wrong dimension.
-
-Fast path: at load time each message is compiled into a bit-extraction plan taken from cantools' own ``Message``
-and ``Signal`` objects (start bit, length, byte order, signedness, scale, offset, minimum, maximum). A frame is
-then one ``int.from_bytes`` plus a shift and mask per signal. cantools stays the reference: the tests check that
-the fast path equals ``cantools.database.Database.encode_message``/``decode_message`` for every message over random
-values and payloads, and ``Codec(fast=False)`` runs the whole codec through cantools. :func:`benchmark_codec`
-measures both.
-
-E2E: every frame carries a profile 1 CRC (byte 0) and alive counter (low nibble of byte 1), see :mod:`tvhil.can.e2e`.
-:meth:`Codec.encode` writes both; :meth:`Codec.decode` checks both through one :class:`~tvhil.can.e2e.E2EReceiver`
-per message. A frame whose values are out of the DBC range is refused before it can move its receiver's E2E
-state, and a consumer that refuses a frame for its content calls :meth:`Codec.reject` (the inverters' safety
-check): a refused frame never changes what the next genuine frame is judged against.
-"""
+"""Frames <-> typed records in SI units from dbc/tvhil.dbc, with E2E protection; the only module that imports
+cantools. Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 

@@ -1,47 +1,5 @@
-"""End-to-end (E2E) protection of CAN frames, AUTOSAR E2E profile 1 style. Pure Python: no CAN or DBC imports.
-
-Layout (the same for every tvhil frame, and fixed by ``dbc/tvhil.dbc``):
-
-* byte 0: CRC-8 SAE J1850 (polynomial 0x1D);
-* byte 1, bits 0..3 (DBC bits 8..11): the 4-bit alive counter.
-
-This is profile 1's default layout (CRCOffset = 0, CounterOffset = 8). The CRC is computed as in ``E2E_P01``
-with data ID mode ``E2E_P01_DATAID_BOTH``: over the low byte then the high byte of the message's 16-bit data ID,
-then over every payload byte except the CRC byte. As in profile 1, the CRC register starts at 0x00 for the data
-ID and no final XOR is applied (AUTOSAR ``Crc_CalculateCRC8`` chained with start value 0xFF and the profile's own
-final XOR 0xFF, which cancel); the AUTOSAR profile 1 example (data ID 0x123, 8 zero bytes) gives 0xCC with
-counter 0 and 0x91 with counter 1.
-
-Counter: profile 1 semantics, 0..14 then back to 0 (:data:`COUNTER_MODULO` = 15); 15 is invalid.
-
-Receiver state machine (:class:`E2EReceiver`). Its *reference* is the counter and the time of the last accepted
-frame; only accepted frames (INITIAL, OK, OK_SOME_LOST) move it, so a frame that is rejected (a replayed or
-repeated one, one out of sequence, one the consumer refuses, see :meth:`E2EReceiver.revoke`) changes nothing the
-genuine stream is judged against: a replayed old frame between two genuine ones leaves the genuine ones OK. Per
-frame with a correct CRC, ``delta`` = received counter minus the reference counter, modulo 15:
-
-* not synchronised (start, after :meth:`E2EReceiver.reset` or a timeout): INITIAL, and the receiver locks onto the
-  received counter;
-* ``delta == 0``: REPEATED;
-* ``delta == 1``: OK;
-* ``2 <= delta <= max_delta_counter``: OK_SOME_LOST (``delta - 1`` frames lost);
-* ``delta > max_delta_counter``, or the invalid counter 15: WRONG_SEQUENCE, reference unchanged.
-
-Resynchronisation (a sender that restarted, or lost frames beyond ``max_delta_counter`` within the timeout): the
-receiver re-locks onto a new sequence once ``resync_frames`` consecutive frames (default 2) were each out of
-sequence for the reference and each in sequence (``1 <= delta <= max_delta_counter``) with the one before; the
-frame that completes the run is accepted (OK or OK_SOME_LOST against its predecessor). Any frame in between that
-is not part of the run (an accepted one, a repeated one, another jump) restarts it, so a genuine stream that is
-still being received is never given up for frames interleaved with it. With the default 2 a benign jump costs one
-frame, as AUTOSAR profile 1's re-lock on the next good frame; ``resync_frames = 1`` re-locks on the jump itself
-(reported WRONG_SEQUENCE).
-
-A frame with a wrong CRC reports WRONG_CRC and leaves the state untouched. :meth:`E2EReceiver.check` reports
-NO_NEW_DATA once no frame was accepted for more than ``timeout_s`` (as in profile 1, repeated frames are no new
-data); a timeout also drops synchronisation (after a long gap the 4-bit counter difference is ambiguous), so the
-next good frame is INITIAL, unless it carries the counter of the last accepted frame: a frozen sender's frame stays
-REPEATED however long it repeats.
-"""
+"""End-to-end protection of CAN frames, AUTOSAR E2E profile 1 style: CRC-8 and alive counter, receiver state
+machine. Pure Python. Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 

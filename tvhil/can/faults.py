@@ -1,16 +1,5 @@
-"""Seeded, deterministic fault injection on a node's send path (a wrapper with the :class:`~tvhil.can.transport.Port`
-interface), configured per message from a TOML file or the command line.
-
-Kinds (``FaultKind``): drop; delay (released ``delay_cycles`` periods later); duplicate; reorder (swapped with the
-message's next frame); corrupt (bit flips: the CRC must catch them); freeze (the payload sent just before the fault
-window, old counter included); stale_counter (fresh data, the previous frame's counter, valid CRC); wrong_length
-(one byte short); out_of_range (a value beyond the DBC range with a valid CRC); babble (a flood of the highest-priority
-identifier 0x000 with every send); silent (the node sends nothing: a killed process); bus_gone (send and receive
-raise BusError: interface down or closed).
-
-Determinism: one ``random.Random(seed)`` per rule, drawn once per matching frame in send order, and time windows on
-the node's clock (a logical clock in lockstep), so a lockstep run with faults is reproducible bit for bit.
-"""
+"""Seeded, deterministic fault injection on a node's send path (a Port wrapper), configured per message.
+Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 

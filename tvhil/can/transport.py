@@ -1,21 +1,5 @@
-"""CAN bus access: open a bus, send and receive frames, log them. The only module of tvhil that imports python-can.
-
-No python-can type leaks out: callers see :class:`BusConfig`, :class:`Frame` and :class:`Port`, and every failure
-is a :class:`~tvhil.errors.BusError` (bus) or :class:`~tvhil.errors.LogFormatError` (log file) with one line of
-text naming the interface and channel (or the file).
-
-Bus configuration (:func:`resolve_config`): explicit :class:`BusConfig` fields first, then python-can's own
-resolution (``can.util.load_config``: ``can.rc``, the environment variables ``CAN_INTERFACE``, ``CAN_CHANNEL``,
-``CAN_BITRATE``, ``CAN_CONFIG``, then the config files ``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
-``~/.canrc`` on Linux/macOS or ``can.ini`` on Windows). When no interface is configured anywhere, tvhil uses
-``socketcan`` on ``vcan0``.
-
-``receive_own_messages`` is always False: a port never receives the frames it sent itself. The controller must
-not decode its own commands as inputs, and the frame log records sent frames in :meth:`Port.send`, so each frame
-appears in a log exactly once. Interfaces that cannot suppress their own frames (``udp_multicast``: python-can
-does not implement ``receive_own_messages`` there, and multicast loopback delivers every datagram back to its
-sender) get the same behaviour from the port, which drops the echo of each frame it sent (see :class:`Port`).
-"""
+"""CAN bus access: open a bus, send and receive frames, log them; the only module that imports python-can.
+Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 
