@@ -1,15 +1,5 @@
-"""CAN parsing for the controller (opendbc's carstate + CANParser validity): decoded frames of our DBC in,
-one :class:`~tvhil.signals.VehicleInputs` per control cycle out.
-
-Validity per message and cycle, as opendbc's ``CANParser`` does it (counter, checksum, timeout): a message is
-*fresh* when a frame with a usable E2E status (OK, OK_SOME_LOST, INITIAL) and in-range signals arrived within its
-allowance of cycles (its DBC cycle time over the trigger's, at least 1). Freshness is counted in control cycles,
-not wall time, so a lockstep run is deterministic whatever the machine load. The cycle trigger is ``VEH_IMU``, the
-last frame the car sends each cycle; its alive counter is echoed in the torque command. Only a ``VEH_IMU`` with a
-usable E2E status triggers a cycle: OK, OK_SOME_LOST, or INITIAL (a car's first frame, or the first after a loss
-of synchronisation: a new car starts so). One with a wrong CRC, a repeated counter (a copy, a frozen sender) or a
-broken sequence triggers nothing (:class:`~tvhil.node.controller_node.ControllerNode` counts it).
-"""
+"""CAN parsing for the controller: decoded frames of our DBC in, one VehicleInputs per control cycle out, with
+per-message validity counted in cycles. Design notes: docs/design/node.md."""
 
 from __future__ import annotations
 

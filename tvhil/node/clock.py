@@ -1,8 +1,5 @@
 """Clocks that nodes take as arguments: wall time for real-time runs, a logical clock for lockstep.
-
-A lockstep node must not let wall time into anything that shapes its output (E2E timeouts, freshness), or runs
-would differ with machine load; it advances a :class:`LogicalClock` by one period per control cycle instead.
-"""
+Design notes: docs/design/node.md."""
 
 from __future__ import annotations
 

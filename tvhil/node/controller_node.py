@@ -1,31 +1,5 @@
-"""The controller process's node: frames in, control law, torque command and status out (``tvhil run``).
-
-Split as opendbc splits a car port: :class:`~tvhil.node.carstate.CarState` parses and validates frames into inputs,
-the control law (any :class:`~tvhil.control.base.Controller`) computes torques, and this node encodes and sends
-them. It takes its bus port, clock and telemetry sink as arguments and never imports the simulator.
-
-Cycle: each valid ``VEH_IMU`` frame (the car's last frame of a cycle) triggers one control step whose torque
-command echoes the IMU frame's alive counter. Valid: its E2E status is OK, OK_SOME_LOST or INITIAL (the first frame
-of a car, see :mod:`tvhil.node.carstate`); a trigger with a wrong CRC, a repeated counter (a copy) or a broken sequence
-runs no cycle, and neither does, in real time, one received less than half a period after the last cycle's
-trigger (by the frames' receive time stamps, so a backlog of genuine triggers handled at once keeps its spacing;
-refused before the car state takes it, so it moves neither the E2E reference nor the inputs): at most one cycle per
-period, whatever extra frames are on the bus. In lockstep the E2E sequence alone decides
-(wall time says nothing there), so lockstep at full speed is never throttled. Every trigger not taken is counted
-per reason (``ignored_triggers``). In real time a trigger that does not come within 1.5 periods runs the cycle
-anyway, with the inputs missing. Safe state: inputs missing or invalid for ``degrade_after_cycles`` cycles in a row -> mode
-DEGRADED, M_z ramped to zero at ``mz_ramp_nmps`` on top of an equal split of the last known T_sum; the controller
-returns to normal after ``recover_after_cycles`` good cycles in a row (and is reset then). Shorter gaps hold the
-last command.
-
-Lost car: no valid trigger for ``car_lost_s`` (real time: by the node's clock; lockstep: by wall time, the only
-clock that moves without the car), or, in lockstep, a trigger that re-locks the E2E receiver onto a new counter
-sequence (two triggers in sequence with each other after a jump: the car restarted, or lost more triggers than the
-counter can tell; a single frame out of sequence, such as a replayed one, only runs no cycle). The node then forgets the
-car (:meth:`ControllerNode.lose_car`, counted in ``car_lost_events``): the safe state with M_z = 0 and T_sum = 0,
-the control law reset (filters, integrators, estimators), the E2E receivers unsynchronised. The next car's first
-trigger is INITIAL and meets a reset controller, in the safe state until ``recover_after_cycles`` good cycles.
-"""
+"""The controller process's node (`tvhil run`): frames in, control law, torque command and status out, with
+the safe state and the lost-car rule. Design notes: docs/design/node.md."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""The output safety layer, independent of the control law (as panda is for openpilot).
-
-Every torque command the controller node sends passes :meth:`OutputSafety.check`: the absolute torque of each
-wheel, its change from the previous command, and the resulting yaw moment |M_z| = t_r/(2 r_e) |T_RR - T_RL| are
-held inside configured limits. A violating command is clipped (never dropped, so the inverters keep a fresh
-command) and counted, and the SAFETY_CLIP fault bit goes into the status frame. Pure Python floats.
-"""
+"""The output safety layer, independent of the control law: every torque command clipped to wheel-torque, rate
+and yaw-moment limits. Design notes: docs/design/node.md."""
 
 from __future__ import annotations
 
