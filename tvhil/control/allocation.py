@@ -1,27 +1,5 @@
-"""Torque allocation: the rear wheel torques that best deliver the yaw moment and the driver's total torque.
-
-Decision variables T = [T_RL, T_RR] (N m at the wheel). With c = t_r / (2 r_e) (NOTES.md item 9, M_z = c (T_RR - T_RL))::
-
-    minimise   w_mz (c (T_RR - T_RL) - M_z,dem)^2 + w_tsum (T_RL + T_RR - T_sum)^2 + w_dt ||T - T_last||^2
-    subject to t_min <= T <= t_max          (one box per wheel: motor, power, friction and rate bounds intersected)
-
-What wins when both cannot be had
----------------------------------
-When the box does not contain a point that gives both M_z,dem and T_sum, the yaw moment wins: the weights must
-satisfy w_mz c^2 > w_tsum (checked by the config loader), i.e. a wheel-torque change that costs 1 N m of total
-torque is cheaper than the c N m of yaw moment the same change is worth. Along a saturated edge the optimum then has
-M_z error = w_tsum / (w_mz c) x T_sum error (e.g. 1000 N m of T_sum sacrificed for ~4 N m of M_z with the shipped
-weights). Stability before longitudinal acceleration: near the friction limit the stabilising moment is worth more
-than the last few percent of drive. The controller raises w_mz further (``limiter_weight_gain``) while the sideslip
-limiter is active.
-
-Numerics: variables are scaled by T_s = the motor's peak traction torque and the objective by w_mz c^2 T_s^2, so P
-has O(1) entries; ``w_dt`` is a small regulariser (it is not needed for convexity: w_mz and w_tsum already make P
-positive definite along T_RR - T_RL and T_RL + T_RR).
-
-Failures (non-finite data, l > u, OSQP not SOLVED/SOLVED_INACCURATE) fall back to the closed form: the equal split
-T_sum / 2 clipped to the box (to the motor limits where the box is empty or not finite).
-"""
+"""Torque allocation: the rear wheel torques (N m) that best deliver the yaw moment first and the driver's total
+torque second, within per-wheel bounds (OSQP). Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

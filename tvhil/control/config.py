@@ -1,10 +1,5 @@
-"""Controller configuration: a frozen, validated record loaded from TOML (SI units; the key names carry the unit).
-
-The shipped default is ``tvhil/data/controller.toml`` (every number there is commented with its reason). A user
-file is optional and only needs the keys it changes: it is laid over the default, table by table. Dotted
-``overrides`` (``{"reference.mu": 0.6, "dt_s": 0.001}``) are laid over both, e.g. for a per-run friction value.
-Every bad key raises one :class:`~tvhil.errors.ConfigError` naming the key and the file it came from.
-"""
+"""Controller configuration: a frozen, validated record loaded from TOML (SI units; key names carry the unit).
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

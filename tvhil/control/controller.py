@@ -1,43 +1,5 @@
-"""The torque-vectoring controller ("lqr"): reference, estimation, yaw-moment demand and OSQP allocation.
-
-One :meth:`TorqueVectoringController.step` per control period (``config.dt_s``)::
-
-    inputs --> gyro bias and steering offset removed (learned at standstill and on straight driving)
-           --> delta = steering-wheel angle / steering ratio
-           --> vx (speed signal, cross-checked with the undriven front wheels)
-           --> mu = min(prior, online friction estimate)                       (tvhil.control.friction)
-           --> Kalman filter [vy, r] on the linear model at vx (exact ZOH), measurements r, a_y; the sideslip
-               observer blends it with kinematic integration near the limit     (tvhil.control.sideslip)
-           --> stability envelope on (beta, beta_dot)                          (tvhil.control.envelope)
-           --> normal loads from a_x, a_y; lateral tyre forces from the estimated slip angles
-           --> traction control: a slip bound per rear wheel                   (tvhil.control.traction)
-           --> r_ref = vx delta_f / (L + K_ref vx^2), |r_ref| <= k mu g / vx   (delta_f low-passed), and while
-               the tyres are saturated (or the observer reads a slide) |r_ref| <= (|a_y| + margin) / vx; while the
-               car slides out of the turn beyond the limiter's sideslip |r_ref| <= |a_y| / vx - gain x excess
-               (the reference yields, so the yaw-rate feedback does not cancel the limiter's moment)
-           --> M_z = M_ff (steady state of the linear model at r_ref)
-                   - K(vx) [vy - vy_ss, r - r_ref, integral(r - r_ref)]     (gain-scheduled LQR)
-                   + sideslip limiter; outside the envelope blended into the stabilising moment (the integrator
-                   held); clipped to +-mz_max
-           --> OSQP: T_RL, T_RR meeting M_z first, T_sum second, within motor/power/friction/traction/rate bounds
-           --> anti-windup: conditional integration + back-calculation of the integral part
-
-Modes (:class:`~tvhil.signals.Mode`), first match wins:
-
-* OFF: ``tv_enable`` false. Equal split of T_sum.
-* DEGRADED: ``valid`` false, a non-finite or implausible input (Fault.INPUT_RANGE), or the speed signal disagrees
-  with the front wheels (also INPUT_RANGE). The last torque difference ramps to zero at ``degraded.mz_ramp_nmps``;
-  T_sum is the input's if finite, else the last command's. ``valid`` = false alone sets no fault bit here: the node
-  that decoded the frames knows whether it was a timeout or an E2E failure and sets INPUT_TIMEOUT / INPUT_E2E.
-* INACTIVE: below the speed hysteresis (on >= 5 m/s, off < 3 m/s by default). Equal split within traction
-  control's bounds, select-low (both wheels at the lower wheel's bound: a split-mu launch stays straight).
-* FAULT: ACTIVE, but the solver has fallen back for ``allocation.fault_after_s`` in a row. Fallback output.
-* ACTIVE: torque vectoring.
-
-Every output (all modes) is clipped to the motor limits and rate-limited from the last command at the motor's slew
-rate (bumpless transfer between modes); the integrator is reset whenever the mode is not ACTIVE/FAULT.
-The estimator keeps running in OFF and INACTIVE (whenever inputs are usable) so it has converged on activation.
-"""
+"""The torque-vectoring controller ("lqr"): reference, estimation, yaw-moment demand (LQR) and OSQP allocation,
+one step per control period, with its modes. Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,12 +1,5 @@
-"""When the yaw-rate feedback acts: a deadband with hysteresis, so that sensor errors and a gently curving road on
-a straight drive make no yaw moment, and a ramp, so that engaging and releasing move the command without a step.
-
-The feedback is engaged while the driver turns (|r_ref| above ``r_ref_on_rps``) or the car deviates from the
-reference by more than the deadband (|r - r_ref| above ``error_on_rps``), or the sideslip limiter acts; it is
-released once both are below their off thresholds for ``release_s``. Its weight ramps between 0 and 1 in
-``ramp_s``; the integrator integrates only while engaged and bleeds to zero (``leak_tau_s``) while released.
-Units: rad/s, s.
-"""
+"""When the yaw-rate feedback acts: a deadband with hysteresis and a ramp, so a straight drive makes no yaw moment
+and engaging makes no step (rad/s, s). Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

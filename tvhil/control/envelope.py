@@ -1,42 +1,5 @@
 """The stability envelope: a region of the (beta, beta-dot) phase plane outside which the controller gives up
-yaw-rate tracking for stabilisation (issue 17, item 4).
-
-Region
-------
-The sideslip phase plane of a car at the limit has a stable region around the origin bounded by two nearly
-parallel lines: trajectories starting beyond them diverge (the car spins) unless a yaw moment brings them back.
-Inagaki, Kushiro and Yamamoto, "Analysis on vehicle stability in critical cornering using phase-plane method"
-(AVEC 1994) drew the plane and proposed the lines as a stability judgement; He, Crolla, Levesley and Manning,
-"Coordination of active steering, driveline, and braking for integrated vehicle dynamics control" (Proc. IMechE
-Part D 220, 2006) give them in the form used here::
-
-    |B1 beta_dot + B2 beta| <= 1        (beta in rad, beta_dot in rad/s)
-
-with B1 = 2.49 s, B2 = 9.55 /rad for their car: a steady sideslip bound of 1/B2 = 6.0 deg and a slope
-B1/B2 = 0.26 s, the time over which a sideslip rate carries the car to the line. The same form is the
-sideslip-rate/sideslip "stability index" of many later controllers (e.g. Zhang, Wang et al., "Phase-plane
-stability region and control of a four-wheel independently driven vehicle", and the review of Chindamo et al.
-2018 cited in :mod:`tvhil.control.sideslip`).
-
-Tuning for this car (``[envelope]`` in the controller file): the slope is kept (0.26 s; it is the car's sideslip
-time scale at speed, m v / (C_f + C_r) x 2 = 0.26 s at 80 km/h here) and the steady bound is set to
-``beta_bound_deg`` = 4.5 deg, below the acceptance limit of 6 deg of peak sideslip with room for the 0.26 s the
-stabilising moment needs: the index of the controlled car stays below 0.93 with it in every dry-road maneuver of the
-suite (the sine with dwell 0.70 of He's region: 3.1 deg at 7.6 deg/s), and the passive car leaves it in every spin.
-The region does not scale with the friction estimate: on a road the estimate overrates, it is exactly the net
-that must hold (the usable sideslip shrinks with mu, so a fixed bound is the conservative one).
-
-Reaction
---------
-With s = B1 beta_dot + B2 beta, the weight of stabilisation w ramps from 0 at |s| = 1 to 1 at |s| = 1 +
-``ramp_width`` and the yaw moment becomes (1 - w) M_track + w M_stab, M_stab = ``gain_nm`` s: a moment of the sign
-of beta (it turns the heading towards the velocity) that also damps beta_dot, i.e. a PD on beta with the region's
-own time constant. Once left, the region is "left" until |s| has been back below ``release_index`` for ``hold_s``
-(the ESC latch; a slide does not end in one cycle), and the weight falls at ``release_rate_per_s``.
-
-beta_dot is the kinematic sideslip rate, beta_dot = a_y / v - r (measured lateral acceleration and yaw rate; no tyre
-model and no friction), low-passed with ``rate_filter_tau_s``; beta is the sideslip observer's.
-"""
+yaw-rate tracking for stabilisation. Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

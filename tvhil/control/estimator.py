@@ -1,49 +1,5 @@
 """State estimation: longitudinal speed, and lateral velocity (sideslip) by a Kalman filter on the linear model.
-
-Lateral Kalman filter
----------------------
-State x = [vy (m/s), r (rad/s)], known inputs u = [M_z (N m), delta (rad)]. The model is the controller's linear
-single-track model (:mod:`tvhil.control.linear`) at the *current* speed, discretised every cycle by the exact zero-order hold
-(:func:`zoh_2x2`, plain floats; it equals :func:`tvhil.control.linear.discretize` to rounding, see the tests)::
-
-    x[k+1] = Ad x[k] + Bd M_z[k] + Ed delta[k] + w[k]
-
-Measurements y = [r_gyro, a_y] with::
-
-    r   = [0, 1] x
-    a_y = dvy/dt + vx r = A[0,:] x + B[0] M_z + E[0] delta + vx r
-        = [A11, A12 + vx] x + [0, C_af/m] [M_z, delta]          (B[0] = 0)
-
-i.e. C = [[0, 1], [A11, A12 + vx]], D = [[0, 0], [0, E1]]; the a_y row is the linear tyre forces over the mass,
-(F_yf + F_yr)/m, which is what makes vy observable.
-
-Extension at the friction limit (``saturating=True``, the shipped configuration): the same filter with the tyre
-forces of the same single-track model saturated per wheel at mu F_z (vector scaling with the rear drive force, as
-the plant's friction ellipse). The prediction is the local-linearisation step x+ = x + G(J dt) f(x, u) with J the
-Jacobian and G = integral_0^dt exp(J s) ds, and the a_y row is the tangent of h(x). While no tyre is saturated
-J = A, x + G f = Ad x + Bd M_z + Ed delta and h = C x + D u *exactly*: the linear filter above. Beyond the knee,
-the tangent stiffness falls (to 0 for a pure slide), a_y no longer pulls vy towards the linear-tyre answer (the
-linear filter's failure at the limit: vy error 1.9 m/s in a sine with dwell at 80 km/h) and the prediction
-integrates the saturated forces, i.e. the kinematics dvy/dt = a_y - vx r. Saturation is modelled only while the
-measured |a| >= ``saturation_accel_fraction`` mu g (a wrong estimate that believes itself saturated could
-otherwise never be corrected) with mu = max(mu_assumed, |a|/g). It depends on the assumed mu: with mu assumed well
-above the road's it degrades to the linear filter.
-
-Noise (defaults in ``tvhil/data/controller.toml`` [estimator], reasons there):
-
-* process: white continuous-time accelerations on dvy/dt and dr/dt with spectral densities ``q_vy`` ((m/s^2)^2 s)
-  and ``q_r`` ((rad/s^2)^2 s), discretised as Qd = diag(q_vy, q_r) dt (first order in dt; the exact Van Loan
-  integral differs by O(||A|| dt) relative, < 6 % at 100 Hz above 5 m/s). Spectral densities make the filter
-  behave the same at 100 Hz and 1 kHz.
-* measurement: per-sample standard deviations of the gyro and the lateral accelerometer.
-
-Below ``min_speed_mps`` the linear model is singular (NOTES.md erratum 7): the filter is held at the kinematic
-(no tyre slip) sideslip vy = vx l_r tan(delta) / L, r = r_gyro, and its covariance is reset.
-
-The 2 x 2 algebra is written out in plain floats (~10x faster than numpy for this size) and compiled with numba
-(:mod:`tvhil.control.jit`): :func:`kalman_step` updates the filter's state record (:data:`KALMAN_STATE_DTYPE`)
-in place, one call per cycle; :class:`LateralKalmanFilter` holds the records and reads its properties from them.
-"""
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

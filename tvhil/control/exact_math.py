@@ -1,9 +1,5 @@
-"""Math for the compiled kernels that gives CPython's numbers bit for bit, where numba's own differs.
-
-numba's ``math.hypot`` is libm's, which differs from CPython's in the last bit for about 0.6 % of inputs; the
-controller's estimators were written against CPython's, and their compiled kernels must give the same numbers as
-the interpreted source (``NUMBA_DISABLE_JIT=1``) and as the plain-Python estimators they replaced.
-"""
+"""Math for the compiled kernels that gives CPython's numbers bit for bit where numba's differs (hypot).
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,8 +1,5 @@
-"""Small signal filters with a variable period (the estimators are called with the measured cycle time).
-
-Compiled step functions on a small float array per filter, which the compiled estimators keep in their state records
-(:mod:`tvhil.control.records`: a sub-array field of :data:`FILTER_SIZE`).
-"""
+"""Small signal filters with a variable period, as compiled steps on small float arrays.
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""The controller's linear model: single-track lateral dynamics at a scheduled speed (NOTES.md "Linear model").
-
-State x = [vy, r] (m/s, rad/s), control u = [M_z] (N m), measured disturbance d = [delta] (road-wheel angle, rad):
-dx/dt = A x + B u + E d. Erratum 1 applied: A[0, 1] = -(l_f C_af - l_r C_ar)/(m vx0) - vx0 (the design document's
-derivation line has ``+ l_r C_ar``; a numerical Jacobian of the plant decides it, see ``tests/test_linear.py``).
-numpy only.
-"""
+"""The controller's linear model: single-track lateral dynamics at a scheduled speed (x = [vy, r], u = M_z,
+d = delta; numpy only). Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

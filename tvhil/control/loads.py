@@ -1,26 +1,5 @@
 """Wheel normal loads, lateral tyre forces and the per-wheel torque bounds of the allocator (SI units, floats).
-
-Normal loads (NOTES.md item 6 with errata 2 and 3; the controller assumes a flat road, theta = 0, and no wind)::
-
-    F_zf = (l_r m g - h m a_x - h_a F_aero) / L,   F_zr = m g - F_zf,   F_aero = 0.5 rho C_d A_f vx^2
-    M_x = h m a_y,  M_xf = M_x l_r / L,  M_xr = M_x l_f / L
-    F_zFL = F_zf/2 - M_xf/t_f,  F_zFR = F_zf/2 + M_xf/t_f,  F_zRL = F_zr/2 - M_xr/t_r,  F_zRR = F_zr/2 + M_xr/t_r
-
-(each wheel changes by M_x,axle / t, the physical moment balance, erratum 3; rear wheels start from F_zr/2,
-erratum 2). a_x, a_y are the measured IMU accelerations, so there is no algebraic loop here. A wheel's load is kept
-in [0, F_z,axle] (wheel lift: the other wheel carries the axle).
-
-Lateral forces: linear tyre per wheel, F_y,i = -(C_axle / 2) alpha_i (NOTES.md items 1-4, "each wheel has half"),
-with alpha_i = atan(v_y',i / v_x',i) from the estimated (vx, vy, r, delta), saturated at +-mu F_z,i.
-
-Torque bounds per rear wheel (N m at the wheel), all symmetric intervals except the motor's::
-
-    motor:    -regen <= T <= traction
-    power:    |T| <= P / max(|omega|, omega_min),   omega = wheel speed / r_e
-    friction: |T| <= r_e sqrt(max((mu F_z)^2 - F_y^2, 0))      (friction ellipse, NOTES.md item 5), with |F_y|
-              counted at most k mu F_z (see :func:`friction_bound`)
-    rate:     |T - T_last| <= rate dt
-"""
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,18 +1,5 @@
 """Gain-scheduled LQR yaw-moment feedback: the discrete Riccati equation (numpy only) and the speed schedule.
-
-Augmented error state (discrete, period dt)::
-
-    z = [vy_err, r_err, q]      vy_err = vy - vy_ss (m/s), r_err = r - r_ref (rad/s), q = sum(r_err dt) (rad)
-    z[k+1] = Az z[k] + Bz dMz[k],   Az = [[Ad, 0], [0, dt, 1]],  Bz = [Bd; 0]
-
-where (Ad, Bd) is the exact ZOH of the linear model at the grid speed (:func:`tvhil.control.linear.discretize`) and dMz the
-yaw moment beyond the steady-state feedforward, N m. The feedback is dMz = -K z with K = (R + Bz'XBz)^-1 Bz'X Az and X
-the stabilising solution of the discrete algebraic Riccati equation, solved by the structure-preserving doubling
-algorithm (Chu, Fan, Lin, Wang, "Structure-preserving algorithms for periodic discrete-time algebraic Riccati
-equations", Int. J. Control 77(8), 2004): quadratic convergence, no eigen-decomposition, a few 3 x 3 solves.
-
-Gains are computed once on a speed grid (construction time) and linearly interpolated per cycle as plain floats.
-"""
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,43 +1,5 @@
-"""Model-predictive torque vectoring ("mpc"): yaw control and torque split in one sparse OSQP problem per cycle.
-
-:class:`MpcController` is the LQR controller (:class:`~tvhil.control.controller.TorqueVectoringController`) with
-its ACTIVE-cycle law replaced. Everything around that law is the LQR controller's own code, called, not copied:
-input plausibility, modes and hysteresis, the speed cross-check, the Kalman filter, the normal loads, lateral
-forces and torque bounds, the yaw-rate reference and its steering filter, the output rate limit and bookkeeping.
-The LQR law stays inside as the fallback: a cycle whose QP does not end SOLVED / SOLVED_INACCURATE (or gets
-non-finite data) uses the LQR + allocation command of the same cycle, with the same estimator state and the same
-last command (a second controller instance would run a second filter on a command it did not send).
-
-Each ACTIVE cycle (dt = ``config.dt_s``, horizon N = ``[mpc] horizon``)::
-
-    x0 = [vy, r] from the Kalman filter; vx = the speed estimate, held constant over the horizon
-    model: Ad, Bd, Ed = exact ZOH of the linear model (:func:`discrete_model`, the estimator's 2 x 2 routine) and
-           P_f = the DARE solution of (Ad, Bd, Q, R) on the LQR's speed grid, linearly interpolated
-           (:func:`terminal_schedule`); both refreshed whenever vx has moved more than ``model_update_mps`` from the
-           model's speed (new A/P values refactorise OSQP's KKT system; between refreshes only vectors change)
-    steering over the horizon: held ("hold") or extrapolated at the measured steering rate for at most
-           ``steer_extrapolation_s``, within the lock ("extrapolate"); in the dynamics it is clipped to the angle at
-           which the reference saturates (the feedforward's rule, :mod:`tvhil.control.reference`)
-    r_ref,k: the reference law (:class:`YawReference` gain and friction bound) on the predicted steering after the
-           controller's own first-order steering filter, continued over the horizon (precomputed filter responses)
-    w: disturbance = the one-step residual x0 - (Ad x0_prev + Bd M_z,prev + Ed delta_prev), low-passed with
-           ``disturbance_tau_s``, constant over the horizon (offset-free MPC: at the friction limit the linear model
-           is far off; w carries the difference)
-    targets: (vy_ss,k, M_ss,k) = the equilibrium of x = Ad x + Bd M + Ed delta_k + w with r = r_ref,k; the sideslip
-           bound |beta| <= |beta_ss| + beta_limit mu uses the equilibrium without w (the LQR limiter's threshold)
-    bounds: step 0 = the LQR's box (motor, power, friction ellipse, rate around the last command); steps >= 1 = the
-           static box (motor, power, friction, held over the horizon) widened only where the rate limit cannot
-           reach it yet, plus the rate rows between steps, so the problem is always feasible
-    QP: :mod:`tvhil.control.mpc_qp`; update(q, l, u[, Px, Ax]) + warm start from the shifted previous solution
-           (primal and dual; a cold guess after a gap or a failure)
-    command: the first step's torques, clipped to the step-0 box and rate-limited like every output
-
-Status: ``solver_status`` / ``solver_iterations`` / ``solve_time_s`` (OSQP update + solve; the QP build time is
-``extra["mpc_build_time_s"]``) are the MPC's; ``mz_ff_nm`` is the steady-state moment M_ss,0, ``mz_demand_nm`` the
-planned first moment, ``mz_fb_nm`` their difference; ``fallback_count`` counts the cycles that used the LQR command;
-``extra`` has the predictions, the slack and the disturbance. Fault bits: SOLVER_FALLBACK (LQR command used),
-SAFETY_CLIP (the planned |M_z| reached yaw_moment.mz_max_nm), ALLOCATOR_SATURATED (a first-step torque on its box).
-"""
+"""Model-predictive torque vectoring ("mpc"): yaw control and torque split in one sparse OSQP problem per cycle,
+with the LQR law as fallback. Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

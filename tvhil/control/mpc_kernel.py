@@ -1,15 +1,5 @@
-"""The MPC's per-cycle numbers, compiled with numba: the horizon's predictions and targets, and the QP's q, l, u.
-
-One readable source for the compiled code and the interpreted one (``NUMBA_DISABLE_JIT=1``, which the tests also
-run): plain loops over the horizon's steps on preallocated arrays, no allocation. Each cycle's vectors cost a few
-microseconds compiled; the same work as numpy operations on arrays of N = 20 was some 100 us of per-call overhead.
-Called by :class:`tvhil.control.mpc.MpcController` (the horizon) and :class:`tvhil.control.mpc_qp.MpcQp` (the QP);
-the equations are in their docstrings. NaN propagates through the min/max/clip helpers as numpy's do, so a
-non-finite input still reaches the solver's checks (NAN_INPUT, LQR fallback). SI units; torques in N m.
-
-Numba compiles on the first call after an install or a change of this source and caches the machine code beside it;
-the MPC's constructor makes those first calls, so no control cycle ever pays the compilation.
-"""
+"""The MPC's per-cycle numbers compiled with numba: the horizon's predictions and targets and the QP's q, l, u.
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,41 +1,5 @@
-"""The MPC's quadratic program: a fixed sparsity pattern built once, values filled in place every cycle (numpy; the
-per-cycle vectors by the compiled kernel :func:`tvhil.control.mpc_kernel.qp_vectors`).
-
-Horizon N steps of dt. Decision vector (scaled, see below)::
-
-    z = [u_0 .. u_{N-1} | x_1 .. x_N | s_1 .. s_N]        n = 5 N
-    u_k = [T_RL,k, T_RR,k] / T_s        wheel torques over step k (T_s = the motor's peak traction torque, N m)
-    x_k = [vy_k / S_VY, r_k / S_R]      predicted lateral velocity and yaw rate at the end of step k-1
-    s_k = sigma_k / S_VY                sideslip slack at x_k, as lateral velocity (m/s)
-
-Dynamics (the controller's linear model at the current vx, exact ZOH; M_z = c (T_RR - T_RL), c = t_r/(2 r_e))::
-
-    x_{k+1} = Ad x_k + Bd M_z,k + Ed delta_k + w          x_0 = measured, w = estimated disturbance (per step)
-
-Cost (physical units; the weights are Bryson scales: the error that costs 1)::
-
-    sum_{k=1}^{N-1} (vy_k - vy_ss,k)^2 / e_vy^2 + (r_k - r_ref,k)^2 / e_r^2          tracking (stage)
-  + (x_N - x_ss,N)' P_f (x_N - x_ss,N)                                             terminal (DARE solution)
-  + sum_{k=0}^{N-1} (M_z,k - M_ss,k)^2 / e_mz^2                                    moment beyond the steady state
-  + sum_{k=0}^{N-1} (T_RL,k + T_RR,k - T_sum)^2 / e_tsum^2                           driver's total torque
-  + sum_{k=0}^{N-1} ||T_k - T_{k-1}||^2 / e_du^2             (T_{-1} = last command)   torque change
-  + sum_{k=1}^{N} (sigma_k / vx)^2 / e_beta^2 + l1_beta sigma_k / vx               sideslip slack (soft constraint)
-
-Constraints, every step::
-
-    x_{k+1} - Ad x_k - Bd c (T_RR,k - T_RL,k) = Ed delta_k + w      (equality rows; x_0 terms on the right)
-    lo_k <= T_k <= hi_k                                            box: motor, power, friction (+ rate at k = 0)
-    -rate dt <= T_k - T_{k-1} <= rate dt          (k >= 1)         rate
-    -mz_max <= c (T_RR,k - T_RL,k) <= mz_max                       yaw-moment clip (the LQR's fault containment)
-    vy_k - sigma_k <= vx tan(beta_max,k),  vy_k + sigma_k >= -vx tan(beta_max,k),  sigma_k >= 0
-
-Only values change from cycle to cycle: Ad and Bd in ``A`` (with vx), P_f and the slack weight 1/vx^2 in ``P``,
-everything else in ``q``, ``l``, ``u``. :class:`MpcQp` owns the index maps from each model quantity to its slots in
-the CSC data arrays and fills them in place; :meth:`MpcQp.dense` gives the same problem as dense matrices (tests).
-
-Scaling: S_VY = 1 m/s, S_R = 0.1 rad/s and T_s make every variable O(1) at the friction limit, so one absolute
-tolerance means the same thing for all of them (OSQP's own Ruiz equilibration does the rest).
-"""
+"""The MPC's quadratic program: a fixed sparsity pattern built once, values filled in place every cycle.
+Design notes: docs/design/control.md (decision vector, cost, constraints, scaling)."""
 
 from __future__ import annotations
 

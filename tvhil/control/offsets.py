@@ -1,21 +1,5 @@
-"""Online sensor offsets: the yaw-rate gyro's bias and the steering-wheel angle's offset, learned as production ESCs
-learn them (at standstill and while driving straight), so that sensor errors on a straight road make no yaw moment.
-
-Plain floats, one :meth:`SensorOffsets.step` per control cycle. SI units (rad, rad/s, m/s, m/s^2, s).
-
-* **Standstill** (every wheel speed and the speed signal below ``standstill_speed_mps``): the car does not turn,
-  so the gyro's reading is its bias. Learned fast (``standstill_tau_s``); marks the bias as calibrated.
-* **Straight driving** (speed above ``straight_min_speed_mps``, corrected steering within ``straight_max_steer_rad``
-  of the centre, steering still, |a_y| small, all of it for ``straight_settle_s``): the car's yaw rate is the
-  linear model's steady state for the steering, r_ss = vx delta / (L + K vx^2). Its difference from the corrected
-  gyro reading is an offset of the gyro or of the steering sensor, which one a car cannot tell on a straight road:
-  before a standstill calibration it is taken as the gyro's bias (slow, ``straight_tau_s``), after one as the
-  steering offset (slower, ``steer_tau_s``). Either way the controller's yaw-rate error on a straight road goes to
-  zero.
-
-Both offsets are bounded (``yaw_rate_bias_max_rps``, ``steer_offset_max_rad``): a sensor further off than that is
-faulty, not offset, and the estimate must not follow a long curve of the road too far.
-"""
+"""Online sensor offsets: the yaw-rate gyro's bias and the steering-wheel angle's offset, learned at standstill
+and on straight driving (SI units). Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,17 +1,5 @@
-"""The two-variable box-constrained QP of the torque allocator, its status codes and its exact solver.
-
-Problem (x = [x1, x2], P symmetric positive definite)::
-
-    minimise   0.5 x^T P x + q^T x
-    subject to l_i <= x_i <= u_i      (i = 1, 2)
-
-:func:`solve_box_qp_exact` enumerates the active sets (the unconstrained minimum, then the minimum on each of the
-four edges, which includes the four corners by clipping) and returns the best feasible candidate. It is the
-reference for tests and the benchmark; the controller solves the same problem with OSQP
-(:mod:`tvhil.control.solver`). Plain floats, no numpy: the problem is 2 x 2.
-
-This module does not import osqp, so the status enum can be used (e.g. by the CAN layer) without it.
-"""
+"""The allocator's two-variable box-constrained QP: its status codes and its exact active-set solver (no osqp).
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

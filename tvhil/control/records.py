@@ -1,11 +1,5 @@
-"""Named records for the controller's compiled kernels: the vehicle's numbers, a tuning's numbers and an
-estimator's state, each a one-element numpy structured array that numba compiles field access on.
-
-A kernel reads ``P["mass_kg"]`` and writes ``S["mu_car"] = ...`` on ``P = vehicle[0]``, ``S = state[0]``: one
-readable source for the compiled code and the interpreted one (``NUMBA_DISABLE_JIT=1``, where the same item
-access works on numpy's records). A structured array passes into a compiled function in about a microsecond; a
-named tuple of the same thirty numbers takes three.
-"""
+"""Named records (one-element numpy structured arrays) for the compiled kernels: vehicle, tuning, state.
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

@@ -1,23 +1,5 @@
 """Yaw-rate reference, the steady-state feedforward, the driver-input shaping filter and the activation hysteresis.
-
-Reference (rad/s)::
-
-    r_ref = vx delta_f / (L + K_ref vx^2),   |r_ref| <= k mu g / vx
-
-with delta_f the road-wheel angle after a first-order low-pass (time constant ``tau``), K_ref = ratio * K (the
-car's own understeer gradient, NOTES.md erratum 4), and the bound the yaw rate at which the steady-state lateral
-acceleration vx r reaches the fraction k of the friction limit mu g. mu is the controller's *assumed* friction
-(``[reference] mu`` in the controller TOML, overridable per run), lowered by the online friction estimate
-(:mod:`tvhil.control.friction`); while the tyres are saturated the bound is also what the measured lateral
-acceleration supports (:func:`measured_yaw_cap`).
-
-Feedforward: the linear model's steady state with yaw rate r_ref (0 = A x + B M_z + E delta, x = [vy_ss, r_ref])::
-
-    vy_ss = -(A12 r_ref + E1 delta) / A11,   M_z,ff = -I_z (A21 vy_ss + A22 r_ref + E2 delta)
-
-The delta used there is clipped to the angle at which the reference saturates (|delta| <= r_max / G_ref(vx)):
-steering further does not add front lateral force on a real (saturating) tyre, so it must not add counter-moment.
-"""
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

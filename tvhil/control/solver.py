@@ -1,36 +1,5 @@
-"""OSQP adapter: the only module of tvhil that imports :mod:`osqp`.
-
-Two wrappers, both set up once with a fixed sparsity pattern and silent:
-
-* :class:`OsqpBoxQP`: the allocator's 2-variable box QP (see :mod:`tvhil.control.qp`), below;
-* :class:`OsqpSparseQP`: a general sparse QP (P, A as CSC patterns), used by the MPC (:mod:`tvhil.control.mpc_qp`):
-  each cycle ``solve(q, l, u[, Px, Ax][, x0, y0])`` = checks, ``update``, warm start, solve, status mapping.
-
-The allocator's problem::
-
-    minimise 0.5 x^T P x + q^T x   subject to   l <= I x <= u
-
-The problem is set up once (``osqp.OSQP().setup(P, q, A=I, l, u, ...)``); each cycle only ``update(q, l, u)`` is
-called, and ``update(Px=...)`` only when the weights change. Warm starting is on (the previous solution and
-multipliers start the next solve). ``verbose=False`` and ``polishing=False``: polishing is not needed for the
-accuracy target (checked against the exact solver in the tests and the benchmark) and keeping it off removes the
-one code path that can print from inside the C library; ``tests/test_control_allocation.py`` and
-``tests/test_control_mpc_qp.py`` check with ``capfd`` that
-nothing reaches stdout/stderr in the loop.
-
-Per cycle the wrappers call the compiled solver object that ``osqp.OSQP`` holds (``OSQP._solver``, the pybind11
-``OSQPSolver`` of the algebra in use) directly: ``update_data_vec``, ``update_data_mat``, ``warm_start``, ``solve``
-and its ``solution``/``info``. ``osqp.OSQP.update``/``solve`` around the same calls cost some 30 + 55 us per cycle on
-the development machine (clamping l/u to OSQP_INFTY into new arrays, a derivative cache, and a ``SimpleNamespace``
-of every ``info`` field built on each solve), as much as 5 ADMM iterations of the MPC's QP. :class:`_Core` does the
-same calls without that work (l/u are clamped to +-OSQP_INFTY into preallocated arrays, as ``OSQP.update`` does:
-the C code needs finite bounds for its infeasibility tests); when an osqp release no longer has that object it
-falls back to the public methods (:func:`_core_of`), so only speed depends on it. ``tests/test_control_mpc_qp.py``
-checks that both paths give the same iterates.
-
-``scipy.sparse`` is imported only because ``OSQP.setup`` takes CSC matrices; scipy is a hard dependency of osqp
-itself (``osqp.interface`` imports it), so this adds nothing to the install.
-"""
+"""OSQP adapter, the only module that imports osqp: the allocator's box QP and the MPC's sparse QP, set up once.
+Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

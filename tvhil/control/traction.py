@@ -1,37 +1,5 @@
-"""Traction control on the rear motors: a torque bound per wheel that keeps its slip ratio near the tyre's peak
-(issue 17, item 5).
-
-The bound is a constraint of the allocation (the OSQP box of :class:`~tvhil.control.allocation.TorqueAllocator`)
-and of the MPC (its step-0 box and the static box held over the horizon), like the motor, power and friction
-bounds (:func:`tvhil.control.loads.torque_bounds`), never a clip of their result: the allocator then meets the
-yaw-moment demand with what the wheels can transmit. On a split-mu launch this is what keeps the car straight: the
-low-mu wheel is held at its grip, and with the yaw moment first, the high-mu wheel is not given more torque than
-the moment allows.
-
-Law, per rear wheel (driving; braking the same with the signs turned), from :class:`RearWheelState`:
-
-    kappa_t = clip(peak_slip_per_mu x mu_side, kappa_min, kappa_max)          the target slip
-    T_hi    = T_road + (J / r_e) (a_x - (kappa - kappa_t) max(|v|, v_floor) / tau)
-
-the torque that makes the wheel accelerate with the car (a_x, the IMU's) while pulling its slip back to the target
-with the time constant ``tau`` (the wheel's own dynamics: J dw/dt = T - T_road). kappa is the contact patch's
-slip, not the wheel's: the kinematic slip through the tyre's relaxation, d kappa/dt = (v / sigma_x)(kappa_wheel -
-kappa) with the relaxation length of the vehicle file's ``[tyre]``. Below ~5 m/s the wheel and rotor (J = 3.5
-kg m^2) wind the carcass up and down at 5 Hz with +-0.2 of kinematic slip while the patch's slip stays within
-+-0.02; a law on the wheel's slip fights that oscillation and cut the launch torque to a quarter. For the same
-reason ``tau`` is never shorter than sigma_x / v. It holds while the wheel is at or
-beyond the target (``engaged``); below it the bound rises at ``recover_nmps`` and is released once above the motor's
-peak. The bound never goes below 0 (a bound that asked for braking on a spinning driven wheel would lock it next):
-0 N m stops any spin in ``J v kappa / (r_e T_road)`` seconds.
-
-Target: the Magic Formula tyre's slip at the peak force scales with mu (its slip stiffness does not: the peak
-moves in), 0.155 mu at the rear loads of the controller's tyre data (0.151-0.166 at 3-6 kN on mu 1, 0.046-0.051 on
-mu 0.3), and the curve is flat there (93 % of the peak at twice its slip, 88 % at half), so a target from the
-side's friction estimate holds the wheel within a few per cent of its peak even when the estimate is 2x off.
-
-The law is compiled with numba (:mod:`tvhil.control.jit`): :func:`traction_step` updates the state record
-(:data:`TRACTION_STATE_DTYPE`) of :class:`TractionControl` in place, one call per cycle.
-"""
+"""Traction control on the rear motors: a torque bound per wheel (N m) that keeps its slip ratio near the tyre's
+peak, as a constraint of the allocation. Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 

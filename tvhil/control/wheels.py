@@ -1,20 +1,5 @@
-"""The rear wheels as the controller measures them: slip ratio, wheel acceleration, the torque the motor applies
-(its first-order lag on the command) and the torque the road takes (SI units, N m at the wheel).
-
-Per rear wheel i (0 = left, 1 = right), from the ESC reference speed vx (the undriven front wheels' mean) and the
-yaw rate r:
-
-    v_i      = vx -+ r t_r / 2                        the wheel's free-rolling speed (its hub's speed), m/s
-    kappa_i  = (w_i - v_i) / max(|v_i|, v_floor)       slip ratio (w_i the wheel's circumferential speed)
-    T_app,i  = the command through the motor's torque / power limit and its first-order lag (response_time_constant_s)
-    T_road,i = T_app,i - J dw_i/dt / r_e               the torque the tyre transmits (J the driven inertia at the wheel)
-
-Shared by the friction estimator (slip against the driven torque) and traction control (slip bound).
-
-The step is compiled (:func:`rear_wheels_step`, numba through :func:`tvhil.control.jit.jit`) on a state record of
-:data:`REAR_WHEEL_DTYPE`; the friction estimator keeps one such record inside its own state and calls the same
-kernel from its compiled step. :class:`RearWheelObserver` wraps it for traction control and the controller.
-"""
+"""The rear wheels as the controller measures them: slip ratio, wheel acceleration, applied and road torque
+(SI units, N m at the wheel). Design notes: docs/design/control.md."""
 
 from __future__ import annotations
 
