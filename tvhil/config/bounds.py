@@ -1,11 +1,5 @@
-"""The accepted ranges of the numbers a user gives to describe a run (command-line options, sweep axes), each with
-the reason for it: the DBC's signal ranges and timing, or the physics.
-
-One :class:`Range` per quantity, shared by the CLI's argparse types (:mod:`tvhil.commands.common`), the scenario
-parser (:meth:`sim.scenario.Scenario.from_options`, the ``--grade``/``--wind`` schedules) and the sweep spec
-(:mod:`tvhil.lab.sweep.spec`), so a number refused in one place is refused in all. The DBC-derived ranges are read from
-the shipped DBC through the codec (once per process), never typed here.
-"""
+"""The accepted ranges of the numbers a user gives for a run (options, sweep axes), shared by the CLI, the scenario
+parser and the sweep spec, each with its reason. Design notes: docs/design/config.md."""
 
 from __future__ import annotations
 

@@ -1,13 +1,5 @@
-"""Sensor error parameters of the simulated car: noise, bias, quantisation and delay per sensed signal (SI units).
-
-The ``[sensors]`` table of the vehicle TOML states them in engineer-friendly units named in the key (``_deg``,
-``_degps``, ``_kph``, ``_mps2``); :func:`load_sensor_params` converts them to SI (rad, rad/s, m/s, m/s^2) and
-validates every key (an error names it). Missing sub-tables or keys take the values of :data:`DEFAULT_SENSORS`,
-the figures of a production car's ESC sensor cluster (see ``tvhil/data/vehicle.toml`` for the source of each).
-
-Pure Python: the controller side may read these (e.g. to size a filter) without importing the simulator; the model
-that applies them is :class:`sim.sensors.SensorModel`.
-"""
+"""Sensor error parameters of the simulated car (noise, bias, quantisation, delay per signal), read from the
+vehicle TOML's [sensors] and converted to SI. Design notes: docs/design/config.md."""
 
 from __future__ import annotations
 

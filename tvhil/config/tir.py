@@ -1,21 +1,5 @@
-"""Reading Magic Formula 5.2 tyre property files (``.tir``, TNO MF-Tyre / Adams PAC2002 format).
-
-tvhil evaluates the steady-state pure- and combined-slip forces at zero camber (:mod:`sim.tyre`), so it needs
-only the coefficients in :data:`MF52_KEYS`, taken from four sections: ``[VERTICAL]`` (FNOMIN), ``[DIMENSION]``
-(UNLOADED_RADIUS), ``[LONGITUDINAL_COEFFICIENTS]`` and ``[LATERAL_COEFFICIENTS]``. Every other section, and every
-other coefficient in those four, is listed in :attr:`TirData.ignored` (camber terms such as PDY3, PEY4, PKY3,
-PHY3, PVY3/4 and RVY3 are among them: camber is 0). All scale factors (``[SCALING_COEFFICIENTS]``) are taken as 1;
-the road friction enters as LMUX = LMUY = mu when the formula is evaluated.
-
-The format as tolerated here, as real supplier files write it: ``KEY = value`` lines, keys in any case, values
-plain numbers (``-1.2E-01``, ``9.9376e-006``, Fortran ``1.0D-3``) or quoted strings (``TYRESIDE = 'LEFT'``);
-``$`` and ``!`` start a comment anywhere outside quotes (so ``$----units`` rule lines and ``! : COMMENT :`` header
-lines are comments); blank lines; sections ``[NAME]``. A section tvhil ignores may also hold free-form table rows
-(the obsolete ``[SHAPE]`` table: ``{radial width}`` then pairs of numbers). Anything else is an error that names
-the file and the line: see :func:`read_tir`.
-
-Pure Python; it never imports the simulator.
-"""
+"""Reading Magic Formula 5.2 tyre property files (.tir, TNO MF-Tyre / Adams PAC2002 format). Pure Python.
+Design notes: docs/design/config.md."""
 
 from __future__ import annotations
 

@@ -1,7 +1,4 @@
-"""Reading TOML configuration with errors that name the file and the bad key.
-
-Shared by the vehicle parameters, the controller configuration and every other TOML file tvhil reads.
-"""
+"""Reading TOML configuration with errors that name the file and the bad key. Design notes: docs/design/config.md."""
 
 from __future__ import annotations
 

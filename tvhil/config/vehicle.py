@@ -1,8 +1,5 @@
 """Vehicle parameters: a typed, frozen set loaded and validated from TOML (SI units).
-
-The default file ships as package data (``tvhil/data/vehicle.toml``); a user passes their own with ``--vehicle FILE``.
-Every bad key ends in one :class:`~tvhil.errors.ConfigError` line that names the key and the file.
-"""
+Design notes: docs/design/config.md."""
 
 from __future__ import annotations
 

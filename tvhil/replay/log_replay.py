@@ -1,28 +1,5 @@
-"""Offline replay: the controller run open loop on a recorded CAN log (the log is the car), ``tvhil replay``.
-
-The loop (:func:`run_replay`) reads the log frame by frame (:class:`~tvhil.can.transport.LogSource`), hands each
-frame to a :class:`~tvhil.replay.mapped.CycleSource` (another car through its DBC and a signal map, or tvhil's own DBC)
-and runs one control cycle whenever the source says so (module :mod:`tvhil.replay.mapped`: a trigger message or a fixed
-period of log time). Each cycle is the live node's own cycle (:meth:`~tvhil.node.controller_node.ControllerNode.cycle`:
-the control step, the safe state, the TVC_TORQUE_CMD and TVC_STATUS frames encoded by our
-:class:`~tvhil.can.codec.Codec`), stamped with log time, written to
-
-* ``out_log``: the frames the controller would have sent, in tvhil's DBC, time stamps = log time (any format
-  python-can writes, by suffix);
-* ``out_csv``: one row per cycle, decoded inputs and controller outputs in SI (:data:`CSV_COLUMNS`);
-* ``sink``: ``replay/inputs`` and ``replay/outputs`` scalars on the log's time line (a
-  :class:`~tvhil.telemetry.sink.TelemetrySink`, e.g. Rerun's).
-
-Missing triggers (a map with a trigger message) are treated as the live node treats them in real time, but on the
-log's clock: when no trigger frame came for the map's ``trigger_timeout_s``, the cycle runs anyway with aging
-inputs, then once per period, up to ``max_gap_s`` after the last trigger (a longer silence of the log runs no
-cycles). Logs of tvhil's own DBC run one cycle per VEH_IMU frame and nothing else, as the lockstep controller
-that wrote them did (their time stamps are the simulator's pace). ``realtime`` paces the replay by the wall clock
-at the log's own speed.
-
-Everything decoded before a bad part of the log is kept: outputs are flushed and closed whatever happens, and a
-corrupt binary log ends the replay with :attr:`ReplayResult.error` set (the command reports it as one line).
-"""
+"""Offline replay (`tvhil replay`): the controller run open loop on a recorded CAN log, the live node's cycle on
+the log's clock. Design notes: docs/design/replay.md."""
 
 from __future__ import annotations
 

@@ -1,32 +1,5 @@
-"""Frames in, one :class:`~tvhil.signals.VehicleInputs` per control cycle out, from ANY car's traffic: the one piece
-of code that both ``tvhil replay`` (a recorded log) and ``tvhil run --map`` (a live bus) use.
-
-Two sources with one interface (:class:`CycleSource`):
-
-* :class:`MappedCarState`: another car's frames decoded through its own DBC and a signal map
-  (:mod:`tvhil.replay.signalmap`), opendbc-carstate style. Only the messages the map names are decoded; a frame of any
-  other identifier is dropped by one dictionary look-up before anything is decoded.
-* :class:`OwnCarState`: frames of tvhil's own DBC (a log written by ``tvhil sim --log``/``tvhil demo --log``),
-  through :class:`~tvhil.can.codec.Codec` and :class:`~tvhil.node.carstate.CarState`, E2E checks included.
-
-Cycles (what :meth:`CycleSource.take` and :meth:`CycleSource.cycles_due` report):
-
-* a trigger message (the map's ``[control] trigger``; ``VEH_IMU`` for our DBC): one cycle right after each of its
-  frames is stored, stamped with that frame's time;
-* no trigger: one cycle every ``period_s`` of log time, on a grid anchored at the first frame
-  (``t0 + k period_s``, k >= 1); the cycle at ``t_k`` sees every frame stamped ``<= t_k``. A silence of the log longer
-  than ``max_gap_s`` re-anchors the grid instead of running the cycles inside it.
-
-Freshness is counted in cycles, like :class:`~tvhil.node.carstate.CarState`: an input is missing (fault bit
-INPUT_TIMEOUT, inputs not ``valid``) once ``max(1, round(stale_after_s / period_s))`` cycles have passed without
-a frame of its message, with the input's own ``stale_after_s`` where the map gives one, else ``[control]``'s. Per
-input, :meth:`MappedCarState.counters` reports the frames used, the cycles it was stale and the longest time
-between two of its frames. A frame shorter than the DBC's length for its message is counted (``short_frames``) and not used.
-Foreign checksums and counters are not checked.
-
-:class:`MappedControllerNode` runs a :class:`~tvhil.node.controller_node.ControllerNode` (same safe state, same
-commands) on a live bus with a :class:`MappedCarState`.
-"""
+"""Frames in, one VehicleInputs per control cycle out, from any car's traffic: shared by `tvhil replay` and
+`tvhil run --map`. Design notes: docs/design/replay.md."""
 
 from __future__ import annotations
 

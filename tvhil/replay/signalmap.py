@@ -1,52 +1,5 @@
-"""Signal maps: which signals of another car's DBC are the controller's inputs (``tvhil replay``, ``tvhil run --map``).
-
-A map is a TOML file (the worked example ships as ``tvhil/replay/maps/toyota_rav4_2017.toml``)::
-
-    name = "Toyota RAV4 2017"
-    dbc = "toyota.dbc"                 # optional: the DBC, relative to this file (--dbc FILE wins)
-    channel = "can0"                   # optional: default channel filter of every input
-
-    [control]
-    trigger = "WHEEL_SPEEDS"           # one control cycle per frame of this message (name or integer ID) ...
-    period_s = 0.012                   # ... whose nominal period is this (the controller's dt); without a
-                                       #     trigger: one cycle every period_s of log time (default 0.01 s)
-    trigger_timeout_s = 0.05           # no trigger for this long: the cycle runs anyway (default 3 periods)
-    stale_after_s = 0.1                # an input older than this is missing (default 0.1 s; an input's own
-                                       # stale_after_s overrides it, e.g. a wheel-speed frame at 1 Hz at rest)
-    max_gap_s = 1.0                    # offline: no cycles are run inside longer silences of the log
-
-    [vehicle]                          # overrides of the vehicle parameters for the recorded car
-    steering_ratio = 16.88             # keys as in vehicle.toml: wheelbase_m, cg_to_front_axle_m, track_rear_m, ...
-
-    [inputs.steer_wheel_angle]
-    message = "STEER_ANGLE_SENSOR"     # DBC name, or the integer identifier (0x25); `extended = true` for 29 bit
-    signals = ["STEER_ANGLE", "STEER_FRACTION"]   # summed; or `signal = "NAME"`
-    unit = "deg"                       # the signal's unit as the car sends it (default: the DBC's, when tvhil knows
-                                       # it); one that disagrees with a known DBC unit is an error unless
-    override_dbc_unit = false          # true: the DBC's unit is known to be wrong, 'unit' is right
-    scale = 1.0                        # value = sign * (scale * sum(signals) + offset), in `unit`, then SI
-    offset = 0.0
-    sign = 1                           # +1 or -1: tvhil's convention is positive LEFT (counter-clockwise)
-    channel = "can0"                   # optional channel filter
-    stale_after_s = 0.1                # optional: this input's staleness limit over [control] stale_after_s
-
-    [inputs.wheel_speed_rl]
-    message = "WHEEL_SPEEDS"
-    signal = "WHEEL_SPEED_RL"
-    unit = "rad/s"                     # wheel speeds may be angular (rad/s, rpm): times the rolling radius,
-    radius_m = 0.35                    # this input's or [vehicle] rolling_radius_m
-
-    [inputs.torque_sum]
-    constant = 0.0                     # an input the car does not send: a constant in `unit` (default SI)
-
-Inputs (:data:`INPUTS`): ``steer_wheel_angle``, ``vehicle_speed``, ``yaw_rate`` and ``ay`` are required; the others
-have documented defaults (``wheel_speed_*``: the vehicle speed; ``ax``: 0 m/s^2; ``steer_wheel_rate``: 0 rad/s;
-``torque_sum``: 0 N m; ``tv_enable``: true). ``tv_enable`` from a signal is true when its value is not 0.
-
-Everything is checked when the map is loaded: an unknown key names the key; a message or signal missing from the
-DBC names it and the closest names in the DBC (:func:`difflib.get_close_matches`); a unit of the wrong kind (a speed
-for the steering angle) is refused. Errors are one :class:`~tvhil.errors.ConfigError` line naming the map file.
-"""
+"""Signal maps: which signals of another car's DBC are the controller's inputs (`tvhil replay`, `tvhil run --map`).
+Design notes: docs/design/replay.md (the map format)."""
 
 from __future__ import annotations
 
