@@ -1,20 +1,5 @@
-"""A third node on the bus that answers every genuine torque command with a frame of its own (tests of the
-inverters' receiver: E2E state and the independent safety check, :mod:`sim.inverter_safety`).
-
-Kinds (:class:`AttackKind`):
-
-* ``replay``: the genuine TVC_TORQUE_CMD frame of ``age_cycles`` commands ago, byte for byte (old counter, valid
-  CRC);
-* ``out_of_range``: the latest genuine frame with its first torque beyond the DBC range, with the next counter and
-  a valid CRC (:meth:`tvhil.can.codec.Codec.out_of_range_payload`);
-* ``forge``: an in-range command of the attacker's torques with the next counter, the echo of the next VEH_IMU
-  counter and a valid CRC (E2E protects against faults, not against someone who knows the DBC and the data IDs).
-
-Scheduling: :class:`AttackedPort` wraps the controller's port and calls :meth:`BusAttacker.react` right after each
-genuine command went out; the attacker then reads what its own port received (the genuine frames, as any node on
-the bus sees them) and sends its frame through its own port. The attack frame is so on the bus after the genuine
-command and before the controller's next one, the same order in every run: a lockstep run stays deterministic.
-"""
+"""A third node on the bus that answers every genuine torque command with a replayed, out-of-range or forged
+frame (tests of the inverters' receiver). Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,8 +1,5 @@
 """Batch simulation without CAN: the simulated car and a controller called directly, in lockstep.
-
-Each control period the controller sees the sensor values at the period's start and its command is applied over the
-period (zero-order hold): the same timing as the CAN lockstep, minus the DBC quantisation.
-"""
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

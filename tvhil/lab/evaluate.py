@@ -1,8 +1,5 @@
 """The maneuver suite: each (maneuver, mu, controller) run in lockstep batch mode, with its KPIs.
-
-Runs are independent and deterministic, so they go to a process pool; the results do not depend on the pool.
-The controller starts from its configuration's prior friction and estimates the road's online, as on a car.
-"""
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""Maneuver KPIs from time series (numpy only): yaw-rate tracking, sideslip, FMVSS 126, step-steer response,
-understeer gradient from a ramp, torque smoothness. SI units in, the unit in each key out.
-
-The yaw-rate reference used for the tracking error is the same for every controller (including the passive car):
-:func:`reference_yaw_rate` runs the controller's own reference law (target understeer gradient, friction bound,
-shaping filter) on the measured steering and speed, so the error says how far the car is from the intended response.
-"""
+"""Maneuver KPIs from time series (numpy only): yaw-rate tracking, sideslip, FMVSS 126, step steer, understeer,
+torque smoothness; SI in, the unit in each key out. Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,7 +1,5 @@
-"""Both nodes in one process on python-can's ``virtual`` bus: the zero-set-up HIL loop (``tvhil demo``, tests).
-
-The controller node runs in a thread, the simulated car in the caller's thread; they share nothing but the bus.
-"""
+"""Both nodes in one process on python-can's `virtual` bus: the zero-set-up HIL loop (`tvhil demo`, tests).
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,15 +1,5 @@
-"""Benchmarks of the controller and its allocator (the ``tvhil bench`` command calls these; they return dicts).
-
-The maneuver is synthetic and numpy-only (the controller side never imports :mod:`sim`): a sine with dwell
-(FMVSS 126 / NHTSA: 0.7 Hz sine, 500 ms dwell at the third-quarter peak) on the linear single-track model at a
-constant speed, closed loop through the controller, with first-order motor lags, seeded sensor noise and a varying
-driver torque. Amplitudes go from the linear range to far beyond the friction limit, so the reference saturates,
-the allocator saturates and the sideslip limiter acts: every path of the step is timed.
-
-Figures: OSQP update + solve and the whole allocation call (:meth:`TorqueAllocator.allocate`) p50/p99 in
-microseconds, the exact active-set solver on the same sequence of problems, their time ratio, the largest torque
-difference between them, and the whole :meth:`TorqueVectoringController.step` p50/p99.
-"""
+"""Benchmarks of the controller and its allocator on a synthetic sine-with-dwell stream (for `tvhil bench`).
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

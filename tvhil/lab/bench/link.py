@@ -1,32 +1,5 @@
-"""Benchmarks of the closed loop over the bus (``tvhil bench`` sections ``link`` and ``realtime``).
-
-* **Lockstep** (simulated seconds per wall second, sine with dwell at 80 km/h, LQR, 100 Hz control, 1 kHz plant):
-  the batch simulation (the controller called directly, no bus: the ceiling) as the baseline; both nodes in one
-  process on python-can's ``virtual`` bus (:func:`tvhil.lab.link.run_in_process`); both nodes as two OS processes over
-  ``udp_multicast`` (``tvhil demo --interface udp_multicast``), with the breakdown of a cycle's time
-  (``breakdown_us``, :func:`cycle_breakdown`: the car's sense, codec, transport, plant and wait for the answer, the
-  controller's busy parts, the rest of that wait as bus and scheduling; from the nodes' own timers).
-* **Real time** between two processes at 100 Hz and at 1 kHz (``--period 0.001``), under the normal scheduler and
-  under ``SCHED_FIFO``: round-trip latency (sensor frames out -> the matching command in, measured by the car)
-  p50/p99/max, deadline misses (the car's ``misses``: no matching command within one period), CPU per process
-  (from the node summaries). Each case is measured against the machine's floor in the same run, under the same
-  policy (:func:`realtime_case`): right before the loop, a bare process sleeps to as many deadlines of the same
-  period (:func:`timer_wakeup_baseline`); its wake-ups later than one period are the misses the machine imposes
-  on any loop of that period (on a virtual machine mostly the hypervisor's doing), and
-  ``loop_misses_over_floor`` (:func:`tvhil.lab.bench.machine_probe.loop_misses_over_floor`) is the loop's misses minus them,
-  scaled to the loop's number of periods. Beside it: the bare transport's round trip at the same period, one
-  frame each way between two processes through :class:`tvhil.can.transport.Port` (:func:`ping_pong`), and the load
-  average and the CPU time stolen by the hypervisor during the bare run and during the loop.
-
-Two-process runs happen only inside a private network namespace holding only loopback (``unshare --net``, lo up
-with multicast and a 224.0.0.0/4 route; as ``tests/netns.py``), never in the host's: multicast never leaves the
-machine. That needs root; without it those figures are skipped with the reason. Where the kernel allows it, the
-real-time runs are repeated under ``SCHED_FIFO`` (``chrt -f``; both processes inherit it): what a HIL bench on a
-machine shared with other work should use.
-
-Figures are best-of or median-of repeats as named; the machine's load average is recorded beside them (other load
-only adds latency and removes throughput). No figure is asserted anywhere: targets are printed beside them.
-"""
+"""Benchmarks of the closed loop over the bus (`tvhil bench` sections `link` and `realtime`).
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

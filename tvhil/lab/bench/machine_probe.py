@@ -1,18 +1,5 @@
-"""What the machine itself allows, measured beside every benchmark figure (``tvhil bench``, the soak).
-
-Timing figures depend on the machine at least as much as on the code, and on a virtual machine on what the
-hypervisor does meanwhile. Three baselines make figures from different machines and runs comparable:
-
-* :func:`python_reference_us`: the time of a fixed pure-Python workload (``sum(range(1000))``, best of repeats): the
-  interpreter's speed on this CPU. Per-cycle figures of Python code scale with it.
-* :class:`StealMeter`: the share of CPU time the hypervisor gave to other guests while a figure was measured (the
-  ``steal`` column of ``/proc/stat``). Real-time figures degrade with it: a stolen vCPU stops every process on it.
-* :func:`timer_wakeup`: how late a bare process wakes from a periodic sleep (a ``cyclictest`` in Python): the floor
-  of any real-time loop's latency and deadline misses on this machine, under the same scheduling policy.
-
-``python -m tvhil.lab.bench.machine_probe wakeup N PERIOD_S`` prints :func:`timer_wakeup` as JSON (run it under ``chrt -f``
-for the SCHED_FIFO baseline).
-"""
+"""What the machine itself allows (interpreter speed, CPU steal, timer wake-ups), measured beside every
+benchmark figure. Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

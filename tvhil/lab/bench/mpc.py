@@ -1,39 +1,5 @@
-"""Benchmark of the MPC controller (``tvhil bench --only mpc``): QP update + solve time and iterations vs horizon.
-
-Two streams of 10,000 closed-loop cycles each (a :data:`Stream` drives the controller):
-
-* ``maneuvers``: the maneuver suite of ``tvhil eval`` on the nonlinear plant (:func:`tvhil.lab.bench.mpc_stream.maneuver_stream`,
-  passed in by ``tvhil bench``: the controller side does not import the simulator), at 80 and 100 km/h: the
-  problems the controller solves in the suite, at and beyond the friction limit of a car with real tyres. The
-  issue's target (p99 <= 1 ms at N = 20) is checked on it.
-* ``stress``: the LQR benchmark's stream (:func:`tvhil.lab.bench.controller.swd_stream`): repeated sine-with-dwell
-  maneuvers with random amplitudes (0.4..3.4 x the 0.3 g angle) and driver torques on the linear single-track car
-  with motor lags and sensor noise, so the reference, the torque bounds and the sideslip soft constraint all
-  saturate. It is harsher than any car: the linear "car" keeps its linear tyres far beyond the friction limit, so
-  its tyre forces, and the yaw moment it would take to hold the reference, keep growing with the steering; the
-  torque bounds and the soft constraint are active together far more often (``bound_active_share``,
-  ``slack_active_share``), and its QPs need about 4x the iterations at p99. Reported beside the target, not
-  checked against it.
-
-Figures per horizon N (microseconds unless named otherwise):
-
-* ``qp_update_solve_*``: :meth:`OsqpSparseQP.solve` = the checks, ``update(q, l, u[, Px, Ax])``, the warm start and
-  ``solve()`` (the issue's "MPC step (update + solve)");
-* ``qp_build_*``: filling the QP's numbers (model, steering prediction, references, targets, bounds, q/l/u);
-* ``controller_step_*``: the whole :meth:`MpcController.step` (estimator, bounds, build, solve, bookkeeping) of the
-  cycles in which the MPC ran;
-* ``iterations_*``, ``fallbacks`` (cycles on the LQR command), ``refactorisations`` (cycles with new A/P values),
-  the QP's size (``n``, ``m``, ``nnz_p``, ``nnz_a``) and ``us_per_iteration`` / ``us_fixed`` from a least-squares
-  fit of the update + solve time against the iteration count;
-* what the stream asks of the controller (first run, MPC cycles): ``bound_active_share`` (a wheel's command within
-  1 N m of its torque bound), ``slack_active_share`` (the sideslip slack above 1 mm/s somewhere on the horizon),
-  ``r_err_p99_degps`` (|r - r_ref|, deg/s) and the same two shares over the cycles at or above the p99 iteration
-  count (``*_share_at_p99_iterations``).
-
-The garbage collector is off while timing; 200 warm-up cycles run first. The stream is run ``repeats`` times
-(3 by default, identical iterates after each reset): figures of the first run, and ``*_best_*`` figures of the
-per-cycle minimum over the runs (only the machine's other load differs between them).
-"""
+"""Benchmark of the MPC controller (`tvhil bench --only mpc`): QP update + solve time and iterations vs horizon.
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

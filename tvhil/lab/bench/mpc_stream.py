@@ -1,16 +1,5 @@
 """The maneuver stream of the MPC benchmark: the problems the controller solves in the maneuver suite.
-
-:func:`maneuver_stream` drives one controller through the suite of ``tvhil eval`` (step steer, sine with dwell,
-slowly increasing steer, double lane change; mu 1.0 and 0.5) on the nonlinear plant in batch lockstep, exactly as
-:func:`tvhil.lab.batch.simulate` does (the controller is reset at the start of every run and estimates the road's friction), first at
-80 km/h (the suite's speed) and then at 100 km/h, over and over until ``n_cycles`` controller steps have run.
-So its QPs are the ones of the suite's MPC rows: the car at and beyond the friction limit, but a real car's tyres,
-not the linear car of the stress stream (:func:`tvhil.lab.bench.controller.swd_stream`), whose tyre forces keep growing
-with the steering.
-
-It lives in ``sim`` because it needs the plant; the controller side only sees it as a
-:data:`tvhil.lab.bench.mpc.Stream` passed in by ``tvhil bench``.
-"""
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

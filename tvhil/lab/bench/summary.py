@@ -1,27 +1,5 @@
-"""The summary ``tvhil bench`` prints first: one row per target of issue 20, each figure beside its baseline from the
-same run, the target and pass/fail. Pure: the rows are computed from the sections' figures (the JSON's dict).
-
-Baselines ("from the same run"):
-
-* real-time misses: the late wake-ups of a bare process (nothing but periodic sleeps) with the same period, right
-  before the loop under the same scheduling policy, scaled to the loop's number of periods
-  (``realtime.<policy>.loop_<rate>.bare_late_scaled``); the target is on their difference,
-  ``loop_misses_over_floor <= 0``;
-* real-time round trip: the bare transport's round trip p99 at that period and policy (one frame each way
-  between two processes, ``transport_round_trip.p99_us``); the target is one period;
-* CPU-bound figures (lockstep, controller steps, sweep, plant): the interpreter reference
-  (:func:`tvhil.lab.bench.machine_probe.python_reference_us`, ``sum(range(1000))``, best of repeats) measured right before
-  the section (``<section>.python_reference_us``). ``normalised`` is the figure scaled to an interpreter where the
-  reference takes :data:`REFERENCE_US` (about a 4 GHz desktop core): times times ``REFERENCE_US / ref``, rates
-  times ``ref / REFERENCE_US``, so figures of sessions whose speed differs compare (Python-bound code scales about
-  so; the compiled plant less). Pass/fail is always on the figure as measured, never on the normalised one;
-* the Ray sweep: the local pool's cases/s per core of the same run (the target is their ratio);
-* the replay (start-up included): the wall time of a fresh process running the bare python-can + cantools
-  decoding loop over the same log, interleaved with the replay's runs (``replay.startup_included_bare_wall_s``;
-  the figure is already their ratio, :func:`tvhil.lab.bench.replay.startup_included`).
-
-A row whose figure is missing (section not run, skipped, Ray not installed) has ``pass`` None, printed ``n/a``.
-"""
+"""The summary `tvhil bench` prints first: one row per target, each figure beside its baseline from the same run.
+Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,22 +1,5 @@
-"""Sweeps: every case of a :class:`~tvhil.lab.sweep.spec.SweepSpec` simulated in lockstep batch mode (no bus, the same
-controller code as on the car), on a local process pool or as Ray tasks, with resumable results.
-
-One case: the base vehicle varied by the case's factors (mass, yaw inertia, tyre stiffness, CG height), the
-maneuver at the case's speed on its road (mu, grade, wind), the controller built from the base configuration with
-the case's dotted keys and assumed friction, the car's own sensor errors (the vehicle file's ``[sensors]``, their
-noise seeded by the case), and optionally a seeded :class:`SensorFaults` wrapper between the car and the controller
-(extra Gaussian noise on the inputs, dropped input cycles). The controller is given the base vehicle
-(it does not know the variation) unless the spec says ``controller_knows_vehicle = true``; the KPIs' yaw-rate
-reference is the controller's (the intended response of the base car at the assumed friction).
-
-Determinism: a case's result is a pure function of its parameters and seed: each case builds a fresh controller and
-fresh random generators (numpy PCG64 from the case seed), nothing depends on the process, the worker or the order
-in which cases finish. Results are appended to ``results.jsonl`` as each case finishes (the resume log; from a pool
-or Ray, as each unit of work finishes: one case, or with ``compare_passive`` up to :data:`MAX_GROUP` cases that share
-their passive run, see :func:`task_groups`); the tables (``results.csv``, ``results.parquet``) are always rebuilt
-from it in spec order, so the serial run, the process pool and Ray give byte-identical tables. Each worker warms up
-before the timed run (:func:`warm_up`): its one-time costs count as start-up, not as its first case's.
-"""
+"""Sweeps: every case of a SweepSpec simulated in lockstep batch mode on a process pool or Ray, with resumable,
+deterministic results. Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

@@ -1,11 +1,5 @@
-"""A finished sweep's outputs: gate results, the results table (CSV, Parquet with pyarrow) and ``report.md`` with
-pass rates, worst cases per KPI, KPI sensitivity to each axis and plots (PNG with matplotlib).
-
-Sensitivity, per KPI and swept axis: the mean KPI for each axis value (averaged over every other axis and the
-draws) and, for numeric axes, the least-squares slope of the KPI over the axis value (per unit of the axis) and
-the effect over the axis range (slope x (max - min)); for a categorical axis the effect is the spread of the
-per-value means. In a full grid these are the main effects. True/false KPIs count as their pass fraction.
-"""
+"""A finished sweep's outputs: gate results, results tables (CSV, Parquet) and report.md with pass rates, worst
+cases, sensitivities and plots. Design notes: docs/design/lab.md."""
 
 from __future__ import annotations
 

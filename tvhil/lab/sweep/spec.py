@@ -1,57 +1,5 @@
-"""Sweep specifications (``tvhil sweep SPEC.toml``): axes, Monte Carlo draws, sensor noise and input dropouts, the
-KPIs to collect and pass/fail gates, validated with errors that name the file and the bad key, and expanded into
-cases with stable ids.
-
-A spec (every table optional except that a sweep needs at least one case)::
-
-    [sweep]
-    name = "robustness"         # default: the file's stem
-    seed = 1                    # Monte Carlo seed (sensor noise, dropouts)
-    draws = 5                   # Monte Carlo draws per grid point
-    duration_s = 10.0           # every maneuver's duration, s (default: each maneuver's own)
-    vehicle = "car.toml"        # base vehicle (relative to the spec; default: the shipped car)
-    controller_config = "c.toml"  # base controller configuration (default: shipped)
-    controller_knows_vehicle = false  # true: the controller is given the varied vehicle (default: the base one)
-    common_random_numbers = true      # draw d uses the same noise in every grid point (false: per case)
-    compare_passive = false     # true: the passive car (equal split) also runs each case: KPIs passive.* and
-                                # sideslip_vs_passive_ok (no more sideslip than the passive car where it has > 3 deg)
-
-    [axes]                      # a list, a scalar, or an inclusive range {start, stop, step} / {start, stop, num}
-    maneuver = ["sine-with-dwell", "step-steer"]
-    speed_kph = { start = 60, stop = 120, step = 20 }
-    mu = [1.0, 0.5, "0:1.0,3:0.3", "0.2/1.0", "x:0:1.0,50:0.3"]  # as --mu: numbers, schedules, LEFT/RIGHT
-    mass = { start = 0.8, stop = 1.2, num = 3 }  # relative factors
-    controller = ["off", "lqr"]
-    "lqr.r_err_rps" = [0.01, 0.02]          # dotted controller-configuration keys
-
-    [noise]                     # Gaussian, one sigma per control cycle, on the controller's inputs
-    yaw_rate_degps = 0.3
-
-    [faults]                    # seeded input dropouts (batch mode has no bus)
-    dropout = 0.01              # long-run fraction of control cycles whose inputs are lost
-    burst_cycles = 1            # each loss lasts this many 10 ms cycles
-    mode = "invalid"            # "invalid": the controller gets valid=False; "hold": as the CAN node
-    hold_cycles = 2             # "hold": lost cycles in a row that repeat the last command first
-    start_s = 0.0               # losses start only in [start_s, end_s)
-
-    [kpis]
-    collect = ["yaw_rate_rms_error_degps", "fmvss126.pass_stability"]
-    gates = ["yaw_rate_rms_error_degps < 3.0", "fmvss126.pass_stability == true"]
-
-    [[gate]]                    # a gate on some cases only
-    check = "peak_sideslip_deg <= 6"
-    where = { controller = "lqr" }
-
-Built-in axes (:data:`AXES`): maneuver, speed_kph, mu, controller, controller_mu, mass, yaw_inertia,
-tyre_stiffness, cg_height, grade_pct, wind_mps, duration_s, noise_scale, dropout; any other axis name must be a
-dotted key of the controller configuration (``reference.mu`` and ``dt_s`` are set by the sweep itself). Gates apply
-to the cases where their KPI exists (``fmvss126.*`` only for sine-with-dwell, ``step.*`` for step-steer,
-``ramp.*`` for ramp-steer) and their ``where`` matches; a missing or NaN value fails.
-
-Case ids are a hash of the case's effective parameters, its draw, its noise seed and a fingerprint of everything
-else that shapes the run (base vehicle, base controller configuration, noise and fault models), so they do not
-depend on the order of the axes or on the other cases: a rerun skips every case it has already finished.
-"""
+"""Sweep specifications (`tvhil sweep SPEC.toml`): axes, draws, noise, faults, KPIs and gates, validated and
+expanded into cases with stable ids. Design notes: docs/design/lab.md (the spec format)."""
 
 from __future__ import annotations
 
