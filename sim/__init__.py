@@ -1,8 +1,5 @@
-"""The simulated vehicle: 3-DOF nonlinear rear-drive plant, motors, drivers and maneuvers (see ``sim/MODEL.md``).
-
-May import the shared pieces of :mod:`tvhil` (parameters, signals, codec); :mod:`tvhil`'s controller side never
-imports this package.
-"""
+"""The simulated car: 3-DOF nonlinear rear-drive plant, tyres, motors, sensors, drivers, maneuvers and its CAN node.
+The controller side of tvhil never imports it. Design notes: docs/design/sim.md (equations: sim/MODEL.md)."""
 
 from tvhil.numba_cache import configure_numba_cache  # before the plant's modules import numba
 

@@ -1,9 +1,5 @@
-"""Drivers: the speed-holding driver (PI on the total torque demand T_sum), the longitudinal driver that also
-brakes (regen first, then friction brakes) or demands full torque, and a preview path follower.
-
-Units: torques are wheel torques, N m (T_sum: both rear motors together, negative = regen; brake torques >= 0),
-speeds m/s, accelerations and decelerations m/s^2, times s, grade rad.
-"""
+"""Drivers: a speed-holding PI driver on T_sum, a longitudinal driver that also brakes, a preview path follower.
+Wheel torques in N m (T_sum: both rear motors, negative = regen), SI otherwise. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

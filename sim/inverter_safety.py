@@ -1,31 +1,5 @@
-"""The rear inverters' own check of every torque command, on the car's side of the bus (issue 19 item 6).
-
-The controller clips its own commands (:mod:`tvhil.node.safety`), but a command on the bus may not come from it: E2E
-protects against faults, not against a node that knows the DBC and the data IDs. As panda checks every command
-openpilot sends against limits of its own, the inverters check every E2E-valid, in-range TVC_TORQUE_CMD
-independently (this module shares no code with the controller's safety layer) before they apply it:
-
-* **M_z bound**: the rear yaw moment ``c |T_RR - T_RL|`` (``c = t_r / (2 r_e)``) at most ``mz_max_nm`` (5000 N m,
-  the controller's own bound) plus ``mz_tol_nm``;
-* **T_sum plausibility**: no drive torque beyond the driver's request, ``T_RL + T_RR <= max(T_req, 0) + tol``;
-  braking beyond the request only as much as the torque difference that makes the yaw moment,
-  ``T_RL + T_RR >= min(T_req, 0) - tol - |T_RR - T_RL|``. Torque vectoring moves torque between the wheels;
-  traction control takes some away; when the yaw moment needs more than one wheel can transmit, the allocation
-  (yaw moment first) brakes the other wheel harder, as an ESC does (sine with dwell on mu = 1: 590 N m more braking
-  than the coasting driver's 0, within |T_RR - T_RL| every cycle); nothing may add drive the driver did not ask for.
-  A command outside is still plausible while it does not move further out than an anchor of the rate check
-  (below): after the driver lifts off, the controller ramps T_sum down at its rate limit;
-* **rate limit**: each wheel's command within ``n x max_step_nm`` (plus ``step_tol_nm``) of an anchor, with
-  ``max_step_nm`` the motor's ``torque_rate_limit_nmps`` times the control period (the controller's own limit per
-  command) and ``n`` the control periods since the anchor. Two anchors, either will do: the last command that
-  passed the checks (applied, or INITIAL and only resynchronising; ``n`` grows while commands are lost, so the
-  controller may catch up), and the torques the last VEH_MOTOR_STATUS frame reported, from which a starting
-  controller and one taking over from the inverters' fallback step.
-
-The simulated car (:class:`sim.vehicle_node.VehicleNode`) does not apply a violating command (it holds the last
-applied one and falls back as for a missing one), counts it per failed check and reports it in VEH_MOTOR_STATUS
-(``INVERTER_SAFETY_COUNT``, ``INVERTER_SAFETY_REASON``). Units: N m; pure Python floats.
-"""
+"""The rear inverters' own check of every torque command before they apply it (|M_z| bound, T_sum against the
+driver's request, rate limit), independent of the controller's safety layer. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

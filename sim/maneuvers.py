@@ -1,12 +1,5 @@
-"""Driver inputs for the standard maneuvers: steering as a function of time and plant state (pure, except the
-closed-loop :class:`CircleFollower`), and for some maneuvers the pedals.
-
-Each maneuver gives the steering-WHEEL angle (rad, positive left) at time t; the plant's road-wheel angle is
-that divided by the steering ratio. Some also give the pedals: a start speed, an open-loop torque demand (launch)
-or a deceleration request (braking in a turn), for :class:`sim.drivers.LongitudinalDriver`. Amplitudes that a
-standard defines by a lateral acceleration are computed from the linear model's steady state
-(r/delta = vx / (L + K vx^2), a_y = vx r), which is accurate below 0.4 g.
-"""
+"""Driver inputs for the standard maneuvers: steering-wheel angle (rad, positive left) over time and plant state,
+and for some maneuvers the pedals. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""One rear motor and inverter, at the wheel: torque and power limits, rate limit, first-order lag.
-
-The command is limited to [-regen, traction] and to |T| <= P / |omega| (omega = the wheel's spin speed); the applied
-torque then follows it with the first-order lag ``tau`` (exact discretisation over the step) whose change per step
-is capped by the rate limit. Units: N m, rad/s, s. :func:`motor_update` is compiled with numba (the plant's kernel
-calls it); :class:`MotorModel` is its Python face.
-"""
+"""One rear motor and inverter at the wheel: torque and power limits, rate limit, first-order lag (N m, rad/s, s).
+Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

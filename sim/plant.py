@@ -1,13 +1,5 @@
-"""The nonlinear rear-wheel-drive plant: a 3-DOF body on four spinning wheels with Magic Formula tyres.
-
-State: vx, vy (body frame, m/s), r (rad/s), planar pose X, Y (m), psi (rad); per wheel a spin speed and relaxed
-longitudinal and lateral slips; the two applied rear motor torques (N m). Inputs per step: road-wheel angle delta
-(rad), rear torque commands (N m), per-wheel friction brake torques (N m) and the environment (mu per side, grade,
-head wind). The design document's linear tyre without wheel freedom stays available (``[tyre] model = "linear"``).
-See ``sim/MODEL.md`` for the equations and every deviation from the design document.
-
-The numbers are computed by :mod:`sim.plant_kernel` (compiled with numba); this module is its Python face.
-"""
+"""The nonlinear rear-wheel-drive plant: a 3-DOF body on four spinning wheels with Magic Formula tyres (SI units);
+the Python face of sim.plant_kernel. Design notes: docs/design/sim.md; equations: sim/MODEL.md."""
 
 from __future__ import annotations
 

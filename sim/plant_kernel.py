@@ -1,18 +1,5 @@
-"""The plant's numeric kernel: one RK4 step of body, wheels and tyre slip, compiled with numba.
-
-One readable source for both the compiled plant and the interpreted one (``NUMBA_DISABLE_JIT=1``, which the tests
-also run). Arrays instead of objects so numba can compile it; every index has a name below. SI units; wheel order
-FL, FR, RL, RR. The equations are in ``sim/MODEL.md``.
-
-State ``x`` (integrated by RK4):
-    vx, vy (body frame, m/s), r (rad/s), X, Y (m), psi (rad): the 3-DOF body and its pose;
-    omega_i (rad/s): wheel spin speeds (Magic Formula model; the linear seed model has no wheel freedom);
-    kappa_i (-): relaxed longitudinal slip ratios, sigma_x dkappa/dt = V_sx - |V_x| kappa;
-    tan_alpha_i (-): relaxed lateral slip, sigma_y d(tan alpha)/dt = V_sy - |V_x| tan alpha;
-    four energy accumulators (J): motor work, slip losses, resistances, friction brakes (for the energy balance).
-Held state ``h`` (changes once per step): applied motor torques, the last step's CG accelerations (for the loads),
-road-wheel angle, time.
-"""
+"""The plant's numeric kernel: one RK4 step of body, wheels and tyre slip on named arrays, compiled with numba
+(SI units, wheels FL, FR, RL, RR). Design notes: docs/design/sim.md; equations: sim/MODEL.md."""
 
 from __future__ import annotations
 

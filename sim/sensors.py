@@ -1,18 +1,5 @@
-"""The simulated car's sensor errors: delay, bias, white noise and quantisation on every sensed signal (SI units).
-
-:class:`SensorModel` turns the true :class:`~tvhil.signals.VehicleInputs` of :meth:`sim.vehicle.SimulatedVehicle.sense`
-into what the car's sensor cluster reports, once per control cycle::
-
-    measured = quantise(true(k - delay_cycles) + bias + sigma * z),   quantise(x) = round(x / q) * q  (q > 0)
-
-Noise comes from one ``numpy.random.Generator(PCG64(seed))``: every cycle takes :data:`N_DRAWS` standard normals in
-the fixed order of :data:`SIGNAL_ORDER` (whether or not a signal's sigma is zero; drawn :data:`BLOCK_CYCLES` cycles
-at a time, which gives the same numbers as one draw per cycle), so a seed
-reproduces the same sequence bit for bit, across processes and lockstep runs, and changing one sigma never shifts
-the noise of another signal. Only when every ``noise_std`` is zero is nothing drawn. Speeds are magnitudes (the DBC
-signals are unsigned), so the measured vehicle and wheel speeds are clamped at 0. ``t_s``, ``torque_sum_nm``,
-``tv_enable`` and ``valid`` pass through unchanged.
-"""
+"""The simulated car's sensor errors (delay, bias, seeded white noise, quantisation) on every sensed signal, SI.
+Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

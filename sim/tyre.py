@@ -1,25 +1,5 @@
-"""Magic Formula 5.2 tyre, steady state, zero camber: pure- and combined-slip forces.
-
-The equations are those of MF-Tyre 5.2 (TNO MF-Tyre 5.2 equation manual; Pacejka, *Tyre and Vehicle Dynamics*,
-2nd ed. 2006, sec. 4.3.2, eqs. 4.E1-4.E67; Adams PAC2002), with camber gamma = 0, nominal load scale LFZO = 1,
-every scale factor lambda = 1 except the friction scales LMUX = LMUY = mu (the road's friction relative to the
-test surface), and no turn slip. Equation numbers in the comments are those of Pacejka, 3rd ed. 2012, sec. 4.3.2
-(written for MF 6.1); where 6.1 differs the MF 5.2 form is used: Kya without the camber-stiffness terms (PKY4 = 2),
-SVx and SVy scaled by LMUX and LMUY directly, Bxa and Byk without the RBX3/RBY4 camber terms. Coefficients are a float64 array in :data:`tvhil.config.tir.MF52_KEYS` order
-(:func:`coefficient_array`); the index constants below (``PKY1`` ...) address it.
-
-Sign convention: the file's own, TNO/ISO-W as in published ``.tir`` files. Wheel axes: x forward along the wheel
-plane, y left, z up. Slip ratio ``kappa = (omega R_e - V_x) / |V_x|``, positive when driving, with Fx > 0
-forward (traction). Slip angle ``alpha = atan(V_sy / |V_x|)``, V_sy the lateral (y) velocity of the contact
-point in the wheel frame; Fy is along +y. With a typical file's negative PKY1 the side force opposes the sliding:
-Fy = Kya alpha = -C_alpha alpha at small slip, exactly the plant's ``F_y' = -C_alpha alpha`` with
-``alpha = atan(v_y' / |v_x'|)``. The slip angle enters the formula as the angle itself (the book's
-alpha* = tan(alpha) substitution is not made; the two differ by under 1 % below 10 deg).
-
-Units: loads and forces N, slip ratio dimensionless, slip angles rad, stiffnesses N/rad and N per unit slip.
-A load Fz <= 0 (lifted wheel) gives zero force. The functions are numba-compiled (``cache=True``); with
-``NUMBA_DISABLE_JIT=1`` the same source runs as plain Python.
-"""
+"""Magic Formula 5.2 tyre, steady state, zero camber: pure- and combined-slip forces (N, rad), numba-compiled.
+Design notes: docs/design/sim.md (equation sources, sign convention, deviations from MF 6.1)."""
 
 from __future__ import annotations
 

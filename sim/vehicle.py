@@ -1,10 +1,5 @@
-"""The simulated car as one object: plant, motors, brakes, sensors, driver, maneuver, road and air schedules, and
-its trace.
-
-Used the same way by the batch simulation (controller called directly) and by the CAN vehicle node (controller on
-the other side of the bus): each control period, :meth:`SimulatedVehicle.sense` gives the sensor values (with the
-sensors' errors) and :meth:`SimulatedVehicle.advance` applies a torque command for one period of plant steps.
-"""
+"""The simulated car as one object (plant, motors, brakes, sensors, driver, maneuver, road, trace): sense() and
+advance() once per control period, for the batch runs and the CAN node alike. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

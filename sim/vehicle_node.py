@@ -1,35 +1,5 @@
-"""The simulated car on the bus (``tvhil sim``): sends its sensors, applies the controller's torque commands.
-
-Per control period: sense, send every sensor message due (at its DBC ``GenMsgCycleTime``; ``VEH_IMU`` last, as the
-cycle's trigger, every period: at ``--period 0.001`` the trigger and the command run at 1 kHz, the other messages
-stay at their cycle times), collect torque commands, decide what the inverters apply, advance the plant one period.
-
-Inverter-side protection: a command is applied only when its E2E status is OK or OK_SOME_LOST, every signal is
-in range (INITIAL frames only resynchronise), it answers one of the last ``echo_window`` VEH_IMU frames sent
-(its ECHO_COUNTER; an older answer, such as a replayed command that the 4-bit E2E counter cannot tell from a new one,
-is STALE_ECHO) and it passes the inverters' own safety check
-(:mod:`sim.inverter_safety`: |M_z| bound, T_sum against the driver's request, rate limit). A command refused for
-its content leaves the E2E state as it was (:meth:`tvhil.can.codec.Codec.reject`), so a forged frame does not get the
-genuine command after it rejected. When no valid command arrived for ``fallback_after_cycles`` cycles in a row the
-inverters fall back to an equal split of the driver's T_sum (M_z = 0) until valid commands return; in between, the
-last valid command is held. Every rejected frame, fallback cycle and fallback event is counted; VEH_MOTOR_STATUS
-carries the count of rejected commands, the count of commands the safety check refused and the checks they failed.
-
-Clocks: the node's clock stamps received frames for the E2E timeouts; a lockstep run passes a
-:class:`~tvhil.node.clock.LogicalClock` that the node advances by one period per cycle, so machine load cannot change
-what is applied. ``lockstep`` advances only after the command that echoes the latest VEH_IMU counter arrives (or after
-``command_timeout_s``, counted as a miss; once the inverters have fallen back only ``dead_timeout_s`` until the
-controller answers again, and ``status_grace_s`` after the controller's status frame of the cycle when its command
-does not follow); with a deterministic controller the run is bit-identical from run to
-run. Real time paces cycles by the wall clock; sensors go out on schedule whatever the controller does, and a
-matching command later than one period is a deadline miss; once the cycle's command is in, the plant advances at
-once and the node sleeps to the next period (frames that come after it are read in the next cycle). A lockstep
-node under a real-time scheduling policy (``chrt -f``) polls the bus for up to 1 ms before it blocks
-(:func:`tvhil.node.clock.lockstep_spin_s`); the run loop keeps the garbage collector to chosen moments
-(:func:`tvhil.node.clock.frozen_heap`). Before the maneuver starts, the node arms: it sends
-cycle-0 sensors every period (time frozen) until a valid command answers, so the start does not depend on which
-process came up first.
-"""
+"""The simulated car on the bus (`tvhil sim`): sends its sensors, checks and applies the controller's torque
+commands, falls back when they stop; lockstep or real time. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 

@@ -1,24 +1,5 @@
-"""The simulated car's telemetry: truth signals, CAN health and the top-down view, through any telemetry sink.
-
-Entity layout (what :func:`tvhil.telemetry.rerun_sink.default_blueprint` shows), SI units in each name:
-
-- ``vehicle/driver/{steer_wheel_rad, torque_sum_nm}``; ``vehicle/state/{vx_mps, vy_mps, r_rps, beta_rad, delta_rad,
-  ax_mps2, ay_mps2, x_m, y_m, psi_rad}``; ``vehicle/motor/{t_rl_cmd_nm, t_rr_cmd_nm, t_rl_nm, t_rr_nm, mz_rear_nm}``
-  (commanded as received and applied by the motors, and the rear yaw moment they achieve);
-  ``vehicle/wheel/{fl,fr,rl,rr}/{fz_n, fx_n, fy_n, alpha_rad}``; ``vehicle/road/{mu, grade_rad, wind_mps}``;
-- ``vehicle/topdown/{cones, path, body, forces}``: 2-D, x forward and y left on the screen (stored as (x, -y),
-  since the viewer's 2-D space has y pointing down); ``body`` holds the car's outline and its four wheels (the
-  front ones steered), ``forces`` the tyre forces in the ground plane (``FORCE_SCALE_M_PER_N``);
-- ``can/latency_us`` (round trip: sensor frames out -> the matching command in, per cycle),
-  ``can/counters/{e2e_errors, misses, fallback, commands_rejected, frames_sent, frames_received}`` (cumulative, and
-  the inverters' fallback flag) and ``can/rate/<MESSAGE>`` (frames per simulated second over the last ``can_every``
-  cycles): the car's side of the bus.
-
-Live, :class:`VehicleTelemetry` is called once per cycle by the vehicle node (it reads the trace's newest row, so
-the values are exactly the trace's, whether the trace holds every row or only a ring of the newest). In batch,
-:func:`log_trace` sends a finished trace as whole columns, with the controller's signals from the trace's control
-columns under ``tvc/`` (the names the controller node logs live).
-"""
+"""The simulated car's telemetry (truth signals, CAN health, the top-down view) through any telemetry sink,
+live per cycle or a finished trace in batch. Design notes: docs/design/sim.md."""
 
 from __future__ import annotations
 
