@@ -1,9 +1,5 @@
-"""The ``tvhil`` command line: one console script with subcommands.
-
-Each subcommand lives in its own module under :mod:`tvhil.commands` with ``register(subparsers)`` and is imported
-only when needed, so ``tvhil run`` never imports the simulator. Every :class:`~tvhil.errors.TvhilError` becomes one
-line on stderr and a non-zero exit status.
-"""
+"""The `tvhil` command line: one console script whose subcommands live in tvhil.commands, imported only when needed.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

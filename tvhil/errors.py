@@ -1,8 +1,5 @@
-"""The one exception hierarchy of tvhil.
-
-Every error a user can cause (bad file, bad option, missing bus) is a :class:`TvhilError`; the CLI turns it into one
-line on stderr and a non-zero exit status, never a traceback.
-"""
+"""The one exception hierarchy of tvhil: every error a user can cause is a TvhilError, which the CLI prints as one
+line on stderr with a non-zero exit status. Design notes: docs/design/core.md."""
 
 
 class TvhilError(Exception):

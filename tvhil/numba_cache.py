@@ -1,12 +1,5 @@
-"""Where numba keeps the compiled kernels: a cache folder per state of the kernels' whole source.
-
-numba checks a cached kernel against its own file's time stamp only, not against the files of the kernels it calls
-(numba issue #1833): after an edit of ``tvhil/control/filters.py`` (or a ``git pull`` into an editable install), the
-friction estimate's cached machine code would go on running the old filter, without a warning. So the cache folder
-is named by a fingerprint of every file that holds compiled code (``tvhil/control/``,
-``sim/``: path, size and modification time): any change there compiles afresh into a new folder. The three most
-recent folders are kept. ``NUMBA_CACHE_DIR`` set by the user wins.
-"""
+"""Where numba keeps the compiled kernels: a cache folder per fingerprint of all the kernels' sources, so an edit
+of a called file compiles afresh. Design notes: docs/design/core.md."""
 
 from __future__ import annotations
 

@@ -1,8 +1,5 @@
 """Decoded signals exchanged between the car (or a log, or the simulator) and the controller, SI units.
-
-These records are what the CAN parsing layer produces (like opendbc's ``CarState``) and what the control code
-consumes; the control code never sees frames.
-"""
+Design notes: docs/design/core.md."""
 
 from __future__ import annotations
 

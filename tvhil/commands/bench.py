@@ -1,16 +1,5 @@
-"""``tvhil bench [--quick] [--json FILE]``: every benchmark in one run, each figure beside its baseline.
-
-It prints a summary first (:mod:`tvhil.lab.bench.summary`: one row per target with the figure, its baseline from the
-same run, the target and pass/fail), then every section's figures. Sections: the plant alone and a batch maneuver
-(simulated seconds per wall second), the controller step and the allocation QP against the exact 2-variable
-solution, the MPC, and the codec against cantools; the closed loop over the bus (``link``: lockstep simulated s per
-wall s, batch vs one process vs two processes; ``realtime``: 100 Hz and 1 kHz between two processes under both
-scheduling policies, against a bare process's late wake-ups; both in :mod:`tvhil.lab.bench.link`), telemetry, replay and
-the sweep. Each section records the interpreter reference time measured right before it
-(``python_reference_us``: the CPU-bound rows' baseline) and the CPU time stolen while it ran. ``--quick`` runs only
-the summary's sections (:data:`tvhil.lab.bench.summary.QUICK_SECTIONS`) with shorter runs: under 2 minutes. Timing
-targets live here and in the summary, not in the tests.
-"""
+"""`tvhil bench [--quick] [--json FILE]`: every benchmark in one run, each figure beside its baseline.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

@@ -1,9 +1,4 @@
-"""``tvhil dbc``: list the DBC's messages and compute the worst-case bus load.
-
-The DBC is checked as the codec needs it (every tvhil message, signal, E2E layout and attribute); a bad DBC is one
-error line and exit status 2. ``--rate-hz 1000`` shows the load if every message ran at 1 kHz,
-``--rate-hz VEH_IMU=1000`` changes one message (named overrides win over a bare rate).
-"""
+"""`tvhil dbc`: list the DBC's messages and compute the worst-case bus load. Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

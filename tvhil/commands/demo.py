@@ -1,10 +1,5 @@
-"""``tvhil demo``: the simulated car and the controller over CAN, one maneuver, then a summary.
-
-By default both nodes run in this process (two threads) on python-can's ``virtual`` bus, so it works with no
-set-up at all. With ``--interface`` (e.g. ``socketcan --channel vcan0``, or ``udp_multicast``) they run as two OS
-processes, ``tvhil run`` and ``tvhil sim``, that share nothing but the bus (see :func:`_run_children` for how they
-are started and stopped). SIGINT or SIGTERM cuts the maneuver short in both modes; everything is still written.
-"""
+"""`tvhil demo`: the simulated car and the controller over CAN, one maneuver, then a summary.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

@@ -1,24 +1,5 @@
-"""``tvhil eval``: the maneuver suite per controller, a KPI report, a plot and a Rerun recording per run, and an
-exit status to gate on.
-
-Suite: step steer (ISO 7401), sine with dwell (FMVSS 126), slowly increasing steer (ISO 4138 ramp), double lane
-change (ISO 3888-2), each on mu 1.0 and 0.5, for each controller (``off``, ``lqr`` and ``mpc`` when the build has
-it); ``--quick`` runs step steer and sine with dwell only (CI). Each run is simulated in batch lockstep (the controller
-called every 10 ms on the plant's sensor values, :func:`tvhil.lab.evaluate.evaluate_case`) in a process pool; results are
-put in suite order, whatever order the pool finishes them in.
-
-The controllers start from their configuration's prior friction and estimate the road's online (no oracle);
-``--controller-mu`` is a test option, labelled so in the report.
-
-Gate (:func:`gate_failures`), every run with the controller on (not ``off``): FMVSS 126's stability ratios on every
-sine with dwell at every mu and its lateral displacement on a high-friction surface only (mu >= 0.9; the standard's
-test surface is dry pavement with a peak friction coefficient of 0.9); in every maneuver a peak sideslip under 6 deg
-and no larger than the passive car's wherever that exceeds 3 deg (issue 17's acceptance). The passive car is
-reported, not gated. Exit status 1 when a gated run fails, 0 otherwise.
-
-Output in ``--out DIR``: ``report.md`` (the KPI table and the gate), ``report.json`` (everything), and per run
-``runs/<run>.png`` (matplotlib, Agg) and ``runs/<run>.rrd`` (the whole trace sent with ``send_columns``).
-"""
+"""`tvhil eval`: the maneuver suite per controller, a KPI report, plots and recordings, and a gated exit status.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

@@ -1,13 +1,5 @@
-"""``tvhil replay LOG``: the controller run open loop on a recorded CAN log (the log is the car).
-
-``tvhil replay LOG --dbc CAR.dbc --map CAR.toml`` decodes another car's traffic through its own DBC and a signal
-map (:mod:`tvhil.replay.signalmap`; ``--map toyota_rav4_2017`` names the shipped example); without them the log must be in
-tvhil's own DBC (``tvhil sim --log``, ``tvhil demo --log``). Outputs: ``--out FILE`` the torque commands and status
-frames the controller would have sent (tvhil's DBC, time stamps = log time, format by suffix), ``--csv FILE`` one row
-per control cycle (:data:`tvhil.replay.log_replay.CSV_COLUMNS`), ``--rerun TARGET`` telemetry on the ``log_time`` time line
-(``replay/inputs``, ``replay/outputs``). The summary goes to stdout; a progress bar to stderr when it
-is a terminal. Never imports the simulator.
-"""
+"""`tvhil replay LOG`: the controller run open loop on a recorded CAN log (the log is the car).
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

@@ -1,7 +1,5 @@
-"""``tvhil run``: the torque-vectoring controller on a CAN bus (inputs in, torque commands and status out).
-
-Never imports the simulator: this is what runs against a real car.
-"""
+"""`tvhil run`: the torque-vectoring controller on a CAN bus; never imports the simulator.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

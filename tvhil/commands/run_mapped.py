@@ -1,11 +1,5 @@
-"""``tvhil run --dbc CAR.dbc --map CAR.toml``: the controller live on another car's bus (its traffic decoded through
-its own DBC and a signal map, :mod:`tvhil.replay.mapped`), instead of tvhil's own frames.
-
-The same cycle code as ``tvhil replay`` (:class:`~tvhil.replay.mapped.MappedCarState`), so a log played onto a bus gives
-the commands its offline replay gives (tests/test_replay.py checks it over udp_multicast). Always real time: a
-production car does not wait for the controller (``--lockstep`` and ``--period`` do not apply; the map's
-``[control]`` sets the period and the trigger). Never imports the simulator.
-"""
+"""`tvhil run --dbc CAR.dbc --map CAR.toml`: the controller live on another car's bus, through a signal map.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

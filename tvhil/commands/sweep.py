@@ -1,10 +1,5 @@
-"""``tvhil sweep SPEC.toml [--out DIR] [--jobs N] [--ray [ADDRESS]] [--quick]``: run every case of a sweep spec in
-lockstep batch mode (no bus; the same controller code) and write a results table and a report.
-
-The spec format is documented in :mod:`tvhil.lab.sweep.spec`; the runner in :mod:`tvhil.lab.sweep.engine`. Exit status: 0 when every
-gate passes, 1 when a gate fails or a case raised (the first failing cases are named on stderr), 2 for a bad spec
-or option. The simulator is imported only inside :func:`run` (``tvhil run`` never imports it).
-"""
+"""`tvhil sweep SPEC.toml`: run every case of a sweep spec in lockstep batch mode and write results and a report.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 

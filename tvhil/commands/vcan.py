@@ -1,9 +1,5 @@
-"""``tvhil vcan up|down``: print (or, with ``--run``, run) the commands that create or delete a vcan interface.
-
-A vcan interface needs a Linux kernel with SocketCAN and the ``vcan`` module; without them ``--run`` fails with one
-error line (exit status 3) that points to ``tests/vcan/run-in-vm.sh`` (vcan in a throw-away VM). Without a kernel CAN
-stack, use ``--interface virtual`` (in-process bus) instead.
-"""
+"""`tvhil vcan up|down`: print (or with --run, run) the commands that create or delete a vcan interface.
+Design notes: docs/design/commands.md."""
 
 from __future__ import annotations
 
