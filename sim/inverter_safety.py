@@ -27,7 +27,7 @@ class InverterLimits:
         c: yaw moment per wheel-torque difference, t_r / (2 r_e), m/m.
         mz_max_nm: largest |M_z| a command may make, N m.
         max_step_nm: largest change of one wheel's command per control period, N m.
-        tsum_tol_nm: how far T_RL + T_RR may lie beyond the request (module docstring), N m: 50, twice the most
+        tsum_tol_nm: how far T_RL + T_RR may lie beyond the request (design notes), N m: 50, twice the most
             the MPC's allocation was measured to exceed it by (25 N m, ramp steer on mu 0.5 over the link).
         mz_tol_nm / step_tol_nm: rounding allowances (the DBC carries 0.1 N m per wheel), N m.
     """
@@ -52,7 +52,7 @@ def check_command(lim: InverterLimits, t_rl_nm: float, t_rr_nm: float, request_n
                   anchors: Sequence[tuple[tuple[float, float], int]]) -> Violation:
     """The checks the command (t_rl_nm, t_rr_nm) fails (NONE: it may be applied), given the driver's request
     ``request_nm`` and the ``anchors``: (T_RL, T_RR) of an earlier command or state and the control periods since
-    (module docstring); without an anchor there is no rate check."""
+    (design notes); without an anchor there is no rate check."""
     v = Violation.NONE
     diff = t_rr_nm - t_rl_nm
     if lim.c * abs(diff) > lim.mz_max_nm + lim.mz_tol_nm:

@@ -70,7 +70,7 @@ class VehicleNodeReport:
 
 
 class VehicleNode:
-    """See the module docstring."""
+    """See the design notes."""
 
     def __init__(
         self,

@@ -108,7 +108,7 @@ def test_pattern_sizes_and_upper_triangle(params: VehicleParams) -> None:
 
 
 def test_cost_matches_the_documented_terms(params: VehicleParams) -> None:
-    """0.5 z'Pz + q'z equals the cost of the module docstring (term by term, physical units) up to a constant."""
+    """0.5 z'Pz + q'z equals the cost of the design notes (term by term, physical units) up to a constant."""
     ctl = _closed_loop(params, 6, 120.0, 1.3)
     qp, d = ctl.qp, ctl.data
     qp.fill(d)

@@ -119,7 +119,7 @@ class E2ESender:
 
 @dataclass
 class E2EReceiver:
-    """E2E profile 1 check of one received message (state machine in the module docstring).
+    """E2E profile 1 check of one received message (state machine in the design notes).
 
     Attributes:
         data_id: the message's 16-bit E2E data ID.

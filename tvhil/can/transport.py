@@ -49,7 +49,7 @@ def _one_line(exc: BaseException) -> str:
 
 @dataclass(frozen=True)
 class BusConfig:
-    """What bus to open. None fields are resolved by python-can's configuration (see the module docstring).
+    """What bus to open. None fields are resolved by python-can's configuration (see the design notes).
 
     Attributes:
         interface: python-can interface name (``socketcan``, ``virtual``, ``pcan``, ``kvaser``, ...).

@@ -158,7 +158,7 @@ class TorqueAllocator:
         self, mz_demand_nm: float, tsum_nm: float, t_last_nm: tuple[float, float],
         t_min_nm: tuple[float, float], t_max_nm: tuple[float, float],
     ) -> AllocationResult:
-        """Solve one cycle's allocation (see the module docstring); falls back on any failure."""
+        """Solve one cycle's allocation (see the design notes); falls back on any failure."""
         t0 = time.perf_counter_ns()
         prob = self.scaled_problem(mz_demand_nm, tsum_nm, t_last_nm, t_min_nm, t_max_nm)
         if self._qp is not None:

@@ -49,7 +49,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 class TorqueVectoringController:
-    """The LQR + OSQP torque-vectoring controller (``name = "lqr"``); see the module docstring.
+    """The LQR + OSQP torque-vectoring controller (``name = "lqr"``); see the design notes.
 
     Args:
         params: vehicle parameters (the controller's model of the car).

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class EnvelopeConfig:
-    """Tuning of :class:`StabilityEnvelope` (SI units; see the module docstring for the sources).
+    """Tuning of :class:`StabilityEnvelope` (SI units; see the design notes for the sources).
 
     Attributes:
         beta_bound_deg: steady sideslip bound 1/B2, deg (4.5).
@@ -38,7 +38,7 @@ class EnvelopeConfig:
 
 
 class StabilityEnvelope:
-    """One :meth:`step` per control cycle; see the module docstring."""
+    """One :meth:`step` per control cycle; see the design notes."""
 
     def __init__(self, config: EnvelopeConfig | None = None) -> None:
         self.config = config if config is not None else EnvelopeConfig()

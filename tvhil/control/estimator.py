@@ -314,7 +314,7 @@ _NO_LOADS = (math.nan, math.nan, math.nan, math.nan)
 
 
 class LateralKalmanFilter:
-    """Kalman filter for [vy, r] on the linear model at the current speed (see the module docstring).
+    """Kalman filter for [vy, r] on the linear model at the current speed (see the design notes).
 
     ``saturating=False`` is the purely linear filter; ``True`` adds per-wheel tyre saturation (equal to the linear
     filter until a tyre saturates). ``saturated`` tells whether the last update saw a saturated tyre. The step is

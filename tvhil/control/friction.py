@@ -348,7 +348,7 @@ def _persistent_window_max(S: np.void, wheel: int, cand: float, dt_s: float, hol
 def _rear_wheel_candidate(C: np.void, slip_speed_mps: float, kappa: float, f: float, fy_rear_per_load: float,
                           ay_mps2: float, r_rps: float, vx_mps: float) -> tuple[float, bool]:
     """A rear wheel's slip-curve candidate (NaN: none) and whether it spins, from its slip speed (m/s), slip ratio
-    and F_x / F_z ``f`` (method 3 of the module docstring); ``fy_rear_per_load`` its share of the rear axle's side
+    and F_x / F_z ``f`` (method 3 of the design notes); ``fy_rear_per_load`` its share of the rear axle's side
     force per load."""
     if abs(slip_speed_mps) < C["slip_speed_min_mps"] or f * kappa <= 0.0:
         return math.nan, False
@@ -371,7 +371,7 @@ def _rear_wheel_candidate(C: np.void, slip_speed_mps: float, kappa: float, f: fl
 @jit
 def _updated_estimate(C: np.void, S: np.void, mu: float, cand: float, bound: float, k_fall: float, rise: float,
                       dt_s: float) -> float:
-    """One estimate's update (4./5. of the module docstring): a candidate pulls it down, never below the proven
+    """One estimate's update (4./5. of the design notes): a candidate pulls it down, never below the proven
     lower bound ``bound``; the bound above it pushes it up at most by ``rise``; with no candidate for ``hold_s`` it
     returns to the prior. Within [mu_min, mu_max]."""
     if math.isfinite(cand) and max(cand, bound) < mu:
@@ -556,7 +556,7 @@ def friction_step(
 
 # ---------------------------------------------------------------------------------------------- the class
 class FrictionEstimator:
-    """Tyre-road friction estimate from the measured motion (see the module docstring).
+    """Tyre-road friction estimate from the measured motion (see the design notes).
 
     Args:
         params: the controller's vehicle parameters (mass, geometry, C_alpha, wheels, motor lag).

@@ -16,7 +16,7 @@ from tvhil.config.vehicle import VehicleParams
 @jit
 def normal_loads_rec(vehicle: np.ndarray, vx_mps: float, ax_mps2: float,
                      ay_mps2: float) -> tuple[float, float, float, float]:
-    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring); ``vehicle`` the car's record
+    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the design notes); ``vehicle`` the car's record
     (:func:`~tvhil.control.records.vehicle_record`). The compiled estimators call this one."""
     P = vehicle[0]
     m, g, h, L = P["mass_kg"], P["gravity_mps2"], P["cg_height_m"], P["wheelbase_m"]
@@ -34,7 +34,7 @@ def normal_loads_rec(vehicle: np.ndarray, vx_mps: float, ax_mps2: float,
 
 
 def normal_loads(p: VehicleParams, vx_mps: float, ax_mps2: float, ay_mps2: float) -> tuple[float, float, float, float]:
-    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the module docstring)."""
+    """(F_zFL, F_zFR, F_zRL, F_zRR), N (see the design notes)."""
     return normal_loads_rec(vehicle_record(p), vx_mps, ax_mps2, ay_mps2)
 
 

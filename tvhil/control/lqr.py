@@ -88,7 +88,7 @@ class LqrWeights:
 
 
 def augmented_model(p: VehicleParams, vx_mps: float, dt_s: float) -> tuple[Array, Array]:
-    """(Az, Bz) of the augmented error model at ``vx_mps`` (see the module docstring)."""
+    """(Az, Bz) of the augmented error model at ``vx_mps`` (see the design notes)."""
     dm = discretize(linearize(p, vx_mps), dt_s)
     az = np.zeros((3, 3))
     az[:2, :2] = dm.Ad

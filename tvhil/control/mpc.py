@@ -63,7 +63,7 @@ def terminal_schedule(p: VehicleParams, dt_s: float, weights: MpcWeights, grid_m
 
 
 class MpcController(TorqueVectoringController):
-    """The model-predictive torque-vectoring controller (``name = "mpc"``); see the module docstring.
+    """The model-predictive torque-vectoring controller (``name = "mpc"``); see the design notes.
 
     Args:
         params: vehicle parameters (the controller's model of the car).
@@ -162,7 +162,7 @@ class MpcController(TorqueVectoringController):
         self.mpc_fallback_count = 0
 
     def step(self, inputs: VehicleInputs) -> ControllerOutput:
-        """One control period (see the module docstring); outside ACTIVE/FAULT the MPC's memory is dropped."""
+        """One control period (see the design notes); outside ACTIVE/FAULT the MPC's memory is dropped."""
         self._inputs = inputs
         self._mpc_ran = False
         out = super().step(inputs)
@@ -298,7 +298,7 @@ class MpcController(TorqueVectoringController):
         self, st: ControllerStatus, vx: float, r_meas: float, r_ref: float, delta_ff: float, tsum: float,
         bounds: WheelBounds, faults: int,
     ) -> tuple[float, float, Mode, int]:
-        """The MPC's ACTIVE cycle; the LQR law of the same cycle when the QP fails (see the module docstring)."""
+        """The MPC's ACTIVE cycle; the LQR law of the same cycle when the QP fails (see the design notes)."""
         self._mpc_ran = True
         extra = st.extra
         sol = self.solve_qp(vx, (self.kf.vy, self.kf.r), st.delta_rad, tsum, bounds)

@@ -136,7 +136,7 @@ class _Pattern:
 
 
 class MpcQp:
-    """Pattern, index maps and in-place filling of the MPC QP (see the module docstring).
+    """Pattern, index maps and in-place filling of the MPC QP (see the design notes).
 
     Args:
         horizon: N, steps.
@@ -405,7 +405,7 @@ class MpcQp:
         return p_full, self.q.copy(), a, self.l.copy(), self.u.copy()
 
     def cost_physical(self, z: Array, d: MpcStageData) -> float:
-        """The cost of the module docstring evaluated term by term in physical units at ``z`` (equals
+        """The cost of the design notes evaluated term by term in physical units at ``z`` (equals
         0.5 z'Pz + q'z up to a constant; tests use the difference of two points)."""
         w = self.weights
         t = self.torques_nm(z)

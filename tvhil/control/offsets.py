@@ -12,7 +12,7 @@ from tvhil.config.vehicle import VehicleParams
 
 @dataclass(frozen=True)
 class OffsetConfig:
-    """Tuning of :class:`SensorOffsets` (see the module docstring for each condition).
+    """Tuning of :class:`SensorOffsets` (see the design notes for each condition).
 
     Attributes:
         standstill_speed_mps: every wheel speed and the speed signal below this: standstill, m/s.

@@ -270,7 +270,7 @@ def observer_step(
     dt_s: float,
     mu_est: float,
 ) -> float:
-    """One control cycle of the observer (the module docstring's steps 1-5) on its records: ``vehicle`` the car's
+    """One control cycle of the observer (the design notes' steps 1-5) on its records: ``vehicle`` the car's
     (:func:`~tvhil.control.records.vehicle_record`), ``config`` the tuning's (:class:`SideslipObserverConfig` as
     :func:`~tvhil.control.records.config_record`), ``state`` a :data:`STATE_DTYPE` record, advanced in place.
 
@@ -474,7 +474,7 @@ def observer_step(
 class SideslipObserver:
     """Lateral (and longitudinal) velocity at the CG from the kinematics, drift-corrected by the model-based vy.
 
-    See the module docstring for the method and its sources. One :meth:`step` per control cycle; the state after a
+    See the design notes for the method and its sources. One :meth:`step` per control cycle; the state after a
     step is the estimate at the time the measurements describe. The numbers live in three records (the car's, the
     tuning's and the state, :data:`STATE_DTYPE`) that the compiled :func:`observer_step` works on.
     """

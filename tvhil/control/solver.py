@@ -58,7 +58,7 @@ _INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
 class _Core:
-    """The per-cycle calls of one set-up OSQP instance, on its compiled solver object (see the module docstring).
+    """The per-cycle calls of one set-up OSQP instance, on its compiled solver object (see the design notes).
 
     ``solve`` returns the raw primal/dual iterates (views into OSQP's own buffers, valid until the next call) and
     the status, iteration count and objective of ``info``.

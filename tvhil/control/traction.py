@@ -90,7 +90,7 @@ def traction_step(
     v_ref_rl_mps: float, v_ref_rr_mps: float, kappa_rl: float, kappa_rr: float, t_road_rl_nm: float,
     t_road_rr_nm: float, ax_mps2: float, mu_left: float, mu_right: float, dt_s: float,
 ) -> None:
-    """One cycle of the law (module docstring) on ``state`` (:data:`TRACTION_STATE_DTYPE`), per rear wheel from its
+    """One cycle of the law (design notes) on ``state`` (:data:`TRACTION_STATE_DTYPE`), per rear wheel from its
     hub speed ``v_ref`` (m/s), its kinematic slip ``kappa`` (-) and the torque the road takes ``t_road`` (N m) of
     :class:`~tvhil.control.wheels.RearWheelState`, the measured a_x (m/s^2) and each side's friction (-).
     ``vehicle``: the car's record; ``config``: :class:`TractionConfig`'s; ``relaxation_length_m``: the tyre's

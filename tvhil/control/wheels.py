@@ -99,7 +99,7 @@ def _observer_step(vehicle: np.ndarray, state: np.ndarray, rate_filter_tau_s: fl
 
 
 class RearWheelObserver:
-    """See the module docstring. ``rate_filter_tau_s``: low-pass of dw/dt, s; ``slip_speed_floor_mps``: the slip
+    """See the design notes. ``rate_filter_tau_s``: low-pass of dw/dt, s; ``slip_speed_floor_mps``: the slip
     ratio's denominator floor, m/s."""
 
     def __init__(self, params: VehicleParams, rate_filter_tau_s: float, slip_speed_floor_mps: float) -> None:

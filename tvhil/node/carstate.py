@@ -39,7 +39,7 @@ class _Slot:
 
 
 class CarState:
-    """Assembles controller inputs from our DBC's frames (see module docstring).
+    """Assembles controller inputs from our DBC's frames (see the design notes).
 
     Attributes:
         faults_count: cycles with each fault bit set.

@@ -37,7 +37,7 @@ class NodeConfig:
         mz_ramp_nmps: rate at which the yaw moment is ramped to zero in the safe state, N m/s.
         idle_timeout_s: in lockstep, the longest one wait for a frame blocks (the stop request is checked between
             waits), s.
-        car_lost_s: no valid trigger for this long: the car is lost (module docstring), s. Wall time in lockstep:
+        car_lost_s: no valid trigger for this long: the car is lost (design notes), s. Wall time in lockstep:
             longer than the car's lockstep command timeout (2 s), which a live car waits out for a lost answer
             before its next cycle, and shorter than two of them, so a live car is lost by time exactly when its
             trigger counter jumped beyond the E2E receiver's limit (2 lost triggers or more).
@@ -84,7 +84,7 @@ class ControllerNodeReport:
 
 
 class ControllerNode:
-    """See the module docstring. ``controller`` must be reset-able; ``params`` gives t_r, r_e and motor limits."""
+    """See the design notes. ``controller`` must be reset-able; ``params`` gives t_r, r_e and motor limits."""
 
     def __init__(
         self,
@@ -284,7 +284,7 @@ class ControllerNode:
     def handle_frame(
         self, arbitration_id: int, data: bytes, is_extended_id: bool = False, stamp_s: float | None = None,
     ) -> bool:
-        """Decode one received frame; runs a cycle when it is a valid trigger (module docstring). True if a cycle ran.
+        """Decode one received frame; runs a cycle when it is a valid trigger (design notes). True if a cycle ran.
 
         ``stamp_s``: the frame's receive time stamp (s, the interface's clock), for the spacing of triggers in real
         time; None: the node's clock.
@@ -320,7 +320,7 @@ class ControllerNode:
         return True
 
     def lose_car(self) -> None:
-        """Forget the car (module docstring): safe state with M_z = 0 and T_sum = 0 (the lost car's driver request is
+        """Forget the car (design notes): safe state with M_z = 0 and T_sum = 0 (the lost car's driver request is
         no request for the next car), the control law and the output safety's previous command reset, every message
         missing and every E2E receiver unsynchronised. Counted in ``car_lost_events``."""
         rep = self.report

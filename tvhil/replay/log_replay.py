@@ -329,7 +329,7 @@ def run_replay(
     realtime: bool = False,
     recover_after: int = 10,
 ) -> ReplayResult:
-    """Replay ``log`` through ``prepared`` (module docstring). Outputs are flushed and closed whatever happens.
+    """Replay ``log`` through ``prepared`` (design notes). Outputs are flushed and closed whatever happens.
 
     Raises:
         LogFormatError: unknown log suffix or missing file (before anything is written); a corrupt part of the log

@@ -32,7 +32,7 @@ assert tuple(INPUTS) == ("steer_wheel_angle", "steer_wheel_rate", "vehicle_speed
 
 
 class CycleSource(Protocol):
-    """What the replay and live loops need from an input source (see the module docstring)."""
+    """What the replay and live loops need from an input source (see the design notes)."""
 
     last_echo: int
     last_inputs: VehicleInputs | None
@@ -108,7 +108,7 @@ class _Slot:
 
 
 class MappedCarState(CarState):
-    """Another car's frames -> controller inputs through a :class:`~tvhil.replay.signalmap.SignalMap` (module docstring).
+    """Another car's frames -> controller inputs through a :class:`~tvhil.replay.signalmap.SignalMap` (design notes).
 
     A :class:`~tvhil.node.carstate.CarState` (so a :class:`~tvhil.node.controller_node.ControllerNode` takes it as its
     ``carstate``) whose input is a foreign DBC instead of tvhil's: :meth:`take` replaces ``on_frame``.

@@ -167,7 +167,7 @@ class InputSpec:
 
 @dataclass(frozen=True)
 class SignalMap:
-    """A loaded, validated signal map (see the module docstring).
+    """A loaded, validated signal map (see the design notes).
 
     Attributes:
         path: the map file.

@@ -94,7 +94,7 @@ def scaled_floor(bare_late: float, bare_n: float, cycles: float) -> float:
 
 
 def machine_summary() -> dict[str, Any]:
-    """The interpreter reference time (see the module docstring)."""
+    """The interpreter reference time (see the design notes)."""
     return {"python_reference_us": python_reference_us(), "python_reference": REFERENCE_STMT}
 
 

@@ -30,7 +30,7 @@ def _pct(a: list[float], scale: float = 1e6) -> tuple[float, float, float]:
 
 
 def stress_stream(params: VehicleParams, seed: int = 0) -> Stream:
-    """The stress stream (see the module docstring) with ``seed``."""
+    """The stress stream (see the design notes) with ``seed``."""
 
     def run(ctl: TorqueVectoringController, n: int, step_times_s: list[float]) -> list[ControllerOutput]:
         return swd_stream(params, ctl, n, seed=seed, step_times_s=step_times_s)
@@ -43,7 +43,7 @@ def bench_horizon(
     repeats: int = 3, stream: Stream | None = None,
 ) -> dict[str, Any]:
     """Timing and iteration figures of one horizon over ``n_cycles`` of ``stream`` (default: the stress stream of
-    ``seed``; see the module docstring).
+    ``seed``; see the design notes).
 
     The stream is replayed ``repeats`` times after a :meth:`MpcController.reset` (which makes the solver's iterates
     repeat bit for bit, checked: ``deterministic``). ``*_p50/p99_us`` are over the cycles of the first run;
@@ -120,7 +120,7 @@ def bench_horizon(
 
 
 def _demand(ran: list[ControllerOutput]) -> dict[str, float]:
-    """What the stream asks of the controller (see the module docstring), from the outputs of the MPC cycles."""
+    """What the stream asks of the controller (see the design notes), from the outputs of the MPC cycles."""
     if not ran:
         return {}
     it = np.asarray([o.status.solver_iterations for o in ran], dtype=np.float64)

@@ -30,7 +30,7 @@ def maneuver_stream(
     step_times_s: list[float] | None = None,
     speeds_kph: tuple[float, ...] = STREAM_SPEEDS_KPH,
 ) -> list[ControllerOutput]:
-    """``n_cycles`` controller steps of the suite's runs (see the module docstring); ``step_times_s`` collects the
+    """``n_cycles`` controller steps of the suite's runs (see the design notes); ``step_times_s`` collects the
     wall time of every ``step`` (s). Deterministic: the same outputs after the same ``controller.reset()``."""
     outs: list[ControllerOutput] = []
     for maneuver, mu, speed_kph in cycle(stream_runs(speeds_kph)):

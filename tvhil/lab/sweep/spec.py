@@ -258,7 +258,7 @@ class CaseSpec:
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """A validated sweep specification (see the module docstring)."""
+    """A validated sweep specification (see the design notes)."""
 
     name: str
     source: str
