@@ -22,6 +22,9 @@ Exits 0 when both processes grew by less than 10 MB (highest sample), ``loop_mis
 round trip's p99 is within one period (``round_trip_p99_within_period``: the bench's real-time targets), 1 otherwise.
 ``--fifo`` runs all three under SCHED_FIFO (``chrt -f 20``). ``--trace`` also streams the car's trace to
 DIR/car.csv (``tvhil sim --out``: about 1 kB a row, 3.5 GB an hour at the default 1 kHz recording).
+``--docs PAGE.md`` writes the figures into PAGE between its ``<!-- tvhil soak: begin -->`` and ``<!-- tvhil soak:
+end -->`` lines after the run (:mod:`tvhil.lab.bench.docs_page`; the markers are checked before the run);
+``--from-json DIR/soak.json --docs PAGE.md`` renders an earlier run's figures and runs nothing.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -40,6 +44,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 from tvhil.lab.bench.machine_probe import cpu_times, loop_misses_over_floor  # noqa: E402  (the repository's own, run as a script)
+from tvhil.lab.bench import docs_page  # noqa: E402
+from tvhil.errors import TvhilError  # noqa: E402
 
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 PERIOD_S = 0.01
@@ -72,12 +78,13 @@ def inside(minutes: float, out: Path, fifo: bool, trace: bool) -> int:
                                   "--summary-json", str(out / "car.json"),
                                   *(["--out", str(out / "car.csv")] if trace else [])], stdout=subprocess.DEVNULL)
     t_launch = time.monotonic()
+    started_utc = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     bare: subprocess.Popen[str] | None = None
     try:
         time.sleep(BARE_START_S)
         bare = subprocess.Popen([sys.executable, "-m", "tvhil.lab.bench.machine_probe", "wakeup", str(n_periods),
                                  str(PERIOD_S)], stdout=subprocess.PIPE, text=True)
-        return _watch(minutes, out, fifo, trace, tvc, car, bare, t_launch)
+        return _watch(minutes, out, fifo, trace, tvc, car, bare, t_launch, started_utc)
     finally:
         for p in (car, tvc, bare):
             if p is not None and p.poll() is None:
@@ -86,7 +93,7 @@ def inside(minutes: float, out: Path, fifo: bool, trace: bool) -> int:
 
 
 def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.Popen[bytes],
-           car: subprocess.Popen[bytes], bare: subprocess.Popen[str], t_launch: float) -> int:
+           car: subprocess.Popen[bytes], bare: subprocess.Popen[str], t_launch: float, started_utc: str) -> int:
     steal_s: list[tuple[float, float]] = []  # (monotonic time, % stolen in the second before it)
     last = cpu_times()
     samples: list[dict[str, float]] = []
@@ -124,7 +131,9 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
     near = sum(1 for tm in miss_times if any(abs(tm - ts) <= 1.5 for ts in stolen_seconds))
     steal_pcts = [pct for ts, pct in steal_s if ts >= t_start]
     result: dict[str, Any] = {
-        "minutes": minutes, "period_s": PERIOD_S, "fifo": fifo, "trace_streamed": trace,
+        "minutes": minutes, "period_s": PERIOD_S, "fifo": fifo, "trace_streamed": trace, "started_utc": started_utc,
+        "machine": {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
+                    "platform": platform.platform()},
         "cycles": c["cycles"], "deadline_misses": c["misses"], "fallback_events": c["fallback_events"],
         "bare_wakeups": wake["n"], "bare_late_over_period": wake["over_period"],
         "loop_misses_over_floor": over_floor, "bare_wakeup_late_us": wake,
@@ -161,14 +170,54 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
     return 0 if ok else 1
 
 
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _render(from_json: Path, page: Path) -> int:
+    """``--from-json FILE --docs PAGE``: the page's soak block rendered from FILE; nothing is run."""
+    try:
+        result = json.loads(from_json.read_text())
+    except (OSError, ValueError) as exc:
+        print(f"soak: error: --from-json {from_json}: cannot read it as JSON: {exc}", file=sys.stderr)
+        return 2
+    if not isinstance(result, dict) or "loop_misses_over_floor" not in result:
+        print(f"soak: error: --from-json {from_json}: not a soak.json (no loop_misses_over_floor)", file=sys.stderr)
+        return 2
+    docs_page.write_soak_block(page, result)
+    print(f"soak: {page}: figures of {from_json} written between its markers", file=sys.stderr)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0, help="length of the run (default 60)")
     ap.add_argument("--out", type=Path, default=None, help="directory for the summaries (default: a fresh temp dir)")
     ap.add_argument("--fifo", action="store_true", help="run all processes under SCHED_FIFO (chrt -f 20)")
     ap.add_argument("--trace", action="store_true", help="also stream the car's trace to OUT/car.csv (tvhil sim --out)")
+    ap.add_argument("--docs", type=Path, default=None, metavar="PAGE.md",
+                    help="write the figures into PAGE.md between its '<!-- tvhil soak: begin -->' and "
+                         "'<!-- tvhil soak: end -->' lines (after the run)")
+    ap.add_argument("--from-json", type=Path, default=None, metavar="FILE",
+                    help="with --docs: render FILE (an earlier run's soak.json) into the page; runs nothing")
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    try:
+        if a.from_json is not None:
+            if a.docs is None:
+                ap.error("--from-json needs --docs PAGE.md")
+            return _render(a.from_json, a.docs)
+        if a.docs is not None and not a.inside:  # before the run: a page without markers must not cost an hour
+            docs_page.extract_block(docs_page.read_page(a.docs), docs_page.SOAK, str(a.docs))
+    except TvhilError as exc:
+        print(f"soak: error: {exc}", file=sys.stderr)
+        return 2
     if a.minutes * 60 < SETTLE_S + 2 * SAMPLE_S:
         ap.error(f"--minutes must leave time after the first {SETTLE_S:.0f} s to measure memory growth (>= "
                  f"{(SETTLE_S + 2 * SAMPLE_S) / 60:.2f})")
@@ -183,7 +232,10 @@ def main() -> int:
            *(["chrt", "-f", "20"] if a.fifo else []), sys.executable, __file__, "--inside",
            "--minutes", str(a.minutes), "--out", str(out), *(["--fifo"] if a.fifo else []),
            *(["--trace"] if a.trace else [])]
-    return subprocess.call(cmd, cwd=REPO)
+    status = subprocess.call(cmd, cwd=REPO)
+    if a.docs is not None and (out / "soak.json").exists():  # pass or fail, the figures go into the page
+        status = max(status, _render(out / "soak.json", a.docs))
+    return status
 
 
 if __name__ == "__main__":

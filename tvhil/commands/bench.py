@@ -9,7 +9,9 @@ scheduling policies, against a bare process's late wake-ups; both in :mod:`tvhil
 the sweep. Each section records the interpreter reference time measured right before it
 (``python_reference_us``: the CPU-bound rows' baseline) and the CPU time stolen while it ran. ``--quick`` runs only
 the summary's sections (:data:`tvhil.lab.bench.summary.QUICK_SECTIONS`) with shorter runs: under 2 minutes. Timing
-targets live here and in the summary, not in the tests.
+targets live here and in the summary, not in the tests. ``--docs PAGE.md`` writes the summary and the key figures
+into PAGE between its ``tvhil bench`` markers (:mod:`tvhil.lab.bench.docs_page`); with ``--from-json FILE`` it
+renders an earlier run's JSON and runs nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="only the summary's sections, shorter runs (a smoke run under 2 minutes, figures noisier)")
     parser.add_argument("--json", type=output_file, default=None, metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec, link, realtime, telemetry, replay, sweep")
+    parser.add_argument("--docs", type=Path, default=None, metavar="PAGE.md",
+                        help="write the summary and the key figures into PAGE.md between its "
+                             "'<!-- tvhil bench: begin -->' and '<!-- tvhil bench: end -->' lines (after the run)")
+    parser.add_argument("--from-json", type=Path, default=None, metavar="FILE",
+                        help="with --docs: render FILE (an earlier tvhil bench --json) into the page; runs nothing")
     parser.set_defaults(func=run)
 
 
@@ -317,17 +324,48 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _render_from_json(args: argparse.Namespace) -> int:
+    """``--from-json FILE --docs PAGE``: the page's bench block rendered from FILE; nothing is run."""
+    import json
+
+    from tvhil.errors import TvhilError, UsageError
+    from tvhil.lab.bench import docs_page
+
+    if args.docs is None:
+        raise UsageError("--from-json needs --docs PAGE.md (the page to render the figures into)")
+    given = [o for o, v in (("--quick", args.quick), ("--only", args.only), ("--json", args.json)) if v]
+    if given:
+        raise UsageError(f"--from-json runs nothing: {', '.join(given)} does not apply")
+    try:
+        results = json.loads(args.from_json.read_text())
+    except OSError as exc:
+        raise UsageError(f"--from-json {args.from_json}: cannot read: {exc.strerror}") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise TvhilError(f"--from-json {args.from_json}: not JSON ({exc})") from None
+    docs_page.check_bench_results(results, str(args.from_json))
+    docs_page.write_bench_block(args.docs, results)
+    print(f"tvhil bench: {args.docs}: figures of {args.from_json} written between its markers", file=sys.stderr)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the sections (progress on stderr), then print the summary and every section's figures."""
     from tvhil.lab.bench.summary import QUICK_SECTIONS, format_summary, summary_rows
     from tvhil.errors import UsageError
 
+    if args.from_json is not None:
+        return _render_from_json(args)
     names = section_names(args.only, args.quick)
     for n in names:
         if n not in SECTIONS:
             raise UsageError(f"unknown section {n!r}; known: {', '.join(SECTIONS)}")
+    if args.docs is not None:  # before any work: a page without its markers must not cost a whole run
+        from tvhil.lab.bench import docs_page
+
+        docs_page.replace_block(docs_page.read_page(args.docs), docs_page.BENCH, "", str(args.docs))
     from tvhil.lab.bench.machine_probe import StealMeter, machine_summary, python_reference_us
 
+    started_utc = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t_start = time.perf_counter()
     machine = {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
                "platform": platform.platform(), "load_average": list(os.getloadavg()), **machine_summary()}
@@ -351,7 +389,7 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {
         "machine": machine,
         "run": {"quick": args.quick, "sections": names, "quick_sections": list(QUICK_SECTIONS),
-                "wall_s": time.perf_counter() - t_start},
+                "wall_s": time.perf_counter() - t_start, "started_utc": started_utc},
         "summary": summary, **sections,
     }
     m = machine
@@ -367,6 +405,11 @@ def run(args: argparse.Namespace) -> int:
         for key, value in _flatten(sections[name]):
             print(f"  {key:48s} {_fmt(value)}")
     write_json(args.json, results)
+    if args.docs is not None:  # after the JSON: a page that fails to be written loses no figure
+        from tvhil.lab.bench import docs_page
+
+        docs_page.write_bench_block(args.docs, results)
+        print(f"tvhil bench: {args.docs}: figures written between its markers", file=sys.stderr)
     return 0
 
 
