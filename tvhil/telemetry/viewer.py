@@ -42,17 +42,18 @@ def spawn_viewer(port: int = DEFAULT_PORT, *, headless: bool = False, wait_s: fl
     """Start a local viewer listening on ``127.0.0.1:port`` unless one already does; True once it listens.
 
     The viewer runs detached (it outlives this process, like ``rerun`` started by hand); the process started, if
-    any, is appended to ``started`` (so a caller such as the benchmark can stop it). ``headless`` runs it without
-    a window (the gRPC server still takes data): benchmarks and machines without a display.
+    any, is appended to ``started`` (so a caller such as the benchmark can stop it). ``headless`` starts Rerun's
+    gRPC server without a viewer (``--serve-grpc``: the relay a viewer would connect to takes the stream):
+    benchmarks and machines without a display. (``--headless``, the viewer driven offscreen, needs a GPU render
+    context: rerun 0.47's panics on a software rasteriser.)
     """
     if port_open(DEFAULT_HOST, port):
         return True
     import shutil
 
     nice = [shutil.which("nice") or "nice", "-n", "10"] if shutil.which("nice") else []  # the loop comes first
-    cmd = nice + rerun_cli() + ["--port", str(port), "--bind", DEFAULT_HOST, "--hide-welcome-screen"]
-    if headless:
-        cmd.append("--headless")
+    cmd = nice + rerun_cli() + ["--port", str(port), "--bind", DEFAULT_HOST]
+    cmd += ["--serve-grpc"] if headless else ["--hide-welcome-screen"]
     env = dict(os.environ, RERUN_APP_ONLY="true")
     try:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
