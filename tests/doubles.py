@@ -38,5 +38,5 @@ class CapturePort:
 
 #: controller overrides that switch the online estimates and the stability envelope off: the control law, the
 #: Kalman filter or the MPC's QP alone, with the friction given. For unit tests of a mechanism only; a result made
-#: this way is an oracle result (the README labels its rows so), never the product's.
+#: this way is an oracle result (docs/results.md labels its rows so), never the product's.
 ESTIMATES_OFF = {"estimation.friction": False, "estimation.sideslip_observer": False, "estimation.envelope": False}

@@ -1,5 +1,5 @@
 """The fault matrix: for each fault, in lockstep, its detection, the controller's and the inverters' reaction,
-and the bound on reaction time in cycles (the README's fault table, row by row).
+and the bound on reaction time in cycles (docs/faults.md's fault table, row by row).
 
 Time base: the car's cycle k sends its sensors at car time k * 10 ms; a fault window [0.995, 0.995 + n/100) s hits
 the frames of cycles 100 .. 100 + n - 1 (the half-cycle margins keep float rounding out). The controller's status of
