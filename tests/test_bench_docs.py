@@ -90,13 +90,26 @@ def test_cli_errors_are_one_line_and_touch_nothing(tmp_path: Path, capsys: pytes
         (["bench", "--from-json", str(tmp_path / "none.json"), "--docs", str(page)], "cannot read"),
         (["bench", "--from-json", str(page), "--docs", str(page)], "not JSON"),
         (["bench", "--from-json", str(js), "--docs", str(page)], "speed.md: no '<!-- tvhil bench: begin -->'"),
-        (["bench", "--only", "plant", "--docs", str(page)], "speed.md: no '<!-- tvhil bench: begin -->'"),  # before the run
+        (["bench", "--only", "plant", "--json", str(tmp_path / "b.json"), "--docs", str(page)],
+         "speed.md: no '<!-- tvhil bench: begin -->'"),  # before the run
+        (["bench", "--only", "plant", "--docs", str(page)], "--docs needs --json FILE"),  # the page's JSON is kept
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, (argv, err)
     assert page.read_text() == "# no markers\n"
+
+
+def test_the_page_keeps_its_line_endings_and_no_temporary_file(tmp_path: Path) -> None:
+    js, page = tmp_path / "bench.json", tmp_path / "speed.md"
+    js.write_text(json.dumps(_results()))
+    crlf = PAGE.replace("\n", "\r\n")
+    page.write_bytes(crlf.encode())
+    assert main(["bench", "--from-json", str(js), "--docs", str(page)]) == 0
+    text = page.read_bytes().decode()
+    assert text.startswith(crlf.split(BENCH[0])[0]) and text.endswith(crlf.split(BENCH[1])[1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bench.json", "speed.md"]
 
 
 def test_render_soak_without_and_with_a_result() -> None:
@@ -123,3 +136,12 @@ def test_speed_page_figures_are_the_rendering_of_the_committed_json() -> None:
     assert extract_block(page, BENCH, str(SPEED)) == render_bench(results)
     soak = FIGURES / "soak.json"
     assert extract_block(page, SOAK, str(SPEED)) == render_soak(json.loads(soak.read_text()) if soak.exists() else None)
+
+
+def test_a_full_run_has_every_figure_the_page_shows() -> None:
+    """A section that renames a key would silently drop its row from the page: the committed JSON, when it is a
+    full run, has every key figure the renderer asks for (a --quick run measures fewer cases)."""
+    results = json.loads((FIGURES / "bench.json").read_text())
+    if results["run"].get("quick"):
+        pytest.skip("docs/figures/bench.json is a --quick run: it measures fewer cases than the page can show")
+    assert docs_page.missing_figures(results) == []

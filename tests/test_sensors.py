@@ -18,7 +18,7 @@ from tvhil.errors import ConfigError
 from tvhil.config.vehicle import default_vehicle_path
 from tvhil.config.sensors import DEFAULT_SENSORS, SensorParams, SignalError, load_sensor_params
 from tvhil.signals import VehicleInputs
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 
 DT = 0.01
 N = 20_000  # samples for the statistics tests

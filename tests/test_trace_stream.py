@@ -31,7 +31,7 @@ _channels = itertools.count()
 
 
 def _old_writer(path: Path, columns: Sequence[str], rows: Sequence[Sequence[float]]) -> None:
-    """The in-memory trace writer before streaming (``tvhil.telemetry.trace.write_csv`` until issue 19): the format to keep."""
+    """The in-memory trace writer before streaming (``tvhil.trace.write_csv`` until issue 19): the format to keep."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(columns)

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -43,7 +42,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-from tvhil.lab.bench.machine_probe import cpu_times, loop_misses_over_floor  # noqa: E402  (the repository's own, run as a script)
+from tvhil.lab.bench.machine_probe import cpu_times, loop_misses_over_floor, machine_facts  # noqa: E402  (the repository's own, run as a script)
 from tvhil.lab.bench import docs_page  # noqa: E402
 from tvhil.errors import TvhilError  # noqa: E402
 
@@ -132,8 +131,7 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
     steal_pcts = [pct for ts, pct in steal_s if ts >= t_start]
     result: dict[str, Any] = {
         "minutes": minutes, "period_s": PERIOD_S, "fifo": fifo, "trace_streamed": trace, "started_utc": started_utc,
-        "machine": {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
-                    "platform": platform.platform()},
+        "machine": machine_facts(),
         "cycles": c["cycles"], "deadline_misses": c["misses"], "fallback_events": c["fallback_events"],
         "bare_wakeups": wake["n"], "bare_late_over_period": wake["over_period"],
         "loop_misses_over_floor": over_floor, "bare_wakeup_late_us": wake,
@@ -168,16 +166,6 @@ def _watch(minutes: float, out: Path, fifo: bool, trace: bool, tvc: subprocess.P
           f"{len(miss_times)} miss streaks within 1.5 s of such a second")
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _render(from_json: Path, page: Path) -> int:
@@ -232,9 +220,14 @@ def main() -> int:
            *(["chrt", "-f", "20"] if a.fifo else []), sys.executable, __file__, "--inside",
            "--minutes", str(a.minutes), "--out", str(out), *(["--fifo"] if a.fifo else []),
            *(["--trace"] if a.trace else [])]
+    (out / "soak.json").unlink(missing_ok=True)  # a run that dies early must not leave an old run's figures behind
     status = subprocess.call(cmd, cwd=REPO)
     if a.docs is not None and (out / "soak.json").exists():  # pass or fail, the figures go into the page
-        status = max(status, _render(out / "soak.json", a.docs))
+        try:
+            status = max(status, _render(out / "soak.json", a.docs))
+        except TvhilError as exc:  # the page changed during the hour: the figures stay in soak.json
+            print(f"soak: error: {exc} (the figures are in {out / 'soak.json'})", file=sys.stderr)
+            status = max(status, 2)
     return status
 
 

@@ -209,7 +209,7 @@ out="$(cd "$out" && pwd)"
 say "compiling the plant's and the controllers' kernels for the guest (numba, generic x86-64) into $out/numba-cache"
 NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$out/numba-cache" "$py" -c '
 from sim.plant import compile_kernel
-from tvhil.commands.common import make_controller
+from tvhil.control.factory import make_controller
 from tvhil.config.vehicle import load_vehicle
 compile_kernel()
 for name in ("lqr", "mpc"):

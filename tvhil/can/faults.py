@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from tvhil.can.codec import Codec
 from tvhil.errors import BusError, ConfigError, UsageError
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 from tvhil.can.transport import Frame, PortLike, PortWrapper
 
 

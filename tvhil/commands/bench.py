@@ -4,8 +4,6 @@ baseline. Design notes: docs/design/commands.md."""
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -22,7 +20,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", default=None, metavar="SECTION", help="run one section: plant, controller, mpc, codec, link, realtime, telemetry, replay, sweep")
     parser.add_argument("--docs", type=Path, default=None, metavar="PAGE.md",
                         help="write the summary and the key figures into PAGE.md between its "
-                             "'<!-- tvhil bench: begin -->' and '<!-- tvhil bench: end -->' lines (after the run)")
+                             "'<!-- tvhil bench: begin -->' and '<!-- tvhil bench: end -->' lines (after the run; "
+                             "needs --json: the page is rendered from the JSON kept beside it)")
     parser.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                         help="with --docs: render FILE (an earlier tvhil bench --json) into the page; runs nothing")
     parser.set_defaults(func=run)
@@ -116,17 +115,6 @@ SECTIONS: dict[str, Callable[[bool], dict[str, Any]]] = {
 }
 
 
-def _cpu_model() -> str:
-    """The CPU model from /proc/cpuinfo (platform.processor() elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -171,13 +159,15 @@ def run(args: argparse.Namespace) -> int:
     if args.docs is not None:  # before any work: a page without its markers must not cost a whole run
         from tvhil.lab.bench import docs_page
 
+        if args.json is None:
+            raise UsageError("--docs needs --json FILE: the page's figures are rendered from a JSON kept beside it "
+                             "(docs/figures/bench.json for docs/speed.md)")
         docs_page.replace_block(docs_page.read_page(args.docs), docs_page.BENCH, "", str(args.docs))
-    from tvhil.lab.bench.machine_probe import StealMeter, machine_summary, python_reference_us
+    from tvhil.lab.bench.machine_probe import StealMeter, machine_facts, machine_summary, python_reference_us
 
     started_utc = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t_start = time.perf_counter()
-    machine = {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
-               "platform": platform.platform(), "load_average": list(os.getloadavg()), **machine_summary()}
+    machine = {**machine_facts(), **machine_summary()}
     sections: dict[str, Any] = {}
     for k, name in enumerate(names, 1):
         print(f"tvhil bench: {name} ({k}/{len(names)}) ...", file=sys.stderr, flush=True)

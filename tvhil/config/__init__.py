@@ -1,1 +1,1 @@
-"""Configuration: vehicle and sensor parameters, TOML reading with named errors, accepted ranges, .tir files."""
+"""Configuration: vehicle and sensor parameters, accepted ranges, .tir tyre files."""

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Mapping
 
-from tvhil.config.toml import Section
+from tvhil.tomlconf import Section
 
 _KPH = 1.0 / 3.6
 _DEG = math.pi / 180.0

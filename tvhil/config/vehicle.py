@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from tvhil.errors import ConfigError
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 
 if TYPE_CHECKING:
     from tvhil.config.sensors import SensorParams

@@ -15,7 +15,7 @@ from tvhil.control.envelope import EnvelopeConfig
 from tvhil.control.offsets import OffsetConfig
 from tvhil.control.traction import TractionConfig
 from tvhil.errors import ConfigError
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import Any, Final, Mapping
 from tvhil.can.codec import ForeignDecoder
 from tvhil.errors import ConfigError, UsageError
 from tvhil.config.vehicle import VehicleParams
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 
 #: unit text -> (quantity, SI value of one unit)
 MAP_UNITS: Final[dict[str, tuple[str, float]]] = {

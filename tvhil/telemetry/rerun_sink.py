@@ -30,8 +30,9 @@ from tvhil.telemetry.target import parse_rerun_target as parse_rerun_target
 from tvhil.telemetry.sink import Point2, Rgb
 from tvhil.telemetry.wire import (
     APPLICATION_ID, COLUMNS_PER_BATCH, F_CONFIG, F_DATA, F_END, F_STATS, FRAME_HEADER, FRAME_RECORDS, PICKLE, TICK_S,
-    SinkStats, grow_pipe, parse_frames, write_frame,
+    grow_pipe, parse_frames, write_frame,
 )
+from tvhil.telemetry.wire import SinkStats as SinkStats  # re-exported: what RerunSink.stats holds
 
 
 #: open sinks: closed at interpreter exit (so what is queued still reaches the file), forgotten in a forked child

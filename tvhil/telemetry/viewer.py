@@ -37,15 +37,27 @@ def rerun_cli() -> list[str]:
     return [sys.executable, "-m", "rerun_cli"]
 
 
+def relay_flag() -> str:
+    """The Rerun CLI's flag for a gRPC relay without a viewer: ``--serve-relay`` from rerun 0.47 (which deprecates
+    the old name), ``--serve-grpc`` before."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(x) for x in version("rerun-sdk").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return "--serve-relay"
+    return "--serve-relay" if (major, minor) >= (0, 47) else "--serve-grpc"
+
+
 def spawn_viewer(port: int = DEFAULT_PORT, *, headless: bool = False, wait_s: float = 15.0,
                  started: list[subprocess.Popen[bytes]] | None = None) -> bool:
     """Start a local viewer listening on ``127.0.0.1:port`` unless one already does; True once it listens.
 
     The viewer runs detached (it outlives this process, like ``rerun`` started by hand); the process started, if
     any, is appended to ``started`` (so a caller such as the benchmark can stop it). ``headless`` starts Rerun's
-    gRPC server without a viewer (``--serve-grpc``: the relay a viewer would connect to takes the stream):
-    benchmarks and machines without a display. (``--headless``, the viewer driven offscreen, needs a GPU render
-    context: rerun 0.47's panics on a software rasteriser.)
+    gRPC relay without a viewer (:func:`relay_flag`): it takes the stream as a viewer would, for benchmarks and
+    machines without a display. (``--headless``, the viewer driven offscreen, needs a GPU render context: rerun
+    0.47's panics on a software rasteriser.)
     """
     if port_open(DEFAULT_HOST, port):
         return True
@@ -53,7 +65,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, *, headless: bool = False, wait_s: fl
 
     nice = [shutil.which("nice") or "nice", "-n", "10"] if shutil.which("nice") else []  # the loop comes first
     cmd = nice + rerun_cli() + ["--port", str(port), "--bind", DEFAULT_HOST]
-    cmd += ["--serve-grpc"] if headless else ["--hide-welcome-screen"]
+    cmd += [relay_flag()] if headless else ["--hide-welcome-screen"]
     env = dict(os.environ, RERUN_APP_ONLY="true")
     try:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

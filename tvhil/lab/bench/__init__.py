@@ -1,1 +1,2 @@
-"""Every benchmark behind ``tvhil bench``: controller, MPC, codec, replay, link and real time."""
+"""Every benchmark behind ``tvhil bench``, one module per section (plant, controller, mpc, codec, link and real
+time, telemetry, replay, sweep), the summary of their targets and the docs page they are rendered into."""

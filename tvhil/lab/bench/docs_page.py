@@ -11,26 +11,16 @@ the text between the markers is replaced, every byte outside them is kept.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from tvhil.errors import TvhilError
-from tvhil.lab.bench.summary import REFERENCE_US, summary_rows
+from tvhil.lab.bench.summary import REFERENCE_US, VERDICT, count_verdicts, get_path, summary_rows
 
 #: the marker lines of the bench block and of the soak block
 BENCH = ("<!-- tvhil bench: begin -->", "<!-- tvhil bench: end -->")
 SOAK = ("<!-- tvhil soak: begin -->", "<!-- tvhil soak: end -->")
-
-_VERDICT = {True: "PASS", False: "FAIL", None: "n/a"}
-
-
-def _get(d: Any, path: str) -> Any:
-    for part in path.split("."):
-        if not isinstance(d, Mapping) or part not in d:
-            return None
-        d = d[part]
-    return d
-
 
 def _num(v: Any) -> str:
     """A figure as the page shows it: 4 significant digits, whole numbers as such, ``-`` when missing."""
@@ -49,9 +39,10 @@ def _num(v: Any) -> str:
 
 
 def read_page(path: Path) -> str:
-    """The page's text; one error line when it cannot be read."""
+    """The page's text, its line endings as they are; one error line when it cannot be read."""
     try:
-        return path.read_text(encoding="utf-8")
+        with path.open(encoding="utf-8", newline="") as f:
+            return f.read()
     except OSError as exc:
         raise TvhilError(f"--docs {path}: cannot read: {exc.strerror}") from None
     except UnicodeDecodeError:
@@ -93,10 +84,16 @@ def extract_block(page: str, markers: tuple[str, str], name: str) -> str:
 
 
 def _write(path: Path, markers: tuple[str, str], block: str) -> None:
+    """The page with its block replaced, written to a file beside it and renamed over it: an interrupted or failed
+    write leaves the page as it was."""
     text = replace_block(read_page(path), markers, block, str(path))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        path.write_text(text, encoding="utf-8")
+        with tmp.open("w", encoding="utf-8", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
     except OSError as exc:
+        tmp.unlink(missing_ok=True)
         raise TvhilError(f"--docs {path}: cannot write: {exc.strerror}") from None
 
 
@@ -155,23 +152,25 @@ def _summary_table(results: Mapping[str, Any]) -> list[str]:
              "|---|---:|---:|---|---:|---|---|---|"]
     for r in rows.values():
         lines.append(f"| {r['label']} | {_num(r['figure'])} | {_num(r['baseline'])} | {r['baseline_what']} | "
-                     f"{_num(r['normalised'])} | {r['target']} | {r['unit']} | {_VERDICT[r['pass']]} |")
-    n_pass = sum(1 for r in rows.values() if r["pass"] is True)
-    n_fail = sum(1 for r in rows.values() if r["pass"] is False)
-    lines += ["", f"{n_pass} pass, {n_fail} fail, {len(rows) - n_pass - n_fail} not measured. Normalised: the "
+                     f"{_num(r['normalised'])} | {r['target']} | {r['unit']} | {VERDICT[r['pass']]} |")
+    n_pass, n_fail, n_missing = count_verdicts(rows)
+    lines += ["", f"{n_pass} pass, {n_fail} fail, {n_missing} not measured. Normalised: the "
               f"figure scaled to a {REFERENCE_US:g} us interpreter reference (CPU-bound rows only); pass/fail is on "
               "the figure as measured."]
     return lines
 
 
-def _figures(section: str, d: Mapping[str, Any]) -> Iterator[tuple[str, Any]]:
-    """The key figures of one section: (label, value), in the page's order; missing ones are left out."""
+def _figures(section: str, d: Mapping[str, Any], missing: list[str] | None = None) -> Iterator[tuple[str, Any]]:
+    """The key figures of one section: (label, value), in the page's order. A missing figure is left out of the page
+    and, unless it is ``optional`` (present only in some runs: a skipped part, Ray), named in ``missing``."""
 
-    def pick(*pairs: tuple[str, str]) -> Iterator[tuple[str, Any]]:
+    def pick(*pairs: tuple[str, str], optional: bool = False) -> Iterator[tuple[str, Any]]:
         for path, label in pairs:
-            v = _get(d, path)
+            v = get_path(d, path)
             if v is not None and not isinstance(v, Mapping):
                 yield label, v
+            elif not optional and missing is not None:
+                missing.append(f"{section}.{path}")
 
     if section == "plant":
         yield from pick(("plant_alone_x_realtime", "plant alone, x real time (best)"),
@@ -213,19 +212,21 @@ def _figures(section: str, d: Mapping[str, Any]) -> Iterator[tuple[str, Any]]:
         for case, name in (("batch_no_bus", "batch, no bus"), ("in_process_virtual_bus", "one process"),
                            ("two_processes_udp_multicast", "two processes"),
                            ("two_processes_udp_multicast_sched_fifo", "two processes, SCHED_FIFO")):
+            if get_path(d, f"{case}.skipped") is not None:
+                yield from pick((f"{case}.skipped", f"lockstep {name}: skipped"))
+                continue
             yield from pick((f"{case}.x_realtime_best", f"lockstep {name}, x real time (best)"),
-                            (f"{case}.x_realtime_median", f"lockstep {name}, x real time (median)"),
-                            (f"{case}.skipped", f"lockstep {name}: skipped"))
+                            (f"{case}.x_realtime_median", f"lockstep {name}, x real time (median)"))
         yield from pick(("two_processes_udp_multicast.round_trip_p50_us_median", "two processes: round trip p50, us"),
                         ("two_processes_udp_multicast.breakdown_us.cycle", "two processes: a cycle, us"))
     elif section == "realtime":
         for policy, pname in (("normal", "normal"), ("sched_fifo", "SCHED_FIFO")):
             for rate, rname in (("loop_100hz", "100 Hz"), ("loop_1khz", "1 kHz")):
                 p = f"{policy}.{rate}"
-                if _get(d, p) is None:
-                    yield from pick((f"{policy}.skipped", f"{pname}: skipped"))
+                if get_path(d, p) is None:
+                    yield from pick((f"{policy}.skipped", f"{pname}: skipped"), optional=get_path(d, policy) is None)
                     break
-                cycles, misses = _get(d, f"{p}.loop.cycles"), _get(d, f"{p}.loop_misses")
+                cycles, misses = get_path(d, f"{p}.loop.cycles"), get_path(d, f"{p}.loop_misses")
                 if cycles is not None and misses is not None:
                     yield f"{rname} {pname}: loop misses / cycles", f"{_num(misses)} / {_num(cycles)}"
                 yield from pick((f"{p}.bare_late_scaled", f"{rname} {pname}: bare wake-ups > 1 period (scaled)"),
@@ -235,9 +236,9 @@ def _figures(section: str, d: Mapping[str, Any]) -> Iterator[tuple[str, Any]]:
                                 (f"{p}.transport_round_trip.p99_us", f"{rname} {pname}: bare transport p99, us"))
     elif section == "telemetry":
         for mode in ("lockstep", "realtime"):
-            for cfg in ("rerun_save", "rerun_no_viewer", "rerun_headless_viewer"):
-                yield from pick((f"{mode}.{cfg}.step_p99_vs_null_pct",
-                                 f"{mode}: step p99 with {cfg.replace('_', ' ')} vs NullSink, %"))
+            for cfg, what in (("rerun_save", "Rerun saving an .rrd"), ("rerun_no_viewer", "Rerun, no viewer"),
+                              ("rerun_headless_viewer", "Rerun streaming to a local relay")):
+                yield from pick((f"{mode}.{cfg}.step_p99_vs_null_pct", f"{mode}: step p99 with {what} vs NullSink, %"))
             yield from pick((f"{mode}.null.step_p99_us", f"{mode}: step p99 with NullSink, us"))
         yield from pick(("scalars_call_25_signals_us", "one scalars call (25 signals), us"))
     elif section == "replay":
@@ -248,11 +249,25 @@ def _figures(section: str, d: Mapping[str, Any]) -> Iterator[tuple[str, Any]]:
                         ("startup_included_bare_wall_s", "bare python-can + cantools loop, s"),
                         ("startup_included_controller_off_ratio", "--controller off / bare loop"))
     elif section == "sweep":
-        yield from pick(("cases", "cases"), ("local_cases_per_s_per_core", "local pool, cases/s/core"),
-                        ("ray_cases_per_s_per_core", "Ray, cases/s/core"),
-                        ("ray_results_identical", "Ray results identical to the pool's"))
-    yield from pick(("skipped", "skipped"), ("python_reference_us", "interpreter reference before it, us"),
+        yield from pick(("cases", "cases"), ("local_cases_per_s_per_core", "local pool, cases/s/core"))
+        yield from pick(("ray_cases_per_s_per_core", "Ray, cases/s/core"),
+                        ("ray_results_identical", "Ray results identical to the pool's"), optional="ray" in d)
+        yield from pick(("ray", "Ray"), optional=True)
+    yield from pick(("skipped", "skipped"), optional=True)
+    yield from pick(("python_reference_us", "interpreter reference before it, us"),
                     ("cpu_steal_pct", "CPU stolen meanwhile, %"), ("wall_s", "section wall time, s"))
+
+
+def missing_figures(results: Mapping[str, Any]) -> list[str]:
+    """The key figures the page asks for that ``results`` lacks (a section that renamed a key, a partial run):
+    ``section.key.path`` each. A skipped section asks for nothing more."""
+    missing: list[str] = []
+    for section in results.get("run", {}).get("sections", []):
+        d = results.get(section)
+        if isinstance(d, Mapping) and "skipped" not in d:
+            for _ in _figures(section, d, missing):
+                pass
+    return missing
 
 
 def render_bench(results: Mapping[str, Any]) -> str:
@@ -272,7 +287,7 @@ def render_bench(results: Mapping[str, Any]) -> str:
 
 # --- the soak block -------------------------------------------------------------------------------------------
 
-SOAK_HOWTO = ("`sudo python tests/soak/soak.py --fifo --out DIR --docs docs/speed.md`, then "
+SOAK_HOWTO = ("`sudo \"$(command -v python)\" tests/soak/soak.py --fifo --out DIR --docs docs/speed.md`, then "
               "`cp DIR/soak.json docs/figures/soak.json`")
 
 
@@ -306,7 +321,7 @@ def render_soak(result: Mapping[str, Any] | None) -> str:
         ("CPU stolen by the hypervisor, mean / worst second, %",
          f"{_num(result.get('cpu_steal_pct_mean'))} / {_num(result.get('cpu_steal_pct_max_1s'))}"),
         ("result (growth < 10 MB, loop_misses_over_floor <= 0, round trip p99 within a period)",
-         _VERDICT.get(result.get("pass"), "n/a")),
+         VERDICT.get(result.get("pass"), "n/a")),
     ]
     lines += ["", "| figure | measured |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
     return "\n".join(lines) + "\n"

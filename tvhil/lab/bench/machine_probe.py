@@ -4,6 +4,8 @@ benchmark figure. Design notes: docs/design/lab.md."""
 from __future__ import annotations
 
 import json
+import os
+import platform
 import sys
 import time
 import timeit
@@ -96,6 +98,23 @@ def scaled_floor(bare_late: float, bare_n: float, cycles: float) -> float:
 def machine_summary() -> dict[str, Any]:
     """The interpreter reference time (see the design notes)."""
     return {"python_reference_us": python_reference_us(), "python_reference": REFERENCE_STMT}
+
+
+def cpu_model() -> str:
+    """The CPU model from /proc/cpuinfo (platform.processor() elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_facts() -> dict[str, Any]:
+    """What a run's figures were measured on: cores, CPU model, Python, platform, the load average now."""
+    return {"cpu_count": os.cpu_count(), "cpu_model": cpu_model(), "python": platform.python_version(),
+            "platform": platform.platform(), "load_average": list(os.getloadavg())}
 
 
 def main(argv: list[str]) -> int:

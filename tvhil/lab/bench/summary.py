@@ -33,7 +33,7 @@ class Row:
     check_path: str = ""
 
 
-def _get(results: Mapping[str, Any], path: str) -> Any:
+def get_path(results: Mapping[str, Any], path: str) -> Any:
     node: Any = results
     for part in path.split("."):
         if not isinstance(node, Mapping) or part not in node:
@@ -80,17 +80,17 @@ def _baseline(row: Row, results: Mapping[str, Any]) -> tuple[float | None, str]:
     """The row's baseline from the same run, and what it is."""
     section = row.path.split(".", 1)[0]
     if row.key.endswith("_misses"):
-        return _number(_get(results, row.path.rsplit(".", 1)[0] + ".bare_late_scaled")), \
+        return _number(get_path(results, row.path.rsplit(".", 1)[0] + ".bare_late_scaled")), \
             "bare process's wake-ups > 1 period (scaled to the loop's periods)"
     if row.key.endswith("_round_trip_p99"):
-        return _number(_get(results, row.path.rsplit(".", 1)[0] + ".transport_round_trip.p99_us")), \
+        return _number(get_path(results, row.path.rsplit(".", 1)[0] + ".transport_round_trip.p99_us")), \
             "bare transport round trip p99, us"
     if row.key == "sweep_ray_over_local":
-        return _number(_get(results, "sweep.local_cases_per_s_per_core")), "local pool, cases/s/core"
+        return _number(get_path(results, "sweep.local_cases_per_s_per_core")), "local pool, cases/s/core"
     if row.key == "replay_startup_included":
-        return _number(_get(results, "replay.startup_included_bare_wall_s")), \
+        return _number(get_path(results, "replay.startup_included_bare_wall_s")), \
             "bare can.LogReader + cantools loop, wall s"
-    return _number(_get(results, f"{section}.python_reference_us")), "interpreter reference, us"  # right before
+    return _number(get_path(results, f"{section}.python_reference_us")), "interpreter reference, us"  # right before
 
 
 def summary_rows(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -99,14 +99,14 @@ def summary_rows(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     ``pass`` (True / False / None when the figure is missing) and ``source`` (the figure's key path)."""
     out: dict[str, dict[str, Any]] = {}
     for row in ROWS:
-        figure = _number(_get(results, row.path))
+        figure = _number(get_path(results, row.path))
         baseline, what = _baseline(row, results)
         if row.key == "sweep_ray_over_local":  # the target is on the ratio to the local pool of the same run
             figure = figure / baseline if figure is not None and baseline else None
         normalised = None
         if figure is not None and baseline and row.scales:
             normalised = figure * (REFERENCE_US / baseline if row.scales == "time" else baseline / REFERENCE_US)
-        checked = _number(_get(results, row.check_path)) if row.check_path else figure
+        checked = _number(get_path(results, row.check_path)) if row.check_path else figure
         out[row.key] = {
             "label": row.label, "figure": figure, "unit": row.unit, "baseline": baseline, "baseline_what": what,
             "normalised": normalised,
@@ -119,6 +119,17 @@ def summary_rows(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+#: a row's result as printed: pass, fail, or not measured (its figure is missing)
+VERDICT = {True: "PASS", False: "FAIL", None: "n/a"}
+
+
+def count_verdicts(rows: Mapping[str, Mapping[str, Any]]) -> tuple[int, int, int]:
+    """(rows that pass, rows that fail, rows not measured)."""
+    n_pass = sum(1 for r in rows.values() if r["pass"] is True)
+    n_fail = sum(1 for r in rows.values() if r["pass"] is False)
+    return n_pass, n_fail, len(rows) - n_pass - n_fail
+
+
 def _cell(v: float | None) -> str:
     return "-" if v is None else f"{v:.4g}"
 
@@ -126,13 +137,11 @@ def _cell(v: float | None) -> str:
 def format_summary(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """Printable lines: a header, one line per row (figure, baseline, target, PASS / FAIL / n/a), a count."""
     lines = [f"  {'row':46s} {'figure':>10s} {'baseline':>10s} {'norm.':>8s}  {'target':>11s} {'unit':12s} result"]
-    verdict = {True: "PASS", False: "FAIL", None: "n/a"}
     for r in rows.values():
         lines.append(f"  {r['label']:46s} {_cell(r['figure']):>10s} {_cell(r['baseline']):>10s} "
-                     f"{_cell(r['normalised']):>8s}  {r['target']:>11s} {r['unit']:12s} {verdict[r['pass']]}")
-    n_pass = sum(1 for r in rows.values() if r["pass"] is True)
-    n_fail = sum(1 for r in rows.values() if r["pass"] is False)
-    lines.append(f"  {n_pass} pass, {n_fail} fail, {len(rows) - n_pass - n_fail} not measured; baselines: "
+                     f"{_cell(r['normalised']):>8s}  {r['target']:>11s} {r['unit']:12s} {VERDICT[r['pass']]}")
+    n_pass, n_fail, n_missing = count_verdicts(rows)
+    lines.append(f"  {n_pass} pass, {n_fail} fail, {n_missing} not measured; baselines: "
                  "misses = bare process's late wake-ups, round trip = bare transport, CPU-bound = interpreter "
                  f"reference (norm. = scaled to a {REFERENCE_US:g} us reference), Ray = local pool, replay = bare "
                  "python-can + cantools process")

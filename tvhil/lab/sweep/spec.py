@@ -14,7 +14,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from tvhil.config import bounds
 from tvhil.errors import ConfigError, TvhilError
-from tvhil.config.toml import Section, load_toml
+from tvhil.tomlconf import Section, load_toml
 
 #: bumped when a change of the simulation or the KPIs makes old results incomparable (part of every case id)
 SWEEP_VERSION = 1
