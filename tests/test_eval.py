@@ -50,9 +50,11 @@ def test_two_run_suite_writes_both_reports(tmp_path: Path, capsys: pytest.Captur
     assert "**Gate: PASS**" in md and "| run | yaw-rate RMS error" in md
     assert "| sine-with-dwell_mu1_lqr |" in md and "| pass |" in md and "reported (passive)" in md
     assert "high-friction surface" in md and "no oracle" in md
-    # on the dry road the estimate stays at the road's mu: the sine with dwell's plough reads the utilisation at the
-    # limit as the peak (0.98: the tyre's peak per mu and the 0.9 limit fraction are good to a few per cent)
-    assert lqr["mu_estimate"]["convergence_s"] == 0.0 and lqr["mu_estimate"]["final"] == pytest.approx(1.0, abs=0.05)
+    # on the dry road the estimate stays at the road's mu, within the report's 0.1 convergence band throughout: the
+    # sine with dwell's plough and slide read the utilisation at the limit as the peak. It ends at 0.95 (0.98 before
+    # the sideslip observer's slow-slide thresholds, which see the dwell's slide a little before its peak
+    # utilisation); the tyre's peak per mu and the limit fractions are good to a few per cent, hence 0.06
+    assert lqr["mu_estimate"]["convergence_s"] == 0.0 and lqr["mu_estimate"]["final"] == pytest.approx(1.0, abs=0.06)
     assert lqr["controller_mu"] is None and lqr["controller_mu_given"] is False
 
 

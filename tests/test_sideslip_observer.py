@@ -236,6 +236,49 @@ def test_a_slow_steady_slide_at_low_speed_is_seen(params: VehicleParams, indicat
         assert abs(ob.vy_mps - vy_model) < 0.1, (moved, ob.indicators)
 
 
+def _slide_from_a_steady_turn(ob: SideslipObserver, params: VehicleParams, v: float, r: float, slide_mps2: float,
+                              steps: int) -> tuple[float, bool]:
+    """1 s of a steady turn at ``v`` m/s and ``r`` rad/s whose model vy is 0.3 m/s, then ``steps`` cycles whose
+    lateral acceleration is ``slide_mps2`` below r v (kinematically vy falls by that per second, the model's vy stays
+    put); returns how far the estimate moved, m/s, and whether ``sliding`` was ever set."""
+    delta = r * (params.wheelbase_m + params.understeer_gradient * v * v) / v
+    for _ in range(100):
+        ob.step(v, r, r * v, 0.0, delta, 0.3, 1.0, DT)
+    vy0 = ob.vy_mps
+    seen = False
+    for _ in range(steps):
+        ob.step(v, r, r * v - slide_mps2, 0.0, delta, 0.3, 1.0, DT)
+        seen = seen or ob.sliding
+    return vy0 - ob.vy_mps, seen
+
+
+@pytest.mark.parametrize("thresholds", ["shipped", "before"])
+def test_a_slow_steady_slide_at_high_speed_is_seen(params: VehicleParams, thresholds: str) -> None:
+    """90 km/h, a turn at 0.2 rad/s sliding at 0.6 m/s^2 (1.4 deg/s of sideslip: the step steer on mu 0.5 with the
+    heavy car on soft tyres, whose true sideslip reached 7.9 deg): the leaky 1 s window holds 1.4 deg of model error,
+    above the shipped 0.75 deg ramp start; in 4 s the estimate takes at least a third of the 2.4 m/s the kinematics
+    say. With the thresholds before (1.5 / 3.0 deg) the window never reached the ramp and the estimate moved under
+    0.1 m/s."""
+    cfg = SideslipObserverConfig() if thresholds == "shipped" else SideslipObserverConfig(
+        model_error_lo_rad=math.radians(1.5), model_error_hi_rad=math.radians(3.0), model_error_floor_mps=0.0)
+    moved, seen = _slide_from_a_steady_turn(SideslipObserver(params, cfg), params, 25.0, 0.2, 0.6, 400)
+    if thresholds == "shipped":
+        assert moved >= 0.8 and seen, moved
+    else:
+        assert moved < 0.1 and not seen, moved
+
+
+@pytest.mark.parametrize("floor_mps", [0.15, 0.0])
+def test_an_accelerometer_offset_is_no_slide_at_low_speed(params: VehicleParams, floor_mps: float) -> None:
+    """20 km/h, a turn with an unlearned 0.1 m/s^2 lateral-accelerometer offset (what drift learning leaves at
+    worst): the window holds 0.1 m/s, 1.0 deg as an angle at this speed, above the 0.75 deg ramp start; the
+    0.15 m/s floor keeps it from reading a slide (which the friction estimate would take as limit evidence).
+    Without the floor it does."""
+    cfg = SideslipObserverConfig(model_error_floor_mps=floor_mps)
+    _, seen = _slide_from_a_steady_turn(SideslipObserver(params, cfg), params, 20.0 / 3.6, 0.3, 0.1, 400)
+    assert seen is (floor_mps == 0.0)
+
+
 @pytest.mark.parametrize("case", ["held", "steering", "reversed", "weak"])
 def test_a_slide_is_limit_evidence_only_in_a_held_turn(params: VehicleParams, case: str) -> None:
     """The slow slide above (outward: vy falling in a left turn): after the persistence time it is evidence that the

@@ -82,9 +82,14 @@ class SideslipObserverConfig:
         model_error_window_s: leak time constant of the model-error integral e (indicator e.), s. 1.0 s: a slide of
             1.5 deg/s shows 1.5 deg within it, while a residual accelerometer offset of 0.1 m/s^2 (what drift
             learning leaves at worst) adds at most 0.1 m/s = 0.5 deg at 40 km/h.
-        model_error_lo_rad / model_error_hi_rad: |e| / vx at which lambda starts / is 1, rad. 1.5 / 3.0 deg: the
-            lateral Kalman filter's vy stays within 1 deg of the truth in the dry-road suite up to 0.8 g; 3 deg is
-            beyond any linear-range model error.
+        model_error_lo_rad / model_error_hi_rad: |e| / vx at which lambda starts / is 1, rad. 0.75 / 2.0 deg: the
+            leaky window holds a steady slide of rho deg/s at rho deg, so the ramp starts on slides faster than
+            0.75 deg/s. At 1.5 / 3.0 deg (before) a step steer at 90 km/h on mu 0.5 with the heavy car on soft
+            tyres slid at 1.2-1.5 deg/s for 4 s with e at 1.4-1.55 deg, the estimate stayed at 1 deg and the true
+            sideslip reached 7.9 deg; the unknown-mu sweep passed 1243 of 1296 cases, now 1266.
+        model_error_floor_mps: ... and |e| at least this, m/s (the ramp moves up by the difference): 0.15 m/s, 1.5x
+            what a residual accelerometer offset of 0.1 m/s^2 adds over the window, so that offset cannot start the
+            ramp at any speed (as an angle the bound alone would let it below 27 km/h).
         slide_min_ay_mps2: :attr:`SideslipObserver.sliding_out` needs |a_y| at least this, m/s^2. 1.0: the friction
             estimate's own floor for its lateral test (10 x the accelerometer's bias); mu 0.2 still gives 1.7.
         slide_persist_s: :attr:`SideslipObserver.sliding_out` needs indicator e. on for at least this long, s. 0.2 s,
@@ -135,8 +140,9 @@ class SideslipObserverConfig:
     vx_tau_linear_s: float = 0.05
     vx_tau_nonlinear_s: float = 5.0
     model_error_window_s: float = 1.0
-    model_error_lo_rad: float = math.radians(1.5)
-    model_error_hi_rad: float = math.radians(3.0)
+    model_error_lo_rad: float = math.radians(0.75)
+    model_error_hi_rad: float = math.radians(2.0)
+    model_error_floor_mps: float = 0.15
     slide_min_ay_mps2: float = 1.0
     slide_persist_s: float = 0.2
     slide_max_steer_rate_radps: float = 0.1
@@ -357,7 +363,8 @@ def observer_step(
         err = S["model_error_mps"] + (kin_rate - drift - model_rate) * dt
         err *= math.exp(-dt / C["model_error_window_s"])
         S["model_error_mps"] = err
-        n_err = _ramp(abs(err) / v, C["model_error_lo_rad"], C["model_error_hi_rad"])
+        err_lo = max(C["model_error_lo_rad"] * v, C["model_error_floor_mps"])
+        n_err = _ramp(abs(err), err_lo, err_lo + (C["model_error_hi_rad"] - C["model_error_lo_rad"]) * v)
         kin_rate_f = S["kin_rate_filtered_mps2"]
         kin_rate_f += ar * (kin_rate - drift - kin_rate_f)
         S["kin_rate_filtered_mps2"] = kin_rate_f
