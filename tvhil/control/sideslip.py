@@ -86,7 +86,7 @@ class SideslipObserverConfig:
             leaky window holds a steady slide of rho deg/s at rho deg, so the ramp starts on slides faster than
             0.75 deg/s. At 1.5 / 3.0 deg (before) a step steer at 90 km/h on mu 0.5 with the heavy car on soft
             tyres slid at 1.2-1.5 deg/s for 4 s with e at 1.4-1.55 deg, the estimate stayed at 1 deg and the true
-            sideslip reached 7.9 deg; the unknown-mu sweep passed 1243 of 1296 cases, now 1266.
+            sideslip reached 7.9 deg; the unknown-mu sweep passed 1243 of 1296 cases, 1265 with these and the floor.
         model_error_floor_mps: ... and |e| at least this, m/s (the ramp moves up by the difference): 0.15 m/s, 1.5x
             what a residual accelerometer offset of 0.1 m/s^2 adds over the window, so that offset cannot start the
             ramp at any speed (as an angle the bound alone would let it below 27 km/h).
