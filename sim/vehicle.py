@@ -10,6 +10,7 @@ import numpy as np
 from numba import njit
 
 from sim import PLANT_DT_S
+from sim.antilock import AntiLockBrakes
 from sim.drivers import LongitudinalDriver
 from sim.maneuvers import Maneuver
 from sim import plant_kernel as kernel
@@ -161,6 +162,9 @@ class SimulatedVehicle:
         self._ratio = params.steering_ratio
         self._max_sw = params.max_steer_wheel_deg * math.pi / 180.0
         self._brake_max = (params.brakes.max_torque_front_nm,) * 2 + (params.brakes.max_torque_rear_nm,) * 2
+        # the car's ABS (the seed's linear model has no wheel speeds to hold)
+        self.anti_lock = (AntiLockBrakes(params, control_dt_s) if params.brakes.anti_lock and not self.plant.linear
+                          else None)
         self.steer_wheel_rad = 0.0
         self._prev_steer = 0.0
         self._steer_rate = 0.0
@@ -249,6 +253,10 @@ class SimulatedVehicle:
         deltas = self._deltas
         sws[:n] = [max(-lim, min(lim, steer((k + j) * dt, st))) for j in range(n)]  # as _steer() at each step
         np.multiply(sws[:n], inv_ratio, out=deltas[:n])
+        if self.anti_lock is not None:  # the ABS releases a wheel's brake and regeneration once it slips too far
+            self.brakes_nm, (t_rl_cmd_nm, t_rr_cmd_nm) = self.anti_lock.step(
+                plant.wheel_speeds_mps(st), plant.free_rolling_speeds_mps(st.vx, st.vy, st.r, st.delta),
+                self.brakes_nm, (t_rl_cmd_nm, t_rr_cmd_nm))
         vx0 = st.vx
         rec = self._rec
         m = plant.run_recorded(st, deltas[:n], t_rl_cmd_nm, t_rr_cmd_nm, self.env, self.brakes_nm, k,

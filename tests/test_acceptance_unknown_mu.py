@@ -119,3 +119,19 @@ def test_split_mu_launch_stays_straight(road: str, controller: str) -> None:
     tc, off = _launch(road, controller), _launch(road, "off")
     assert abs(off["heading_deg"]) > 10.0
     assert abs(tc["heading_deg"]) < 0.5
+
+
+@pytest.mark.parametrize("controller", ["lqr", "mpc"])
+@pytest.mark.parametrize("mu", [1.0, 0.7])
+def test_a_low_speed_turn_in_is_no_evidence_of_the_roads_grip(mu: float, controller: str) -> None:
+    """Brake in a turn at 40 km/h: the car turns in from straight ahead at 0.5 g, and its sideslip points into the
+    turn and grows (kinematically l_r r / v_x), which takes it out of the stability envelope on that side. That is
+    not the tyres at the road's limit, so the friction estimate stays within 0.05 of the road's until the brake:
+    when the envelope's every exit counted, it read 0.64-0.66 on a dry road and 0.45-0.55 on mu 0.7, capped the
+    reference, and the driver's extra steering left the car with up to 1.3 deg more sideslip than the passive car's."""
+    params = load_vehicle()
+    sc = Scenario.from_options(params, "brake-in-turn", 40.0, mu=f"{mu:g}")
+    res = simulate(params, sc.maneuver, sc.speed_mps, make_controller(controller, params), mu=sc.mu)
+    tr = res.trace
+    before = tr["t_s"] < sc.maneuver.info["t_brake_s"]
+    assert float(tr["mu_est"][before].min()) >= mu - 0.05

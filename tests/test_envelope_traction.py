@@ -62,6 +62,23 @@ def test_outside_the_moment_opposes_the_sideslip_and_latches(sign: float) -> Non
     assert w == pytest.approx(w0 - 10 * cfg.release_rate_per_s * DT, abs=1e-9)
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_only_an_exit_out_of_the_turn_is_evidence_of_the_limit(sign: float) -> None:
+    """Left on the side of beta < 0 in a left turn (sliding out of it): evidence for the friction estimate; the
+    same exit in a right turn is into the turn (a low-speed turn-in's kinematic sideslip) and is not; straight
+    ahead either side is. Inside the region never."""
+    cfg = EnvelopeConfig()
+    env = StabilityEnvelope(cfg)
+    _hold(env, -sign * 1.3 * cfg.beta_bound_deg, 30)
+    assert env.left
+    assert env.left_out_of_turn(sign)
+    assert not env.left_out_of_turn(-sign)
+    assert env.left_out_of_turn(0.0)
+    env.reset()
+    _hold(env, -sign * 0.5 * cfg.beta_bound_deg, 30)
+    assert not env.left_out_of_turn(sign) and not env.left_out_of_turn(0.0)
+
+
 def test_off_below_its_speed() -> None:
     env = StabilityEnvelope()
     assert env.step(2.0, math.radians(30.0), 0.0, 0.5, DT) == 0.0 and env.index == 0.0

@@ -92,11 +92,14 @@ class BrakeParams:
     Attributes:
         max_torque_front_nm / max_torque_rear_nm: largest brake torque of one front / rear wheel, N m.
         front_share: share of the friction brake torque on the front axle (brake balance), -.
+        anti_lock: the car's anti-lock brakes (:mod:`sim.antilock`) hold each wheel's braking slip near the tyre's
+            peak; False: a wheel locks once its brake torque exceeds what the road takes.
     """
 
     max_torque_front_nm: float
     max_torque_rear_nm: float
     front_share: float
+    anti_lock: bool = True
 
 
 @dataclass(frozen=True)
@@ -325,6 +328,7 @@ def load_vehicle(path: Path | str | None = None) -> VehicleParams:
             max_torque_front_nm=br.number("max_torque_front_nm", default=2500.0, ge=0, lt=20000),
             max_torque_rear_nm=br.number("max_torque_rear_nm", default=1200.0, ge=0, lt=20000),
             front_share=br.number("front_share", default=0.7, ge=0, le=1),
+            anti_lock=br.boolean("anti_lock", default=True),
         ),
         sensors=sensors,
     )

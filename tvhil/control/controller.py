@@ -285,7 +285,8 @@ class TorqueVectoringController:
             if self.friction is not None:  # the prior friction, lowered by what the car is measured to get
                 mu = min(self.mu, self.friction.step(vx, r_meas, inputs.ax_mps2, inputs.ay_mps2, delta, ws,
                                                      self._t_last[0], self._t_last[1], dt,
-                                                     limit_evidence=(env is not None and env.left)
+                                                     limit_evidence=(env is not None
+                                                                     and env.left_out_of_turn(self._ref_sense))
                                                      or self._sliding_out))
             st.mu_est = mu
             self._mu_eff = mu

@@ -62,6 +62,13 @@ class StabilityEnvelope:
         """The car has left the region and not yet settled back (stabilisation in charge, at some weight)."""
         return self.outside
 
+    def left_out_of_turn(self, turn_sense: float) -> bool:
+        """:attr:`left`, on the side out of the turn: the index's sign (the stabilising moment's) against
+        ``turn_sense`` (+1 a left turn, -1 a right one, 0 straight: either side). The friction estimate takes only
+        this as evidence of the road's limit: a car that leaves the region into its turn (a low-speed turn-in, where
+        the kinematic sideslip l_r r / v_x points into the turn and grows) has not reached the road's grip."""
+        return self.outside and self.mz_stab_nm * turn_sense <= 0.0
+
     def step(self, vx_mps: float, beta_rad: float, ay_mps2: float, r_rps: float, dt_s: float) -> float:
         """One cycle: measured speed (m/s), estimated sideslip (rad), lateral acceleration (m/s^2), yaw rate
         (rad/s), period (s). Returns the weight of stabilisation in [0, 1]; :attr:`mz_stab_nm` is the moment."""
