@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import pytest
 from sim.antilock import AntiLockBrakes, AntiLockConfig
 from sim.maneuvers import Maneuver
 from sim.schedule import Schedule
-from tvhil.config.vehicle import VehicleParams, load_vehicle
+from tvhil.config.vehicle import VehicleParams, default_vehicle_path, load_vehicle
 from tvhil.errors import ConfigError
 from tvhil.lab.batch import simulate
 
@@ -70,14 +71,10 @@ def test_it_leaves_a_rolling_wheel_and_driving_torque_alone(params: VehicleParam
     assert brakes == (500.0, 500.0, 100.0, 100.0) and not any(abs_.active)
 
 
-def test_the_switch_is_validated(tmp_path: object) -> None:
+def test_the_switch_is_validated(tmp_path: Path) -> None:
     """``[brakes] anti_lock`` takes a TOML boolean; anything else is an error that names the key."""
-    from pathlib import Path
-
-    from tvhil.config.vehicle import default_vehicle_path
-
     text = default_vehicle_path().read_text().replace("anti_lock = true", 'anti_lock = "yes"')
-    path = Path(str(tmp_path)) / "car.toml"
+    path = tmp_path / "car.toml"
     path.write_text(text)
     with pytest.raises(ConfigError, match="brakes.anti_lock"):
         load_vehicle(path)
