@@ -52,12 +52,10 @@ class AntiLockBrakes:
         self.period_s = period_s
         self.config = config if config is not None else AntiLockConfig()
         self.cap_nm: list[float] = [math.inf] * 4
-        self.active_periods = [0, 0, 0, 0]  # periods each wheel spent with its torque capped (a run's ABS use)
 
     def reset(self) -> None:
         """Every wheel free, no history."""
         self.cap_nm = [math.inf] * 4
-        self.active_periods = [0, 0, 0, 0]
 
     @property
     def active(self) -> tuple[bool, bool, bool, bool]:
@@ -90,7 +88,6 @@ class AntiLockBrakes:
                         cap = math.inf
             self.cap_nm[i] = cap
             if math.isfinite(cap):
-                self.active_periods[i] += 1
                 brake = min(out_b[i], cap)
                 out_b[i] = brake
                 if i >= 2 and regen > cap - brake:

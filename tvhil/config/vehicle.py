@@ -92,8 +92,9 @@ class BrakeParams:
     Attributes:
         max_torque_front_nm / max_torque_rear_nm: largest brake torque of one front / rear wheel, N m.
         front_share: share of the friction brake torque on the front axle (brake balance), -.
-        anti_lock: the car's anti-lock brakes (:mod:`sim.antilock`) hold each wheel's braking slip near the tyre's
-            peak; False: a wheel locks once its brake torque exceeds what the road takes.
+        anti_lock: the car's anti-lock brakes (:mod:`sim.antilock`) release a wheel's braking torque once its slip
+            passes the tyre's peak and build it up again; False: a wheel locks once its brake torque exceeds what
+            the road takes.
     """
 
     max_torque_front_nm: float
