@@ -7,8 +7,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tvhil.config.vehicle import VehicleParams
-
 Quad = tuple[float, float, float, float]
 
 
@@ -47,15 +45,10 @@ class AntiLockBrakes:
     friction brake gives way first, then the regeneration (the driver's split takes the rear share as
     regeneration first)."""
 
-    def __init__(self, params: VehicleParams, period_s: float, config: AntiLockConfig | None = None) -> None:
-        self.params = params
+    def __init__(self, period_s: float, config: AntiLockConfig | None = None) -> None:
         self.period_s = period_s
         self.config = config if config is not None else AntiLockConfig()
         self.cap_nm: list[float] = [math.inf] * 4
-
-    def reset(self) -> None:
-        """Every wheel free, no history."""
-        self.cap_nm = [math.inf] * 4
 
     @property
     def active(self) -> tuple[bool, bool, bool, bool]:

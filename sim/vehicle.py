@@ -163,7 +163,7 @@ class SimulatedVehicle:
         self._max_sw = params.max_steer_wheel_deg * math.pi / 180.0
         self._brake_max = (params.brakes.max_torque_front_nm,) * 2 + (params.brakes.max_torque_rear_nm,) * 2
         # the car's ABS (the seed's linear model has no wheel speeds to hold)
-        self.anti_lock = (AntiLockBrakes(params, control_dt_s) if params.brakes.anti_lock and not self.plant.linear
+        self.anti_lock = (AntiLockBrakes(control_dt_s) if params.brakes.anti_lock and not self.plant.linear
                           else None)
         self.steer_wheel_rad = 0.0
         self._prev_steer = 0.0

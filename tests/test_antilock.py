@@ -13,7 +13,7 @@ import pytest
 from sim.antilock import AntiLockBrakes, AntiLockConfig
 from sim.maneuvers import Maneuver
 from sim.schedule import Schedule
-from tvhil.config.vehicle import VehicleParams, default_vehicle_path, load_vehicle
+from tvhil.config.vehicle import default_vehicle_path, load_vehicle
 from tvhil.errors import ConfigError
 from tvhil.lab.batch import simulate
 
@@ -54,10 +54,10 @@ def test_on_a_dry_road_it_brakes_harder_than_locked_front_wheels() -> None:
     assert decel_abs > decel_locked + 0.05
 
 
-def test_it_leaves_a_rolling_wheel_and_driving_torque_alone(params: VehicleParams) -> None:
+def test_it_leaves_a_rolling_wheel_and_driving_torque_alone() -> None:
     """Below the release slip nothing is capped; positive motor torque is never touched; below its speed the ABS
     lets go."""
-    abs_ = AntiLockBrakes(params, 0.01)
+    abs_ = AntiLockBrakes(0.01)
     v = 20.0
     brakes, motors = abs_.step((v * 0.98,) * 4, (v,) * 4, (500.0, 500.0, 100.0, 100.0), (-300.0, 200.0))
     assert brakes == (500.0, 500.0, 100.0, 100.0) and motors == (-300.0, 200.0) and not any(abs_.active)
