@@ -38,8 +38,8 @@ def test_sine_with_dwell_passes_fmvss126_on_dry_road(params: VehicleParams) -> N
 
 _UNKNOWN_MU_MISSES = {
     ("step-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 1.33 deg/s against the passive car's 1.66",
-    ("ramp-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 1.58 deg/s against the passive car's 0.69 "
-                         "(the estimate comes after the car has overshot the limit; safe: 5.4 deg of peak sideslip)",
+    ("ramp-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 0.76 deg/s against the passive car's 0.69 "
+                         "(the estimate comes after the car has overshot the limit; safe: 2.8 deg of peak sideslip)",
 }
 
 
