@@ -21,8 +21,10 @@ SIGNAL_ORDER: tuple[str, ...] = (
 N_DRAWS = len(SIGNAL_ORDER)
 """Standard normals drawn per control cycle (0 when every noise_std is zero)."""
 
-BLOCK_CYCLES = 256
-"""Control cycles of noise drawn at once."""
+BLOCK_CYCLES = 16
+"""Control cycles of noise drawn at once: the same numbers as one draw per cycle (the generator fills a block in
+order), without a draw's call per cycle; 16 costs one 6 us draw per 16 cycles, where a block of 256 stalled every
+256th cycle by 70-600 us (numpy's draw and ``tolist`` on cold caches: a 1 kHz real-time car missed its deadline)."""
 
 _SPEED_SLOTS = (2, 3, 4, 5, 6)  # indices of SIGNAL_ORDER that are magnitudes (>= 0)
 

@@ -101,9 +101,10 @@ def _dispatchers() -> dict[str, Any]:
 
 
 def signatures_after_cycles(estimates: str) -> tuple[dict[str, int], dict[str, int]]:
-    """Compiled signatures of every kernel after the controller's construction and after 300 cycles of a sine with
-    dwell beyond the limit (every estimator's path; ``estimates="off"``: as examples/controllers/estimates-off.toml).
-    Run in a fresh process (what an earlier test compiled would hide a miss)."""
+    """Compiled signatures of every kernel after the controller's construction and after 450 cycles: 1.5 s straight
+    ahead (the sensor offsets' straight-driving learning starts after 1 s), then a sine with dwell beyond the limit
+    (every estimator's path; ``estimates="off"``: as examples/controllers/estimates-off.toml). Run in a fresh process
+    (what an earlier test compiled would hide a miss)."""
     from tvhil.lab.bench.controller import LinearVehicle, sine_with_dwell
     from tvhil.control.config import load_controller_config
     from tvhil.config.vehicle import load_vehicle
@@ -116,8 +117,8 @@ def signatures_after_cycles(estimates: str) -> tuple[dict[str, int], dict[str, i
     ctl = TorqueVectoringController(params, cfg)
     before = {name: len(fn.signatures) for name, fn in _dispatchers().items()}
     car = LinearVehicle(params, 25.0, 0.01, seed=2)
-    for k in range(300):
-        sw = sine_with_dwell(k * 0.01 - 0.2, math.radians(220.0))
+    for k in range(450):
+        sw = sine_with_dwell(k * 0.01 - 1.5, math.radians(220.0))
         out = ctl.step(car.measure(k * 0.01, sw, 800.0))
         car.step(out.torque_rl_nm, out.torque_rr_nm, sw)
     return before, {name: len(fn.signatures) for name, fn in _dispatchers().items()}

@@ -216,6 +216,18 @@ def test_same_seed_same_sequence_different_seed_different() -> None:
     assert np.array_equal(np.array([vec(model.measure(TRUE)) for _ in range(500)]), c)
 
 
+def test_noise_is_the_generators_sequence_whatever_the_block() -> None:
+    """The noise of cycle k is the generator's k-th row of standard normals times sigma, as one draw of the whole
+    run would give: drawing BLOCK_CYCLES rows at a time (a short block keeps a real-time cycle from stalling on a
+    long draw) changes no number. 1,000 cycles: not a multiple of the block."""
+    sigma = [0.01, 0.02, 0.03, 0.04, 0.04, 0.04, 0.04, 0.05, 0.06, 0.07]  # in SIGNAL_ORDER (one wheel-speed model)
+    params = only(steer_wheel=SignalError(noise_std=0.01), steer_wheel_rate=SignalError(noise_std=0.02),
+                  vehicle_speed=SignalError(noise_std=0.03), wheel_speed=SignalError(noise_std=0.04),
+                  yaw_rate=SignalError(noise_std=0.05), ax=SignalError(noise_std=0.06), ay=SignalError(noise_std=0.07))
+    z = np.random.Generator(np.random.PCG64(3)).standard_normal((1000, N_DRAWS))
+    assert np.array_equal(run(params, seed=3, n=1000), np.array(vec(TRUE)) + z * np.array(sigma))
+
+
 def test_same_seed_same_sequence_across_processes() -> None:
     code = ("from sim.sensors import SensorModel; from tvhil.config.sensors import DEFAULT_SENSORS;"
             "from tests.test_sensors import TRUE, vec; m = SensorModel(DEFAULT_SENSORS, 5, 0.01);"

@@ -58,6 +58,9 @@ class SensorOffsets:
         self.params = params
         self.ratio = params.steering_ratio
         self.dt_s = dt_s
+        # the compiled gain loaded now: left to the first cycle after a second of straight driving, numba loads it
+        # from its cache inside that cycle (4-12 ms: a 1 kHz loop missed its deadline there)
+        steady_state_yaw_gain(params, self.config.straight_min_speed_mps)
         self.reset()
 
     def reset(self) -> None:
