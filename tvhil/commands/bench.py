@@ -163,7 +163,9 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("--docs needs --json FILE: the page's figures are rendered from a JSON kept beside it "
                              "(docs/figures/bench.json for docs/speed.md)")
         docs_page.replace_block(docs_page.read_page(args.docs), docs_page.BENCH, "", str(args.docs))
-    from tvhil.lab.bench.machine_probe import StealMeter, machine_facts, machine_summary, python_reference_us
+    from tvhil.lab.bench.machine_probe import (
+        StealMeter, describe_realtime_settings, machine_facts, machine_summary, python_reference_us,
+    )
 
     started_utc = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t_start = time.perf_counter()
@@ -196,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
           f"load average {' '.join(f'{x:.2f}' for x in m['load_average'])}, "
           f"{m['python_reference']} {m['python_reference_us']:.1f} us (interpreter speed; ~10 us on a 4 GHz core); "
           f"{len(names)} sections in {results['run']['wall_s']:.0f} s{' (--quick)' if args.quick else ''}")
+    print(f"== kernel: {describe_realtime_settings(m['realtime_settings'])}")
     print("== summary (figure, its baseline from this run, the target)")
     for line in format_summary(summary):
         print(line)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from tvhil.errors import TvhilError
+from tvhil.lab.bench.machine_probe import describe_realtime_settings
 from tvhil.lab.bench.summary import REFERENCE_US, VERDICT, count_verdicts, get_path, summary_rows
 
 #: the marker lines of the bench block and of the soak block
@@ -143,6 +144,9 @@ def _machine_lines(results: Mapping[str, Any]) -> list[str]:
                      f"{m.get('platform', '?')}; load average {load_txt} at the start; "
                      f"`{m.get('python_reference', 'sum(range(1000))')}` {_num(m.get('python_reference_us'))} us at the "
                      f"start (the interpreter reference; about {REFERENCE_US:g} us on a 4 GHz desktop core).")
+        rt = m.get("realtime_settings")
+        if isinstance(rt, dict):
+            lines.append(f"- Kernel: {describe_realtime_settings(rt)}.")
     return lines
 
 

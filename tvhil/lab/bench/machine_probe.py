@@ -111,10 +111,49 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+#: the kernel's settings that decide a real-time loop's wake-ups (what :func:`realtime_settings` reads)
+_RT_SETTINGS: dict[str, str] = {
+    "cpuidle_driver": "/sys/devices/system/cpu/cpuidle/current_driver",
+    "guest_halt_poll_ns": "/sys/module/haltpoll/parameters/guest_halt_poll_ns",
+    "cpufreq_governor": "/sys/devices/system/cpu/cpu0/cpufreq/scaling_governor",
+    "sched_rt_runtime_us": "/proc/sys/kernel/sched_rt_runtime_us",
+    "sched_rt_period_us": "/proc/sys/kernel/sched_rt_period_us",
+}
+
+
+def realtime_settings(paths: dict[str, str] | None = None) -> dict[str, str | None]:
+    """The kernel's settings behind the real-time rows, as the files say them (None where a file is missing): the
+    idle driver (``haltpoll`` in a KVM guest) and how long an idle vCPU polls before it halts
+    (``guest_halt_poll_ns``: 0 halts at once, and waking a halted vCPU costs a VM exit), the CPU frequency governor,
+    and the real-time throttling (``sched_rt_runtime_us`` equal to the period, or -1: none, so a spinning
+    SCHED_FIFO process can starve the kernel's own work on its CPU)."""
+    out: dict[str, str | None] = {}
+    for key, path in (paths or _RT_SETTINGS).items():
+        try:
+            out[key] = Path(path).read_text().strip()
+        except OSError:
+            out[key] = None
+    return out
+
+
+def describe_realtime_settings(rt: dict[str, Any]) -> str:
+    """One line of :func:`realtime_settings`' values, as the bench's header prints them."""
+    def val(key: str) -> str:
+        v = rt.get(key)
+        return "-" if v is None else str(v)
+
+    runtime, period = rt.get("sched_rt_runtime_us"), rt.get("sched_rt_period_us")
+    throttling = "-" if runtime is None else "off" if runtime in ("-1", period) else f"{runtime} of {val('sched_rt_period_us')} us"
+    return (f"idle driver {val('cpuidle_driver')}, guest_halt_poll_ns {val('guest_halt_poll_ns')}, "
+            f"cpufreq governor {val('cpufreq_governor')}, real-time throttling {throttling}")
+
+
 def machine_facts() -> dict[str, Any]:
-    """What a run's figures were measured on: cores, CPU model, Python, platform, the load average now."""
+    """What a run's figures were measured on: cores, CPU model, Python, platform, the load average now, and the
+    kernel's real-time settings (:func:`realtime_settings`)."""
     return {"cpu_count": os.cpu_count(), "cpu_model": cpu_model(), "python": platform.python_version(),
-            "platform": platform.platform(), "load_average": list(os.getloadavg())}
+            "platform": platform.platform(), "load_average": list(os.getloadavg()),
+            "realtime_settings": realtime_settings()}
 
 
 def main(argv: list[str]) -> int:
