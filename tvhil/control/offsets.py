@@ -59,7 +59,7 @@ class SensorOffsets:
         self.ratio = params.steering_ratio
         self.dt_s = dt_s
         # the compiled gain loaded now: left to the first cycle after a second of straight driving, numba loads it
-        # from its cache inside that cycle (4-12 ms: a 1 kHz loop missed its deadline there)
+        # from its cache inside that cycle (2.4-12.5 ms measured: a 1 kHz loop missed its deadline there)
         steady_state_yaw_gain(params, self.config.straight_min_speed_mps)
         self.reset()
 
