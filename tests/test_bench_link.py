@@ -41,6 +41,11 @@ def test_two_process_figures_lockstep_realtime_and_transport() -> None:
         assert math.isfinite(rt[key])
     pp = bench_link.transport_round_trip(0.001, 100)
     assert pp["n"] == 100 and pp["lost"] == 0 and pp["p99_us"] >= pp["p50_us"] > 0
+    assert pp["periods"] == 100 and 0 <= pp["over_period"] <= 100 and pp["work_us"] == 0
+    # the echo busy-waits 300 us before each answer: no round trip can be shorter
+    busy = bench_link.transport_round_trip(0.001, 100, work_us=300.0)
+    assert busy["work_us"] == 300.0 and busy["n"] + busy["lost"] == 100
+    assert busy["p50_us"] >= 300.0 and busy["p50_us"] > pp["p50_us"]
 
 
 def test_link_section_without_namespaces_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -99,11 +104,12 @@ def test_each_realtime_case_runs_a_bare_process_with_the_same_period_periods_and
     def loop(period_s: float, duration_s: float, *, fifo: bool = False) -> dict[str, Any]:
         calls.append(("loop", period_s, duration_s, fifo))
         cycles = int(round(duration_s / period_s)) - 2  # a loop may end a cycle or two short of its duration
-        return {"cycles": cycles, "misses": 3, "round_trip_p99_us": period_s * 0.5e6}
+        return {"cycles": cycles, "misses": 3, "round_trip_p50_us": period_s * 0.4e6, "round_trip_p99_us": period_s * 0.5e6}
 
-    def ping(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
-        calls.append(("ping", period_s, n, fifo))
-        return {"p99_us": 100.0}
+    def ping(period_s: float, n: int, *, fifo: bool = False, work_us: float = 0.0) -> dict[str, float]:
+        calls.append(("ping" if work_us == 0 else f"pair {work_us:g}", period_s, n, fifo))
+        return {"p50_us": 100.0, "p99_us": 100.0 + work_us, "n": float(n), "lost": 0.0, "periods": float(n),
+                "over_period": 0.0 if work_us == 0 else 2.0, "work_us": work_us}
 
     monkeypatch.setattr(bench_link, "netns_unavailable", lambda: None)
     monkeypatch.setattr(bench_link, "fifo_unavailable", lambda: None)
@@ -116,11 +122,16 @@ def test_each_realtime_case_runs_a_bare_process_with_the_same_period_periods_and
     for fifo in (False, True):
         for period in (0.01, 0.001):
             n = int(round(3.0 / period))
-            expected += [("bare", period, n, fifo), ("loop", period, 3.0, fifo), ("ping", period, round(1 / period), fifo)]
+            pp_n = round(1 / period)
+            expected += [("bare", period, n, fifo), ("loop", period, 3.0, fifo), ("ping", period, pp_n, fifo),
+                         (f"pair {period * 0.4e6 - 100.0:g}", period, pp_n, fifo)]  # the loop's p50 less the bare one
     assert calls == expected
     case = out["sched_fifo"]["loop_1khz"]
     assert case["bare_late_scaled"] == pytest.approx(4.0 * 2998 / 3000)
     assert case["loop_misses"] == 3 and case["loop_misses_over_floor"] == pytest.approx(3 - 4.0 * 2998 / 3000)
     assert case["round_trip_p99_over_period"] == pytest.approx(0.5) and case["transport_round_trip"]["p99_us"] == 100
+    assert case["work_matched_pair"]["work_us"] == pytest.approx(300.0)  # 400 us p50 less the bare 100
+    assert case["work_matched_misses_scaled"] == pytest.approx(2.0 * 2998 / 1000)  # 2 of 1000 periods, scaled
+    assert case["loop_misses_over_work_matched"] == pytest.approx(3 - 2.0 * 2998 / 1000)
     for key in ("load_average_before", "load_average_after", "cpu_steal_pct_bare", "cpu_steal_pct_loop"):
         assert key in case

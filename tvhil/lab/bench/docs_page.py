@@ -238,6 +238,11 @@ def _figures(section: str, d: Mapping[str, Any], missing: list[str] | None = Non
                                 (f"{p}.loop.round_trip_p50_us", f"{rname} {pname}: round trip p50, us"),
                                 (f"{p}.round_trip_p99_us", f"{rname} {pname}: round trip p99, us"),
                                 (f"{p}.transport_round_trip.p99_us", f"{rname} {pname}: bare transport p99, us"))
+                # a JSON from before the work-matched pair has none: not a missing figure
+                yield from pick((f"{p}.work_matched_misses_scaled",
+                                 f"{rname} {pname}: misses of a bare pair doing the loop's work (scaled)"),
+                                (f"{p}.loop_misses_over_work_matched", f"{rname} {pname}: loop_misses_over_work_matched"),
+                                optional=True)
     elif section == "telemetry":
         for mode in ("lockstep", "realtime"):
             for cfg, what in (("rerun_save", "Rerun saving an .rrd"), ("rerun_no_viewer", "Rerun, no viewer"),

@@ -201,21 +201,31 @@ def realtime_two_processes(period_s: float, duration_s: float, *, fifo: bool = F
     }
 
 
-def ping_pong(channel: str, n: int, period_s: float) -> dict[str, float]:
+def spin_us(us: float) -> None:
+    """Busy-wait ``us`` microseconds (CPU work of a known length, for :func:`ping_pong`'s echo)."""
+    end = time.perf_counter() + us * 1e-6
+    while time.perf_counter() < end:
+        pass
+
+
+def ping_pong(channel: str, n: int, period_s: float, work_us: float = 0.0) -> dict[str, float]:
     """Round trip of one 8-byte frame to an echo process and back over udp_multicast through :class:`Port`,
-    ``n`` times every ``period_s`` (call inside a private namespace). Microseconds."""
+    ``n`` times every ``period_s`` (call inside a private namespace). Microseconds. ``work_us``: the echo
+    busy-waits that long before it answers (a bare pair doing a loop's work, :func:`realtime_case`).
+    ``over_period``: of the ``periods`` after the warm-up, those whose round trip took longer than one period or
+    whose answer was lost (the misses of such a pair)."""
     from tvhil.stats import percentiles
     from tvhil.can.transport import BusConfig, open_bus
 
-    echo = subprocess.Popen([sys.executable, "-m", "tvhil.lab.bench.link", "echo", channel], stdout=subprocess.PIPE,
-                            text=True)
+    echo = subprocess.Popen([sys.executable, "-m", "tvhil.lab.bench.link", "echo", channel, f"{work_us:g}"],
+                            stdout=subprocess.PIPE, text=True)
     try:
         assert echo.stdout is not None
         echo.stdout.readline()  # "ready": its socket has joined the group
         port = open_bus(BusConfig("udp_multicast", channel))
         try:
             samples: list[float] = []
-            lost = 0
+            lost = late = 0
             for k in range(n + 50):
                 t0 = time.perf_counter()
                 port.send(0x123, k.to_bytes(8, "little"))
@@ -225,8 +235,10 @@ def ping_pong(channel: str, n: int, period_s: float) -> dict[str, float]:
                 dt = time.perf_counter() - t0
                 if frame is None:
                     lost += 1
+                    late += k >= 50
                 elif k >= 50:  # warm-up
                     samples.append(dt)
+                    late += dt > period_s
                 left = period_s - (time.perf_counter() - t0)
                 if left > 0:
                     time.sleep(left)
@@ -239,11 +251,12 @@ def ping_pong(channel: str, n: int, period_s: float) -> dict[str, float]:
             echo.kill()
     pc = percentiles(samples, 1e6)
     return {"p50_us": pc["p50"], "p99_us": pc["p99"], "max_us": pc["max"], "n": float(len(samples)),
-            "lost": float(lost)}
+            "lost": float(lost), "periods": float(n), "over_period": float(late), "work_us": work_us}
 
 
-def _echo(channel: str) -> None:
-    """Answer every 0x123 frame with 0x124 (same data) until a 0x7FF frame arrives."""
+def _echo(channel: str, work_us: float = 0.0) -> None:
+    """Answer every 0x123 frame with 0x124 (same data), after ``work_us`` of busy-waiting, until a 0x7FF frame
+    arrives."""
     from tvhil.can.transport import BusConfig, open_bus
 
     port = open_bus(BusConfig("udp_multicast", channel))
@@ -254,15 +267,17 @@ def _echo(channel: str) -> None:
             if frame is None or frame.arbitration_id == 0x7FF:
                 return
             if frame.arbitration_id == 0x123:
+                if work_us > 0:
+                    spin_us(work_us)
                 port.send(0x124, frame.data)
     finally:
         port.close()
 
 
-def transport_round_trip(period_s: float, n: int, *, fifo: bool = False) -> dict[str, float]:
+def transport_round_trip(period_s: float, n: int, *, fifo: bool = False, work_us: float = 0.0) -> dict[str, float]:
     """:func:`ping_pong` run inside a private namespace (two processes: this module's ``pingpong`` and ``echo``)."""
-    proc = in_netns([sys.executable, "-m", "tvhil.lab.bench.link", "pingpong", "239.74.10.2", str(n), f"{period_s:g}"],
-                    fifo=fifo, timeout_s=n * period_s * 3 + 60)
+    proc = in_netns([sys.executable, "-m", "tvhil.lab.bench.link", "pingpong", "239.74.10.2", str(n), f"{period_s:g}",
+                     f"{work_us:g}"], fifo=fifo, timeout_s=n * period_s * 3 + 60)
     if proc.returncode != 0:
         raise RuntimeError(f"ping-pong failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
     result: dict[str, float] = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -308,11 +323,16 @@ def realtime_case(period_s: float, duration_s: float, *, fifo: bool = False, pin
     """One real-time case against the machine's floor, both measured now under the same policy: a bare process
     sleeping to ``duration_s / period_s`` deadlines ``period_s`` apart (:func:`timer_wakeup_baseline`), right
     before :func:`realtime_two_processes` with the same period and duration; then, with ``ping_pong_n``, the bare
-    transport's round trip at that period (:func:`transport_round_trip`). The bare process runs before the loop,
-    not beside it: beside it, it would count the wake-ups the demo's start-up (two interpreters importing numpy,
-    cantools, OSQP on these cores) delays, a floor the loop itself never meets. Adds ``loop_misses_over_floor``,
-    ``bare_late_scaled`` (the bare process's late wake-ups scaled to the loop's periods), ``round_trip_p99_over_period``
-    (p99 / period), the load averages and the CPU time stolen during each part."""
+    transport's round trip at that period (:func:`transport_round_trip`), and ``work_matched_pair``: the same bare
+    pair with the echo busy-waiting the loop's median work (``work_us``: the loop's round trip p50 less the bare
+    one), over ``ping_pong_n`` periods, its round trips longer than a period counted as misses. The bare process
+    runs before the loop, not beside it: beside it, it would count the wake-ups the demo's start-up (two interpreters
+    importing numpy, cantools, OSQP on these cores) delays, a floor the loop itself never meets. Adds
+    ``loop_misses_over_floor``, ``bare_late_scaled`` (the bare process's late wake-ups scaled to the loop's periods),
+    ``round_trip_p99_over_period`` (p99 / period), the load averages and the CPU time stolen during each part; with
+    the pair, ``work_matched_misses_scaled`` (its misses scaled to the loop's periods) and
+    ``loop_misses_over_work_matched``: what the loop misses beyond a pair of bare processes doing as much work per
+    period (the loop's own spread of work, where the issue's floor is the machine's wake-ups alone)."""
     from tvhil.lab.bench.machine_probe import StealMeter, loop_misses_over_floor, scaled_floor
 
     n = max(1, int(round(duration_s / period_s)))
@@ -334,7 +354,13 @@ def realtime_case(period_s: float, duration_s: float, *, fifo: bool = False, pin
     out["round_trip_p99_us"] = loop["round_trip_p99_us"]
     out["round_trip_p99_over_period"] = loop["round_trip_p99_us"] * 1e-6 / period_s
     if ping_pong_n:
-        out["transport_round_trip"] = transport_round_trip(period_s, ping_pong_n, fifo=fifo)
+        bare_rt = transport_round_trip(period_s, ping_pong_n, fifo=fifo)
+        out["transport_round_trip"] = bare_rt
+        work_us = max(0.0, float(loop["round_trip_p50_us"]) - float(bare_rt["p50_us"]))
+        pair = transport_round_trip(period_s, ping_pong_n, fifo=fifo, work_us=work_us)
+        out["work_matched_pair"] = pair
+        out["work_matched_misses_scaled"] = scaled_floor(pair["over_period"], pair["periods"], loop["cycles"])
+        out["loop_misses_over_work_matched"] = loop["misses"] - out["work_matched_misses_scaled"]
     return out
 
 
@@ -364,14 +390,16 @@ def bench_realtime_section(quick: bool) -> dict[str, Any]:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m tvhil.lab.bench.link pingpong CHANNEL N PERIOD_S`` | ``echo CHANNEL`` (inside a private namespace)."""
-    if argv[:1] == ["echo"] and len(argv) == 2:
-        _echo(argv[1])
+    """``python -m tvhil.lab.bench.link pingpong CHANNEL N PERIOD_S [WORK_US]`` | ``echo CHANNEL [WORK_US]`` (inside a
+    private namespace)."""
+    if argv[:1] == ["echo"] and len(argv) in (2, 3):
+        _echo(argv[1], float(argv[2]) if len(argv) == 3 else 0.0)
         return 0
-    if argv[:1] == ["pingpong"] and len(argv) == 4:
-        print(json.dumps(ping_pong(argv[1], int(argv[2]), float(argv[3]))))
+    if argv[:1] == ["pingpong"] and len(argv) in (4, 5):
+        print(json.dumps(ping_pong(argv[1], int(argv[2]), float(argv[3]), float(argv[4]) if len(argv) == 5 else 0.0)))
         return 0
-    print("usage: python -m tvhil.lab.bench.link pingpong CHANNEL N PERIOD_S | echo CHANNEL", file=sys.stderr)
+    print("usage: python -m tvhil.lab.bench.link pingpong CHANNEL N PERIOD_S [WORK_US] | echo CHANNEL [WORK_US]",
+          file=sys.stderr)
     return 2
 
 
