@@ -135,6 +135,8 @@ class VehicleNode:
         self._armed_at = 0.0  # the node's clock when the last arming trigger was sent, s
         self._heard = False
         self._t0 = 0.0
+        #: the next cycle's sensor frames, sampled and encoded at the end of the last cycle (None: sample at the start)
+        self._staged: list[tuple[Record, int, bytes]] | None = None
         self.telemetry = VehicleTelemetry(self.sink, car)
         #: where the run loop's time goes (summary ``cycle_breakdown_us``): sensing, building and encoding the
         #: frames and decoding the answers, the port's sends and receives, the plant's period (with its trace rows),
@@ -188,36 +190,43 @@ class VehicleNode:
         out.append(("VEH_IMU", ImuFrame(s.yaw_rate_rps, s.ax_mps2, s.ay_mps2)))  # every cycle
         return out
 
-    def _send_sensors(self, s: VehicleInputs) -> int:
-        """Send the messages due this cycle; returns the VEH_IMU counter sent (-1 if none was due)."""
-        echo = -1
+    def _stage_sensors(self, s: VehicleInputs) -> list[tuple[Record, int, bytes]]:
+        """Build and encode the messages due this cycle from the sensor values ``s``: (record, frame id, payload) in
+        sending order. The E2E counters advance here, so the staged frames must then be sent (:meth:`_send_staged`)."""
         encode = self.codec.encode
-        send = self.port.send
-        parts = self.times.parts
-        clock = time.perf_counter
-        t = clock()
-        records = self._due_records(s)
-        codec_s = transport_s = 0.0
-        for name, rec in records:
+        t = time.perf_counter()
+        staged = []
+        for _name, rec in self._due_records(s):
             fid, data = encode(rec, clip=True)
-            t1 = clock()
+            staged.append((rec, fid, data))
+        self.times.parts["codec"] += time.perf_counter() - t
+        return staged
+
+    def _send_staged(self, staged: list[tuple[Record, int, bytes]]) -> int:
+        """Send staged frames; returns the VEH_IMU counter sent (-1 if none was due)."""
+        echo = -1
+        send = self.port.send
+        t = time.perf_counter()
+        for rec, fid, data in staged:
             try:
                 send(fid, data)
             except BusError:
                 self.report.bus_errors += 1
-            t2 = clock()
-            codec_s += t1 - t
-            transport_s += t2 - t1
-            t = t2
-            if name == "VEH_IMU":
+            if isinstance(rec, ImuFrame):
                 echo = data[1] & 0x0F
                 self._recent_echoes = (self._recent_echoes + [echo])[-self.echo_window:]
             elif isinstance(rec, MotorStatusFrame):
                 self._safety_reason = Violation.NONE  # reported
                 self._reported = ((rec.torque_rl_nm, rec.torque_rr_nm), self._cycle)
-        parts["codec"] += codec_s
-        parts["transport"] += transport_s
+        self.times.parts["transport"] += time.perf_counter() - t
         return echo
+
+    def _sense(self) -> list[tuple[Record, int, bytes]]:
+        """Sample the car's sensors now and stage the frames due this cycle."""
+        t = time.perf_counter()
+        s = self.car.sense()
+        self.times.parts["sense"] += time.perf_counter() - t
+        return self._stage_sensors(s)
 
     # --------------------------------------------------------------------------------------- receiving
     def _collect(self, echo: int, deadline_s: float, t_sent: float) -> TorqueCmdFrame | None:
@@ -328,10 +337,10 @@ class VehicleNode:
         """Send cycle-0 sensors every period until a valid command answers (time frozen)."""
         t_end = time.perf_counter() + self.start_timeout_s
         while time.perf_counter() < t_end and not should_stop():
-            s = self.car.sense()
+            staged = self._sense()
             t_sent = time.perf_counter()
             self._armed_at = self.clock.now()
-            echo = self._send_sensors(s)
+            echo = self._send_staged(staged)
             self.report.arming_cycles += 1
             self._collect(echo, t_sent + max(self.period_s, 0.05), t_sent)
             if self._heard:
@@ -349,14 +358,16 @@ class VehicleNode:
         raise BusError(f"no valid torque command from the controller within {self.start_timeout_s:g} s")
 
     def run_cycle(self) -> None:
-        """One control period: sense, send, collect, apply, advance."""
+        """One control period: send the sensor frames, collect the command, apply it, advance, then sample and
+        encode the next period's frames (so that at a period's start only the sends remain before the controller
+        has its trigger: the values are the same, the car's state at the period's start, which the plant's step
+        has just computed)."""
         car = self.car
         parts = self.times.parts
-        t0 = time.perf_counter()
-        s = car.sense()
+        staged = self._staged if self._staged is not None else self._sense()
+        self._staged = None
         t_sent = time.perf_counter()
-        parts["sense"] += t_sent - t0
-        echo = self._send_sensors(s)
+        echo = self._send_staged(staged)
         if self.lockstep:
             collect_young(self._cycle)  # while the controller works on the frames just sent
         if self.lockstep:
@@ -400,6 +411,8 @@ class VehicleNode:
         self.telemetry.on_cycle(self)
         parts["plant"] += t1 - t0
         parts["telemetry"] += time.perf_counter() - t1
+        if not car.done:
+            self._staged = self._sense()
         if isinstance(self.clock, LogicalClock):
             self.clock.advance(self.period_s)
         elif not self.lockstep:

@@ -3,6 +3,7 @@ state on missing inputs, the inverters' fallback on a silent controller, and cle
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,8 @@ from tvhil.control.base import EqualSplit
 from tvhil.node.controller_node import ControllerNode, NodeConfig
 from tvhil.config.vehicle import VehicleParams
 from tvhil.can.transport import BusConfig, read_log, open_bus
+
+from tvhil.signals import ControllerOutput, VehicleInputs
 
 from tests.doubles import FixedMz
 
@@ -36,6 +39,42 @@ def test_lockstep_runs_are_bit_identical(params: VehicleParams) -> None:
     # the yaw moment made it through the DBC: 800 N m at 0.1 N m torque resolution
     mz = params.track_rear_m / (2 * params.rolling_radius_m) * (a.car.trace["t_rr_cmd_nm"] - a.car.trace["t_rl_cmd_nm"])
     assert np.abs(mz[10:] - 800.0).max() < params.track_rear_m / (2 * params.rolling_radius_m) * 0.1
+
+
+class _RecordingFixedMz(FixedMz):
+    """FixedMz that keeps the inputs each of its steps decoded from the car's frames."""
+
+    def __init__(self, params: VehicleParams, mz_nm: float) -> None:
+        super().__init__(params, mz_nm)
+        self.inputs: list[VehicleInputs] = []
+
+    def step(self, inputs: VehicleInputs) -> ControllerOutput:
+        self.inputs.append(inputs)
+        return super().step(inputs)
+
+
+def test_each_cycle_sends_the_sensors_of_its_own_start(params: VehicleParams) -> None:
+    """The car samples and encodes a period's frames at the end of the period before (so that at the period's start
+    only the sends remain): what the controller decodes in cycle k must still be the sensors at cycle k's start, as
+    a twin car sampled then (stepped with the torques the link's car applied), within the DBC's resolution."""
+    scen = _scenario(params, duration=1.0)
+    ctl = _RecordingFixedMz(params, 800.0)
+    run = run_in_process(scen, ctl)
+    assert run.vehicle.report.misses == 0
+    twin = scen.vehicle(control_dt_s=0.01)
+    tr = run.car.trace
+    per = int(round(0.01 / (tr["t_s"][1] - tr["t_s"][0])))  # trace rows (plant steps) per control period
+    cycles = len(tr["t_s"]) // per
+    arming = run.vehicle.report.arming_cycles
+    assert cycles == 100 and len(ctl.inputs) == arming + cycles
+    for k in range(-arming, cycles):  # the arming triggers (cycle 0, time frozen), then one per cycle
+        s = twin.sense()
+        got = ctl.inputs[arming + k]
+        assert got.yaw_rate_rps == pytest.approx(s.yaw_rate_rps, abs=math.radians(0.01) / 2 + 1e-9), k  # 0.01 deg/s LSB
+        assert got.steer_wheel_rad == pytest.approx(s.steer_wheel_rad, abs=math.radians(0.1)), k
+        assert got.torque_sum_nm == pytest.approx(s.torque_sum_nm, abs=0.5), k
+        if k >= 0:
+            twin.advance(float(tr["t_rl_cmd_nm"][k * per]), float(tr["t_rr_cmd_nm"][k * per]))
 
 
 def test_frame_log_holds_every_frame(params: VehicleParams, tmp_path: Path) -> None:
