@@ -230,6 +230,48 @@ def _open_writer(path: Path) -> MessageWriter:
 #: SO_TIMESTAMPNS (Linux), as python-can's udp_multicast interface requests it
 _SO_TIMESTAMPNS: Final = 35
 _TIMESPEC: Final = struct.Struct("@ll")
+#: SO_ATTACH_FILTER (Linux): a classic BPF program that decides, in the kernel, which datagrams a socket queues
+_SO_ATTACH_FILTER: Final = 26
+_BPF_INSN: Final = struct.Struct("HBBI")
+
+
+def _drop_source_port_filter(port: int) -> bytes:
+    """A classic BPF socket filter that drops UDP datagrams from source port ``port`` and keeps all others.
+
+    A UDP socket's filter sees the datagram from its UDP header on, so the source port is the half-word at 0:
+    ``ldh [0]; jeq #port, drop, keep; drop: ret #0; keep: ret #-1``."""
+    return b"".join((
+        _BPF_INSN.pack(0x28, 0, 0, 0),            # BPF_LD | BPF_H | BPF_ABS, k = 0
+        _BPF_INSN.pack(0x15, 0, 1, port),         # BPF_JMP | BPF_JEQ | BPF_K
+        _BPF_INSN.pack(0x06, 0, 0, 0),            # BPF_RET | BPF_K: drop
+        _BPF_INSN.pack(0x06, 0, 0, 0xFFFFFFFF),   # BPF_RET | BPF_K: the whole datagram
+    ))
+
+
+def _own_frames_filtered(sock: socket.socket) -> socket.socket | None:
+    """A socket to send this bus's datagrams from, whose own multicast loopback copies ``sock`` (the bus's receiving
+    socket) no longer receives: the kernel drops them (:func:`_drop_source_port_filter` on the new socket's
+    ephemeral source port), so they cost no receive at all. Same multicast TTL, loopback and interface as ``sock``
+    (a frame goes exactly where the bus's own sends go). IPv4 on Linux only; None where anything of it is not
+    available, and the caller keeps sending from ``sock`` and dropping the copies it receives."""
+    import ctypes
+
+    if sock.family != socket.AF_INET or not hasattr(socket, "IP_MULTICAST_TTL"):
+        return None
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for opt in (socket.IP_MULTICAST_TTL, socket.IP_MULTICAST_LOOP):
+            out.setsockopt(socket.IPPROTO_IP, opt, sock.getsockopt(socket.IPPROTO_IP, opt))
+        out.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, sock.getsockopt(socket.IPPROTO_IP,
+                                                                                   socket.IP_MULTICAST_IF, 4))
+        out.bind(("0.0.0.0", 0))
+        program = ctypes.create_string_buffer(_drop_source_port_filter(out.getsockname()[1]))
+        fprog = struct.pack("HL", 4, ctypes.addressof(program))  # struct sock_fprog; the kernel copies the program
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
+    except OSError:
+        out.close()
+        return None
+    return out
 
 
 class _UdpFastPath:
@@ -238,17 +280,18 @@ class _UdpFastPath:
     python-can sends one msgpack map per frame (``can.interfaces.udp_multicast.utils.pack_message``) and, per
     received datagram, selects, unpacks it and builds a checked ``can.Message``. Here a frame is packed into the
     byte-identical map straight from (identifier, data) and sent on the bus's own socket; received datagrams are
-    drained without a ``select`` while any are queued, and multicast loopback's copies of this port's own frames are
-    recognised by their bytes (each carries its send time stamp, so it is the exact datagram sent) and dropped
-    before anything is unpacked. Only plain classical data frames take this path; any other datagram (CAN FD,
+    drained without a ``select`` while any are queued. Multicast loopback's copies of this port's own frames never
+    reach it where the kernel can filter them (:func:`_own_frames_filtered`: frames go out from a socket of their
+    own, whose copies the receiving socket's BPF filter drops); elsewhere they are recognised by their bytes (each
+    carries its send time stamp, so it is the exact datagram sent) and dropped before anything is unpacked. Only plain classical data frames take this path; any other datagram (CAN FD,
     remote, error frames, anything malformed) is handed to python-can's own unpacking and checks, as before.
 
     :meth:`attach` returns None for any other bus (or another python-can version's internals), and
     :class:`Port` then keeps python-can's path.
     """
 
-    __slots__ = ("sock", "dest", "channel", "bufsize", "ancsize", "unpack_message", "packb", "unpackb", "own",
-                 "own_order", "wait_s")
+    __slots__ = ("sock", "send_sock", "dest", "channel", "bufsize", "ancsize", "unpack_message", "packb", "unpackb",
+                 "own", "own_order", "wait_s")
 
     def __init__(self, sock: socket.socket, dest: Any, channel: str | None, bufsize: int, unpack_message: Any,
                  packb: Any, unpackb: Any) -> None:
@@ -265,6 +308,25 @@ class _UdpFastPath:
         self.own_order: deque[bytes] = deque()
         #: time blocked in ``select`` waiting for a datagram, s
         self.wait_s = 0.0
+        #: the socket frames are sent from: ``sock`` itself, or one whose loopback copies the kernel keeps from it
+        self.send_sock = sock
+
+    @property
+    def kernel_drops_own(self) -> bool:
+        """This port's own frames are kept from its receiving socket by the kernel (nothing to drop here)."""
+        return self.send_sock is not self.sock
+
+    def filter_own_frames(self) -> bool:
+        """Send from a socket whose loopback copies the kernel drops (:func:`_own_frames_filtered`); True if done."""
+        out = _own_frames_filtered(self.sock)
+        if out is not None:
+            self.send_sock = out
+        return out is not None
+
+    def close(self) -> None:
+        """Close the sending socket of :meth:`filter_own_frames` (the bus closes its own)."""
+        if self.send_sock is not self.sock:
+            self.send_sock.close()
 
     @classmethod
     def attach(cls, bus: can.BusABC, channel: str | None) -> _UdpFastPath | None:
@@ -341,7 +403,8 @@ class Port:
 
     On python-can's ``udp_multicast`` bus without a log, frames skip python-can's ``can.Message`` objects in both
     directions (the same datagrams on the wire; see :class:`_UdpFastPath`): about a third of a frame's cost there,
-    and the multicast loopback copies of this port's own frames are dropped before they are unpacked.
+    and the multicast loopback copies of this port's own frames are kept from it by the kernel (or, where it cannot
+    filter them, dropped before they are unpacked).
 
     Reception uses ``bus.recv`` directly in the caller's thread, not a ``can.Notifier`` with a
     ``BufferedReader``: no extra thread, frames come out in exactly the order the interface queued them, and a
@@ -371,7 +434,8 @@ class Port:
         frames_sent: frames sent, per identifier.
         frames_received: frames received, per identifier (error frames excluded).
         error_frames: error frames received.
-        echoes_dropped: own frames handed back by the interface and dropped (``drop_echoes``).
+        echoes_dropped: own frames handed back by the interface and dropped (``drop_echoes``); 0 on the
+            ``udp_multicast`` fast path where the kernel filters them out.
     """
 
     def __init__(
@@ -396,6 +460,8 @@ class Port:
         # udp_multicast without a log: python-can's per-frame Message objects skipped (same datagrams, see
         # _UdpFastPath); with a log every frame goes through can.Message for the writer anyway
         self._fast = _UdpFastPath.attach(bus, channel) if self._writer is None else None
+        if self._fast is not None and drop_echoes:
+            self._fast.filter_own_frames()
 
     @property
     def closed(self) -> bool:
@@ -486,13 +552,13 @@ class Port:
         ts = time.time()
         blob = fast.pack(arbitration_id, data, is_extended_id, ts)
         try:
-            if fast.sock.sendto(blob, fast.dest) < len(blob):
+            if fast.send_sock.sendto(blob, fast.dest) < len(blob):
                 raise TimeoutError()
         except OSError as exc:  # TimeoutError included, as python-can maps it
             what = "CanTimeoutError" if isinstance(exc, TimeoutError) else "failed to send via socket"
             raise BusError(f"CAN bus {self.description}: send 0x{arbitration_id:X} failed: {what}") from None
         self.frames_sent[arbitration_id] += 1
-        if self._drop_echoes:
+        if self._drop_echoes and not fast.kernel_drops_own:
             fast.sent(blob)
         return Frame(ts, arbitration_id, data, is_extended_id, False, False, self.channel, False)
 
@@ -596,6 +662,8 @@ class Port:
         except Exception as exc:
             raise LogFormatError(f"{self.log_path}: cannot finish CAN log: {_one_line(exc)}") from None
         finally:
+            if self._fast is not None:
+                self._fast.close()
             self._bus.shutdown()
 
     def __enter__(self) -> Port:
