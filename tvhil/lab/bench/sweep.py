@@ -26,35 +26,46 @@ def bench_spec(n_cases: int = 40, duration_s: float = 10.0) -> SweepSpec:
     return parse_spec(data, "<bench sweep>")
 
 
-def benchmark(quick: bool = False) -> dict[str, Any]:
+def benchmark(quick: bool = False, reps: int | None = None) -> dict[str, Any]:
     """Cases per second (and per core) of a small sweep of 10 s maneuvers on the local pool and, when Ray is
-    installed, on a private Ray instance; also checks that both give the same table."""
+    installed, on a private Ray instance; also checks that both give the same table.
+
+    The two run ``reps`` times each, interleaved (local, Ray, local, Ray, ...; default 2, 1 with ``quick``), and
+    each keeps its best run (``*_wall_s_runs`` has them all): the machine's speed drifts between minutes, and one
+    run of each made the Ray / local ratio swing 0.79-1.22 between bench runs of the same code."""
     spec = bench_spec(10 if quick else 40)
-    out: dict[str, Any] = {"cases": spec.n_cases, "maneuver_s": spec.duration_s, "cores": os.cpu_count()}
+    reps = (1 if quick else 2) if reps is None else max(1, reps)
+    out: dict[str, Any] = {"cases": spec.n_cases, "maneuver_s": spec.duration_s, "cores": os.cpu_count(), "reps": reps}
+    try:
+        import ray  # noqa: F401
+        ray_missing = None
+    except ImportError:
+        ray_missing = "skipped: ray not installed (pip install 'tvhil[ray]')"
     with tempfile.TemporaryDirectory(prefix="tvhil-bench-sweep-") as tmp:
-        local = run_sweep(spec, Path(tmp) / "local", plots=False, progress=False)
-        out["local_startup_s"] = local.stats.startup_s
-        out["local_wall_s"] = local.stats.run_s
-        out["local_cases_per_s"] = local.cases_per_s
-        out["local_cases_per_s_per_core"] = local.cases_per_s / max(local.stats.workers, 1)
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            out["ray"] = "skipped: ray not installed (pip install 'tvhil[ray]')"
+        runs: dict[str, list[Any]] = {"local": [], "ray": []}
+        tables: dict[str, list[bytes]] = {"local": [], "ray": []}
+        for k in range(reps):
+            for name in ("local",) if ray_missing else ("local", "ray"):
+                where = Path(tmp) / f"{name}-{k}"
+                runs[name].append(run_sweep(spec, where, use_ray=name == "ray", plots=False, progress=False))
+                tables[name].append((where / "results.csv").read_bytes())
+        for name in ("local",) if ray_missing else ("local", "ray"):
+            best = max(runs[name], key=lambda r: r.cases_per_s)
+            out[f"{name}_startup_s"] = best.stats.startup_s
+            out[f"{name}_wall_s"] = best.stats.run_s
+            out[f"{name}_wall_s_runs"] = [r.stats.run_s for r in runs[name]]
+            out[f"{name}_cases_per_s"] = best.cases_per_s
+            out[f"{name}_cases_per_s_per_core"] = best.cases_per_s / max(best.stats.workers, 1)
+        if ray_missing:
+            out["ray"] = ray_missing
         else:
-            rr = run_sweep(spec, Path(tmp) / "ray", use_ray=True, plots=False, progress=False)
-            out["ray_startup_s"] = rr.stats.startup_s
-            out["ray_wall_s"] = rr.stats.run_s
-            out["ray_cases_per_s"] = rr.cases_per_s
-            out["ray_cases_per_s_per_core"] = rr.cases_per_s / max(rr.stats.workers, 1)
-            same = (Path(tmp) / "local" / "results.csv").read_bytes() == (Path(tmp) / "ray" / "results.csv").read_bytes()
-            out["ray_results_identical"] = same
+            out["ray_results_identical"] = len(set(tables["local"] + tables["ray"])) == 1
     out["target"] = "1,000 x 10 s maneuvers within 10 min on 2 cores (>= 0.83 cases/s/core)"
     return out
 
 
 def run(quick: bool) -> dict[str, Any]:
-    """``tvhil bench`` section "sweep" (see :func:`benchmark`; 40 cases, 10 with ``quick``)."""
+    """``tvhil bench`` section "sweep" (see :func:`benchmark`; 40 cases twice, 10 once with ``quick``)."""
     try:
         return benchmark(quick)
     except TvhilError as exc:
