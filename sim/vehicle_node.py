@@ -67,6 +67,9 @@ class VehicleNodeReport:
     takeover_steps_nm: list[float] = field(default_factory=list)
     #: round-trip latency of each answered cycle, s (bounded: a histogram at 1 %, exact max and count)
     latency_s: LogHistogram = field(default_factory=latency_histogram)
+    #: real time only: when each answer arrived, counted from the start of its period, s (the deadline is one
+    #: period: a miss is an answer later than that or none; this is the slack the misses come out of)
+    answer_at_s: LogHistogram = field(default_factory=latency_histogram)
 
 
 class VehicleNode:
@@ -307,6 +310,8 @@ class VehicleNode:
             if rec.echo_counter == echo:
                 answered = True
                 self.report.latency_s.append(time.perf_counter() - t_sent)
+                if self._armed and not self.lockstep:
+                    self.report.answer_at_s.append(self.clock.now() - (self._t0 + self._cycle * self.period_s))
                 # answered: in real time too, the plant advances now and the node sleeps to the next period
                 # (frames still to come are taken by the next cycle's collection), so the next sensor frames
                 # go out on time instead of after this cycle's plant steps
@@ -347,6 +352,7 @@ class VehicleNode:
                 self._armed = True
                 self.report.misses = 0
                 self.report.latency_s.clear()
+                self.report.answer_at_s.clear()
                 self.report.commands_rejected.clear()
                 self.report.safety_refusals.clear()
                 self._reject_count = self._safety_count = 0
@@ -428,10 +434,12 @@ class VehicleNode:
 
     def run(self, should_stop: Callable[[], bool] = lambda: False) -> VehicleNodeReport:
         """Arm, then run the maneuver to its end (or until ``should_stop()``)."""
-        if not isinstance(self.clock, LogicalClock):
-            # every kernel the car calls, compiled (or loaded from numba's cache) before the first period: left to the
-            # first period it stalls it by 0.1 s to seconds, and a real-time loop would start by missing
-            compile_kernel()
+        # every kernel the car calls, compiled (or loaded from numba's cache) before arming, whatever the clock: left
+        # to the first period it stalls it by 0.1 s to seconds (a cold compile: longer). A real-time loop would start
+        # by missing; in lockstep, the controller watches for a lost car on the wall clock (car_lost_s), and a stall
+        # beyond it re-arms the controller mid-run, so a run that compiled differed from the same run with the
+        # kernels cached (test_lockstep_runs_are_bit_identical, run first in a fresh process after a kernel change)
+        compile_kernel()
         with frozen_heap():
             self._arm(should_stop)
             self._t0 = self.clock.now()
@@ -457,7 +465,8 @@ class VehicleNode:
             commands_rejected=dict(rep.commands_rejected), fallback_cycles=rep.fallback_cycles,
             fallback_events=rep.fallback_events, misses=rep.misses, arming_cycles=rep.arming_cycles,
             skipped_periods=rep.skipped_periods,
-            latency=latency_summary(rep.latency_s), lockstep=self.lockstep, period_s=self.period_s,
+            latency=latency_summary(rep.latency_s), answer_after_period_start=latency_summary(rep.answer_at_s),
+            lockstep=self.lockstep, period_s=self.period_s,
             bus_errors=rep.bus_errors, missing_starts=rep.missing_starts, fallback_starts=rep.fallback_starts,
             takeover_steps_nm=rep.takeover_steps_nm, e2e_counts=self.codec.e2e_counts(),
             safety_refusals=dict(rep.safety_refusals),

@@ -221,3 +221,31 @@ def test_a_real_time_overrun_skips_periods_instead_of_bursting(params: VehiclePa
     assert v.skipped_periods >= 12, v.skipped_periods   # 0.15 s lost at 10 ms: 14 periods, less the slack
     assert c.ignored_triggers.get("EARLY", 0) <= 1, dict(c.ignored_triggers)
     assert v.misses <= 3, (v.misses, v.missing_starts)
+    # when each answer came, from its period's start: after its round trip (the trigger leaves at or after the
+    # period's start) and within the period (a later one is a miss, not an answer); one per answered cycle
+    ans, lat = v.answer_at_s, v.latency_s
+    assert ans.count == lat.count > 50
+    assert ans.quantile(0.5) >= 0.99 * lat.quantile(0.5) and ans.min >= 0.99 * lat.min  # 1 % histogram bins
+    assert ans.max <= 0.01 + 1e-3
+
+
+def test_the_car_loads_its_kernels_before_arming_whatever_its_clock(params: VehicleParams,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """In lockstep too (a logical clock), the car compiles or loads every kernel before its first frame: the
+    controller's lost-car watch runs on the wall clock, and a kernel loaded in the first period (seconds when it
+    compiles) outlasted it, so the first lockstep run after a kernel change differed from the next one."""
+    import sim.vehicle_node as vehicle_node
+
+    events: list[str] = []
+    real = vehicle_node.compile_kernel
+    monkeypatch.setattr(vehicle_node, "compile_kernel", lambda: (events.append("compile"), real())[1])
+    real_send = vehicle_node.VehicleNode._send_staged
+
+    def send(self, staged):  # type: ignore[no-untyped-def]
+        events.append("send")
+        return real_send(self, staged)
+
+    monkeypatch.setattr(vehicle_node.VehicleNode, "_send_staged", send)
+    run = run_in_process(_scenario(params, duration=0.2), EqualSplit(params))
+    assert isinstance(run.vehicle.clock, LogicalClock)
+    assert events[0] == "compile" and events.count("compile") == 1 and "send" in events

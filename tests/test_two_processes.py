@@ -49,3 +49,5 @@ def test_two_processes_realtime_reports_latency(tmp_path: Path) -> None:
     assert v["cycles"] == 200
     lat = v["latency"]
     assert lat["n"] > 150 and 0 < lat["p50_us"] < 10_000
+    ans = v["answer_after_period_start"]  # the deadline's slack: after the round trip, within the 10 ms period
+    assert ans["n"] == lat["n"] and 0.99 * lat["p50_us"] <= ans["p50_us"] and ans["max_us"] <= 10_000 + 1_000

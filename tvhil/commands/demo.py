@@ -337,6 +337,10 @@ def run(args: argparse.Namespace) -> int:
     lat = vs["latency"]
     print(f"  round-trip latency (sensor frame out -> matching command in): p50 {_us(lat['p50_us'])}, "
           f"p99 {_us(lat['p99_us'])}, max {_us(lat['max_us'])} over {lat['n']} cycles")
+    ans = vs.get("answer_after_period_start", {})
+    if ans.get("n"):  # real time: the deadline's slack
+        print(f"  command in after its period's start (deadline {_us(args.period * 1e6)}): p50 {_us(ans['p50_us'])}, "
+              f"p99 {_us(ans['p99_us'])}, max {_us(ans['max_us'])}")
     skipped = vs.get("skipped_periods", 0)
     print(f"  misses {vs['misses']}; inverter fallbacks {vs['fallback_events']} ({vs['fallback_cycles']} cycles); "
           f"controller safe-state entries {cs['degraded_events']}"

@@ -196,6 +196,8 @@ def realtime_two_processes(period_s: float, duration_s: float, *, fifo: bool = F
     return {
         "cycles": cycles, "misses": misses, "misses_pct": 100.0 * misses / max(cycles, 1),
         "round_trip_p50_us": lat["p50_us"], "round_trip_p99_us": lat["p99_us"], "round_trip_max_us": lat["max_us"],
+        "answer_after_period_start_p50_us": v["answer_after_period_start"]["p50_us"],
+        "answer_after_period_start_p99_us": v["answer_after_period_start"]["p99_us"],
         "fallback_events": int(v["fallback_events"]), "controller_degraded_events": int(c["degraded_events"]),
         "controller_step_p99_us": float(c["step_time"]["p99"]), **_node_cpu(s),
     }
