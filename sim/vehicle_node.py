@@ -224,7 +224,7 @@ class VehicleNode:
         self.times.parts["transport"] += time.perf_counter() - t
         return echo
 
-    def _sense(self) -> list[tuple[Record, int, bytes]]:
+    def _sample_and_stage(self) -> list[tuple[Record, int, bytes]]:
         """Sample the car's sensors now and stage the frames due this cycle."""
         t = time.perf_counter()
         s = self.car.sense()
@@ -342,7 +342,7 @@ class VehicleNode:
         """Send cycle-0 sensors every period until a valid command answers (time frozen)."""
         t_end = time.perf_counter() + self.start_timeout_s
         while time.perf_counter() < t_end and not should_stop():
-            staged = self._sense()
+            staged = self._sample_and_stage()
             t_sent = time.perf_counter()
             self._armed_at = self.clock.now()
             echo = self._send_staged(staged)
@@ -370,7 +370,7 @@ class VehicleNode:
         has just computed)."""
         car = self.car
         parts = self.times.parts
-        staged = self._staged if self._staged is not None else self._sense()
+        staged = self._staged if self._staged is not None else self._sample_and_stage()
         self._staged = None
         t_sent = time.perf_counter()
         echo = self._send_staged(staged)
@@ -418,7 +418,7 @@ class VehicleNode:
         parts["plant"] += t1 - t0
         parts["telemetry"] += time.perf_counter() - t1
         if not car.done:
-            self._staged = self._sense()
+            self._staged = self._sample_and_stage()
         if isinstance(self.clock, LogicalClock):
             self.clock.advance(self.period_s)
         elif not self.lockstep:

@@ -279,11 +279,12 @@ class _UdpFastPath:
 
     python-can sends one msgpack map per frame (``can.interfaces.udp_multicast.utils.pack_message``) and, per
     received datagram, selects, unpacks it and builds a checked ``can.Message``. Here a frame is packed into the
-    byte-identical map straight from (identifier, data) and sent on the bus's own socket; received datagrams are
-    drained without a ``select`` while any are queued. Multicast loopback's copies of this port's own frames never
-    reach it where the kernel can filter them (:func:`_own_frames_filtered`: frames go out from a socket of their
-    own, whose copies the receiving socket's BPF filter drops); elsewhere they are recognised by their bytes (each
-    carries its send time stamp, so it is the exact datagram sent) and dropped before anything is unpacked. Only plain classical data frames take this path; any other datagram (CAN FD,
+    byte-identical map straight from (identifier, data) and sent; received datagrams are drained without a
+    ``select`` while any are queued. Multicast loopback's copies of this port's own frames never reach it where the
+    kernel can filter them (:func:`_own_frames_filtered`: frames go out from a socket of their own, whose copies the
+    receiving socket's BPF filter drops); elsewhere frames go out on the bus's own socket, and the copies are
+    recognised by their bytes (each carries its send time stamp, so it is the exact datagram sent) and dropped
+    before anything is unpacked. Only plain classical data frames take this path; any other datagram (CAN FD,
     remote, error frames, anything malformed) is handed to python-can's own unpacking and checks, as before.
 
     :meth:`attach` returns None for any other bus (or another python-can version's internals), and
