@@ -1,5 +1,6 @@
 """Run inside a private network namespace: a two-process ``tvhil demo`` over udp_multicast in lockstep; once frames
-flow (its CAN log has content), send argv[2] (SIGTERM, SIGINT or SIGKILL) to the demo process alone and record its
+flow both ways (its CAN log holds a torque command of the controller: a log with only the car's frames can be the
+car arming while the controller still starts, e.g. compiling its kernels in a fresh checkout), send argv[2] (SIGTERM, SIGINT or SIGKILL) to the demo process alone and record its
 exit status, its children and whether they outlived it, and what is left in the TMPDIR it was given (argv[1] = out
 dir).
 Any child still alive after the demo exits is killed by its pid, so the test never leaves processes behind."""
@@ -13,6 +14,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from tvhil.can.codec import load_database
 
 out = Path(sys.argv[1])
 sig = getattr(signal, sys.argv[2])
@@ -46,8 +49,20 @@ def alive(pid: int) -> bool:
         return False
 
 
+#: how a torque command of the controller starts in the candump log, after the time stamp and channel
+COMMAND = f" {load_database().get_message_by_name('TVC_TORQUE_CMD').frame_id:03X}#"
+
+
+def controller_answered() -> bool:
+    """The log (written in blocks as the car runs) holds a torque command the car received."""
+    try:
+        return COMMAND in log.read_text(errors="replace")
+    except OSError:  # not created yet
+        return False
+
+
 deadline = time.monotonic() + 120  # a bound for a broken run, not a pass condition
-while not (log.exists() and log.stat().st_size > 0) and demo.poll() is None and time.monotonic() < deadline:
+while not controller_answered() and demo.poll() is None and time.monotonic() < deadline:
     time.sleep(0.05)
 children = children_of(demo.pid)
 running = demo.poll() is None
