@@ -19,6 +19,7 @@ def test_kill_and_restart(tmp_path: Path, params: VehicleParams) -> None:
     proc = run_in_netns([sys.executable, str(REPO_ROOT / "tests" / "scripts" / "kill_restart.py"), str(tmp_path)])
     assert proc.returncode == 0, proc.stderr
     rc = json.loads((tmp_path / "rc.json").read_text())
+    assert rc["rows_at_kill"] >= 1000, "the controller was killed before the car had driven 1 s under its control"
     assert rc["car_rc"] == 0, (tmp_path / "car.err").read_text()
     assert rc["tvc_b_rc"] == 0, (tmp_path / "tvc_b.err").read_text()
     car = json.loads((tmp_path / "car.json").read_text())
@@ -33,7 +34,8 @@ def test_kill_and_restart(tmp_path: Path, params: VehicleParams) -> None:
     step_limit = params.motor.torque_rate_limit_nmps * 0.01 + 0.1
     assert car["takeover_steps_nm"] and max(car["takeover_steps_nm"]) <= step_limit
     # the restarted controller controls the car again, to the end of the 9 s run: its takeover comes at most ~5 s
-    # in (kill at 3 s + 1 s gap + its start-up), so more than 300 of the 900 cycles are under its command
+    # in (kill after 1 s of driving + 1 s on its own + its start-up), so more than 300 of the 900 cycles are under
+    # its command
     resumed = kill_fb + car["fallback_cycles"]
     assert car["cycles"] == 900 and car["cycles"] - resumed > 300
     assert car["commands_applied"] > 300

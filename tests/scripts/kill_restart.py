@@ -25,12 +25,28 @@ first = controller("a")
 car = subprocess.Popen(tvhil + ["sim", "constant", "--speed", "80", "--duration", "9", *bus,
                                 "--summary-json", str(out / "car.json"), "--out", str(out / "car.csv")],
                        stdout=subprocess.DEVNULL, stderr=open(out / "car.err", "wb"))
-time.sleep(3.0)  # the car arms within a few cycles (up to ~2 s of start-up on a slow machine), then drives under control
+csv = out / "car.csv"
+
+
+def wait_for_rows(n: int) -> int:
+    """Wait until the car's --out CSV (streamed as it drives, a row per 1 ms plant step, from its arming on) holds
+    ``n`` whole rows, or the car has exited, or 120 s (a bound for a broken run, not a pass condition): the car's
+    time, not a fixed sleep, so a slow start-up (kernels compiling in a fresh checkout) cannot move the kill."""
+    t_end = time.monotonic() + 120.0
+    while time.monotonic() < t_end and car.poll() is None:
+        got = csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
+        if got >= n:
+            return got
+        time.sleep(0.05)
+    return -1
+
+
+at_kill = wait_for_rows(1000)  # armed (the car drives only once a valid command came) and 1 s under control
 os.kill(first.pid, signal.SIGKILL)
 first.wait()
-time.sleep(1.0)
+wait_for_rows(max(at_kill, 0) + 1000)  # 1 s of the car on its own: its inverters' fallback
 second = controller("b")
 car.wait(timeout=120)
 second.send_signal(signal.SIGTERM)
 second.wait(timeout=30)
-json.dump({"car_rc": car.returncode, "tvc_b_rc": second.returncode}, open(out / "rc.json", "w"))
+json.dump({"car_rc": car.returncode, "tvc_b_rc": second.returncode, "rows_at_kill": at_kill}, open(out / "rc.json", "w"))
