@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -15,8 +16,8 @@ import pytest
 from sim import tyre
 from tvhil.cli import main
 from tvhil.errors import ConfigError
-from tvhil.config.vehicle import load_vehicle
-from tvhil.config.tir import MF52_KEYS, coefficients_from_table, default_tir_path, read_tir
+from tvhil.config.vehicle import default_vehicle_path, load_vehicle
+from tvhil.config.tir import DRIVABLE, MF52_KEYS, check_drivable, coefficients_from_table, default_tir_path, read_tir
 
 #: The default car's tyres: the shipped .tir with the vehicle file's [tyre.front] / [tyre.rear] overrides, its static
 #: wheel loads and its per-tyre cornering stiffness C_alpha / 2 (the controller's design values).
@@ -381,3 +382,71 @@ def test_cli_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["model", "tyre", "--plot", str(out), "--fz", "3000,5000", "--kappa", "0,0.1"]) == 0
     capsys.readouterr()
     assert out.stat().st_size > 10000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- a set that cannot carry a car ---------------------------------------------------------------------------------
+
+def _shipped_without(key: str, value: str | None) -> str:
+    """The shipped .tir with ``key``'s line removed (``value`` None) or its value replaced."""
+    out = []
+    for line in default_tir_path().read_text(encoding="latin-1").splitlines():
+        if line.split("=")[0].strip().upper() == key:
+            if value is None:
+                continue
+            line = f"{key} = {value}"
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def test_the_shipped_set_is_drivable() -> None:
+    check_drivable(read_tir(default_tir_path()).coefficients, "shipped")  # raises nothing
+    assert {k for k, _, _ in DRIVABLE} <= set(MF52_KEYS)
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("FNOMIN", None, "FNOMIN (the nominal load, N) is missing"),
+    ("FNOMIN", "-3800", "FNOMIN (the nominal load, N) must be > 0, got -3800"),
+    ("PCX1", "0", "PCX1 (the longitudinal shape factor) must be > 0, got 0"),
+    ("PDX1", None, "PDX1 (the longitudinal friction) is missing"),
+    ("PKX1", "0", "PKX1 (the longitudinal slip stiffness) must be non-zero"),
+    ("PCY1", None, "PCY1 (the lateral shape factor) is missing"),
+    ("PDY1", "0.0", "PDY1 (the lateral friction) must be non-zero"),
+    ("PKY1", None, "PKY1 (the cornering stiffness) is missing"),
+    ("PKY2", "-1.4", "PKY2 (the load of the cornering stiffness's peak, in FNOMIN) must be > 0"),
+])
+def test_a_set_that_cannot_carry_a_car_is_one_error_line_before_any_step(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str, value: str | None, needle: str,
+) -> None:
+    """Each of these at 0 (a coefficient missing from a file is 0) divides by zero or leaves a direction without
+    force: the simulated car's state turned NaN and ``tvhil simulate --tyre`` ended in a traceback from the
+    sensors' quantisation. Now: exit status 2, one line naming the file and the coefficient, nothing written."""
+    tir = _write(tmp_path, _shipped_without(key, value))
+    out = tmp_path / "run.csv"
+    code = main(["simulate", "step-steer", "--duration", "0.5", "--tyre", str(tir), "--out", str(out)])
+    err = capsys.readouterr()[1]
+    assert code == 2 and f"tvhil: error: {tir}: {needle}" in err, err
+    assert "Traceback" not in err and len([ln for ln in err.splitlines() if "error" in ln]) == 1
+    assert not out.exists()
+    # a vehicle file's tyre is held to the same, per axle (the shipped file sets FNOMIN and PKY1 per axle itself)
+    if key in ("FNOMIN", "PKY1"):
+        return
+    car = tmp_path / "car.toml"
+    text = default_vehicle_path().read_text()
+    assert 'tir = "tyre_mf52.tir"' in text
+    car.write_text(text.replace('tir = "tyre_mf52.tir"', f'tir = "{tir}"'))
+    with pytest.raises(ConfigError, match=rf"{car}: the front tyre: {re.escape(needle)}"):
+        load_vehicle(car)
+
+
+def test_model_tyre_still_evaluates_a_partial_set(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``tvhil model tyre`` inspects a curve of any set: a lateral-only file has no longitudinal force, no error."""
+    tir = _write(tmp_path, "[VERTICAL]\nFNOMIN = 4000\n[LATERAL_COEFFICIENTS]\nPCY1 = 1.3\nPDY1 = 1\nPKY1 = -15\nPKY2 = 1.5\n")
+    assert main(["model", "tyre", "--tyre", str(tir), "--kappa", "0.1", "--json"]) == 0
+    assert json.loads(capsys.readouterr()[0])["points"][0]["fx_n"] == 0.0
+
+
+def test_a_per_axle_override_that_leaves_no_tyre_names_the_axle(tmp_path: Path) -> None:
+    car = tmp_path / "car.toml"
+    car.write_text(default_vehicle_path().read_text().replace("PKY1 = -20.66", "PKY1 = 0.0"))
+    with pytest.raises(ConfigError, match=rf"{car}: the rear tyre: PKY1 \(the cornering stiffness\) must be non-zero"):
+        load_vehicle(car)

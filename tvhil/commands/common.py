@@ -132,8 +132,9 @@ def add_controller_options(parser: argparse.ArgumentParser, default: str = "lqr"
                              "config's, 1.0; it estimates the road's online). Results made with it are labelled so")
 
 
-def vehicle_from(args: argparse.Namespace) -> VehicleParams:
-    """The vehicle parameters named by ``--vehicle``, with ``--tyre`` on all four wheels and ``--sensors``."""
+def vehicle_from(args: argparse.Namespace, *, drivable_tyre: bool = True) -> VehicleParams:
+    """The vehicle parameters named by ``--vehicle``, with ``--tyre`` on all four wheels and ``--sensors``
+    (``drivable_tyre=False``: a ``--tyre`` set that cannot carry a car is taken too, for ``tvhil model tyre``)."""
     from dataclasses import replace
 
     from tvhil.config.vehicle import with_tyre_file
@@ -143,7 +144,7 @@ def vehicle_from(args: argparse.Namespace) -> VehicleParams:
     params = load_vehicle(path)
     tyre: Path | None = getattr(args, "tyre", None)
     if tyre is not None:
-        params = with_tyre_file(params, tyre)
+        params = with_tyre_file(params, tyre, drivable=drivable_tyre)
         if params.tyre.ignored:
             import sys
 

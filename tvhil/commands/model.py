@@ -136,7 +136,7 @@ def _tyre_coefficients_from_args(args: argparse.Namespace) -> tuple[dict[str, fl
     """The MF 5.2 coefficients ``tvhil model tyre`` evaluates, where they come from, and what of the ``.tir`` file
     tvhil ignores: ``--tyre FILE.tir`` (the tyre on every wheel), else the vehicle's (``--vehicle`` or the shipped
     car) tyre of ``--axle`` (.tir set plus that axle's overrides)."""
-    params = vehicle_from(args)
+    params = vehicle_from(args, drivable_tyre=False)  # a partial set (lateral only) is evaluated as it is
     t = params.tyre
     if t.model != "magic_formula":
         raise ConfigError(f"{args.vehicle or 'the vehicle'}: [tyre] model is {t.model!r}, not the Magic Formula")

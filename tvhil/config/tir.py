@@ -33,6 +33,21 @@ USED_SECTIONS: dict[str, frozenset[str]] = {
     "LATERAL_COEFFICIENTS": frozenset(k for k in MF52_KEYS if len(k) == 4 and k[2] == "Y"),  # PCY1 ... RVY6
 }
 
+#: What a tyre must have to carry a car (``--tyre``, a vehicle file's ``[tyre]``): each coefficient, what it is,
+#: and whether it must be > 0 (True) or only non-zero (False: its sign is the file's convention, PKY1 < 0 in TNO's
+#: files). A coefficient missing from a file is 0 (MF-Tyre's convention); each of these at 0 leaves the tyre
+#: without a force in one direction or divides by zero (the simulated car's state turns NaN).
+DRIVABLE: tuple[tuple[str, str, bool], ...] = (
+    ("FNOMIN", "the nominal load, N", True),
+    ("PCX1", "the longitudinal shape factor", True),
+    ("PDX1", "the longitudinal friction", True),
+    ("PKX1", "the longitudinal slip stiffness", False),
+    ("PCY1", "the lateral shape factor", True),
+    ("PDY1", "the lateral friction", False),
+    ("PKY1", "the cornering stiffness", False),
+    ("PKY2", "the load of the cornering stiffness's peak, in FNOMIN", True),
+)
+
 _KEY_VALUE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\s*=\s*(\S.*)$")
 _SECTION = re.compile(r"^\[\s*([A-Za-z0-9_ ]+?)\s*\]$")
 _NUMBER = re.compile(r"^[+-]?(?:\d+\.?\d*|\.\d+)(?:[eEdD][+-]?\d+)?$")
@@ -161,3 +176,15 @@ def coefficients_from_table(mapping: Mapping[str, Any], where: str) -> dict[str,
             raise ConfigError(f"{where}: key '{key}' must be a finite number, got {type(raw).__name__} {raw!r}")
         out[name] = float(raw)
     return out
+
+
+def check_drivable(coefficients: Mapping[str, float], where: str) -> None:
+    """Raise :class:`~tvhil.errors.ConfigError` (one line naming ``where`` and the coefficient) unless the set has
+    every coefficient of :data:`DRIVABLE` with a usable value: a tyre that can carry a car in both directions.
+    (``tvhil model tyre`` evaluates partial sets too: a lateral-only file has no longitudinal force.)"""
+    for key, what, positive in DRIVABLE:
+        value = coefficients.get(key)
+        if value is None:
+            raise ConfigError(f"{where}: {key} ({what}) is missing: a tyre without it carries no car")
+        if (value <= 0.0) if positive else (value == 0.0):
+            raise ConfigError(f"{where}: {key} ({what}) must be {'> 0' if positive else 'non-zero'}, got {value:g}")

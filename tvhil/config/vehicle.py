@@ -232,7 +232,7 @@ def _load_tyre(tyre: Section, base: Path, where: str) -> TyreParams:
         for sec in (inline, front_t, rear_t):
             sec.raw_all()
         return TyreParams("linear", relaxation_length_long_m=sigma_x, relaxation_length_lat_m=sigma_y)
-    from tvhil.config.tir import coefficients_from_table, read_tir
+    from tvhil.config.tir import check_drivable, coefficients_from_table, read_tir
 
     coeffs: dict[str, float] = {}
     ignored: tuple[str, ...] = ()
@@ -253,19 +253,25 @@ def _load_tyre(tyre: Section, base: Path, where: str) -> TyreParams:
     front = {**coeffs, **coefficients_from_table(front_t.raw_all(), f"{where} [tyre.front]")}
     rear = {**coeffs, **coefficients_from_table(rear_t.raw_all(), f"{where} [tyre.rear]")}
     for axle, c in (("front", front), ("rear", rear)):
-        if not c.get("FNOMIN", 0.0) > 0.0:
-            raise ConfigError(f"{where}: the {axle} tyre's FNOMIN must be > 0")
+        check_drivable(c, f"{where}: the {axle} tyre")
     over = [k for k, sec in (("front", front_t), ("rear", rear_t)) if sec.keys()]
     if over:
         sources.append("per-axle overrides: " + ", ".join(over))
     return TyreParams(model, front, rear, "; ".join(sources) or "inline", sigma_x, sigma_y, ignored)
 
 
-def with_tyre_file(params: VehicleParams, path: Path | str) -> VehicleParams:
-    """``params`` with the Magic Formula set of the ``.tir`` file ``path`` on all four wheels (``--tyre``)."""
-    from tvhil.config.tir import read_tir
+def with_tyre_file(params: VehicleParams, path: Path | str, *, drivable: bool = True) -> VehicleParams:
+    """``params`` with the Magic Formula set of the ``.tir`` file ``path`` on all four wheels (``--tyre``).
+
+    Raises:
+        ConfigError: the file is unreadable or malformed, or (``drivable``) its set cannot carry a car
+            (:func:`tvhil.config.tir.check_drivable`).
+    """
+    from tvhil.config.tir import check_drivable, read_tir
 
     tir = read_tir(Path(path))
+    if drivable:
+        check_drivable(tir.coefficients, str(path))
     t = params.tyre
     tyre = TyreParams("magic_formula", dict(tir.coefficients), dict(tir.coefficients), str(path),
                       t.relaxation_length_long_m, t.relaxation_length_lat_m, tir.ignored)
