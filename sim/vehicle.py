@@ -19,6 +19,7 @@ from sim.schedule import RoadFriction, Schedule
 from sim.sensors import SensorModel
 from tvhil.config.vehicle import VehicleParams
 from tvhil.config.sensors import SensorParams
+from tvhil.errors import ModelError
 from tvhil.signals import ControllerStatus, VehicleInputs
 from tvhil.telemetry.trace import Trace, open_row_writer
 
@@ -233,6 +234,9 @@ class SimulatedVehicle:
 
         The driver's steering is evaluated at every plant step's time from the state at the period's start (a
         closed-loop driver sampled at the control rate); the road and air are those of the period's start.
+
+        Raises:
+            ModelError: the state is no longer finite after the period's steps (nothing of it is recorded).
         """
         self.t_cmd = (t_rl_cmd_nm, t_rr_cmd_nm)
         if status is not None:
@@ -261,6 +265,11 @@ class SimulatedVehicle:
         rec = self._rec
         m = plant.run_recorded(st, deltas[:n], t_rl_cmd_nm, t_rr_cmd_nm, self.env, self.brakes_nm, k,
                                self.record_every, rec)
+        if not math.isfinite(st.xv.sum()):  # one NaN or inf anywhere in the state
+            raise ModelError(
+                f"the simulated car's state is not finite after t = {(k + n) * dt:.3f} s (vx {st.vx:g} m/s, "
+                f"r {st.r:g} rad/s): its vehicle or tyre parameters make the model diverge at the plant's "
+                f"{dt * 1e3:g} ms step")
         if m:
             self._record(m, k, n)
         self._k = k + n

@@ -312,3 +312,20 @@ def test_brake_in_turn_holds_its_circle_then_brakes_at_0_4_g(car: VehicleParams,
     braking = (t > t_brake + 0.3) & (t < t_brake + 1.0) & (tr["vx_mps"] > 1.0)
     assert float(np.mean(-tr["ax_mps2"][braking])) == pytest.approx(0.4 * G, abs=0.05 * G)
     assert np.degrees(np.max(np.abs(tr["beta_rad"]))) < 5.0
+
+
+def test_a_diverging_state_is_a_model_error_not_a_traceback_further_on(params: VehicleParams) -> None:
+    """A state that leaves the finite numbers (parameters that make the model diverge) stops the car at once
+    with one :class:`~tvhil.errors.ModelError` naming the time, instead of NaN reaching the sensors (whose
+    quantisation raised a bare ValueError) or the trace."""
+    from sim.plant_kernel import VX
+    from sim.scenario import Scenario
+    from tvhil.errors import ModelError, TvhilError
+
+    car = Scenario.from_options(params, "constant", 80.0, duration_s=1.0).vehicle()
+    car.advance(50.0, 50.0)
+    rows = car.trace.count
+    car.state.xv[VX] = math.nan
+    with pytest.raises(ModelError, match=r"not finite after t = 0\.020 s \(vx nan m/s") as exc:
+        car.advance(50.0, 50.0)
+    assert isinstance(exc.value, TvhilError) and car.trace.count == rows  # no NaN row recorded

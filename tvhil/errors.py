@@ -34,5 +34,9 @@ class LogFormatError(TvhilError):
     """A CAN log file cannot be read or written."""
 
 
+class ModelError(TvhilError):
+    """The simulated car's state left the finite numbers: its parameters make the model diverge."""
+
+
 class SolverError(TvhilError):
     """The QP solver could not be set up."""
