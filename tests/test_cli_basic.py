@@ -83,6 +83,19 @@ def test_vehicle_validation_names_key_and_file(tmp_path: Path, old: str, new: st
     assert len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("controller", ["off", "lqr"])
+def test_a_bad_controller_file_is_an_error_even_with_the_controller_off(
+    tmp_path: Path, controller: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``--controller off --controller-config FILE`` validated FILE no more than it used it: a typo passed in silence."""
+    path = tmp_path / "ctrl.toml"
+    path.write_text("[yaw_moment]\nbogus = 1\n")
+    code, _, err = _run(["simulate", "step-steer", "--duration", "0.1", "--controller", controller,
+                         "--controller-config", str(path)], capsys)
+    assert code == 2 and f"{path}: unknown key 'yaw_moment.bogus'" in err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_model_linearize_json(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _run(["model", "linearize", "--vx", "25", "--dt", "0.01", "--json"], capsys)
     assert code == 0

@@ -28,9 +28,13 @@ def make_controller(
 ) -> Controller:
     """The controller called ``name`` for vehicle ``params`` running every ``dt_s`` seconds, configured by the TOML
     file ``config_path`` (or a loaded configuration; default: the shipped one); ``mu`` overrides its prior friction
-    (default: its configuration's)."""
+    (default: its configuration's). A file given with ``off`` is validated all the same: a bad one is an error,
+    not silently unused."""
     if name == "off":
         from tvhil.control.base import EqualSplit
+
+        if isinstance(config_path, Path):
+            _controller_config(config_path)
 
         return EqualSplit(params)
     if name == "lqr":
