@@ -146,9 +146,10 @@ def lockstep_spin_s(lockstep: bool) -> float:
     """How long a node polls (yielding the CPU between polls) before blocking on the bus, s.
 
     In lockstep each node waits on the other all the time, and a blocked process needs a wake-up (on a virtual
-    machine 50-150 us, twice per cycle), so polling instead makes lockstep faster; but only where the process is
-    not time-shared with others: under SCHED_FIFO/RR (:func:`realtime_policy`) a poll that yields gives the CPU
-    to the other node, under the normal scheduler it competes with it and makes lockstep slower. So
-    :data:`LOCKSTEP_SPIN_S` in lockstep under a real-time policy, else 0. Real-time runs never poll: they sleep
-    between periods."""
+    machine 50-150 us, twice per cycle), so polling instead makes lockstep faster. Under SCHED_FIFO/RR
+    (:func:`realtime_policy`) a poll that yields gives the CPU to the other node. Under the normal scheduler, on
+    2 CPUs, polling too was measured again (2026-12-25, docs/speed.md): faster in 3 of 4 interleaved pairs, by 3-14 %
+    at the median, less than the machine's own swing, for both CPUs held for the whole run; pinning each node to a
+    CPU of its own gained nothing. So :data:`LOCKSTEP_SPIN_S` in lockstep under a real-time policy, else 0.
+    Real-time runs never poll: they sleep between periods."""
     return LOCKSTEP_SPIN_S if lockstep and realtime_policy() else 0.0
