@@ -25,14 +25,25 @@ from tvhil.control.factory import make_controller
 from tvhil.commands.eval import gate_failures
 from tvhil.config.vehicle import load_vehicle
 
-ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "split": "0.3/1.0"}
+#: the mu step: 1.0 until 2.5 s, 0.3 from 2.51 s (a schedule is linear between its points: a step is two of them 10 ms
+#: apart)
+ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:1.0,2.51:0.3", "split": "0.3/1.0"}
 
 SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hide below the sensors' noise
 
-#: (maneuver, road, controller, speed) -> the figure measured, for the cases that miss a gate (none today; the ramp
-#: steer on split mu reached 7.97 / 9.31 deg at 80 km/h and 5.8-25.9 deg at 40 km/h before the sideslip observer's
-#: model-error indicator and the reference's yield to the sideslip limiter)
-MISSES: dict[tuple[str, str, str, float], str] = {}
+#: (maneuver, road, controller, speed) -> the figure measured, for the cases that miss a gate. (Before 2026-12-25 there
+#: were none, but the "step" road was a ramp, from 1.0 at 0 s down to 0.3 at 2.5 s, not the issue's step in
+#: mid-maneuver. The ramp steer on split mu reached 7.97 / 9.31 deg at 80 km/h and 5.8-25.9 deg at 40 km/h before the
+#: sideslip observer's model-error indicator and the reference's yield to the sideslip limiter.)
+#: The sine with dwell meets the step at the peak of its second half-wave: at 40 km/h the car yaws at 46 deg/s there
+#: (7.6 m/s^2 on the dry road), 2.6 times what mu 0.3 holds, and on the icy road the rear motors give 0-0.7 kN m of
+#: yaw moment at 40 km/h and 1.1-1.3 kN m at 80 against the 4 kN m asked (the rear tyres are saturated sideways:
+#: traction control's slip bounds release them); the friction estimate is at 0.40 0.2 s after the step. The passive car spins to 80 deg (40 km/h) and 87 deg (80).
+MISSES: dict[tuple[str, str, str, float], str] = {
+    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 64.6 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 43.6 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "lqr", 80.0): "6.63 deg of peak sideslip (the MPC: 4.77)",
+}
 
 
 @lru_cache(maxsize=None)

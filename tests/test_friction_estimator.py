@@ -24,13 +24,14 @@ measured figure.
 Not a target here: an underestimate. The launch: a spin candidate now counts after the 0.2 s persistence too, as
 the highest of the last 0.2 s (counted at once, traction control's torque pulses at crawling speed read as spin and
 pulled the LQR's estimate to 0.11 on mu 0.3). The estimate ends near the road for the passive car (0.25 from 1.3 s
-on mu 0.3, 0.43 on mu 0.5, 0.26 after the mu step, the low side 0.25 on split mu) and for the LQR on mu 0.3 (0.33
+on mu 0.3, 0.43 on mu 0.5, 0.25 after the mu step, the low side 0.25 on split mu) and for the LQR on mu 0.3 (0.33
 from 1.5 s, 0.36 at the end; split mu: the low side 0.34, 0.37 at the end), but the readings held over the window
 keep it above the road + 0.15 while saturated for 0.41-0.48 s (passive, at the spin-up or after the step) and
 0.60 s (LQR, mu 0.3 and split; 0.08-0.26 s without the persistence). Where traction control holds the rear slip
 the LQR's estimate stays high: on mu 0.5 0.69-0.70 from 1.1 s on (the car saturated 44-68 % of the time after
-1.5 s, rear |kappa| 0.09-0.16 on average), after the mu step 0.73 at 3 s and 0.63 from 3.6 s on against 0.3; the
-same replay without the persistence ends at 0.25 and 0.19.
+1.5 s, rear |kappa| 0.09-0.16 on average), and after the mu step it stays at 1.0 to the end (0.73 at 3 s and 0.63
+from 3.6 s on when the "step" was a ramp from 1.0 at 0 s to 0.3 at 2.5 s, before 2026-12-25). The mu step is a step:
+1.0 until 2.5 s, 0.3 from 2.51 s (a schedule is linear between its points).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from tvhil.lab.batch import simulate  # noqa: E402
 from sim.schedule import RoadFriction  # noqa: E402
 
 MANEUVERS = ("sine-with-dwell", "ramp-steer", "double-lane-change", "step-steer", "launch")
-ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:0.3", "split": "0.3/1.0"}
+ROADS = {"1.0": "1.0", "0.5": "0.5", "0.3": "0.3", "step": "0:1.0,2.5:1.0,2.51:0.3", "split": "0.3/1.0"}
 MU_STEP_TIME_S = 2.5
 LAUNCH_TIME_S = 0.5
 CONVERGED = 0.1
@@ -147,8 +148,8 @@ def _case(ctrl: str, maneuver: str, road: str) -> Case:
     mu = np.minimum(tr["mu_left"], tr["mu_right"])[:n]
     util = np.hypot(tr["ax_mps2"], tr["ay_mps2"])[:n] / p.gravity_mps2
     sat = _saturated(p, tr)[:n]
-    if road == "step":
-        k0: int | None = int(np.searchsorted(t, MU_STEP_TIME_S))
+    if road == "step":  # the first cycle on the lower friction (the step, at MU_STEP_TIME_S)
+        k0: int | None = int(np.argmax(mu < mu[0] - 1e-9))
     else:
         idx = np.nonzero(util > 0.8 * mu)[0]
         k0 = int(idx[0]) if len(idx) else (int(np.searchsorted(t, LAUNCH_TIME_S)) if maneuver == "launch" else None)
@@ -253,45 +254,51 @@ def test_module_does_not_import_the_simulator() -> None:
 # ------------------------------------------------------------------------------------------- against the car
 #: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target
 CONVERGE_MISSES = {
+    ("off", "sine-with-dwell", "step"): "converges in 1.63 s",
     ("off", "sine-with-dwell", "split"): "never converges (final 0.48 against 0.3)",
-    ("off", "ramp-steer", "step"): "converges in 0.69 s",
+    ("off", "ramp-steer", "step"): "converges in 0.75 s",
     ("off", "ramp-steer", "split"): "converges in 10.00 s: the car's |a| averages the two sides",
     ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
-    ("off", "step-steer", "step"): "converges in 0.75 s",
+    ("off", "step-steer", "step"): "converges in 1.55 s",
     ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
+    ("lqr", "sine-with-dwell", "step"): "never converges (final 0.44 against 0.3)",
     ("lqr", "sine-with-dwell", "split"): "never converges (final 0.53 against 0.3)",
-    ("lqr", "ramp-steer", "step"): "converges in 1.43 s",
+    ("lqr", "ramp-steer", "step"): "converges in 1.23 s",
     ("lqr", "ramp-steer", "split"): "never converges (final 0.72 against 0.3)",
+    ("lqr", "double-lane-change", "step"): "converges in 0.54 s",
     ("lqr", "double-lane-change", "split"): "never converges (final 0.69 against 0.3)",
-    ("lqr", "step-steer", "step"): "converges in 2.37 s",
+    ("lqr", "step-steer", "step"): "converges in 2.10 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
-    ("lqr", "launch", "step"): "never converges (final 0.63 against 0.3)",
+    ("lqr", "launch", "step"): "never converges (final 1.00 against 0.3)",
     ("lqr", "launch", "split"): "converges in 0.69 s",
 }
 UNSAFE_MISSES = {
     ("off", "sine-with-dwell", "0.3"): "0.32 s above",
+    ("off", "sine-with-dwell", "step"): "1.61 s above",
     ("off", "sine-with-dwell", "split"): "3.90 s above",
     ("off", "ramp-steer", "split"): "8.61 s above",
+    ("off", "double-lane-change", "step"): "0.31 s above",
     ("off", "double-lane-change", "split"): "0.52 s above",
     ("off", "step-steer", "0.3"): "0.69 s above",
-    ("off", "step-steer", "step"): "0.51 s above",
+    ("off", "step-steer", "step"): "1.04 s above",
     ("off", "launch", "0.5"): "0.41 s above",
     ("off", "launch", "0.3"): "0.43 s above",
-    ("off", "launch", "step"): "0.48 s above",
+    ("off", "launch", "step"): "0.41 s above",
     ("off", "launch", "split"): "0.43 s above",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
     ("lqr", "sine-with-dwell", "split"): "1.25 s above",
     ("lqr", "ramp-steer", "0.5"): "1.24 s above",
     ("lqr", "ramp-steer", "0.3"): "1.39 s above",
-    ("lqr", "ramp-steer", "step"): "1.26 s above",
+    ("lqr", "ramp-steer", "step"): "0.80 s above",
     ("lqr", "ramp-steer", "split"): "12.23 s above",
+    ("lqr", "double-lane-change", "step"): "0.40 s above",
     ("lqr", "double-lane-change", "split"): "0.88 s above",
     ("lqr", "step-steer", "0.5"): "2.96 s above",
-    ("lqr", "step-steer", "step"): "1.40 s above",
+    ("lqr", "step-steer", "step"): "1.13 s above",
     ("lqr", "step-steer", "split"): "4.22 s above",
     ("lqr", "launch", "0.5"): "0.76 s above",
     ("lqr", "launch", "0.3"): "0.60 s above",
-    ("lqr", "launch", "step"): "0.34 s above",
+    ("lqr", "launch", "step"): "0.35 s above",
     ("lqr", "launch", "split"): "0.60 s above",
 }
 

@@ -118,7 +118,7 @@ def test_linear_range_is_no_worse_than_the_kalman_filter(params: VehicleParams, 
     ("sine-with-dwell", "0.5", "off", 1.5), ("sine-with-dwell", "0.5", "lqr", 1.5),
     ("ramp-steer", "1.0", "off", 1.5), ("ramp-steer", "1.0", "lqr", 1.5),
     ("ramp-steer", "0.5", "off", 1.5), ("ramp-steer", "0.5", "lqr", 3.0),
-    ("sine-with-dwell", "0:1.0,2.5:0.3", "off", 1.0), ("sine-with-dwell", "0:1.0,2.5:0.3", "lqr", 1.0),
+    ("sine-with-dwell", "0:1.0,2.5:1.0,2.51:0.3", "off", 1.0), ("sine-with-dwell", "0:1.0,2.5:1.0,2.51:0.3", "lqr", 1.0),
     ("sine-with-dwell", "0.3/1.0", "off", 1.0), ("sine-with-dwell", "0.3/1.0", "lqr", 1.0),
 ])
 def test_reported_cases(params: VehicleParams, maneuver: str, mu: str, ctrl: str, rms_max: float) -> None:
@@ -126,7 +126,8 @@ def test_reported_cases(params: VehicleParams, maneuver: str, mu: str, ctrl: str
     sine with dwell mu 1: 0.09/0.18 vs 22.9/52.8 passive, 0.09/0.22 vs 1.00/2.28 LQR; mu 0.5: 0.12/0.49 vs
     28.1/67.5, 0.13/0.34 vs 12.9/23.8; ramp mu 1: 1.08/1.66 vs 1.20/1.69, 1.47/2.12 vs 1.75/2.99; ramp mu 0.5:
     1.28/1.89 vs 2.85/4.95, 1.44/2.81 vs 34.1/79.7 (2.58/6.10 before the model-error indicator); mu step 1.0 -> 0.3
-    at 2.5 s: 0.29/1.07 vs 32.1/83.1, 0.23/0.84 vs 29.9/68.6; split mu 0.3/1.0: 0.25/0.86 vs 31.3/81.2, 0.09/0.21
+    at 2.5 s (a step over 10 ms; 0.29/1.07 vs 32.1/83.1 and 0.23/0.84 vs 29.9/68.6 on the ramp it was before 2026-12-25):
+    0.31/1.09 vs 31.0/82.9, 0.06/0.17 vs 20.5/48.0; split mu 0.3/1.0: 0.25/0.86 vs 31.3/81.2, 0.09/0.21
     vs 10.1/17.1.
     Bounds: the measured figure rounded up, and never worse than the filter."""
     e = _errors(params, maneuver, 80, mu, ctrl)
