@@ -390,6 +390,39 @@ def test_logging_process_is_nicer_in_its_own_process_group_and_exits_on_close(tm
     assert sink.stats.rows_sent == 1 and sink.stats.logger_received == sink.stats.handed_off == 1
 
 
+N_BUSY = 20_000
+
+
+def test_close_completes_the_recording_on_a_machine_other_work_keeps_busy(tmp_path: Path) -> None:
+    """Other processes keep every CPU busy (as a sweep beside a run does): under SCHED_IDLE the logging process got
+    no CPU, never read the end of the data to raise its own priority, and the close timed out and killed it with
+    nothing of the run written (seen in CI: ``dropped_logger_lost`` 1591 of 1847). The close now gives it the
+    owner's priority first: the recording is complete, well inside the close timeout."""
+    import os
+    import subprocess
+    import sys
+
+    if not hasattr(os, "SCHED_IDLE"):
+        pytest.skip("no SCHED_IDLE here")
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range((os.cpu_count() or 1) + 1)]
+    try:
+        sink = RerunSink(RerunTarget("save", path=tmp_path / "busy.rrd"), recording_id="busy", close_timeout_s=10.0)
+        pid = sink.logger_pid
+        assert pid is not None and os.sched_getscheduler(pid) == os.SCHED_IDLE
+        for k in range(N_BUSY):
+            sink.scalars("tvc", k * 0.01, {"x": float(k), "y": -float(k)})
+        sink.close()
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    s = sink.summary()
+    assert s["dropped"] == 0 and not s["errors"], s
+    assert _gone(pid)
+    e = read_rrd(tmp_path / "busy.rrd").entities["tvc/x"]
+    assert e.rows == N_BUSY and e.scalars is not None and np.array_equal(e.scalars, np.arange(float(N_BUSY)))
+
+
 def test_owner_killed_leaves_no_orphan_and_a_complete_file(tmp_path: Path) -> None:
     """SIGKILL the sink's owner: its logging process sees the pipe close, writes what it was given and exits."""
     import subprocess

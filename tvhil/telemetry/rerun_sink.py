@@ -30,9 +30,17 @@ from tvhil.telemetry.target import parse_rerun_target as parse_rerun_target
 from tvhil.telemetry.sink import Point2, Rgb
 from tvhil.telemetry.wire import (
     APPLICATION_ID, COLUMNS_PER_BATCH, F_CONFIG, F_DATA, F_END, F_STATS, FRAME_HEADER, FRAME_RECORDS, PICKLE, TICK_S,
-    grow_pipe, parse_frames, write_frame,
+    grow_pipe, may_raise_priority_to, parse_frames, set_priority, write_frame,
 )
 from tvhil.telemetry.wire import SinkStats as SinkStats  # re-exported: what RerunSink.stats holds
+
+
+def _own_niceness() -> int:
+    """This process's niceness (0 where it cannot be read)."""
+    try:
+        return os.getpriority(os.PRIO_PROCESS, 0)
+    except (AttributeError, OSError):
+        return 0
 
 
 #: open sinks: closed at interpreter exit (so what is queued still reaches the file), forgotten in a forked child
@@ -79,7 +87,10 @@ class RerunSink:
         logger_sched_idle: and with Linux's ``SCHED_IDLE`` policy: the scheduler takes the CPU from it the moment
             a thread of the loop wakes up (with the niceness alone, a logging process that is running may keep its
             time slice, a millisecond or more); while the loop keeps every CPU busy it waits, and catches up
-            when the loop idles or closes. Both: the loop wins the CPU on a busy machine.
+            when the loop idles or closes (:meth:`close` gives it this process's priority first). Both: the loop
+            wins the CPU on a busy machine. ``SCHED_IDLE`` only where this process may undo it (root, or
+            ``RLIMIT_NICE``): elsewhere a logging process under it would never get the CPU back to finish on a
+            machine that other work keeps busy, and the niceness alone applies.
     """
 
     #: scalar signals per record batch (the logging process's calls into Rerun)
@@ -121,7 +132,7 @@ class RerunSink:
         self.close_timeout_s = close_timeout_s
         self.recording_name = recording_name
         self.logger_niceness = logger_niceness
-        self.logger_sched_idle = logger_sched_idle
+        self.logger_sched_idle = logger_sched_idle and may_raise_priority_to(_own_niceness())
         self.stats = SinkStats()
         self._q: deque[bytes] = deque()
         self._q_lock = threading.Lock()  # taken for an append and for swapping the queue out (never held longer)
@@ -223,6 +234,11 @@ class RerunSink:
             return
         self._closed = True
         self._deadline = time.monotonic() + self.close_timeout_s
+        if self._proc is not None and self._proc.poll() is None:
+            # the loop is over: the logging process runs at this process's priority from now on. It raises its own
+            # when it reads the end of the data, but under SCHED_IDLE on a busy machine it never got the CPU to read
+            # that far: the close timed out and killed it with nothing of the run written (logger_received 0)
+            set_priority(_own_niceness(), idle=False, pid=self._proc.pid)
         self._stop.set()
         self._thread.join(max(0.0, self._deadline - time.monotonic()) + 0.5)
         proc = self._proc

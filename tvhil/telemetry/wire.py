@@ -62,16 +62,16 @@ def grow_pipe(fd: int) -> None:
         pass
 
 
-def set_priority(niceness: int, idle: bool) -> None:
-    """Set the CPU priority of every thread of this process (Linux: per thread, and Rerun's own threads exist by
-    now; threads started later inherit it): the niceness, and the ``SCHED_IDLE`` policy (such a thread runs when
-    no other thread of its session wants that CPU and is preempted at once when one wakes up) or back to the
-    normal policy. Best effort: lowering the priority always works, raising it back only with the right to (root,
-    ``RLIMIT_NICE``)."""
+def set_priority(niceness: int, idle: bool, pid: int | None = None) -> None:
+    """Set the CPU priority of every thread of this process, or of process ``pid`` (Linux: per thread, and Rerun's
+    own threads exist by now; threads started later inherit it): the niceness, and the ``SCHED_IDLE`` policy (such
+    a thread runs when no other thread of its session wants that CPU and is preempted at once when one wakes up) or
+    back to the normal policy. Best effort: lowering the priority always works, raising it back (the niceness, or
+    leaving ``SCHED_IDLE``) only with the right to (:func:`may_raise_priority_to`)."""
     try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        tids = [int(t) for t in os.listdir(f"/proc/{'self' if pid is None else pid}/task")]
     except OSError:
-        tids = [0]
+        tids = [0 if pid is None else pid]
     policy = getattr(os, "SCHED_IDLE" if idle else "SCHED_OTHER", None)
     for tid in tids:
         for step in ("nice", "policy") if idle else ("policy", "nice"):
@@ -82,6 +82,20 @@ def set_priority(niceness: int, idle: bool) -> None:
                     os.sched_setscheduler(tid, policy, os.sched_param(0))
             except (AttributeError, OSError):
                 pass
+
+
+def may_raise_priority_to(niceness: int) -> bool:
+    """Whether this process may raise a lowered priority back to ``niceness`` and leave ``SCHED_IDLE``: as root
+    (CAP_SYS_NICE), or where ``RLIMIT_NICE`` allows that niceness (the lowest it allows is 20 less its soft limit)."""
+    try:
+        if os.geteuid() == 0:
+            return True
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_NICE)[0]
+    except (AttributeError, ImportError, OSError, ValueError):
+        return False
+    return soft == resource.RLIM_INFINITY or 20 - soft <= niceness
 
 
 #: the Rerun application id of every tvhil recording
