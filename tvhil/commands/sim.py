@@ -42,7 +42,8 @@ def add_scenario_options(parser: argparse.ArgumentParser) -> None:
                         help=f"speed, km/h (default 80; {bounds.speed_kph().for_help()})")
     parser.add_argument("--mu", default="1.0", metavar="MU",
                         help="road friction: a number, a schedule 't:mu,...' (s) or 'x:s:mu,...' (m along the path), "
-                             "or LEFT/RIGHT of those for split mu (e.g. 0.2/1.0)")
+                             "linear between its points (a step: '0:1.0,2.5:1.0,2.51:0.3'), or LEFT/RIGHT of those "
+                             "for split mu (e.g. 0.2/1.0)")
     parser.add_argument("--grade", default="0", metavar="PCT",
                         help=f"grade, percent, or a schedule 't:pct,...' (each {bounds.GRADE_PCT.for_help()})")
     parser.add_argument("--wind", default="0", metavar="MPS",

@@ -26,7 +26,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help=f"initial and held speed, km/h (default 80; {bounds.speed_kph().for_help()})")
     parser.add_argument("--mu", default="1.0", metavar="MU",
                         help="road friction: a number, a schedule 't:mu,t:mu' (s:-) or 'x:s:mu,s:mu' (m along the "
-                             "path:-), or LEFT/RIGHT of those for split mu (e.g. 0.2/1.0, '0:1.0,3:0.2/1.0')")
+                             "path:-), linear between its points (a step: two points close together, e.g. "
+                             "'0:1.0,2.5:1.0,2.51:0.3'), or LEFT/RIGHT of those for split mu (e.g. 0.2/1.0, "
+                             "'0:1.0,3:0.2/1.0')")
     parser.add_argument("--grade", default="0", metavar="PCT",
                         help=f"road grade in percent (uphill > 0), or a schedule 't:pct,...' (each "
                              f"{bounds.GRADE_PCT.for_help()})")
