@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from streamed import whole_rows  # tests/scripts/streamed.py: this script's folder is first on sys.path
+
 out = Path(sys.argv[1])
 bus = ["--interface", "udp_multicast", "--channel", "239.74.0.9", "--realtime"]
 tvhil = [sys.executable, "-m", "tvhil.cli"]
@@ -34,7 +36,7 @@ def wait_for_rows(n: int) -> int:
     time, not a fixed sleep, so a slow start-up (kernels compiling in a fresh checkout) cannot move the kill."""
     t_end = time.monotonic() + 120.0
     while time.monotonic() < t_end and car.poll() is None:
-        got = csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
+        got = whole_rows(csv)
         if got >= n:
             return got
         time.sleep(0.05)

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from streamed import whole_rows  # tests/scripts/streamed.py: this script's folder is first on sys.path
+
 out = Path(sys.argv[1])
 sig = getattr(signal, sys.argv[2])
 bus = ["--interface", "udp_multicast", "--channel", "239.74.0.10", "--realtime"]
@@ -26,7 +28,7 @@ csv = out / "car.csv"
 
 def rows() -> int:
     """Whole rows in the car's CSV so far (-1: no file yet)."""
-    return csv.read_bytes().count(b"\n") - 1 if csv.exists() else -1
+    return whole_rows(csv)
 
 
 # mid-run: once the car has driven 1 s of its 5 s maneuver (a loaded machine may take long to start both nodes; no

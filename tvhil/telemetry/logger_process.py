@@ -21,7 +21,7 @@ from tvhil.telemetry.blueprint import STYLE, default_blueprint
 from tvhil.telemetry.viewer import port_open, spawn_viewer
 from tvhil.telemetry.wire import (
     COLUMNS_PER_BATCH, F_CONFIG, F_DATA, F_END, F_STATS, FRAME_HEADER, MAX_PENDING, PIPE_BUF, SinkStats,
-    parse_frames, set_priority, write_frame,
+    own_niceness, parse_frames, set_priority, write_frame,
 )
 
 
@@ -127,7 +127,7 @@ class RerunWriter:
         self.deadline: float | None = None
         self._stats_fd = stats_fd
         os.set_blocking(stats_fd, False)
-        self._base_nice = os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else 0
+        self._base_nice = own_niceness()
         self._rec: Any = None
         self._connected = False
         self._styled: set[str] = set()

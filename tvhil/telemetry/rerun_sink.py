@@ -30,17 +30,9 @@ from tvhil.telemetry.target import parse_rerun_target as parse_rerun_target
 from tvhil.telemetry.sink import Point2, Rgb
 from tvhil.telemetry.wire import (
     APPLICATION_ID, COLUMNS_PER_BATCH, F_CONFIG, F_DATA, F_END, F_STATS, FRAME_HEADER, FRAME_RECORDS, PICKLE, TICK_S,
-    grow_pipe, may_raise_priority_to, parse_frames, set_priority, write_frame,
+    grow_pipe, may_raise_priority_to, own_niceness, parse_frames, set_priority, write_frame,
 )
 from tvhil.telemetry.wire import SinkStats as SinkStats  # re-exported: what RerunSink.stats holds
-
-
-def _own_niceness() -> int:
-    """This process's niceness (0 where it cannot be read)."""
-    try:
-        return os.getpriority(os.PRIO_PROCESS, 0)
-    except (AttributeError, OSError):
-        return 0
 
 
 #: open sinks: closed at interpreter exit (so what is queued still reaches the file), forgotten in a forked child
@@ -132,7 +124,7 @@ class RerunSink:
         self.close_timeout_s = close_timeout_s
         self.recording_name = recording_name
         self.logger_niceness = logger_niceness
-        self.logger_sched_idle = logger_sched_idle and may_raise_priority_to(_own_niceness())
+        self.logger_sched_idle = logger_sched_idle and may_raise_priority_to(own_niceness())
         self.stats = SinkStats()
         self._q: deque[bytes] = deque()
         self._q_lock = threading.Lock()  # taken for an append and for swapping the queue out (never held longer)
@@ -238,7 +230,7 @@ class RerunSink:
             # the loop is over: the logging process runs at this process's priority from now on. It raises its own
             # when it reads the end of the data, but under SCHED_IDLE on a busy machine it never got the CPU to read
             # that far: the close timed out and killed it with nothing of the run written (logger_received 0)
-            set_priority(_own_niceness(), idle=False, pid=self._proc.pid)
+            set_priority(own_niceness(), idle=False, pid=self._proc.pid)
         self._stop.set()
         self._thread.join(max(0.0, self._deadline - time.monotonic()) + 0.5)
         proc = self._proc

@@ -84,6 +84,14 @@ def set_priority(niceness: int, idle: bool, pid: int | None = None) -> None:
                 pass
 
 
+def own_niceness() -> int:
+    """This process's niceness (0 where it cannot be read)."""
+    try:
+        return os.getpriority(os.PRIO_PROCESS, 0)
+    except (AttributeError, OSError):
+        return 0
+
+
 def may_raise_priority_to(niceness: int) -> bool:
     """Whether this process may raise a lowered priority back to ``niceness`` and leave ``SCHED_IDLE``: as root
     (CAP_SYS_NICE), or where ``RLIMIT_NICE`` allows that niceness (the lowest it allows is 20 less its soft limit)."""
