@@ -68,6 +68,14 @@ def test_bad_rerun_option_is_one_line_exit_2(bad: str, capsys: pytest.CaptureFix
     assert len(err) == 1 and "--rerun" in err[0]
 
 
+@pytest.mark.parametrize("rid", ["", "   "])
+def test_an_empty_recording_id_is_one_line_exit_2(rid: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """An empty id became a fresh UUID in silence: the processes of one run would not have shared it."""
+    assert main(["simulate", "step-steer", "--duration", "0.1", "--rerun", "off", "--recording-id", rid]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--recording-id" in err[0] and "empty id" in err[0]
+
+
 def test_null_sink_is_a_scene_sink_and_restamp_forwards() -> None:
     assert isinstance(NullSink(), SceneSink)
     got: list[tuple[str, float, dict[str, float]]] = []

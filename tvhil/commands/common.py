@@ -302,8 +302,16 @@ def add_rerun_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerun", type=rerun_target_arg, default="off", metavar="TARGET",
                         help="telemetry to Rerun: spawn[=PORT] (start a local viewer), connect[=HOST:PORT] "
                              "(default 127.0.0.1:9876), save=FILE.rrd, off (default)")
-    parser.add_argument("--recording-id", default=None, metavar="ID",
+    parser.add_argument("--recording-id", type=recording_id_arg, default=None, metavar="ID",
                         help="Rerun recording id; give every process of one run the same (default: a fresh UUID)")
+
+
+def recording_id_arg(text: str) -> str:
+    """``--recording-id``: any text but an empty or blank one (which would silently become a fresh UUID, so the
+    processes of one run would not share it)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: an empty id (leave the option out for a fresh UUID)")
+    return text
 
 
 def telemetry_sink_from(args: argparse.Namespace, *, timeline: str = "sim_time", time_kind: str = "duration",
