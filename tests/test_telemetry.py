@@ -518,10 +518,15 @@ def test_signal_mid_run_leaves_a_complete_recording(tmp_path: Path, sig: str) ->
                              "--rerun", f"save={path}", "--recording-id", "sig-1", "--summary-json", str(summary)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        t_end = time.monotonic() + 60
+        t_end = time.monotonic() + 60  # a bound for a broken run, not a pass condition
         while not path.exists() and time.monotonic() < t_end and proc.poll() is None:
-            time.sleep(0.1)  # the logging process has opened the file: the loop starts now
-        time.sleep(2.0)
+            time.sleep(0.05)  # the logging process has opened the file (the blueprint, about 130 kB)
+        opened = path.stat().st_size if path.exists() else 0
+        # mid-run: the recording has grown by 400 kB (about 0.6 s of cycles, 60 of them), however long the
+        # start-up took (kernels compiling in a fresh checkout), instead of a fixed 2 s after the file appeared
+        while path.exists() and path.stat().st_size < opened + 400_000 and time.monotonic() < t_end \
+                and proc.poll() is None:
+            time.sleep(0.05)
         if sig == "SIGINT":
             os.killpg(proc.pid, signal.SIGINT)
         else:
