@@ -148,8 +148,9 @@ def _case(ctrl: str, maneuver: str, road: str) -> Case:
     mu = np.minimum(tr["mu_left"], tr["mu_right"])[:n]
     util = np.hypot(tr["ax_mps2"], tr["ay_mps2"])[:n] / p.gravity_mps2
     sat = _saturated(p, tr)[:n]
-    if road == "step":  # the first cycle on the lower friction (the step, at MU_STEP_TIME_S)
+    if road == "step":  # the first cycle on the lower friction
         k0: int | None = int(np.argmax(mu < mu[0] - 1e-9))
+        assert t[k0] > MU_STEP_TIME_S >= t[k0 - 1], "the road's step is not at MU_STEP_TIME_S"
     else:
         idx = np.nonzero(util > 0.8 * mu)[0]
         k0 = int(idx[0]) if len(idx) else (int(np.searchsorted(t, LAUNCH_TIME_S)) if maneuver == "launch" else None)
