@@ -150,7 +150,8 @@ def _case(ctrl: str, maneuver: str, road: str) -> Case:
     sat = _saturated(p, tr)[:n]
     if road == "step":  # the first cycle on the lower friction
         k0: int | None = int(np.argmax(mu < mu[0] - 1e-9))
-        assert t[k0] > MU_STEP_TIME_S >= t[k0 - 1], "the road's step is not at MU_STEP_TIME_S"
+        # (the trace's road is the period's: its first row on the low side comes within two periods of the step)
+        assert MU_STEP_TIME_S < t[k0] <= MU_STEP_TIME_S + 2.5 * DT, "the road's step is not at MU_STEP_TIME_S"
     else:
         idx = np.nonzero(util > 0.8 * mu)[0]
         k0 = int(idx[0]) if len(idx) else (int(np.searchsorted(t, LAUNCH_TIME_S)) if maneuver == "launch" else None)
