@@ -25,6 +25,7 @@ from tvhil.telemetry.sink import NullSink, RestampSink, SceneSink
 from tvhil.telemetry.recording import read_rrd
 from tvhil.telemetry.rerun_sink import RerunSink
 from tvhil.telemetry.target import RerunTarget, parse_rerun_target
+from tvhil.telemetry.wire import may_raise_priority_to
 
 #: every entity the default blueprint plots (its contents) plus the top-down view's
 BLUEPRINT_ENTITIES = sorted(set(
@@ -391,7 +392,8 @@ def test_logging_process_is_nicer_in_its_own_process_group_and_exits_on_close(tm
     assert os.getsid(pid) == os.getsid(0)  # same session: its niceness counts against the loop (autogroup)
     own = os.getpriority(os.PRIO_PROCESS, 0)
     assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 10)
-    assert os.sched_getscheduler(pid) == os.SCHED_IDLE  # the loop wins the CPU at once
+    # the loop wins the CPU at once; SCHED_IDLE only where the owner may undo it at the close (root, RLIMIT_NICE)
+    assert os.sched_getscheduler(pid) == (os.SCHED_IDLE if may_raise_priority_to(own) else os.SCHED_OTHER)
     sink.scalars("tvc", 0.0, {"x": 1.0})
     sink.close()
     assert _gone(pid)
@@ -416,7 +418,8 @@ def test_close_completes_the_recording_on_a_machine_other_work_keeps_busy(tmp_pa
     try:
         sink = RerunSink(RerunTarget("save", path=tmp_path / "busy.rrd"), recording_id="busy", close_timeout_s=10.0)
         pid = sink.logger_pid
-        assert pid is not None and os.sched_getscheduler(pid) == os.SCHED_IDLE
+        idle = may_raise_priority_to(os.getpriority(os.PRIO_PROCESS, 0))
+        assert pid is not None and os.sched_getscheduler(pid) == (os.SCHED_IDLE if idle else os.SCHED_OTHER)
         for k in range(N_BUSY):
             sink.scalars("tvc", k * 0.01, {"x": float(k), "y": -float(k)})
         sink.close()
