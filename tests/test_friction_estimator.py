@@ -21,17 +21,17 @@ Targets: converge within 0.5 s (the fall time constant's 95 % is 0.3 s, plus det
 on a mu step and on split mu (to the lower side); never unsafe. Cases that miss a target are strict xfails with the
 measured figure.
 
-Not a target here: an underestimate. The launch: a spin candidate now counts after the 0.2 s persistence too, as
-the highest of the last 0.2 s (counted at once, traction control's torque pulses at crawling speed read as spin and
-pulled the LQR's estimate to 0.11 on mu 0.3). The estimate ends near the road for the passive car (0.25 from 1.3 s
-on mu 0.3, 0.43 on mu 0.5, 0.25 after the mu step, the low side 0.25 on split mu) and for the LQR on mu 0.3 (0.33
-from 1.5 s, 0.36 at the end; split mu: the low side 0.34, 0.37 at the end), but the readings held over the window
-keep it above the road + 0.15 while saturated for 0.41-0.48 s (passive, at the spin-up or after the step) and
-0.60 s (LQR, mu 0.3 and split; 0.08-0.26 s without the persistence). Where traction control holds the rear slip
-the LQR's estimate stays high: on mu 0.5 0.69-0.70 from 1.1 s on (the car saturated 44-68 % of the time after
-1.5 s, rear |kappa| 0.09-0.16 on average), and after the mu step it stays at 1.0 to the end (0.73 at 3 s and 0.63
-from 3.6 s on when the "step" was a ramp from 1.0 at 0 s to 0.3 at 2.5 s, before 2026-12-25). The mu step is a step:
-1.0 until 2.5 s, 0.3 from 2.51 s (a schedule is linear between its points).
+Not a target here: an underestimate. The launch: a wheel's candidate counts after ``wheel_persist_s`` (0.12 s), as
+the highest of its readings over that time (counted at once, traction control's torque pulses at crawling speed read
+as spin and pulled the LQR's estimate to 0.11 on mu 0.3), on the road torque low-passed alike on both sides of the
+wheel's balance (tvhil/control/wheels.py's ``t_road_lp_nm``). The estimate ends near the road for the passive car
+(0.26 on mu 0.3, 0.45 on mu 0.5, 0.27 after the mu step, the low side 0.27 on split mu) and for the LQR (0.30 on mu
+0.3, 0.48 on mu 0.5, the low side 0.31 on split mu; after the mu step it converges in 0.59 s and ends at 0.31), but
+the readings held over the window keep it above the road + 0.15 while saturated for 0.30-0.35 s (passive, at the
+spin-up or after the step) and 0.26-0.32 s (LQR). Before the low-pass on both sides and the shorter persistence
+(0.2 s, the lateral candidates' time; before 2026-12-25) a spin-up's lag read as a negative road force at a slip of
+0.75 and broke the candidates' runs: the LQR's estimate stayed at 1.0 after the mu step, and at 0.69-0.70 on mu 0.5.
+The mu step is a step: 1.0 until 2.5 s, 0.3 from 2.51 s (a schedule is linear between its points).
 """
 
 from __future__ import annotations
@@ -185,8 +185,8 @@ def test_peak_fraction_inverts_the_curve(shape: float, x: float) -> None:
 
 
 def test_wheel_persistence_is_the_highest_of_the_last_hold_down_to_the_shortest_period() -> None:
-    """A wheel's candidate counts once found in every cycle for ``lateral_persist_s``, then as the highest of its
-    readings of the last ``lateral_persist_s``; a miss starts the run again. The state record's ring buffer is
+    """A wheel's candidate counts once found in every cycle for ``wheel_persist_s``, then as the highest of its
+    readings of the last ``wheel_persist_s``; a miss starts the run again. The state record's ring buffer is
     sized for periods down to MIN_PERIOD_S: checked against that definition at MIN_PERIOD_S and at the 10 ms period."""
     from tvhil.control.friction import (
         MIN_PERIOD_S,
@@ -195,7 +195,7 @@ def test_wheel_persistence_is_the_highest_of_the_last_hold_down_to_the_shortest_
         window_capacity,
     )
 
-    hold = FrictionEstimatorConfig().lateral_persist_s
+    hold = FrictionEstimatorConfig().wheel_persist_s
     rng = np.random.default_rng(0)
     for dt in (MIN_PERIOD_S, DT):
         state = np.zeros(1, friction_state_dtype(window_capacity(hold)))
@@ -256,52 +256,47 @@ def test_module_does_not_import_the_simulator() -> None:
 # ------------------------------------------------------------------------------------------- against the car
 #: measured misses (ctrl, maneuver, road) -> the figure; everything else meets the target
 CONVERGE_MISSES = {
-    ("off", "sine-with-dwell", "step"): "converges in 1.63 s",
-    ("off", "sine-with-dwell", "split"): "never converges (final 0.48 against 0.3)",
+    ("off", "sine-with-dwell", "step"): "converges in 1.55 s",
+    ("off", "sine-with-dwell", "split"): "never converges (final 0.47 against 0.3)",
     ("off", "ramp-steer", "step"): "converges in 0.75 s",
-    ("off", "ramp-steer", "split"): "converges in 10.00 s: the car's |a| averages the two sides",
+    ("off", "ramp-steer", "split"): "converges in 9.93 s: the car's |a| averages the two sides",
     ("off", "double-lane-change", "split"): "never converges (final 0.72 against 0.3)",
     ("off", "step-steer", "step"): "converges in 1.55 s",
     ("off", "step-steer", "split"): "never converges: the estimate stays at 1.0",
     ("lqr", "sine-with-dwell", "step"): "never converges (final 0.44 against 0.3)",
-    ("lqr", "sine-with-dwell", "split"): "never converges (final 0.53 against 0.3)",
+    ("lqr", "sine-with-dwell", "split"): "never converges (final 0.52 against 0.3)",
     ("lqr", "ramp-steer", "step"): "converges in 1.23 s",
-    ("lqr", "ramp-steer", "split"): "never converges (final 0.72 against 0.3)",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.65 against 0.3)",
     ("lqr", "double-lane-change", "step"): "converges in 0.54 s",
-    ("lqr", "double-lane-change", "split"): "never converges (final 0.69 against 0.3)",
+    ("lqr", "double-lane-change", "split"): "never converges: the estimate stays at 1.0",
     ("lqr", "step-steer", "step"): "converges in 2.10 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
-    ("lqr", "launch", "step"): "never converges (final 1.00 against 0.3)",
-    ("lqr", "launch", "split"): "converges in 0.69 s",
+    ("lqr", "launch", "step"): "converges in 0.59 s",
 }
 UNSAFE_MISSES = {
     ("off", "sine-with-dwell", "0.3"): "0.32 s above",
-    ("off", "sine-with-dwell", "step"): "1.61 s above",
+    ("off", "sine-with-dwell", "step"): "1.53 s above",
     ("off", "sine-with-dwell", "split"): "3.90 s above",
     ("off", "ramp-steer", "split"): "8.61 s above",
     ("off", "double-lane-change", "step"): "0.31 s above",
     ("off", "double-lane-change", "split"): "0.52 s above",
     ("off", "step-steer", "0.3"): "0.69 s above",
     ("off", "step-steer", "step"): "1.04 s above",
-    ("off", "launch", "0.5"): "0.41 s above",
-    ("off", "launch", "0.3"): "0.43 s above",
-    ("off", "launch", "step"): "0.41 s above",
-    ("off", "launch", "split"): "0.43 s above",
+    ("off", "launch", "0.3"): "0.33 s above",
+    ("off", "launch", "step"): "0.35 s above",
+    ("off", "launch", "split"): "0.33 s above",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
-    ("lqr", "sine-with-dwell", "split"): "1.25 s above",
-    ("lqr", "ramp-steer", "0.5"): "1.24 s above",
-    ("lqr", "ramp-steer", "0.3"): "1.39 s above",
+    ("lqr", "sine-with-dwell", "split"): "1.24 s above",
+    ("lqr", "ramp-steer", "0.5"): "0.77 s above",
+    ("lqr", "ramp-steer", "0.3"): "0.72 s above",
     ("lqr", "ramp-steer", "step"): "0.80 s above",
     ("lqr", "ramp-steer", "split"): "12.23 s above",
     ("lqr", "double-lane-change", "step"): "0.40 s above",
-    ("lqr", "double-lane-change", "split"): "0.88 s above",
+    ("lqr", "double-lane-change", "split"): "0.66 s above",
     ("lqr", "step-steer", "0.5"): "2.96 s above",
     ("lqr", "step-steer", "step"): "1.13 s above",
     ("lqr", "step-steer", "split"): "4.22 s above",
-    ("lqr", "launch", "0.5"): "0.76 s above",
-    ("lqr", "launch", "0.3"): "0.60 s above",
-    ("lqr", "launch", "step"): "0.35 s above",
-    ("lqr", "launch", "split"): "0.60 s above",
+    ("lqr", "launch", "step"): "0.32 s above",
 }
 
 _ALL = [(c, m, r) for c in ("off", "lqr") for m in MANEUVERS for r in ROADS]

@@ -88,14 +88,23 @@ class FrictionEstimatorConfig:
         rate_filter_tau_s: low-pass of the differentiated yaw rate and wheel speeds, 0.05 s (derivative noise of
             the 0.01 deg/s yaw quantum and the 0.1 km/h wheel noise becomes < 0.3 rad/s^2 / < 1 m/s^2).
         confidence_tau_s: decay time of the confidence after the last saturation, 3 s (as ``hold_s``).
-        lateral_persist_s: the lateral (axle and car) and the wheels' slip-curve candidates count only after it has been found in every cycle
-            for this long, and then as the highest value of that run, 0.2 s. A transient fakes a slip deficit: the
-            tyres' forces lag their slip by the relaxation length over the speed (0.6 m / 22 m/s = 27 ms) and the
-            yaw inertia's share of the axle forces comes from a differentiated, filtered yaw rate; on a dry road
+        lateral_persist_s: the lateral (axle and car) candidates count only after they have been found in every
+            cycle for this long, and then as the highest value of that run, 0.2 s. A transient fakes a slip deficit:
+            the tyres' forces lag their slip by the relaxation length over the speed (0.6 m / 22 m/s = 27 ms) and
+            the yaw inertia's share of the axle forces comes from a differentiated, filtered yaw rate; on a dry road
             such a deficit lasts < 0.15 s in the step steer, the sine with dwell and the lane change and pulled the
             estimate to 0.4-0.5. A real saturation lasts as long as the driver asks for more than the road gives
             (>= 0.3 s in every maneuver of the suite on mu 0.3-0.5), and the stability envelope
             (``limit_evidence``) covers a slide that starts faster.
+        wheel_persist_s: a rear wheel's slip-curve or spin candidate counts only after it has been found in every
+            cycle for this long, and then as the highest of its readings over that time, 0.12 s: the road torque
+            behind it is low-passed with ``rate_filter_tau_s`` (0.05 s) and has settled to within 10 % of a change
+            after 2.3 of those (0.115 s), so an older reading is the wheel's force and not the filter's memory of the
+            spin-up. Shorter than the lateral time because traction control holds a wheel just past its peak in
+            pulses: on a launch onto a step to mu 0.3 the wheels slip past the peak for 0.13-0.18 s at a time
+            (0.4-0.7 s apart), and with 0.2 s the estimate stayed at 1.0 (0.47 once the road torque was filtered
+            alike on both sides). Traction control's torque pulses at walking pace wind the carcass up to a
+            kinematic slip of 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25: shorter than this.
         limit_fraction: the share of the peak the tyres deliver when the car has left the stability envelope
             (``limit_evidence``): 0.9. The envelope's boundary lies at 4.5 deg of steady sideslip, a rear slip angle
             of 6-8 deg, at or just past the Magic Formula's peak (6-9 deg; the force 5-10 % below it beyond); so the
@@ -136,6 +145,7 @@ class FrictionEstimatorConfig:
     rate_filter_tau_s: float = 0.05
     confidence_tau_s: float = 3.0
     lateral_persist_s: float = 0.2
+    wheel_persist_s: float = 0.12
     limit_fraction: float = 0.9
     q_strong: float = 0.5
     saturated_window_s: float = 0.5
@@ -446,8 +456,8 @@ def friction_step(
     re = P["rolling_radius_m"]
     fy_rear_per_load = abs(m * ay * P["lf_m"] / P["wheelbase_m"]) / max(fz_rl + fz_rr, 1.0)
     half_t = 0.5 * P["track_rear_m"]
-    f_rl = W["t_road_nm"][0] / re / max(fz_rl, 1.0)
-    f_rr = W["t_road_nm"][1] / re / max(fz_rr, 1.0)
+    f_rl = W["t_road_lp_nm"][0] / re / max(fz_rl, 1.0)
+    f_rr = W["t_road_lp_nm"][1] / re / max(fz_rr, 1.0)
     cand_rl, spin_left = _rear_wheel_candidate(C, W["slip_speed_mps"][0], W["kappa"][0], f_rl, fy_rear_per_load,
                                                ay, r, vx)
     cand_rr, spin_right = _rear_wheel_candidate(C, W["slip_speed_mps"][1], W["kappa"][1], f_rr, fy_rear_per_load,
@@ -463,7 +473,7 @@ def friction_step(
         L = P["wheelbase_m"]
         iz = P["yaw_inertia_kgm2"]
         # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL)
-        mz = half_t * (f_rr * fz_rr - f_rl * fz_rl)
+        mz = half_t * (W["t_road_nm"][1] - W["t_road_nm"][0]) / re
         fyf = (m * ay * P["lr_m"] + iz * rdot - mz) / L
         fyr = (m * ay * P["lf_m"] - iz * rdot + mz) / L
         cf, cr = P["c_alpha_front_npr"], P["c_alpha_rear_npr"]
@@ -510,10 +520,10 @@ def friction_step(
     # their limit (saturated_recently)
     raw = (math.isfinite(mu_lat) and q_min < C["q_strong"]) or spin_left or spin_right
     mu_lat = _persistent_run_max(S, mu_lat, dt_s, C["lateral_persist_s"])
-    # a spin too: traction control's torque pulses at walking pace wind the carcass up to a kinematic slip of
-    # 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
-    cand_rl = _persistent_window_max(S, 0, cand_rl, dt_s, C["lateral_persist_s"])
-    cand_rr = _persistent_window_max(S, 1, cand_rr, dt_s, C["lateral_persist_s"])
+    # a spin too (wheel_persist_s): traction control's torque pulses at walking pace wind the carcass up to a
+    # kinematic slip of 0.3-0.7 for < 0.1 s while the patch slips 0.1-0.25, and read as a spin at a low force
+    cand_rl = _persistent_window_max(S, 0, cand_rl, dt_s, C["wheel_persist_s"])
+    cand_rr = _persistent_window_max(S, 1, cand_rr, dt_s, C["wheel_persist_s"])
     # the envelope: outside it the tyres deliver about their peak; so does a car that has ploughed for the
     # persistence time
     S["plough_s"] = S["plough_s"] + dt_s if plough else 0.0
@@ -569,7 +579,7 @@ class FrictionEstimator:
         self._config = config if config is not None else FrictionEstimatorConfig()
         self._vehicle = vehicle_record(params)
         self._tuning = config_record(self.config)
-        dtype = friction_state_dtype(window_capacity(self.config.lateral_persist_s))
+        dtype = friction_state_dtype(window_capacity(self.config.wheel_persist_s))
         self._state = state_record(dtype)
         self._s = self._state[0]   # a view of the record, for the Python side
         self._diag: FrictionDiagnostics | None = None

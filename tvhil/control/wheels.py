@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tvhil.control.filters import FILTER_SIZE, derivative_step, filter_reset
+from tvhil.control.filters import FILTER_INIT, FILTER_SIZE, derivative_step, filter_reset, lowpass_step
 from tvhil.control.jit import jit
 from tvhil.control.loads import power_bound_rec
 from tvhil.control.records import state_record, vehicle_record
@@ -24,6 +24,8 @@ REAR_WHEEL_DTYPE = np.dtype([
     ("kappa", np.float64, (2,)),                     # slip ratio, -
     ("wdot_mps2", np.float64, (2,)),                 # filtered wheel acceleration, m/s^2
     ("t_road_nm", np.float64, (2,)),                 # torque the road takes, N m
+    ("t_applied_filter", np.float64, (2, FILTER_SIZE)),  # the applied torque through the wheel speeds' low-pass
+    ("t_road_lp_nm", np.float64, (2,)),              # ... and the road's torque with both sides filtered alike, N m
 ])
 
 
@@ -43,7 +45,8 @@ def reset_rear_wheels(wheels: np.void) -> None:
     """Forget the filters and the motor model (torque 0) of a :data:`REAR_WHEEL_DTYPE` record (in place)."""
     for i in range(2):
         filter_reset(wheels["wdot_filter"][i])
-    for name in ("t_applied_nm", "v_ref_mps", "slip_speed_mps", "kappa", "wdot_mps2", "t_road_nm"):
+        filter_reset(wheels["t_applied_filter"][i])
+    for name in ("t_applied_nm", "v_ref_mps", "slip_speed_mps", "kappa", "wdot_mps2", "t_road_nm", "t_road_lp_nm"):
         wheels[name][:] = 0.0
 
 
@@ -78,6 +81,12 @@ def rear_wheels_step(vehicle: np.ndarray, wheels: np.void, rate_filter_tau_s: fl
         wheels["slip_speed_mps"][i] = slip
         wheels["kappa"][i] = slip / max(abs(v_i), slip_speed_floor_mps)
         wheels["wdot_mps2"][i] = wdot
+        # the same balance with the torque through the low-pass the speeds' difference went through (the torque's
+        # mean over the period drove that difference): the road's torque low-passed, without the spikes a lag on one
+        # side only makes while the torque changes fast (a spin-up, traction control's release)
+        t_filter = wheels["t_applied_filter"][i]
+        t_mean = 0.5 * (wheels["t_applied_nm"][i] + t_app) if t_filter[FILTER_INIT] != 0.0 else t_app
+        wheels["t_road_lp_nm"][i] = lowpass_step(t_filter, t_mean, rate_filter_tau_s, dt_s) - j * wdot / re
         wheels["t_applied_nm"][i] = t_app
         wheels["t_road_nm"][i] = t_app - j * wdot / re
 
