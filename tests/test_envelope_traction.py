@@ -86,7 +86,8 @@ def test_off_below_its_speed() -> None:
 
 def _state(kappa: float, v: float = V, t_road: float = 800.0) -> RearWheelState:
     slip = kappa * max(v, 2.0)
-    return RearWheelState((v, v), (slip, slip), (kappa, kappa), (0.0, 0.0), (t_road, t_road), (t_road, t_road))
+    return RearWheelState((v, v), (slip, slip), (kappa, kappa), (0.0, 0.0), (t_road, t_road), (t_road, t_road),
+                          (t_road, t_road))
 
 
 def test_traction_releases_below_the_target_and_bounds_a_spinning_wheel(params: VehicleParams) -> None:

@@ -91,8 +91,9 @@ def traction_step(
     t_road_rr_nm: float, ax_mps2: float, mu_left: float, mu_right: float, dt_s: float,
 ) -> None:
     """One cycle of the law (design notes) on ``state`` (:data:`TRACTION_STATE_DTYPE`), per rear wheel from its
-    hub speed ``v_ref`` (m/s), its kinematic slip ``kappa`` (-) and the torque the road takes ``t_road`` (N m) of
-    :class:`~tvhil.control.wheels.RearWheelState`, the measured a_x (m/s^2) and each side's friction (-).
+    hub speed ``v_ref`` (m/s), its kinematic slip ``kappa`` (-) and the torque the road takes ``t_road`` (N m; the
+    low-passed ``t_road_lp_nm``) of :class:`~tvhil.control.wheels.RearWheelState`, the measured a_x (m/s^2) and
+    each side's friction (-).
     ``vehicle``: the car's record; ``config``: :class:`TractionConfig`'s; ``relaxation_length_m``: the tyre's
     longitudinal relaxation length sigma_x, m."""
     P = vehicle[0]
@@ -200,6 +201,6 @@ class TractionControl:
         estimate (-)."""
         if not self.enabled:
             return
-        v_ref, kappa, t_road = wheels.v_ref_mps, wheels.kappa, wheels.t_road_nm
+        v_ref, kappa, t_road = wheels.v_ref_mps, wheels.kappa, wheels.t_road_lp_nm
         traction_step(self._vehicle, self._tuning, self.state, self._relaxation_length_m, v_ref[0], v_ref[1],
                       kappa[0], kappa[1], t_road[0], t_road[1], ax_mps2, mu_side[0], mu_side[1], dt_s)

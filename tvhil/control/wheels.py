@@ -39,6 +39,7 @@ class RearWheelState:
     wdot_mps2: tuple[float, float]
     t_applied_nm: tuple[float, float]
     t_road_nm: tuple[float, float]
+    t_road_lp_nm: tuple[float, float]
 
 
 def reset_rear_wheels(wheels: np.void) -> None:
@@ -94,8 +95,8 @@ def rear_wheels_step(vehicle: np.ndarray, wheels: np.void, rate_filter_tau_s: fl
 @jit
 def _observer_step(vehicle: np.ndarray, state: np.ndarray, rate_filter_tau_s: float, slip_speed_floor_mps: float,
                    vx_mps: float, r_rps: float, w_rl_mps: float, w_rr_mps: float, t_cmd_rl_nm: float,
-                   t_cmd_rr_nm: float, dt_s: float) -> tuple[float, float, float, float, float, float,
-                                                             float, float, float, float, float, float]:
+                   t_cmd_rr_nm: float, dt_s: float) -> tuple[float, float, float, float, float, float, float,
+                                                             float, float, float, float, float, float, float]:
     """:func:`rear_wheels_step` on ``state[0]``; returns its outputs, (left, right) of each of :class:`RearWheelState`'s
     fields in turn (Python floats also when interpreted)."""
     W = state[0]
@@ -104,7 +105,8 @@ def _observer_step(vehicle: np.ndarray, state: np.ndarray, rate_filter_tau_s: fl
     return (float(W["v_ref_mps"][0]), float(W["v_ref_mps"][1]), float(W["slip_speed_mps"][0]),
             float(W["slip_speed_mps"][1]), float(W["kappa"][0]), float(W["kappa"][1]), float(W["wdot_mps2"][0]),
             float(W["wdot_mps2"][1]), float(W["t_applied_nm"][0]), float(W["t_applied_nm"][1]),
-            float(W["t_road_nm"][0]), float(W["t_road_nm"][1]))
+            float(W["t_road_nm"][0]), float(W["t_road_nm"][1]), float(W["t_road_lp_nm"][0]),
+            float(W["t_road_lp_nm"][1]))
 
 
 class RearWheelObserver:
@@ -129,7 +131,8 @@ class RearWheelObserver:
     def step(self, vx_mps: float, r_rps: float, wheel_speeds_mps: tuple[float, float, float, float],
              t_cmd_nm: tuple[float, float], dt_s: float) -> RearWheelState:
         """One cycle: the commands applied over the period just measured (N m), the four wheel speeds (m/s)."""
-        (v_l, v_r, s_l, s_r, k_l, k_r, wd_l, wd_r, ta_l, ta_r, tr_l, tr_r) = _observer_step(
+        (v_l, v_r, s_l, s_r, k_l, k_r, wd_l, wd_r, ta_l, ta_r, tr_l, tr_r, lp_l, lp_r) = _observer_step(
             self._vehicle, self._state, self.rate_filter_tau_s, self.slip_speed_floor_mps, vx_mps, r_rps,
             wheel_speeds_mps[2], wheel_speeds_mps[3], t_cmd_nm[0], t_cmd_nm[1], dt_s)
-        return RearWheelState((v_l, v_r), (s_l, s_r), (k_l, k_r), (wd_l, wd_r), (ta_l, ta_r), (tr_l, tr_r))
+        return RearWheelState((v_l, v_r), (s_l, s_r), (k_l, k_r), (wd_l, wd_r), (ta_l, ta_r), (tr_l, tr_r),
+                              (lp_l, lp_r))
