@@ -41,8 +41,8 @@ SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hi
 #: traction control's slip bounds release them); the friction estimate is at 0.40 0.2 s after the step. The passive
 #: car spins to 80 deg (40 km/h) and 87 deg (80).
 MISSES: dict[tuple[str, str, str, float], str] = {
-    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 63.6 deg of peak sideslip, FMVSS 126 ratios fail",
-    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.8 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 63.5 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.4 deg of peak sideslip, FMVSS 126 ratios fail",
     ("sine-with-dwell", "step", "lqr", 80.0): "6.42 deg of peak sideslip (the MPC: 4.62)",
 }
 
@@ -111,11 +111,11 @@ def _launch(road: str, controller: str) -> dict[str, float]:
 def test_launch_on_low_and_split_mu_without_sustained_spin(road: str, controller: str) -> None:
     """Full torque from standstill, steering straight, 5 s: the passive car's rear wheels spin at kappa 2 for the
     whole run; with traction control no sustained spin from 1.5 s after the launch on (the first second is the
-    spin-up the motor's 20 kN m/s slew cannot prevent): |kappa| > 0.3 for less than 0.2 s in all (measured 0-0.06
-    s, single peaks of the low-speed torque pulsing), the 95th percentile of the slip below 0.3 (measured 0.22-0.25:
-    the slip is held above its target of ~0.06 at walking pace, a gap left open), and the speed reached at least 85 %
-    of the passive car's on uniform mu (measured 94 %: 18.0 against 19.2 km/h; the spinning wheels' sliding force is
-    close to the peak on the Magic Formula tyre)."""
+    spin-up the motor's 20 kN m/s slew cannot prevent): |kappa| > 0.3 for less than 0.2 s in all (measured 0 s;
+    0-0.06 s before traction control took the road torque low-passed), the 95th percentile of the slip below 0.3
+    (measured 0.14-0.17, 0.22-0.25 before: the slip is held above its target of ~0.05 at walking pace, a gap left
+    open), and the speed reached at least 85 % of the passive car's on uniform mu (measured 109 %: 20.9 against 19.2
+    km/h, 94 % before; the spinning wheels' sliding force is close to the peak on the Magic Formula tyre)."""
     tc, off = _launch(road, controller), _launch(road, "off")
     assert off["spin_after_s"] > 3.0 and tc["spin_after_s"] < 0.2 and tc["kappa_p95"] < SPIN_SLIP
     if "/" not in road:

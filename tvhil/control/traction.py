@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tvhil.control.filters import FILTER_SIZE, filter_reset, lowpass_step
 from tvhil.control.jit import jit
 from tvhil.control.records import config_record, state_record, vehicle_record
 from tvhil.control.wheels import RearWheelState
@@ -46,14 +47,16 @@ class TractionConfig:
 
 
 #: traction control's state per rear wheel (RL, RR): the contact patch's relaxed slip (-), the braking and driving
-#: torque bounds (N m at the wheel, -inf / +inf when released), the target slip (-) and whether the law holds the
-#: wheel (at or beyond the target, driving or braking; 0/1, numba has no boolean sub-arrays)
+#: torque bounds (N m at the wheel, -inf / +inf when released), the target slip (-), whether the law holds the
+#: wheel (at or beyond the target, driving or braking; 0/1, numba has no boolean sub-arrays) and the road torque's
+#: low-pass over the patch's relaxation time (a tvhil.control.filters state, N m)
 TRACTION_STATE_DTYPE = np.dtype([
     ("kappa_relaxed", np.float64, (2,)),
     ("lo_nm", np.float64, (2,)),
     ("hi_nm", np.float64, (2,)),
     ("target", np.float64, (2,)),
     ("engaged", np.uint8, (2,)),
+    ("t_road_filter", np.float64, (2, FILTER_SIZE)),
 ])
 
 
@@ -82,6 +85,7 @@ def traction_reset(config: np.ndarray, state: np.ndarray) -> None:
         S["hi_nm"][i] = math.inf
         S["target"][i] = C["kappa_max"]
         S["engaged"][i] = False
+        filter_reset(S["t_road_filter"][i])
 
 
 @jit
@@ -115,9 +119,13 @@ def traction_step(
         kap = (k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (kappa_wheel[i] - k_prev) if sigma > 0.0
                else kappa_wheel[i])
         tau = max(C["tau_s"], sigma / v_rel)   # no faster than the patch follows the wheel
+        # the road's torque as the patch passes it on: through the same relaxation time (at walking pace the wheel
+        # swings against the carcass at 4-5 Hz and a law on each swing's road torque fed the swing; at 20 m/s the
+        # constant is 12 ms, about nothing)
+        t_road_i = lowpass_step(S["t_road_filter"][i], t_road[i], sigma / v_rel, dt_s)
         # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
-        t_drive = t_road[i] + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
-        t_brake = t_road[i] + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
+        t_drive = t_road_i + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
+        t_brake = t_road_i + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
         step = C["recover_nmps"] * dt_s
         beyond = kt * (1.0 - C["engage_margin"])
         drive = kap > beyond and math.isfinite(t_drive)
