@@ -472,7 +472,8 @@ def friction_step(
     if vx >= C["min_speed_lat_mps"] and abs(ay) >= C["min_ay_mps2"]:
         L = P["wheelbase_m"]
         iz = P["yaw_inertia_kgm2"]
-        # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL)
+        # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL), from the road torque
+        # without the low-pass (the balance beside it takes a_y and the yaw acceleration as they come)
         mz = half_t * (W["t_road_nm"][1] - W["t_road_nm"][0]) / re
         fyf = (m * ay * P["lr_m"] + iz * rdot - mz) / L
         fyr = (m * ay * P["lf_m"] - iz * rdot + mz) / L
