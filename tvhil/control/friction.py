@@ -473,7 +473,8 @@ def friction_step(
         L = P["wheelbase_m"]
         iz = P["yaw_inertia_kgm2"]
         # the rear drive forces' yaw moment (torque vectoring) M_z = (t_r/2)(F_x,RR - F_x,RL), from the road torque
-        # without the low-pass (the balance beside it takes a_y and the yaw acceleration as they come)
+        # without the wheels' low-pass, in step with a_y and the yaw acceleration beside it (with the low-passed one
+        # the LQR's lane change on mu 0.5 no longer converged, 0.87 at the end, and a dry sine with dwell read 0.89)
         mz = half_t * (W["t_road_nm"][1] - W["t_road_nm"][0]) / re
         fyf = (m * ay * P["lr_m"] + iz * rdot - mz) / L
         fyr = (m * ay * P["lf_m"] - iz * rdot + mz) / L
