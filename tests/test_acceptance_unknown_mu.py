@@ -36,8 +36,8 @@ SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hi
 #: mid-maneuver. The ramp steer on split mu reached 7.97 / 9.31 deg at 80 km/h and 5.8-25.9 deg at 40 km/h before the
 #: sideslip observer's model-error indicator and the reference's yield to the sideslip limiter.)
 #: The sine with dwell meets the step at the peak of its second half-wave: at 40 km/h the car yaws at 46 deg/s there
-#: (7.6 m/s^2 on the dry road), 2.6 times what mu 0.3 holds, and on the icy road the rear motors give 0-0.7 kN m of
-#: yaw moment at 40 km/h and 1.1-1.3 kN m at 80 against the 4 kN m asked (the rear tyres are saturated sideways:
+#: (7.6 m/s^2 on the dry road), 2.6 times what mu 0.3 holds, and on the icy road the rear motors give 0.4-1.3 kN m of
+#: yaw moment at 40 km/h and 1.1-1.6 kN m at 80 against the 4 kN m asked (the rear tyres are saturated sideways:
 #: traction control's slip bounds release them); the friction estimate is at 0.40 0.2 s after the step. The passive
 #: car spins to 80 deg (40 km/h) and 87 deg (80).
 MISSES: dict[tuple[str, str, str, float], str] = {

@@ -7,7 +7,7 @@ A recorder wraps the controller, keeps each 10 ms cycle's measured inputs and th
 estimator then replays them (it does not act on the car, so replaying is the same as running it inside the loop),
 fed with the previous cycle's command (the torque applied over the period the measurement describes) and without
 the envelope's ``limit_evidence``: these figures are the estimator's own evidence (the slip-curve candidates count
-after their 0.2 s persistence).
+after their persistence: 0.2 s for the lateral ones, 0.12 s for a wheel's).
 
 Measures per case (truth: ``min(mu_left, mu_right)``, the lower side, what a safe controller needs):
 
