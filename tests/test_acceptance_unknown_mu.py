@@ -41,9 +41,9 @@ SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hi
 #: traction control's slip bounds release them); the friction estimate is at 0.40 0.2 s after the step. The passive
 #: car spins to 80 deg (40 km/h) and 87 deg (80).
 MISSES: dict[tuple[str, str, str, float], str] = {
-    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 63.5 deg of peak sideslip, FMVSS 126 ratios fail",
-    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.4 deg of peak sideslip, FMVSS 126 ratios fail",
-    ("sine-with-dwell", "step", "lqr", 80.0): "6.42 deg of peak sideslip (the MPC: 4.62)",
+    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 63.1 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.0 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "lqr", 80.0): "6.38 deg of peak sideslip (the MPC: 4.59)",
 }
 
 
@@ -112,10 +112,10 @@ def test_launch_on_low_and_split_mu_without_sustained_spin(road: str, controller
     """Full torque from standstill, steering straight, 5 s: the passive car's rear wheels spin at kappa 2 for the
     whole run; with traction control no sustained spin from 1.5 s after the launch on (the first second is the
     spin-up the motor's 20 kN m/s slew cannot prevent): |kappa| > 0.3 for less than 0.2 s in all (measured 0 s;
-    0-0.06 s before traction control took the road torque low-passed), the 95th percentile of the slip below 0.3
-    (measured 0.14-0.17, 0.22-0.25 before: the slip is held above its target of ~0.05 at walking pace, a gap left
-    open), and the speed reached at least 85 % of the passive car's on uniform mu (measured 109 %: 20.9 against 19.2
-    km/h, 94 % before; the spinning wheels' sliding force is close to the peak on the Magic Formula tyre)."""
+    0-0.06 s before this release's traction control law), the 95th percentile of the slip below 0.3 (measured
+    0.14-0.15, 0.22-0.25 before: the slip is held above its target of ~0.05 at walking pace, a gap left open), and
+    the speed reached at least 85 % of the passive car's on uniform mu (measured 119 %: 22.8 against 19.2 km/h, 94 %
+    before; the spinning wheels' sliding force is close to the peak on the Magic Formula tyre)."""
     tc, off = _launch(road, controller), _launch(road, "off")
     assert off["spin_after_s"] > 3.0 and tc["spin_after_s"] < 0.2 and tc["kappa_p95"] < SPIN_SLIP
     if "/" not in road:

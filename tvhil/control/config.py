@@ -299,6 +299,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         slip_speed_floor_mps=tc_t.number("slip_speed_floor_mps", default=2.0, gt=0.0, lt=50.0),
         rate_filter_tau_s=tc_t.number("rate_filter_tau_s", default=0.05, ge=0.0, lt=1.0),
         engage_margin=tc_t.number("engage_margin", default=0.2, ge=0.0, lt=1.0),
+        accel_feedback=tc_t.number("accel_feedback", default=0.3, ge=0.0, le=1.0),
     )
     if traction.kappa_min > traction.kappa_max:
         raise _fail(where, "traction.kappa_min", traction.kappa_min,

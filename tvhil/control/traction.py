@@ -33,6 +33,12 @@ class TractionConfig:
             before it reaches the target.
         relax_speed_min_mps: speed floor of the slip's relaxation time sigma_x / v, 0.5 m/s (the plant's tyre
             switches to its low-speed damping below 1 m/s; 0.5 s of relaxation at most).
+        accel_feedback: the wheel's acceleration against the car's (dw/dt - a_x), fed back at this fraction of the
+            wheel's inertia, 0.3: the law then answers a torque error at once (the low-passed road torque alone
+            answers it only after sigma_x / v), as if the wheel were 30 % heavier. Measured on the launch of
+            ``tests/test_acceptance_unknown_mu.py`` (5.5 s from standstill, mu 0.3): 20.9 km/h without it, 22.8 with
+            0.3, 23.7 with 0.6 (the slip's 95th percentile 0.17, 0.14, 0.18); 1 is the deadbeat law of the unfiltered
+            road torque, which fed the wheel's swing against the carcass.
     """
 
     peak_slip_per_mu: float = 0.155
@@ -44,6 +50,7 @@ class TractionConfig:
     rate_filter_tau_s: float = 0.05
     engage_margin: float = 0.2
     relax_speed_min_mps: float = 0.5
+    accel_feedback: float = 0.3
 
 
 #: traction control's state per rear wheel (RL, RR): the contact patch's relaxed slip (-), the braking and driving
@@ -92,12 +99,13 @@ def traction_reset(config: np.ndarray, state: np.ndarray) -> None:
 def traction_step(
     vehicle: np.ndarray, config: np.ndarray, state: np.ndarray, relaxation_length_m: float,
     v_ref_rl_mps: float, v_ref_rr_mps: float, kappa_rl: float, kappa_rr: float, t_road_rl_nm: float,
-    t_road_rr_nm: float, ax_mps2: float, mu_left: float, mu_right: float, dt_s: float,
+    t_road_rr_nm: float, wdot_rl_mps2: float, wdot_rr_mps2: float, ax_mps2: float, mu_left: float, mu_right: float,
+    dt_s: float,
 ) -> None:
     """One cycle of the law (design notes) on ``state`` (:data:`TRACTION_STATE_DTYPE`), per rear wheel from its
     hub speed ``v_ref`` (m/s), its kinematic slip ``kappa`` (-) and the torque the road takes ``t_road`` (N m; the
-    low-passed ``t_road_lp_nm``) of :class:`~tvhil.control.wheels.RearWheelState`, the measured a_x (m/s^2) and
-    each side's friction (-).
+    low-passed ``t_road_lp_nm``) and its acceleration ``wdot`` (m/s^2) of :class:`~tvhil.control.wheels.RearWheelState`,
+    the measured a_x (m/s^2) and each side's friction (-).
     ``vehicle``: the car's record; ``config``: :class:`TractionConfig`'s; ``relaxation_length_m``: the tyre's
     longitudinal relaxation length sigma_x, m."""
     P = vehicle[0]
@@ -108,6 +116,7 @@ def traction_step(
     v_ref = (v_ref_rl_mps, v_ref_rr_mps)
     kappa_wheel = (kappa_rl, kappa_rr)
     t_road = (t_road_rl_nm, t_road_rr_nm)
+    wdot = (wdot_rl_mps2, wdot_rr_mps2)
     mu_side = (mu_left, mu_right)
     for i in range(2):
         kt = min(max(C["peak_slip_per_mu"] * mu_side[i], C["kappa_min"]), C["kappa_max"])
@@ -123,6 +132,8 @@ def traction_step(
         # swings against the carcass at 4-5 Hz and a law on each swing's road torque fed the swing; at 20 m/s the
         # constant is 12 ms, about nothing)
         t_road_i = lowpass_step(S["t_road_filter"][i], t_road[i], sigma / v_rel, dt_s)
+        # the wheel's acceleration beyond the car's, answered at once (accel_feedback)
+        t_road_i -= C["accel_feedback"] * k_inertia * (wdot[i] - ax_mps2)
         # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
         t_drive = t_road_i + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
         t_brake = t_road_i + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
@@ -157,7 +168,7 @@ class TractionControl:
         self._target, self._engaged = s["target"], s["engaged"]
         # numba: compiled (or loaded from its cache) here, not in a cycle
         traction_step(self._vehicle, self._tuning, state_record(TRACTION_STATE_DTYPE), self._relaxation_length_m,
-                      0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
+                      0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
         self.reset()
 
     @property
@@ -209,6 +220,7 @@ class TractionControl:
         estimate (-)."""
         if not self.enabled:
             return
-        v_ref, kappa, t_road = wheels.v_ref_mps, wheels.kappa, wheels.t_road_lp_nm
+        v_ref, kappa, t_road, wdot = wheels.v_ref_mps, wheels.kappa, wheels.t_road_lp_nm, wheels.wdot_mps2
         traction_step(self._vehicle, self._tuning, self.state, self._relaxation_length_m, v_ref[0], v_ref[1],
-                      kappa[0], kappa[1], t_road[0], t_road[1], ax_mps2, mu_side[0], mu_side[1], dt_s)
+                      kappa[0], kappa[1], t_road[0], t_road[1], wdot[0], wdot[1], ax_mps2, mu_side[0], mu_side[1],
+                      dt_s)
