@@ -25,8 +25,8 @@ Not a target here: an underestimate. The launch: a wheel's candidate counts afte
 the highest of its readings over that time (counted at once, traction control's torque pulses at crawling speed read
 as spin and pulled the LQR's estimate to 0.11 on mu 0.3), on the road torque low-passed alike on both sides of the
 wheel's balance (tvhil/control/wheels.py's ``t_road_lp_nm``). The estimate ends near the road for the passive car
-(0.26 on mu 0.3, 0.45 on mu 0.5, 0.27 after the mu step, the low side 0.27 on split mu) and for the LQR (0.30 on mu
-0.3, 0.48 on mu 0.5, the low side 0.31 on split mu; after the mu step it converges in 0.59 s and ends at 0.31), but
+(0.26 on mu 0.3, 0.45 on mu 0.5, 0.27 after the mu step, the low side 0.27 on split mu) and for the LQR (0.27 on mu
+0.3, 0.48 on mu 0.5, the low side 0.29 on split mu; after the mu step it converges in 0.52 s and ends at 0.31), but
 the readings held over the window keep it above the road + 0.15 while saturated for 0.30-0.35 s (passive, at the
 spin-up or after the step) and 0.26-0.32 s (LQR). Before the low-pass on both sides and the shorter persistence
 (0.2 s, the lateral candidates' time; before 2026-12-25) a spin-up's lag read as a negative road force at a slip of
@@ -266,12 +266,12 @@ CONVERGE_MISSES = {
     ("lqr", "sine-with-dwell", "step"): "never converges (final 0.44 against 0.3)",
     ("lqr", "sine-with-dwell", "split"): "never converges (final 0.52 against 0.3)",
     ("lqr", "ramp-steer", "step"): "converges in 1.23 s",
-    ("lqr", "ramp-steer", "split"): "never converges (final 0.65 against 0.3)",
+    ("lqr", "ramp-steer", "split"): "never converges (final 0.66 against 0.3)",
     ("lqr", "double-lane-change", "step"): "converges in 0.54 s",
     ("lqr", "double-lane-change", "split"): "never converges: the estimate stays at 1.0",
     ("lqr", "step-steer", "step"): "converges in 2.10 s",
     ("lqr", "step-steer", "split"): "never converges: the estimate stays at 1.0",
-    ("lqr", "launch", "step"): "converges in 0.59 s",
+    ("lqr", "launch", "step"): "converges in 0.52 s",
 }
 UNSAFE_MISSES = {
     ("off", "sine-with-dwell", "0.3"): "0.32 s above",
@@ -286,7 +286,7 @@ UNSAFE_MISSES = {
     ("off", "launch", "step"): "0.35 s above",
     ("off", "launch", "split"): "0.33 s above",
     ("lqr", "sine-with-dwell", "0.3"): "0.31 s above",
-    ("lqr", "sine-with-dwell", "split"): "1.24 s above",
+    ("lqr", "sine-with-dwell", "split"): "1.22 s above",
     ("lqr", "ramp-steer", "0.5"): "0.77 s above",
     ("lqr", "ramp-steer", "0.3"): "0.72 s above",
     ("lqr", "ramp-steer", "step"): "0.80 s above",
