@@ -132,11 +132,11 @@ def traction_step(
         # swings against the carcass at 4-5 Hz and a law on each swing's road torque fed the swing; at 20 m/s the
         # constant is 12 ms, about nothing)
         t_road_i = lowpass_step(S["t_road_filter"][i], t_road[i], sigma / v_rel, dt_s)
-        # the wheel's acceleration beyond the car's, answered at once (accel_feedback)
-        t_road_i -= C["accel_feedback"] * k_inertia * (wdot[i] - ax_mps2)
+        # ... less the wheel's acceleration beyond the car's, answered at once (accel_feedback)
+        t_base = t_road_i - C["accel_feedback"] * k_inertia * (wdot[i] - ax_mps2)
         # driving: the wheel runs ahead of its hub (kappa > 0); braking: behind (kappa < 0)
-        t_drive = t_road_i + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
-        t_brake = t_road_i + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
+        t_drive = t_base + k_inertia * (ax_mps2 - (kap - kt) * v / tau)
+        t_brake = t_base + k_inertia * (ax_mps2 - (kap + kt) * v / tau)
         step = C["recover_nmps"] * dt_s
         beyond = kt * (1.0 - C["engage_margin"])
         drive = kap > beyond and math.isfinite(t_drive)
