@@ -4,6 +4,7 @@ the region's boundary, the stabilising moment's sign and latch, and the slip bou
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -84,10 +85,10 @@ def test_off_below_its_speed() -> None:
     assert env.step(2.0, math.radians(30.0), 0.0, 0.5, DT) == 0.0 and env.index == 0.0
 
 
-def _state(kappa: float, v: float = V, t_road: float = 800.0) -> RearWheelState:
+def _state(kappa: float, v: float = V, t_road: float = 800.0, wdot_mps2: float = 0.0) -> RearWheelState:
     slip = kappa * max(v, 2.0)
-    return RearWheelState((v, v), (slip, slip), (kappa, kappa), (0.0, 0.0), (t_road, t_road), (t_road, t_road),
-                          (t_road, t_road))
+    return RearWheelState((v, v), (slip, slip), (kappa, kappa), (wdot_mps2, wdot_mps2), (t_road, t_road),
+                          (t_road, t_road), (t_road, t_road))
 
 
 def test_traction_releases_below_the_target_and_bounds_a_spinning_wheel(params: VehicleParams) -> None:
@@ -99,6 +100,21 @@ def test_traction_releases_below_the_target_and_bounds_a_spinning_wheel(params: 
         tc.step(_state(0.4), 0.0, (1.0, 1.0), DT)
     assert all(tc.engaged) and all(0.0 <= h < 800.0 for h in tc.hi_nm)   # less than the road takes: it slows
     assert tc.target == (TractionConfig().kappa_max, TractionConfig().kappa_max)
+
+
+def test_a_wheel_accelerating_past_the_car_lowers_its_bound_by_the_feedback(params: VehicleParams) -> None:
+    """The law's base torque is the road's less accel_feedback x J / r_e x (dw/dt - a_x): a wheel spinning up at
+    20 m/s^2 while the car accelerates at 1 m/s^2 has its bound lowered by exactly that against a law without the
+    feedback, and the same wheel decelerating to the car's rate is not lowered at all."""
+    cfg = TractionConfig()
+    k_inertia = params.wheels.driven_inertia_kgm2 / params.rolling_radius_m
+    for wdot, want in ((20.0, cfg.accel_feedback * k_inertia * 19.0), (1.0, 0.0)):
+        with_fb, without = TractionControl(params), TractionControl(params, replace(cfg, accel_feedback=0.0))
+        for tc in (with_fb, without):   # one cycle: the road torque's low-pass starts at its first sample
+            tc.step(_state(0.4, wdot_mps2=wdot), 1.0, (1.0, 1.0), DT)
+        assert all(with_fb.engaged)
+        for a, b in zip(with_fb.hi_nm, without.hi_nm):
+            assert b - a == pytest.approx(want, abs=1e-9)
 
 
 def test_traction_target_follows_each_sides_friction(params: VehicleParams) -> None:
