@@ -155,3 +155,29 @@ def test_wheel_observer_slip_and_road_torque(params: VehicleParams) -> None:
     for _ in range(200):  # a held command: the applied torque reaches it through the motor's lag
         st = obs.step(20.0, 0.0, ws, (500.0, 500.0), DT)
     assert st.t_applied_nm[0] == pytest.approx(500.0, rel=1e-6) and st.t_road_nm[0] == pytest.approx(500.0, rel=1e-6)
+
+
+def test_the_low_passed_road_torque_has_no_phantom_force_when_the_torque_pulses(params: VehicleParams) -> None:
+    """A wheel on a road that takes a steady 400 N m while its command pulses between 0 and 800 N m every 50 ms
+    (traction control's releases), the wheel's speed integrated from the motor model's applied torque:
+    ``t_road_lp_nm`` (both sides of the balance through the same low-pass) reads the road's 400 N m to 1 N m, while
+    ``t_road_nm`` (the applied torque unfiltered, the acceleration low-passed) reads forces that are not there."""
+    obs = RearWheelObserver(params, 0.05, 2.0)
+    j, re = params.wheels.driven_inertia_kgm2, params.rolling_radius_m
+    k_m = 1.0 - math.exp(-DT / params.motor.response_time_constant_s)
+    road_nm, w, t_app = 400.0, 20.0, 400.0
+    for _ in range(50):   # settle at the road's torque: the motor model's lag and the filters start at rest
+        obs.step(20.0, 0.0, (20.0, 20.0, w, w), (road_nm, road_nm), DT)
+    raw_err, lp_err = 0.0, 0.0
+    for k in range(300):
+        cmd = 800.0 if (k // 5) % 2 == 0 else 0.0
+        t_next = t_app + k_m * (cmd - t_app)
+        w += DT * re / j * (0.5 * (t_app + t_next) - road_nm)   # the wheel: J dw/dt = T_applied - T_road
+        t_app = t_next
+        st = obs.step(20.0, 0.0, (20.0, 20.0, w, w), (cmd, cmd), DT)
+        assert st.t_applied_nm[0] == pytest.approx(t_app, rel=1e-9)
+        if k >= 50:
+            raw_err = max(raw_err, abs(st.t_road_nm[0] - road_nm))
+            lp_err = max(lp_err, abs(st.t_road_lp_nm[0] - road_nm))
+    assert lp_err < 1.0 and raw_err > 100.0, (lp_err, raw_err)
+
