@@ -29,7 +29,7 @@ wheel's balance (tvhil/control/wheels.py's ``t_road_lp_nm``). The estimate ends 
 0.3, 0.48 on mu 0.5, the low side 0.29 on split mu; after the mu step it converges in 0.52 s and ends at 0.31), but
 the readings held over the window keep it above the road + 0.15 while saturated for 0.30-0.35 s (passive, at the
 spin-up or after the step) and 0.26-0.32 s (LQR). Before the low-pass on both sides and the shorter persistence
-(0.2 s, the lateral candidates' time; before 2026-12-25) a spin-up's lag read as a negative road force at a slip of
+(0.2 s, the lateral candidates' time; both until this release) a spin-up's lag read as a negative road force at a slip of
 0.75 and broke the candidates' runs: the LQR's estimate stayed at 1.0 after the mu step, and at 0.69-0.70 on mu 0.5.
 The mu step is a step: 1.0 until 2.5 s, 0.3 from 2.51 s (a schedule is linear between its points).
 """

@@ -225,7 +225,7 @@ def window_capacity(hold_s: float) -> int:
     """Samples a persistence window of ``hold_s`` (s) needs at periods of at least :data:`MIN_PERIOD_S`: the
     ``hold_s / MIN_PERIOD_S`` periods it spans, plus its two ends, within [2, :data:`MAX_WINDOW_SAMPLES`] (so a
     window holds all its samples while the periods over it average at least hold_s / (size - 2): 0.1 ms for the
-    default 0.2 s in 2,002 samples; the controller's period is 10 ms, 1 ms at the fastest)."""
+    default ``wheel_persist_s`` of 0.12 s in 1,202 samples; the controller's period is 10 ms, 1 ms at the fastest)."""
     if not math.isfinite(hold_s):
         return MAX_WINDOW_SAMPLES
     return min(max(math.ceil(max(hold_s, 0.0) / MIN_PERIOD_S) + 2, 2), MAX_WINDOW_SAMPLES)
@@ -518,7 +518,7 @@ def friction_step(
                 mu_lat = cand_ss if not math.isfinite(mu_lat) else min(mu_lat, cand_ss)
 
     # persistence: a slip-curve candidate counts only after it held for its time, as its highest reading (the run's
-    # for the lateral ones, the last 0.2 s for a wheel's); the raw evidence says at once that the tyres are near
+    # for the lateral ones, the last wheel_persist_s for a wheel's); the raw evidence says at once that the tyres are near
     # their limit (saturated_recently)
     raw = (math.isfinite(mu_lat) and q_min < C["q_strong"]) or spin_left or spin_right
     mu_lat = _persistent_run_max(S, mu_lat, dt_s, C["lateral_persist_s"])

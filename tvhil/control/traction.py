@@ -128,9 +128,9 @@ def traction_step(
         kap = (k_prev + (1.0 - math.exp(-dt_s * v_rel / sigma)) * (kappa_wheel[i] - k_prev) if sigma > 0.0
                else kappa_wheel[i])
         tau = max(C["tau_s"], sigma / v_rel)   # no faster than the patch follows the wheel
-        # the road's torque as the patch passes it on: through the same relaxation time (at walking pace the wheel
-        # swings against the carcass at 4-5 Hz and a law on each swing's road torque fed the swing; at 20 m/s the
-        # constant is 12 ms, about nothing)
+        # the road's torque as the patch passes it on: through the same relaxation time (at walking pace, with this
+        # law in the loop, the wheel swings against the carcass at 4-5 Hz about the peak slip, and a law on each
+        # swing's road torque fed the swing; at 20 m/s the constant is 12 ms, about nothing)
         t_road_i = lowpass_step(S["t_road_filter"][i], t_road[i], sigma / v_rel, dt_s)
         # ... less the wheel's acceleration beyond the car's, answered at once (accel_feedback)
         t_base = t_road_i - C["accel_feedback"] * k_inertia * (wdot[i] - ax_mps2)
