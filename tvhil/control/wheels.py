@@ -82,14 +82,15 @@ def rear_wheels_step(vehicle: np.ndarray, wheels: np.void, rate_filter_tau_s: fl
         wheels["slip_speed_mps"][i] = slip
         wheels["kappa"][i] = slip / max(abs(v_i), slip_speed_floor_mps)
         wheels["wdot_mps2"][i] = wdot
+        t_inertia = j * wdot / re                # the torque that accelerates the wheel, N m
         # the same balance with the torque through the low-pass the speeds' difference went through (the torque's
         # mean over the period drove that difference): the road's torque low-passed, without the spikes a lag on one
         # side only makes while the torque changes fast (a spin-up, traction control's release)
         t_filter = wheels["t_applied_filter"][i]
         t_mean = 0.5 * (wheels["t_applied_nm"][i] + t_app) if t_filter[FILTER_INIT] != 0.0 else t_app
-        wheels["t_road_lp_nm"][i] = lowpass_step(t_filter, t_mean, rate_filter_tau_s, dt_s) - j * wdot / re
+        wheels["t_road_lp_nm"][i] = lowpass_step(t_filter, t_mean, rate_filter_tau_s, dt_s) - t_inertia
         wheels["t_applied_nm"][i] = t_app
-        wheels["t_road_nm"][i] = t_app - j * wdot / re
+        wheels["t_road_nm"][i] = t_app - t_inertia
 
 
 @jit
