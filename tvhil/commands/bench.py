@@ -1,4 +1,4 @@
-"""`tvhil bench [--quick] [--json FILE] [--docs PAGE.md]`: every benchmark in one run, each figure beside its
+"""`tvhil bench [--quick] [--json FILE [--docs PAGE.md]]`: every benchmark in one run, each figure beside its
 baseline. Design notes: docs/design/commands.md."""
 
 from __future__ import annotations

@@ -256,7 +256,7 @@ def add_fault_options(parser: argparse.ArgumentParser) -> None:
     """``--faults FILE``, ``--fault SPEC`` (repeatable) and ``--fault-seed N`` (see :mod:`tvhil.can.faults`)."""
     parser.add_argument("--faults", type=Path, default=None, metavar="FILE", help="fault-injection plan (TOML)")
     parser.add_argument("--fault", action="append", default=None, metavar="SPEC",
-                        help="inject a fault: KIND[:MESSAGE][,p=P,start=S,end=S,delay=N,bits=N,node=car|tvc]")
+                        help="inject a fault: KIND[:MESSAGE][,p=P,start=S,end=S,delay=N,bits=N,frames=N,node=car|tvc] (docs/faults.md)")
     parser.add_argument("--fault-seed", type=int, default=None, metavar="N", help="seed of the fault plan")
 
 
