@@ -41,9 +41,9 @@ SPEEDS_KPH = (40.0, 80.0)   # 40 km/h: low speed on low mu, where slow slides hi
 #: traction control's slip bounds release them); the friction estimate is at 0.40 0.2 s after the step. The passive
 #: car spins to 80 deg (40 km/h) and 87 deg (80).
 MISSES: dict[tuple[str, str, str, float], str] = {
-    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 63.1 deg of peak sideslip, FMVSS 126 ratios fail",
-    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.0 deg of peak sideslip, FMVSS 126 ratios fail",
-    ("sine-with-dwell", "step", "lqr", 80.0): "6.38 deg of peak sideslip (the MPC: 4.59)",
+    ("sine-with-dwell", "step", "lqr", 40.0): "spins: 64.0 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "mpc", 40.0): "spins: 40.2 deg of peak sideslip, FMVSS 126 ratios fail",
+    ("sine-with-dwell", "step", "lqr", 80.0): "6.46 deg of peak sideslip (the MPC: 4.46)",
 }
 
 

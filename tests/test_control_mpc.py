@@ -115,7 +115,7 @@ def test_mpc_beats_lqr_on_sine_with_dwell_at_mu_05_on_the_seed_model(seed_params
 
 
 @pytest.mark.xfail(strict=True, reason="with the friction unknown (prior 1.0, estimated) the MPC is behind the LQR: "
-                   "yaw-rate RMS error 1.96 against 1.69 deg/s, peak sideslip 1.05 against 0.99 deg (both safe)")
+                   "yaw-rate RMS error 1.79 against 1.62 deg/s, peak sideslip 0.99 against 0.92 deg (both safe)")
 def test_mpc_is_no_worse_than_lqr_on_the_magic_formula_car(swd_mu05: dict[str, tuple[dict[str, Any], Any]]) -> None:
     """The same comparison on the default car (Magic Formula tyres, wheel spin, production sensor errors; the
     controllers start from the prior mu 1.0 on the road's 0.5 and estimate it): the MPC's linear prediction model

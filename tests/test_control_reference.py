@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from tvhil.control.loads import friction_bound, lateral_forces, normal_loads, power_bound, slip_angles, torque_bounds
-from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference, measured_yaw_cap, sideslip_yaw_cap
+from tvhil.control.reference import (
+    ActivationHysteresis,
+    FirstOrderLowPass,
+    YawReference,
+    cap_margin_share,
+    measured_yaw_cap,
+    released_headroom,
+    sideslip_headroom,
+)
 from tvhil.control.linear import linearize, steady_state_yaw_gain
 from tvhil.config.vehicle import VehicleParams
 
@@ -163,9 +171,50 @@ def test_torque_bounds_intersection_and_rate_reconciliation(params: VehicleParam
 
 
 def test_the_measured_caps_follow_the_kinematics() -> None:
-    """beta_dot = a_y / vx - r: the saturated cap leaves (|a_y| + margin) / vx, the sideslip cap takes gain x excess
-    off a_y / vx (so tracking it brings the excess back at that rate) and never goes below zero; no speed, no cap."""
+    """beta_dot = a_y / vx - r: the saturated cap leaves (|a_y| + margin) / vx, the sideslip's headroom takes
+    gain x excess off a_y / vx (so tracking it brings the excess back at that rate) and the cap never goes below
+    zero; no speed or an infinite headroom, no cap."""
     assert measured_yaw_cap(10.0, -4.0, 0.5) == pytest.approx(0.45)
-    assert sideslip_yaw_cap(10.0, -4.0, math.radians(2.0), 2.0) == pytest.approx(0.4 - 2.0 * math.radians(2.0))
-    assert sideslip_yaw_cap(10.0, 0.1, 0.5, 2.0) == 0.0
-    assert math.isinf(sideslip_yaw_cap(0.0, 4.0, 0.1, 2.0)) and math.isinf(measured_yaw_cap(-1.0, 4.0, 0.5))
+    head = sideslip_headroom(10.0, math.radians(2.0), 2.0)
+    assert measured_yaw_cap(10.0, -4.0, head) == pytest.approx(0.4 - 2.0 * math.radians(2.0))
+    assert measured_yaw_cap(10.0, 0.1, sideslip_headroom(10.0, 0.5, 2.0)) == 0.0
+    assert math.isinf(measured_yaw_cap(0.0, 4.0, head)) and math.isinf(measured_yaw_cap(-1.0, 4.0, 0.5))
+    assert math.isinf(measured_yaw_cap(10.0, 4.0, math.inf))
+
+
+def test_the_saturated_cap_is_continuous_where_the_reference_yields_to_the_limiter() -> None:
+    """While saturated the headroom above the measured a_y is the margin x share inside the limiter's bound and
+    the sideslip's (negative) headroom beyond it, as the controller combines them. With the share (1 at beta_ss,
+    0 at the bound) the two meet at zero: across the bound the cap moves by no more than its slope (margin /
+    (vx lim), and the yield's gain) times the sideslip's step; with the full margin it stepped by margin / vx. At
+    80 km/h on mu 0.39: 1.3 deg/s."""
+    vx, ay, margin, gain = 22.2, 2.75, 0.5, 2.0
+    lim = math.radians(2.0) * 0.39
+    step = 1e-5
+    outward = np.arange(-lim, 2.0 * lim, step)
+
+    def cap(o: float, share: float) -> float:
+        head = margin * share
+        if o > lim:
+            head = min(head, sideslip_headroom(vx, o - lim, gain))
+        return measured_yaw_cap(vx, ay, head)
+
+    caps = np.array([cap(o, cap_margin_share(o, lim)) for o in outward])
+    slope = max(margin / (vx * lim), gain)
+    assert np.max(np.abs(np.diff(caps))) <= slope * step * 1.01
+    assert cap_margin_share(-0.01, lim) == 1.0 and cap_margin_share(0.0, lim) == 1.0
+    assert cap_margin_share(lim, lim) == 0.0 and cap_margin_share(3.0 * lim, lim) == 0.0
+    assert cap_margin_share(0.5 * lim, lim) == pytest.approx(0.5)
+    assert cap(lim, 1.0) - cap(lim + step, 1.0) == pytest.approx(margin / vx, rel=1e-3)  # the full margin's step
+
+
+def test_the_headroom_tightens_at_once_and_is_let_go_at_the_release_rate() -> None:
+    """A lower headroom is taken at once; a higher one, or none (inf), is approached at release x dt per cycle."""
+    assert released_headroom(0.5, -0.3, 2.0, 0.01) == -0.3
+    assert released_headroom(-0.3, 0.5, 2.0, 0.01) == pytest.approx(-0.28)
+    assert released_headroom(0.49, 0.5, 2.0, 0.01) == 0.5
+    h = 0.0
+    for _ in range(50):
+        h = released_headroom(h, math.inf, 2.0, 0.01)
+    assert h == pytest.approx(1.0)  # 0.5 s at 2 m/s^3
+    assert math.isinf(released_headroom(math.inf, math.inf, 2.0, 0.01))

@@ -45,10 +45,11 @@ class EstimationConfig:
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx, and while the
-    tyres are saturated |r_ref| <= (|a_y| + measured_ay_margin_mps2) / vx, and while the car slides out of the turn
-    beyond the sideslip limiter's bound |r_ref| <= |a_y| / vx - sideslip_yaw_gain_per_s x (that excess, rad); first-order
-    steering filter with time
-    constant steer_filter_tau_s; mu is the controller's prior friction (lowered by the online estimate)."""
+    tyres are saturated |r_ref| <= (|a_y| + headroom) / vx: the headroom is measured_ay_margin_mps2 x share (share 1
+    at the steady-state sideslip, 0 at the sideslip limiter's bound, :func:`~tvhil.control.reference.cap_margin_share`)
+    and, while the car slides out of the turn beyond that bound, -sideslip_yaw_gain_per_s x (that excess, rad) x vx;
+    it tightens at once and rises at no more than cap_release_mps3 (m/s^2 per s). First-order steering filter with
+    time constant steer_filter_tau_s; mu is the controller's prior friction (lowered by the online estimate)."""
 
     target_understeer_ratio: float
     friction_fraction: float
@@ -56,6 +57,7 @@ class ReferenceConfig:
     steer_filter_tau_s: float
     measured_ay_margin_mps2: float = 0.5
     sideslip_yaw_gain_per_s: float = 2.0
+    cap_release_mps3: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -343,6 +345,7 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         steer_filter_tau_s=ref.number("steer_filter_tau_s", ge=0.0, lt=1.0),
         measured_ay_margin_mps2=ref.number("measured_ay_margin_mps2", default=0.5, ge=0.0, lt=10.0),
         sideslip_yaw_gain_per_s=ref.number("sideslip_yaw_gain_per_s", default=2.0, ge=0.0, le=50.0),
+        cap_release_mps3=ref.number("cap_release_mps3", default=2.0, gt=0.0, le=1000.0),
     )
     estimator = EstimatorConfig(
         min_speed_mps=est.number("min_speed_mps", gt=0.0),

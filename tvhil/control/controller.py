@@ -22,8 +22,10 @@ from tvhil.control.reference import (
     ActivationHysteresis,
     FirstOrderLowPass,
     YawReference,
+    cap_margin_share,
     measured_yaw_cap,
-    sideslip_yaw_cap,
+    released_headroom,
+    sideslip_headroom,
 )
 from tvhil.control.sideslip import SideslipObserver
 from tvhil.control.solver import OsqpSettings
@@ -160,8 +162,10 @@ class TorqueVectoringController:
         self.traction.reset()
         self._ay_filter.reset()
         self._r_cap = math.inf
+        self._headroom = math.inf  # above the measured a_y, m/s^2 (inf: no cap)
         self._sliding = self._sliding_out = False
         self._beta_excess = 0.0
+        self._margin_share = 1.0
         self._ref_sense = 0.0
         self.allocator.set_mz_weight_gain(1.0)
         self._integ = 0.0
@@ -332,10 +336,17 @@ class TorqueVectoringController:
             self._sliding_out = obs is not None and self._sliding and obs.sliding_out
             saturated = ((env is not None and env.left) or self._sliding
                          or (self.friction is not None and self.friction.saturated_recently))
-            self._r_cap = measured_yaw_cap(vx, ay_f, cfg.reference.measured_ay_margin_mps2) if saturated else math.inf
-            if self._beta_excess > 0.0:  # the last cycle's sideslip limiter: the reference yields to it
-                self._r_cap = min(self._r_cap, sideslip_yaw_cap(vx, ay_f, self._beta_excess,
-                                                                cfg.reference.sideslip_yaw_gain_per_s))
+            # the cap follows the measured a_y with a headroom above it: the margin while saturated, fading out as
+            # the sideslip nears the limiter's bound (the last cycle's share), and below zero beyond it, where the
+            # reference yields to the limiter; the headroom tightens at once and is let go gradually
+            ref_cfg = cfg.reference
+            head = ref_cfg.measured_ay_margin_mps2 * self._margin_share if saturated else math.inf
+            if self._beta_excess > 0.0:  # the last cycle's sideslip limiter
+                head = min(head, sideslip_headroom(vx, self._beta_excess, ref_cfg.sideslip_yaw_gain_per_s))
+            self._headroom = released_headroom(self._headroom, head, ref_cfg.cap_release_mps3, dt)
+            self._r_cap = measured_yaw_cap(vx, ay_f, self._headroom)
+            if self._r_cap >= self.reference.r_max(vx, mu):  # binds no more: the cap is gone
+                self._r_cap = self._headroom = math.inf
             extra["tyres_saturated"] = float(saturated)
             st.fz_est_n = fz
             st.fy_est_n = fy
@@ -366,6 +377,7 @@ class TorqueVectoringController:
                 mode = Mode.DEGRADED
             self._integ = 0.0
             self._beta_excess = 0.0
+            self._margin_share = 1.0
             if not usable:  # the slide flags describe the last usable cycle; they are no evidence after a gap
                 self._sliding = self._sliding_out = False
             self._consecutive_fallbacks = 0
@@ -432,7 +444,7 @@ class TorqueVectoringController:
     def _sideslip_excess(self, beta_rad: float, vy_ss_mps: float, vx_mps: float, limit_deg_per_mu: float) -> float:
         """The sideslip beyond the limiter's bound |beta_ss| + limit x mu, rad (<= 0 inside it).
 
-        Also sets the excess the next cycle's reference yields to (:func:`~tvhil.control.reference.sideslip_yaw_cap`):
+        Also sets the excess the next cycle's reference yields to (:func:`~tvhil.control.reference.sideslip_headroom`):
         how far beta lies *outside* the turn from the steady state beta_ss (against the sense of the driver's
         steering, the uncapped reference's) beyond limit x mu; the limiter's moment keeps its own measure (the return
         value, |beta| - |beta_ss| - limit x mu). Signed, because at low speed beta_ss points into the turn (the
@@ -442,6 +454,7 @@ class TorqueVectoringController:
         lim = math.radians(limit_deg_per_mu) * self._mu_eff
         outward = -(beta_rad - beta_ss) * self._ref_sense
         self._beta_excess = max(0.0, outward - lim)
+        self._margin_share = cap_margin_share(outward, lim)  # of the next reference's measured-a_y cap
         return abs(beta_rad) - (abs(beta_ss) + lim)
 
     def _active(

@@ -79,26 +79,55 @@ class YawReference:
         return vy, mz
 
 
-def measured_yaw_cap(vx_mps: float, ay_mps2: float, margin_mps2: float) -> float:
-    """The yaw rate the measured lateral acceleration supports, (|a_y| + margin) / vx, rad/s (inf at vx <= 0).
+def measured_yaw_cap(vx_mps: float, ay_mps2: float, headroom_mps2: float) -> float:
+    """The yaw rate the measured lateral acceleration supports with ``headroom_mps2`` above it, rad/s:
+    max(0, (|a_y| + headroom) / vx); inf at vx <= 0 or an infinite headroom (no cap).
 
     In a steady turn r = a_y / vx; a yaw rate above it is a growing sideslip (beta_dot = a_y / vx - r < 0 in the
     turn's sense). While the tyres are saturated the road gives no more a_y than is measured, so a reference above
-    this asks the car to slide; the margin leaves room for the transient and the a_y signal's noise."""
-    if vx_mps <= 0.0:
+    this asks the car to slide; a positive headroom (the margin) leaves room for the transient and the a_y signal's
+    noise, a negative one (:func:`sideslip_headroom`) brings a sideslip back."""
+    if vx_mps <= 0.0 or math.isinf(headroom_mps2):
         return math.inf
-    return (abs(ay_mps2) + margin_mps2) / vx_mps
+    return max(0.0, (abs(ay_mps2) + headroom_mps2) / vx_mps)
 
 
-def sideslip_yaw_cap(vx_mps: float, ay_mps2: float, excess_rad: float, gain_per_s: float) -> float:
-    """The yaw rate that brings an excess sideslip back, max(0, |a_y| / vx - gain x excess), rad/s (inf at vx <= 0).
+def sideslip_headroom(vx_mps: float, excess_rad: float, gain_per_s: float) -> float:
+    """The headroom (m/s^2, <= 0) under which an excess sideslip (rad, > 0) comes back: -gain x excess x vx.
 
-    With beta_dot = a_y / vx - r, a car that tracks this yaw rate reduces its sideslip excess (rad, > 0) with the
-    rate gain x excess (time constant 1 / gain). Used while the sideslip limiter acts on a car sliding out of the
-    turn: the yaw-rate reference yields to the limiter instead of its feedback cancelling the limiter's moment."""
-    if vx_mps <= 0.0:
-        return math.inf
-    return max(0.0, abs(ay_mps2) / vx_mps - gain_per_s * excess_rad)
+    With beta_dot = a_y / vx - r, a car that tracks :func:`measured_yaw_cap` with it, |a_y| / vx - gain x excess,
+    reduces its excess with the rate gain x excess (time constant 1 / gain). Used while the sideslip limiter acts on
+    a car sliding out of the turn: the yaw-rate reference yields to the limiter instead of its feedback cancelling
+    the limiter's moment."""
+    return -gain_per_s * excess_rad * vx_mps
+
+
+def cap_margin_share(outward_rad: float, limit_rad: float) -> float:
+    """The share of the saturated cap's margin to keep at a sideslip ``outward_rad`` out of the turn from the steady
+    state beta_ss (rad, signed: < 0 into the turn), against the sideslip limiter's allowance ``limit_rad`` (> 0):
+    1 at beta_ss and into the turn, falling linearly to 0 at the limiter's bound and beyond.
+
+    So the headroom is continuous where the limiter takes over: beyond the bound :func:`sideslip_headroom` yields
+    from zero. With the full margin up to the bound the reference stepped by margin / vx there (1.3 deg/s at
+    80 km/h), and on ice the car cycled through the bound: yaw rate +-1.5 deg/s, the yaw moment +-1.5 kN m, at
+    2.2 Hz for as long as the turn lasted."""
+    if limit_rad <= 0.0:
+        return 1.0
+    return min(1.0, max(0.0, 1.0 - outward_rad / limit_rad))
+
+
+def released_headroom(prev_mps2: float, target_mps2: float, release_mps3: float, dt_s: float) -> float:
+    """The headroom in force this cycle, m/s^2: ``target_mps2`` when it is no larger than the last cycle's
+    ``prev_mps2`` (a cap tightens at once), else the last one raised by at most ``release_mps3`` x ``dt_s`` (an
+    infinite target, no cap, is approached the same way; the caller drops the cap once it no longer binds).
+
+    The cap itself follows the measured a_y at once; only the headroom above it is let go gradually. Switched off
+    at once (the saturation's evidence expired, the sideslip back inside the limiter's bound), the reference stepped
+    up by the margin and more; the car drove back to the limit, the evidence came back, and the reference stepped
+    down: a cycle of ~1 Hz at 140 km/h on mu 0.5, the yaw rate swinging 7 to 9 deg/s."""
+    if target_mps2 <= prev_mps2:
+        return target_mps2
+    return min(target_mps2, prev_mps2 + release_mps3 * dt_s)
 
 
 class ActivationHysteresis:
