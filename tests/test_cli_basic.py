@@ -83,6 +83,16 @@ def test_vehicle_validation_names_key_and_file(tmp_path: Path, old: str, new: st
     assert len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("option", ["--vehicle", "--controller-config"])
+def test_a_toml_file_that_is_not_utf8_is_one_line(tmp_path: Path, option: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """A TOML file with a byte that is not UTF-8 crashed every loader with a UnicodeDecodeError traceback."""
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b'[body]\nname = "R\xe9nault"\n')
+    code, _, err = _run(["simulate", "step-steer", "--duration", "0.1", option, str(path)], capsys)
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"tvhil: error: {path}: not valid TOML: not UTF-8"), err
+
+
 @pytest.mark.parametrize("controller", ["off", "lqr"])
 def test_a_bad_controller_file_is_an_error_even_with_the_controller_off(
     tmp_path: Path, controller: str, capsys: pytest.CaptureFixture[str],

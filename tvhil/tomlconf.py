@@ -11,7 +11,8 @@ from tvhil.errors import ConfigError
 
 
 def load_toml(path: Path) -> dict[str, Any]:
-    """Parse ``path`` as TOML; a missing or malformed file raises :class:`ConfigError` naming it."""
+    """Parse ``path`` as TOML; a missing, unreadable, non-UTF-8 or malformed file raises :class:`ConfigError`
+    naming it."""
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
@@ -21,6 +22,8 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {exc.start})") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 
