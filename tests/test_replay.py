@@ -936,9 +936,11 @@ def test_a_damaged_compressed_log_is_one_line_and_keeps_what_it_read(
     rc, out, table = _replay(mini, log, tag=damage)
     line = _one_error_line(capsys)
     assert rc == 2 and str(log) in line and needle in line and "frames read" in line
+    if damage == "not-gzip":     # not readable up to a first frame: refused before any output was opened
+        assert not table.exists() and not out.exists()
+        return
     rows = _rows(table)          # the CSV was completed and closed: it parses to the last row written
-    if damage != "not-gzip":
-        assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
+    assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
 
 
 @pytest.mark.parametrize("content, needle", [
@@ -951,6 +953,31 @@ def test_a_log_without_frames_is_an_error(mini: dict[str, Path], capsys: pytest.
     log.write_text(content)
     rc, _, _ = _replay(mini, log)
     assert rc == 2 and needle in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize("name, content", [("garbage.blf", bytes(range(256)) * 12), ("empty.log", b""),
+                                           ("notgzip.log.gz", b"(1.0) can0 101#00\n")])
+def test_an_unreadable_log_leaves_existing_outputs_untouched(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                             name: str, content: bytes) -> None:
+    """A log that is not readable up to a first frame (garbage, empty, not gzip) is refused before --out, --csv
+    and --summary-json are opened: the files already there keep their contents (they used to be replaced by empty
+    ones before the error)."""
+    log = mini["dir"] / name
+    log.write_bytes(content)
+    outs = [mini["dir"] / n for n in ("keep.log", "keep.csv", "keep.json")]
+    for p in outs:
+        p.write_text("KEEP\n")
+    rc = main(["replay", str(log), "--out", str(outs[0]), "--csv", str(outs[1]), "--summary-json", str(outs[2])])
+    line = _one_error_line(capsys)
+    assert rc == 2 and str(log) in line
+    assert [p.read_text() for p in outs] == ["KEEP\n"] * 3
+
+
+def test_a_folder_is_not_a_log(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    folder = mini["dir"] / "folder.log"
+    folder.mkdir()
+    assert main(["replay", str(folder)]) == 2
+    assert "folder.log: is a folder, not a CAN log file" in _one_error_line(capsys)
 
 
 def test_a_log_without_its_trigger_frame_is_an_error(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:

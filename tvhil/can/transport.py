@@ -878,6 +878,8 @@ class LogSource:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.suffix, self.compressed = log_format(self.path)
+        if self.path.is_dir():
+            raise LogFormatError(f"{self.path}: is a folder, not a CAN log file")
         if not self.path.is_file():
             raise LogFormatError(f"{self.path}: no such file")
         self.size_bytes = self.path.stat().st_size
@@ -887,6 +889,29 @@ class LogSource:
         self.examples: list[str] = []
         self._raw: Any = None
         self._lines: _Lines | None = None
+
+    def check_readable(self) -> None:
+        """Read the log up to its first frame (with a fresh reader: this source's counts are untouched), so that a
+        file that is not a readable log of its format fails before anything is written.
+
+        Raises:
+            LogFormatError: the file cannot be read, is not a log of its format, or holds no CAN frame.
+        """
+        probe = LogSource(self.path)
+        frames = probe.stamped(ids=())
+        try:
+            next(frames)
+        except StopIteration:
+            raise LogFormatError(probe.no_frame_problem()) from None
+        finally:
+            probe.close()
+
+    def no_frame_problem(self) -> str:
+        """Why a log that gave no frame gave none (after iterating it): its malformed entries, or an empty file."""
+        if self.skipped:
+            example = f"; e.g. {self.examples[0]}" if self.examples else ""
+            return f"{self.path}: no CAN frame in it: {self.skipped} malformed entries{example}"
+        return f"{self.path}: no CAN frame in it ({'an empty file' if self.size_bytes == 0 else 'no frame entries'})"
 
     def fraction_read(self) -> float | None:
         """How much of the file has been read, 0..1 (None when the format does not tell)."""

@@ -76,11 +76,11 @@ def run(args: argparse.Namespace) -> int:
     (everything before the bad part is replayed and written)."""
     from tvhil.errors import LogFormatError, UsageError
     from tvhil.replay.log_replay import prepare, run_replay
-    from tvhil.can.transport import log_format
+    from tvhil.can.transport import LogSource
 
-    log_format(args.log)  # an unknown suffix is refused before anything is loaded
-    if not args.log.is_file():
-        raise LogFormatError(f"{args.log}: no such file")
+    # an unknown suffix, a missing file, one that is no readable log up to its first frame: refused before anything
+    # is loaded or any output (--out, --csv, --summary-json, --rerun save=) is opened
+    LogSource(args.log).check_readable()
     for option, path in (("--out", args.out), ("--csv", args.csv)):
         if path is not None and path.resolve() == args.log.resolve():
             raise UsageError(f"{option} {path} is the log being replayed: it would be overwritten")

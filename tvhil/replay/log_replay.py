@@ -332,10 +332,12 @@ def run_replay(
     """Replay ``log`` through ``prepared`` (design notes). Outputs are flushed and closed whatever happens.
 
     Raises:
-        LogFormatError: unknown log suffix or missing file (before anything is written); a corrupt part of the log
-            does not raise: it ends the replay with :attr:`ReplayResult.error` set.
+        LogFormatError: unknown log suffix, missing file, a file that is not a readable log of its format up to
+            its first frame, or one without any frame (before anything is written); a corrupt part of the log after
+            its first frame does not raise: it ends the replay with :attr:`ReplayResult.error` set.
     """
     source_log = LogSource(log)  # unknown suffix or missing file: before any output exists
+    source_log.check_readable()  # a file that is no readable log (or has no frame): before any output exists
     calibration: float | None = None
     smap = prepared.smap
     if smap is not None and smap.inputs["steer_wheel_angle"].calibrate_offset:
@@ -597,10 +599,7 @@ def _nothing_replayed(res: ReplayResult, source_log: LogSource, has_trigger: boo
     """The error of a log that gave nothing to replay (None when it did): empty, no frame, or no trigger frame."""
     log = res.log
     if res.frames == 0:
-        if source_log.skipped:
-            example = f"; e.g. {source_log.examples[0]}" if source_log.examples else ""
-            return f"{log}: no CAN frame in it: {source_log.skipped} malformed entries{example}"
-        return f"{log}: no CAN frame in it ({'an empty file' if source_log.size_bytes == 0 else 'no frame entries'})"
+        return source_log.no_frame_problem()
     if has_trigger and res.triggered == 0:
         by_ch = res.source.get("filtered_by_channel", {})
         if by_ch:
