@@ -47,10 +47,12 @@ class Scenario:
         grade_pct: str = "0",
         wind_mps: str = "0",
         duration_s: float | None = None,
+        record_every: int = 1,
     ) -> "Scenario":
         """Parse and check the options against :mod:`tvhil.config.bounds` (``--speed`` km/h within the DBC's VEH_SPEED
-        range, ``--mu`` as :meth:`RoadFriction.parse`, ``--grade`` percent, ``--wind`` m/s, ``--duration`` s); a bad
-        one is a :class:`UsageError` naming the option and the value."""
+        range, ``--mu`` as :meth:`RoadFriction.parse`, ``--grade`` percent, ``--wind`` m/s, ``--duration`` s, and
+        ``--record-every`` plant steps: at most the run's number of steps, so that the trace has a row); a bad one
+        is a :class:`UsageError` naming the option and the value."""
         why = bounds.speed_kph().problem(speed_kph)
         if why is not None:
             raise UsageError(f"{bounds.named('--speed', f'{speed_kph:g}')}: {why}")
@@ -65,6 +67,10 @@ class Scenario:
             if why is not None:
                 raise UsageError(f"{bounds.named('--duration', f'{duration_s:g}')}: {why}")
             man.duration_s = duration_s
+        steps = int(round(man.duration_s / PLANT_DT_S))
+        if record_every > steps:
+            raise UsageError(f"--record-every {record_every}: must be at most the run's {steps:,} plant steps "
+                             f"({man.duration_s:g} s at {1e-3 / PLANT_DT_S:g} kHz), or the trace has no row")
         return cls(params, man, speed, road, grade, wind)
 
     def vehicle(self, control_dt_s: float = 0.01, plant_dt_s: float = PLANT_DT_S, record_every: int = 1,

@@ -196,6 +196,22 @@ def test_nonsense_numbers_are_one_line_exit_2_before_any_work(argv: list[str], h
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "an output was written or a folder created"
 
 
+def test_record_every_longer_than_the_run_is_refused_and_keeps_the_output(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """``--duration 1 --record-every 1001``: no row to record; it crashed on a zero-size array after replacing
+    ``--out`` with an empty trace. Now one line before the run, and the file already there is untouched."""
+    out = tmp_path / "keep.csv"
+    out.write_text("KEEP\n")
+    code, _, err = _run(["simulate", "step-steer", "--duration", "1", "--record-every", "1001", "--out", str(out)],
+                        capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("tvhil: error: --record-every 1001: must be at most the run's 1,000 plant steps"), err
+    assert out.read_text() == "KEEP\n"
+    code, stdout, _ = _run(["simulate", "step-steer", "--duration", "1", "--record-every", "1000", "--out", str(out)],
+                           capsys)
+    assert code == 0 and "(1 rows)" in stdout
+
+
 def test_bench_json_into_a_missing_folder_fails_before_any_benchmark(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """``bench --json DIR/x.json`` with DIR missing: one line, exit 2, and no benchmark section ever called (it

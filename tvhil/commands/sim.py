@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     from tvhil.can.transport import open_bus
 
     params = vehicle_from(args)
-    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration,
+                               record_every=args.record_every)
     codec = Codec()
     stop = stop_on_signals(stdin=args.stdin_control)
     from tvhil.can.faults import for_node

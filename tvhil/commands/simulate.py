@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from sim.scenario import Scenario
 
     params = vehicle_from(args)
-    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    sc = Scenario.from_options(params, args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration,
+                               record_every=args.record_every)
     man = sc.maneuver
     ctrl = make_controller(args.controller, params, args.controller_config, mu=args.controller_mu)
     res = simulate(params, man, sc.speed_mps, ctrl, mu=sc.mu, grade=sc.grade, wind=sc.wind, record_every=max(1, args.record_every))
