@@ -72,6 +72,17 @@ def test_overrides_and_with_mu() -> None:
         ("[allocation.osqp]\nwarm = true\n", "allocation.osqp.warm"),
         ("[yaw_moment]\nlimiter_weight_gain = 0.5\n", "yaw_moment.limiter_weight_gain"),
         ("[nonsense]\nx = 1\n", "nonsense"),
+        # passed validation, then crashed the build: 425 GiB of grid (MemoryError), 1/x^2 overflowing
+        ("[lqr]\ngrid_step_mps = 1e-9\n", "lqr.grid_step_mps"),
+        ("[lqr]\nvy_err_mps = 1e-300\n", "lqr.vy_err_mps"),
+        ("[lqr]\nr_err_rps = 1e-300\n", "lqr.r_err_rps"),
+        ("[lqr]\nint_err_rad = 1e-300\n", "lqr.int_err_rad"),
+        ("[lqr]\nmz_scale_nm = 1e300\n", "lqr.mz_scale_nm"),
+        ("[mpc]\nvy_err_mps = 1e-300\n", "mpc.vy_err_mps"),
+        ("[mpc]\ntsum_err_nm = 1e-300\n", "mpc.tsum_err_nm"),
+        ("[mpc]\ndu_err_nm = 1e300\n", "mpc.du_err_nm"),
+        ("[mpc]\nbeta_slack_rad = 1e-300\n", "mpc.beta_slack_rad"),
+        ("[mpc]\nbeta_l1_per_rad = 1e300\n", "mpc.beta_l1_per_rad"),
     ],
 )
 def test_bad_values_name_the_key_and_the_file(tmp_path: Path, text: str, key: str) -> None:

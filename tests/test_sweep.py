@@ -79,6 +79,8 @@ BAD_SPECS = [
     ("[axes]\n\"lqr.nope\" = [1.0]\n", 'axes."lqr.nope"', "unknown controller key"),
     ("[axes]\n\"lqr.r_err_rps\" = [-1.0]\n", "lqr.r_err_rps", "not physical"),
     ("[axes]\n\"reference.mu\" = [0.5]\n", 'axes."reference.mu"', "controller_mu"),
+    ("[axes]\n\"lqr.grid_step_mps\" = [1e-9]\n", "lqr.grid_step_mps", ">= 0.1"),       # was a MemoryError
+    ("[axes]\n\"lqr.vy_err_mps\" = [1e-300]\n", "lqr.vy_err_mps", "not physical"),     # was an OverflowError
     ("[kpis]\ngates = ['yaw_error < 3']\n", "kpis.gates[0]", "unknown KPI 'yaw_error'"),
     ("[kpis]\ngates = ['yaw_rate_rms_error_degps << 3']\n", "kpis.gates[0]", "bad gate syntax"),
     ("[kpis]\ngates = ['yaw_rate_rms_error_degps < three']\n", "kpis.gates[0]", "bad gate syntax"),

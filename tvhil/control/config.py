@@ -239,14 +239,14 @@ def _parse_mpc(mpc: Section, mosq: Section) -> MpcConfig:
     """The [mpc] table (and its [mpc.osqp])."""
     return MpcConfig(
         horizon=mpc.integer("horizon", ge=1, le=200),
-        vy_err_mps=mpc.number("vy_err_mps", gt=0.0),
-        r_err_rps=mpc.number("r_err_rps", gt=0.0),
-        mz_scale_nm=mpc.number("mz_scale_nm", gt=0.0),
-        tsum_err_nm=mpc.number("tsum_err_nm", gt=0.0),
-        du_err_nm=mpc.number("du_err_nm", gt=0.0),
+        vy_err_mps=mpc.number("vy_err_mps", ge=1e-3, le=10.0),  # m/s; its weight is 1/x^2
+        r_err_rps=mpc.number("r_err_rps", ge=1e-4, le=2.0),  # rad/s
+        mz_scale_nm=mpc.number("mz_scale_nm", ge=1.0, le=1e5),  # N m
+        tsum_err_nm=mpc.number("tsum_err_nm", ge=1.0, le=1e5),  # N m
+        du_err_nm=mpc.number("du_err_nm", ge=1.0, le=1e5),  # N m per step
         beta_limit_deg_per_mu=mpc.number("beta_limit_deg_per_mu", gt=0.0, lt=45.0),
-        beta_slack_rad=mpc.number("beta_slack_rad", gt=0.0, lt=1.0),
-        beta_l1_per_rad=mpc.number("beta_l1_per_rad", ge=0.0),
+        beta_slack_rad=mpc.number("beta_slack_rad", ge=1e-5, lt=1.0),  # rad
+        beta_l1_per_rad=mpc.number("beta_l1_per_rad", ge=0.0, le=1e6),  # per rad
         steer_prediction=mpc.string("steer_prediction", choices=("hold", "extrapolate")),
         steer_extrapolation_s=mpc.number("steer_extrapolation_s", ge=0.0, le=2.0),
         disturbance_tau_s=mpc.number("disturbance_tau_s", ge=0.0, le=10.0),
@@ -358,13 +358,13 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         saturation_accel_fraction=est.number("saturation_accel_fraction", ge=0.0, le=1.0),
     )
     lqr_c = LqrConfig(
-        vy_err_mps=lqr.number("vy_err_mps", gt=0.0),
-        r_err_rps=lqr.number("r_err_rps", gt=0.0),
-        int_err_rad=lqr.number("int_err_rad", gt=0.0),
-        mz_scale_nm=lqr.number("mz_scale_nm", gt=0.0),
+        vy_err_mps=lqr.number("vy_err_mps", ge=1e-3, le=10.0),  # m/s; its weight is 1/x^2
+        r_err_rps=lqr.number("r_err_rps", ge=1e-4, le=2.0),  # rad/s
+        int_err_rad=lqr.number("int_err_rad", ge=1e-5, le=1.0),  # rad
+        mz_scale_nm=lqr.number("mz_scale_nm", ge=1.0, le=1e5),  # N m
         grid_min_mps=lqr.number("grid_min_mps", gt=0.0),
         grid_max_mps=lqr.number("grid_max_mps", gt=0.0, le=150.0),
-        grid_step_mps=lqr.number("grid_step_mps", gt=0.0),
+        grid_step_mps=lqr.number("grid_step_mps", ge=0.1),  # m/s: one Riccati solve per grid point
         antiwindup_time_s=lqr.number("antiwindup_time_s", gt=0.0),
     )
     yaw = YawMomentConfig(
