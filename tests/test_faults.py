@@ -10,6 +10,7 @@ of the same cycle.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,3 +256,28 @@ def test_fault_specs_parse_and_validate() -> None:
         parse_rule("explode:VEH_IMU")
     with pytest.raises(UsageError):
         parse_rule("drop:VEH_IMU,p=lots")
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "--interface", "virtual", "--channel", "x", "--duration", "1", "--fault", "drop:NOPE,p=0.5"],
+    ["sim", "--interface", "virtual", "--fault", "drop:NOPE,p=0.5"],
+    ["demo", "--fault", "drop:NOPE,p=1"],
+])
+def test_an_unknown_fault_message_is_one_line_before_any_bus(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    """A rule's message must be one of the DBC's: ``run`` ignored a car-side rule (exit 0), ``demo`` printed the
+    error after opening its buses, with python-can's 'VirtualBus was not properly shut down' lines after it."""
+    from tvhil.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [err[0]] and err[0].startswith("tvhil: error: --fault 'drop:NOPE,p=") and "unknown message 'NOPE'" in err[0]
+
+
+def test_an_unknown_fault_message_in_a_plan_file_names_the_file(tmp_path: Path) -> None:
+    from tvhil.can.faults import load_fault_plan
+    from tvhil.errors import ConfigError
+
+    path = tmp_path / "plan.toml"
+    path.write_text('[[fault]]\nkind = "drop"\nmessage = "VEH_SPED"\n')
+    with pytest.raises(ConfigError, match=r"plan.toml \[\[fault\]\] #1: unknown message 'VEH_SPED' \(the DBC's: .*VEH_SPEED"):
+        load_fault_plan(path)

@@ -3,6 +3,7 @@ Design notes: docs/design/can.md."""
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 from dataclasses import dataclass, field
@@ -105,12 +106,24 @@ def parse_rule(text: str) -> FaultRule:
     return _rule_from(Section(data, f"--fault {text!r}"))
 
 
+@functools.cache
+def _dbc_message_names() -> tuple[str, ...]:
+    """The names of tvhil's DBC messages, sorted (a rule's ``message`` must be one of them)."""
+    from tvhil.can.codec import read_message_info
+
+    return tuple(sorted(i.name for i in read_message_info()))
+
+
 def _rule_from(sec: Section) -> FaultRule:
     kind_s = sec.string("kind", choices=tuple(k.value for k in FaultKind))
     kind = FaultKind(kind_s)
     message = sec.string("message", default="") or None
     if message is None and kind not in NODE_KINDS:
         raise ConfigError(f"{sec._where}: fault kind '{kind_s}' needs a 'message'")  # noqa: SLF001
+    if message is not None:
+        known = _dbc_message_names()
+        if message not in known:
+            raise ConfigError(f"{sec._where}: unknown message '{message}' (the DBC's: {', '.join(known)})")  # noqa: SLF001
     rule = FaultRule(
         kind=kind,
         message=message,

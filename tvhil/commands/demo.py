@@ -205,6 +205,7 @@ def _two_processes(args: argparse.Namespace, stop: StopEvent) -> tuple[dict[str,
 
     resolve_config(BusConfig(args.interface, args.channel, args.bitrate))  # an unknown interface, a bad channel
     Scenario.from_options(vehicle_from(args), args.maneuver, args.speed, args.mu, args.grade, args.wind, args.duration)
+    fault_plan_from(args)  # a bad --faults/--fault here, not in both children after the bus is up
     bus = ["--interface", args.interface] + (["--channel", args.channel] if args.channel else [])
     bus += ["--bitrate", str(args.bitrate)] if args.bitrate else []
     mode = ["--lockstep" if args.lockstep else "--realtime", "--period", str(args.period), "--stdin-control"]
