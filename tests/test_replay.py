@@ -973,6 +973,33 @@ def test_an_unreadable_log_leaves_existing_outputs_untouched(mini: dict[str, Pat
     assert [p.read_text() for p in outs] == ["KEEP\n"] * 3
 
 
+@pytest.mark.parametrize("outputs, needle", [
+    (["--out", "{d}/same.log", "--csv", "{d}/same.log"], "--csv {d}/same.log is also the output of --out"),
+    (["--csv", "{d}/x.csv", "--summary-json", "{d}/x.csv"], "--summary-json {d}/x.csv is also the output of --csv"),
+    (["--out", "{log}"], "--out {log} is the input of LOG"),
+    (["--summary-json", "{map}"], "--summary-json {map} is the input of --map"),
+])
+def test_two_outputs_naming_one_file_or_an_input_are_refused(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                             outputs: list[str], needle: str) -> None:
+    """``--out same.log --csv same.log`` exited 0 with one output overwriting the other; an output naming an input
+    (the log, the map) would overwrite it. One line naming both options; the files there are untouched."""
+    d = mini["dir"]
+    keep = d / "same.log"
+    keep.write_text("KEEP\n")
+    subst = {"{d}": str(d), "{log}": str(mini["log"]), "{map}": str(mini["map"])}
+
+    def fill(text: str) -> str:
+        for k, v in subst.items():
+            text = text.replace(k, v)
+        return text
+
+    before = {p: p.read_bytes() for p in d.iterdir() if p.is_file()}
+    rc = main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+               *[fill(o) for o in outputs]])
+    assert rc == 2 and fill(needle) in _one_error_line(capsys)
+    assert {p: p.read_bytes() for p in d.iterdir() if p.is_file()} == before
+
+
 def test_a_folder_is_not_a_log(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
     folder = mini["dir"] / "folder.log"
     folder.mkdir()

@@ -112,6 +112,29 @@ def output_file(text: str) -> Path:
     return Path(text)
 
 
+def distinct_files(inputs: dict[str, Path | None], outputs: dict[str, Path | None]) -> None:
+    """Refuse two outputs that name the same file (one would overwrite the other) and an output that names an
+    input (it would be overwritten before or while it is read); keys are the options, for the error line.
+
+    Raises:
+        UsageError: naming both options and the file.
+    """
+    seen: dict[Path, str] = {}
+    for option, path in inputs.items():
+        if path is not None:
+            seen.setdefault(path.resolve(), option)
+    named_inputs = set(seen)
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        where = path.resolve()
+        other = seen.get(where)
+        if other is not None:
+            what = "is the input of" if where in named_inputs else "is also the output of"
+            raise UsageError(f"{option} {path} {what} {other}: it would be overwritten")
+        seen[where] = option
+
+
 def add_vehicle_option(parser: argparse.ArgumentParser) -> None:
     """``--vehicle FILE``: vehicle parameter TOML (default: the shipped car); ``--tyre FILE.tir``: a Magic Formula
     5.2 tyre on all four wheels; ``--sensors default|ideal``: the simulated car's sensor errors."""

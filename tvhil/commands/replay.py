@@ -13,6 +13,7 @@ from tvhil.commands.common import (
     add_rerun_options,
     add_vehicle_option,
     close_telemetry,
+    distinct_files,
     output_file,
     recover_after,
     telemetry_sink_from,
@@ -74,16 +75,18 @@ class _ProgressBar:
 def run(args: argparse.Namespace) -> int:
     """Replay the log; print the summary. Exit 0, or 2 with one error line when the log had to be abandoned
     (everything before the bad part is replayed and written)."""
-    from tvhil.errors import LogFormatError, UsageError
+    from tvhil.errors import LogFormatError
     from tvhil.replay.log_replay import prepare, run_replay
     from tvhil.can.transport import LogSource
 
     # an unknown suffix, a missing file, one that is no readable log up to its first frame: refused before anything
     # is loaded or any output (--out, --csv, --summary-json, --rerun save=) is opened
     LogSource(args.log).check_readable()
-    for option, path in (("--out", args.out), ("--csv", args.csv)):
-        if path is not None and path.resolve() == args.log.resolve():
-            raise UsageError(f"{option} {path} is the log being replayed: it would be overwritten")
+    map_file = Path(args.map) if args.map is not None and Path(args.map).is_file() else None
+    distinct_files({"LOG": args.log, "--dbc": args.dbc, "--map": map_file, "--vehicle": args.vehicle,
+                    "--tyre": args.tyre, "--controller-config": args.controller_config},
+                   {"--out": args.out, "--csv": args.csv, "--summary-json": args.summary_json,
+                    "--rerun": args.rerun.path if args.rerun.mode == "save" else None})
     prepared = prepare(args.dbc, args.map, vehicle=args.vehicle, controller=args.controller,
                        controller_config=args.controller_config, controller_mu=args.controller_mu,
                        channel=args.channel)
