@@ -100,6 +100,26 @@ def test_bad_options_are_one_line_exit_2(args: list[str], needle: str, tmp_path:
     assert len(err) == 1 and needle in err[0]
 
 
+@pytest.mark.parametrize("command", ["eval", "sweep"])
+def test_out_folder_creates_only_its_last_component(command: str, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """``--out MISSING/DIR`` created the whole chain where every other output refuses a missing folder; ``--out
+    FILE`` said 'cannot create: File exists'. One line each, nothing created, the file untouched."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text("[axes]\nmaneuver = ['step-steer']\n")
+    head = ["eval", "--quick"] if command == "eval" else ["sweep", str(spec)]
+    assert main([*head, "--out", str(tmp_path / "missing" / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"tvhil: error: --out {tmp_path / 'missing' / 'out'}: its folder {tmp_path / 'missing'} does not "
+                   "exist (it is not created)"]
+    assert not (tmp_path / "missing").exists()
+    afile = tmp_path / "afile"
+    afile.write_text("KEEP")
+    assert main([*head, "--out", str(afile)]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"tvhil: error: --out {afile}: is a file, not a folder"]
+    assert afile.read_text() == "KEEP"
+
+
 def test_progress_bar_on_a_terminal_and_lines_otherwise() -> None:
     import io
 

@@ -93,14 +93,38 @@ def period_type(step_s: float | None = None) -> Callable[[str], float]:
     return parse
 
 
-def _output_problem(path: Path) -> str | None:
-    """Why ``path`` cannot be an output file (None when it can): it is a folder, or its folder is missing."""
-    if not str(path) or path.is_dir():
-        return "is a folder, not a file"
+def _parent_problem(path: Path) -> str | None:
+    """Why the folder ``path`` goes into cannot take it (None when it can): missing, or not a folder."""
     parent = path.parent
     if not parent.is_dir():
         return f"its folder {parent} {'is not a folder' if parent.exists() else 'does not exist'} (it is not created)"
     return None
+
+
+def _output_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be an output file (None when it can): it is a folder, or its folder is missing."""
+    if not str(path) or path.is_dir():
+        return "is a folder, not a file"
+    return _parent_problem(path)
+
+
+def output_folder(path: Path, option: str = "--out") -> Path:
+    """Create the output folder ``path`` if it is not there; only its last component is created (its parent must
+    exist, as for every output file).
+
+    Raises:
+        UsageError: ``path`` is a file, its parent is missing or not a folder, or it cannot be created.
+    """
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path}: is a file, not a folder")
+    why = _parent_problem(path)
+    if why is not None:
+        raise UsageError(f"{option} {path}: {why}")
+    try:
+        path.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot create: {exc.strerror}") from None
+    return path
 
 
 def output_file(text: str) -> Path:

@@ -12,7 +12,15 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from tvhil.config import bounds
-from tvhil.commands.common import CONTROLLERS, add_vehicle_option, at_least_one, friction, speed_kph, vehicle_from
+from tvhil.commands.common import (
+    CONTROLLERS,
+    add_vehicle_option,
+    at_least_one,
+    friction,
+    output_folder,
+    speed_kph,
+    vehicle_from,
+)
 from tvhil.errors import UsageError
 from tvhil.strict_json import dumps, finite_or_none
 
@@ -385,11 +393,7 @@ def run(args: argparse.Namespace) -> int:
     if bad is not None:
         raise UsageError(f"{bounds.named('--mu', args.mu)}: {bad:g} {bounds.MU.problem(bad)}")
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"{out}: cannot create: {exc.strerror}") from None
+    out = output_folder(args.out)
     cases = suite(maneuvers, mus, controllers, args.speed, args.controller_mu)
     t0 = time.monotonic()
     runs = run_suite(params, cases, args.controller_config, out, jobs=jobs, plots=args.plots,

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from tvhil.config.bounds import Range
-from tvhil.commands.common import at_least_one, integer_in
+from tvhil.commands.common import at_least_one, integer_in, output_folder
 from tvhil.errors import UsageError
 
 #: argparse type of a count >= 0
@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     if args.quick:
         spec = spec.quick()
-    out = args.out if args.out is not None else Path(f"sweep-{spec.name}")
+    out = output_folder(args.out if args.out is not None else Path(f"sweep-{spec.name}"))
     outcome = run_sweep(spec, out, jobs=args.jobs, ray_address=args.ray, use_ray=args.ray is not None,
                         fresh=args.fresh, plots=not args.no_plots)
     print(outcome.summary_line())

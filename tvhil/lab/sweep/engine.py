@@ -739,7 +739,7 @@ def run_sweep(
     t0 = time.perf_counter()
     jobs = jobs or os.cpu_count() or 1
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        out_dir.mkdir(exist_ok=True)  # the last component only, as every output: its parent must exist
     except OSError as exc:
         raise UsageError(f"--out {out_dir}: cannot create: {exc.strerror}") from None
     ctx = build_context(spec)
