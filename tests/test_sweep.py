@@ -509,3 +509,23 @@ def test_cases_sharing_a_passive_run_give_what_each_gives_alone(monkeypatch: pyt
     for cid, rec in alone.items():
         assert json.dumps(grouped[cid]["kpis"], sort_keys=True) == json.dumps(rec["kpis"], sort_keys=True)
         assert "passive.peak_sideslip_deg" in rec["kpis"]
+
+
+def test_a_corrupt_results_log_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A results.jsonl that is a folder was an IsADirectoryError traceback (also with --fresh); one with a line
+    that is not UTF-8 a UnicodeDecodeError. Now: one error line for the folder; the bad line is ignored like a torn
+    one, and a note says so."""
+    spec = _write(tmp_path, "[sweep]\nname = 't'\nduration_s = 0.5\n[axes]\nmaneuver = ['step-steer']\n")
+    out = tmp_path / "out"
+    (out / "results.jsonl").mkdir(parents=True)
+    for fresh in ([], ["--fresh"]):
+        assert main(["sweep", str(spec), "--out", str(out), "--no-plots", "--jobs", "1", *fresh]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"tvhil: error: {out / 'results.jsonl'}: is a folder, not the sweep's results log (remove it, "
+                       "or use another --out)"]
+    (out / "results.jsonl").rmdir()
+    (out / "results.jsonl").write_bytes(b'{"case_id": "\xff\xfe"}\n')
+    assert main(["sweep", str(spec), "--out", str(out), "--no-plots", "--jobs", "1"]) == 0
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err and "1 case" in captured.out
+    assert "1 line(s) that are not a result record (torn, not UTF-8 or not JSON) were ignored" in captured.out

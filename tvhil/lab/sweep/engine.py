@@ -356,21 +356,31 @@ def run_task(ctx: SweepContext, task: CaseTask, passive_runs: dict[str, float] |
 
 # ------------------------------------------------------------------------------------------------- results log
 class ResultStore:
-    """The append-only results log (JSON lines, one per finished case; a torn last line is ignored)."""
+    """The append-only results log (JSON lines, one per finished case; a line that is not a record (torn by an
+    interrupted run, not UTF-8, not JSON) is ignored and counted in :attr:`ignored_lines`: its case runs again).
+
+    Raises:
+        UsageError: the log is a folder or cannot be read (naming it).
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.records: dict[str, dict[str, Any]] = {}
         self._fh: TextIO | None = None
         self.ignored_lines = 0
+        if path.is_dir():
+            raise UsageError(f"{path}: is a folder, not the sweep's results log (remove it, or use another --out)")
         if path.exists():
-            with open(path, encoding="utf-8") as fh:
-                for line in fh:
-                    try:
-                        rec = json.loads(line)
-                        self.records[str(rec["case_id"])] = rec
-                    except (ValueError, KeyError, TypeError):
-                        self.ignored_lines += 1
+            try:
+                with open(path, "rb") as fh:
+                    for line in fh:
+                        try:
+                            rec = json.loads(line.decode("utf-8"))
+                            self.records[str(rec["case_id"])] = rec
+                        except (ValueError, KeyError, TypeError):  # UnicodeDecodeError is a ValueError
+                            self.ignored_lines += 1
+            except OSError as exc:
+                raise UsageError(f"{path}: cannot read the sweep's results log: {exc.strerror}") from None
 
     def append(self, record: dict[str, Any]) -> None:
         """Store ``record`` and append it to the log at once (flushed), as strict JSON: a NaN or infinite KPI is
@@ -745,7 +755,7 @@ def run_sweep(
     ctx = build_context(spec)
     cases = spec.cases(ctx.fingerprint)
     log = out_dir / RESULTS_LOG
-    if fresh and log.exists():
+    if fresh and log.is_file():
         log.unlink()
     store = ResultStore(log)
     tasks = tasks_for(c for c in cases if c.case_id not in store.records)
@@ -769,6 +779,9 @@ def run_sweep(
         bar.close()
         store.close()
     outcome = SweepOutcome(spec, out_dir, cases, store.records, len(tasks), n_unique - len(tasks), stats, 0.0)
+    if store.ignored_lines:
+        outcome.notes.append(f"{log}: {store.ignored_lines} line(s) that are not a result record (torn, not UTF-8 "
+                             "or not JSON) were ignored (a case without a record ran again)")
     if Path(spec.source).is_file():
         try:
             shutil.copyfile(spec.source, out_dir / "spec.toml")
