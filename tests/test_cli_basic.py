@@ -177,6 +177,10 @@ BAD_NUMBERS = [
     (["simulate", "step-steer", "--out", "{tmp}/missing/x.csv"], "--out {tmp}/missing/x.csv: its folder"),
     (["demo", "--log", "{tmp}/missing/x.log"], "--log {tmp}/missing/x.log: its folder"),
     (["sim", "--summary-json", "{tmp}"], "--summary-json {tmp}: is a folder"),
+    (["model", "tyre", "--plot", "{tmp}/x.txt"], "--plot {tmp}/x.txt: '.txt' is not a plot format (a plot is "
+                                                 "written as one of .png, .svg, .pdf)"),  # was a ValueError traceback
+    (["model", "tyre", "--plot", "{tmp}/noext"], "--plot {tmp}/noext: has no suffix"),  # wrote noext.png
+    (["model", "tyre", "--plot", "{tmp}"], "--plot {tmp}: is a folder"),  # wrote {tmp}.png beside it
 ]
 
 

@@ -93,6 +93,21 @@ def period_type(step_s: float | None = None) -> Callable[[str], float]:
     return parse
 
 
+#: the figure formats a plot may be written in (matplotlib picks the format by the suffix)
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def plot_file(text: str) -> Path:
+    """argparse type of a plot output: an :func:`output_file` whose suffix is one of :data:`PLOT_SUFFIXES` (a
+    folder or a name without a suffix is refused, not written as ``NAME.png``)."""
+    path = output_file(text)
+    if path.suffix.lower() not in PLOT_SUFFIXES:
+        what = f"{path.suffix!r} is not a plot format" if path.suffix else "has no suffix"
+        raise argparse.ArgumentTypeError(f"{shown(text)}: {what} (a plot is written as one of "
+                                         f"{', '.join(PLOT_SUFFIXES)})")
+    return path
+
+
 def _parent_problem(path: Path) -> str | None:
     """Why the folder ``path`` goes into cannot take it (None when it can): missing, or not a folder."""
     parent = path.parent

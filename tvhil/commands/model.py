@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 from typing import Any, Sequence
 
-from tvhil.commands.common import add_vehicle_option, positive, vehicle_from
+from tvhil.commands.common import PLOT_SUFFIXES, add_vehicle_option, plot_file, positive, vehicle_from
 from tvhil.errors import ConfigError, UsageError
 from tvhil.strict_json import dumps
 
@@ -37,7 +37,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     ty.add_argument("--kappa", type=_number_list, default=None, metavar="LIST", help="slip ratios, e.g. 0,0.05,0.1")
     ty.add_argument("--alpha-deg", type=_number_list, default=None, metavar="LIST", help="slip angles, deg")
     ty.add_argument("--json", action="store_true", help="JSON instead of a table")
-    ty.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="draw Fy(alpha) and Fx(kappa) (matplotlib)")
+    ty.add_argument("--plot", type=plot_file, default=None, metavar="FILE.png",
+                    help=f"draw Fy(alpha) and Fx(kappa) (matplotlib; {', '.join(PLOT_SUFFIXES)})")
     ty.set_defaults(func=run_tyre)
 
 
