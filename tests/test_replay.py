@@ -1000,6 +1000,25 @@ def test_two_outputs_naming_one_file_or_an_input_are_refused(mini: dict[str, Pat
     assert {p: p.read_bytes() for p in d.iterdir() if p.is_file()} == before
 
 
+def test_tyre_option_is_read_as_by_run(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """``--tyre`` was parsed and never read: a missing file exited 0. It is now loaded onto the vehicle as ``tvhil
+    run`` does (a missing or malformed file is one error line naming it; the shipped one replays)."""
+    from tvhil.config.vehicle import default_vehicle_path
+
+    missing = mini["dir"] / "nonexistent.tir"
+    assert main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+                 "--tyre", str(missing)]) == 2
+    assert _one_error_line(capsys) == f"tvhil: error: {missing}: file not found"
+    bad = mini["dir"] / "bad.tir"
+    bad.write_text("[MODEL]\nFNOMIN = 1e999\n")
+    assert main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+                 "--tyre", str(bad)]) == 2
+    assert str(bad) in _one_error_line(capsys)
+    shipped = default_vehicle_path().parent / "tyre_mf52.tir"
+    rc, _, table = _replay(mini, mini["log"], "--tyre", str(shipped))
+    assert rc == 0 and len(_rows(table)) == N_MINI
+
+
 def test_a_folder_is_not_a_log(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
     folder = mini["dir"] / "folder.log"
     folder.mkdir()

@@ -17,6 +17,7 @@ from tvhil.commands.common import (
     output_file,
     recover_after,
     telemetry_sink_from,
+    vehicle_from,
     write_json,
 )
 
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
                     "--tyre": args.tyre, "--controller-config": args.controller_config},
                    {"--out": args.out, "--csv": args.csv, "--summary-json": args.summary_json,
                     "--rerun": args.rerun.path if args.rerun.mode == "save" else None})
-    prepared = prepare(args.dbc, args.map, vehicle=args.vehicle, controller=args.controller,
+    prepared = prepare(args.dbc, args.map, vehicle=vehicle_from(args), controller=args.controller,
                        controller_config=args.controller_config, controller_mu=args.controller_mu,
                        channel=args.channel)
     sink = telemetry_sink_from(args, timeline="log_time", time_kind="auto", wall_time=args.realtime)

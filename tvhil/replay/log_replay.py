@@ -97,14 +97,15 @@ def prepare(
     dbc: Path | None = None,
     map_ref: str | Path | None = None,
     *,
-    vehicle: Path | None = None,
+    vehicle: Path | VehicleParams | None = None,
     controller: str = "lqr",
     controller_config: Path | None = None,
     controller_mu: float | None = None,
     channel: str | None = None,
 ) -> Prepared:
-    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle and the controller; ``channel``
-    filters every input to that channel over the map's ("any": no filter).
+    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle (a file, parameters already
+    loaded, or None: the shipped car) and the controller; ``channel`` filters every input to that channel over the
+    map's ("any": no filter).
 
     Raises:
         UsageError: ``dbc`` without a map; ConfigError, DbcError: a bad map, vehicle or DBC.
@@ -112,7 +113,7 @@ def prepare(
     from tvhil.control.factory import make_controller
 
     codec = Codec()
-    base = load_vehicle(vehicle)
+    base = vehicle if isinstance(vehicle, VehicleParams) else load_vehicle(vehicle)
     if map_ref is None:
         if dbc is not None:
             raise UsageError("--dbc needs --map FILE.toml: the map says which of the DBC's signals are the "
