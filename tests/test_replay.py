@@ -392,6 +392,34 @@ def test_replay_of_a_demo_log_reproduces_the_recorded_commands(tmp_path: Path) -
     assert recorded[:len(replayed)] == replayed
 
 
+def test_channel_without_a_map_filters_tvhils_own_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--channel`` without ``--map`` was ignored although --help says "use frames of this channel only": a log of
+    tvhil's own DBC with every frame on can1 and a copy on can0 replays with ``--channel can1`` (or ``1``) as the
+    can1 frames alone, and the summary counts the can0 frames dropped."""
+    from dataclasses import replace
+
+    rec = tmp_path / "demo.log"
+    assert main(["demo", "step-steer", "--duration", "0.3", "--controller", "off", "--log", str(rec)]) == 0
+    frames = list(LogSource(rec))
+    alone, both = tmp_path / "can1.log", tmp_path / "both.log"
+    write_log(alone, [replace(f, channel="can1") for f in frames])
+    write_log(both, [g for f in frames for g in (replace(f, channel="can1"), replace(f, channel="can0"))])
+    capsys.readouterr()
+
+    def replayed(log: Path, *extra: str) -> tuple[int, dict[str, int]]:
+        summary = tmp_path / "s.json"
+        assert main(["replay", str(log), "--controller", "off", "--summary-json", str(summary), *extra]) == 0
+        data = json.loads(summary.read_text())
+        return int(data["cycles"]), data["source"].get("filtered_by_channel", {})
+
+    reference, dropped = replayed(alone)
+    assert reference > 0 and dropped == {}
+    assert replayed(alone, "--channel", "can1") == replayed(alone, "--channel", "1") == (reference, {})
+    assert replayed(alone, "--channel", "can0") == (0, {"can1": len(frames)})
+    assert replayed(both, "--channel", "can1") == (reference, {"can0": len(frames)})
+    assert f"channel filter dropped: {len(frames):,} frames on can0" in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------------------------------------ a small car
 
 MINI_DBC = """VERSION ""

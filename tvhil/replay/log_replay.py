@@ -121,7 +121,7 @@ def prepare(
         imu = next(i for i in codec.message_info() if i.name == "VEH_IMU")
         period = (imu.cycle_time_ms or 10) * 1e-3
         ctrl = make_controller(controller, base, controller_config, dt_s=period, mu=controller_mu)
-        return Prepared(OwnCarState(codec, period), codec, base, ctrl, period, None, 1.0, "VEH_IMU")
+        return Prepared(OwnCarState(codec, period, channel), codec, base, ctrl, period, None, 1.0, "VEH_IMU")
     smap = load_signal_map(map_ref, dbc)
     if channel is not None:
         smap = smap.with_channel(channel)
@@ -211,7 +211,7 @@ class ReplayResult:
         by_ch = src.get("filtered_by_channel", {})
         if by_ch:
             out.append("  channel filter dropped: " + ", ".join(f"{v:,} frames on {k}" for k, v in sorted(by_ch.items()))
-                       + " (the map's channel; --channel CH or any to change it)")
+                       + " (--channel, or the map's channel: --channel CH or any to change it)")
         modes = ", ".join(f"{k} {v:,}" for k, v in self.modes.most_common())
         out.append(f"  modes: {modes or '-'}; safe-state entries {self.degraded_events}, held cycles {self.held_cycles}")
         if math.isfinite(self.steer_offset_rad):

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import Counter
@@ -78,6 +79,12 @@ def channel_matches(want: str, got: object) -> bool:
             digits = len(name) - len(name.rstrip("0123456789"))
             return digits > 0 and int(name[len(name) - digits:]) == int(num)
     return False
+
+
+@functools.lru_cache(maxsize=4096)
+def _channel_ok(want: str, got: object) -> bool:
+    """:func:`channel_matches`, remembered per (filter, frame channel): a log has a handful of channels."""
+    return channel_matches(want, got)
 
 
 #: the inputs in the plan's order
@@ -182,7 +189,6 @@ class MappedCarState(CarState):
         self.skipped_by_id = 0
         self.filtered = 0
         self.filtered_by_channel: Counter[str] = Counter()
-        self._channel_cache: dict[tuple[str, object], bool] = {}
         self.remote_frames = 0
         self.gaps = 0
 
@@ -218,7 +224,7 @@ class MappedCarState(CarState):
         trig = False
         for slot in slots:
             if slot.is_extended_id != frame.is_extended_id or (
-                    slot.channel is not None and not self._channel_ok(slot.channel, frame.channel)):
+                    slot.channel is not None and not _channel_ok(slot.channel, frame.channel)):
                 self.filtered += 1
                 self.filtered_by_channel[str(frame.channel)] += 1
                 continue
@@ -246,13 +252,6 @@ class MappedCarState(CarState):
     def note_skipped(self, n: int) -> None:
         """See :meth:`CycleSource.note_skipped`: counted in :attr:`skipped_by_id`."""
         self.skipped_by_id += n
-
-    def _channel_ok(self, want: str, got: object) -> bool:
-        key = (want, got)
-        ok = self._channel_cache.get(key)
-        if ok is None:
-            ok = self._channel_cache[key] = channel_matches(want, got)
-        return ok
 
     def resync(self) -> None:
         """See :meth:`CycleSource.resync`."""
@@ -324,7 +323,8 @@ class MappedCarState(CarState):
 
 class OwnCarState(CarState):
     """tvhil's own DBC as a :class:`CycleSource`: :class:`~tvhil.can.codec.Codec` decoding (E2E, lengths, ranges) and
-    :class:`~tvhil.node.carstate.CarState` validity, triggered by ``VEH_IMU``.
+    :class:`~tvhil.node.carstate.CarState` validity, triggered by ``VEH_IMU``; with ``channel``, frames of other
+    channels are dropped (counted per channel, as a map's channel filter does).
 
     The E2E receivers run on a logical clock, one ``period_s`` per trigger, exactly as the lockstep controller's
     (:class:`~tvhil.node.clock.LogicalClock`): a lockstep log's time stamps are the simulator's pace, not the car's, and
@@ -336,12 +336,14 @@ class OwnCarState(CarState):
     ids: frozenset[int] | None = None
     periodic = False
 
-    def __init__(self, codec: Codec, period_s: float = 0.01) -> None:
+    def __init__(self, codec: Codec, period_s: float = 0.01, channel: str | None = None) -> None:
         super().__init__(codec)
         self.period_s = period_s
+        self.channel = None if channel in (None, "", "any") else channel
         self.triggers = 0
         self.last_inputs: VehicleInputs | None = None
         self.decoded: Counter[str] = Counter()
+        self.filtered_by_channel: Counter[str] = Counter()
 
     def cycles_due(self, t_s: float) -> list[float]:
         """Never: cycles are triggered by VEH_IMU."""
@@ -351,7 +353,10 @@ class OwnCarState(CarState):
         """Never called: :attr:`ids` is None."""
 
     def take(self, frame: Frame) -> bool:
-        """Decode and store one frame; True for VEH_IMU."""
+        """Decode and store one frame (none of another channel than :attr:`channel`: counted); True for VEH_IMU."""
+        if self.channel is not None and not _channel_ok(self.channel, frame.channel):
+            self.filtered_by_channel[str(frame.channel)] += 1
+            return False
         d = self.codec.decode(frame.arbitration_id, frame.data, self.triggers * self.period_s,
                               is_extended_id=frame.is_extended_id)
         if d is None:
@@ -376,7 +381,7 @@ class OwnCarState(CarState):
         return {
             "decoded": dict(self.decoded), "short_frames": dict(self.codec.length_errors),
             "skipped_by_id": sum(self.codec.unknown_ids.values()), "e2e": dict(self.frames_by_status),
-            "input_faults": dict(self.faults_count),
+            "input_faults": dict(self.faults_count), "filtered_by_channel": dict(self.filtered_by_channel),
         }
 
 
