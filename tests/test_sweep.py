@@ -89,6 +89,19 @@ BAD_SPECS = [
     ("[kpis]\ncollect = ['peak_sideslip']\n", "kpis.collect[0]", "unknown KPI 'peak_sideslip'"),
     ("[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { colour = 'red' }\n", "gate[0].where.colour", "unknown axis"),
     ("[[gate]]\nchek = 'peak_sideslip_deg < 5'\n", "gate[0].chek", "unknown key"),
+    # a where value no case has: the gate applied to nothing and passed in silence
+    ("[axes]\nmaneuver = ['step-steer']\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { maneuver = 'nope' }\n",
+     "gate[0].where.maneuver' = 'nope'", "not one of the axis' values ('step-steer')"),
+    ("[axes]\nmu = [1.0, 0.5]\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\n"
+     "where = { mu = [0.5, 0.3] }\n", "gate[1].where.mu' = 0.3", "(1.0, 0.5)"),
+    ("[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { controller = 'mpc' }\n", "gate[0].where.controller",
+     "not swept: 'lqr' in every case"),
+    # the duration_s axis had no bound ([sweep] duration_s <= 600 s): 1e9 s ran out of memory in a case
+    ("[axes]\nduration_s = [1e9]\n", "axes.duration_s' = 1000000000.0", "must be in (0, 600] s"),
+    # a range whose number of values overflowed (OverflowError) instead of hitting the bound
+    ("[axes]\nwind_mps = { start = -1e308, stop = 1e308, step = 1 }\n", "axes.wind_mps.step", "too many values"),
+    ("[axes]\nwind_mps = { start = 0, stop = 1, step = 1e-320 }\n", "axes.wind_mps.step", "at most 100000"),
+    ("[axes]\nwind_mps = { start = 0, stop = 10, step = 1e-5 }\n", "axes.wind_mps.step", "gives 1e+06 values"),
     ("[sweep]\ndraw = 3\n", "sweep.draw", "unknown key"),
     ("[sweep]\ndraws = 0\n", "sweep.draws", "out of range"),
     ("[sweep]\nvehicle = 'missing.toml'\n", "sweep.vehicle", "file not found"),

@@ -20,6 +20,10 @@ from tvhil.tomlconf import Section, load_toml
 SWEEP_VERSION = 1
 #: refuse specs with more cases than this
 MAX_CASES = 1_000_000
+#: refuse a range axis with more values than this
+MAX_AXIS_VALUES = 100_000
+#: a case's maneuver duration, s ([sweep] duration_s and the duration_s axis): a case's trace is held in memory
+DURATION_S = bounds.Range(0.0, 600.0, "s", "a case's trace is held in memory", lo_open=True)
 
 CONTROLLER_NAMES = ("off", "lqr", "mpc")
 
@@ -96,10 +100,6 @@ class AxisInfo:
     check: Callable[[Any], str | None] = field(default=lambda v: None, compare=False)
 
 
-def _positive(v: Any) -> str | None:
-    return None if v > 0 else "must be > 0"
-
-
 def _factor(v: Any) -> str | None:
     return None if 0.05 <= v <= 10.0 else "must be a relative factor in [0.05, 10]"
 
@@ -125,7 +125,7 @@ AXES: dict[str, AxisInfo] = {
     "grade_pct": AxisInfo("num", 0.0, "%", "road grade", bounds.GRADE_PCT.problem),
     "wind_mps": AxisInfo("num", 0.0, "m/s", "head wind", bounds.WIND_MPS.problem),
     "duration_s": AxisInfo("num", None, "s", "maneuver duration (default: [sweep] duration_s, else the maneuver's)",
-                           _positive),
+                           DURATION_S.problem),
     "noise_scale": AxisInfo("num", 1.0, "x", "factor on every [noise] sigma",
                             lambda v: None if 0 <= v <= 100 else "must lie in [0, 100]"),
     "dropout": AxisInfo("num", None, "-", "fraction of control cycles with dropped inputs (default: [faults] dropout)",
@@ -383,7 +383,7 @@ def parse_spec(data: Mapping[str, Any], where: str, base_dir: Path | None = None
     seed = sw.integer("seed", default=0, ge=0)
     draws = sw.integer("draws", default=1, ge=1, le=100000)
     dur_raw = sw.raw("duration_s")
-    duration = None if dur_raw is None else sw.number("duration_s", gt=0.0, le=600.0)
+    duration = None if dur_raw is None else sw.number("duration_s", gt=DURATION_S.lo, le=DURATION_S.hi)
     vehicle = _path(sw, "vehicle", base, where)
     ctrl_cfg = _path(sw, "controller_config", base, where)
     knows = sw.boolean("controller_knows_vehicle", default=False)
@@ -440,7 +440,26 @@ def parse_spec(data: Mapping[str, Any], where: str, base_dir: Path | None = None
     )
     if spec.n_cases > MAX_CASES:
         raise ConfigError(f"{where}: {spec.n_cases} cases (grid {spec.grid_size} x {draws} draws) exceed {MAX_CASES}")
+    _check_gate_values(spec, where, len(spec.gates) - len(gate_tables or []))
     return spec
+
+
+def _check_gate_values(spec: SweepSpec, where: str, first_table: int) -> None:
+    """Every value of a ``[[gate]] where`` must be one its axis takes (a swept axis' values; an axis not swept has
+    one value in every case: its default, or [sweep] duration_s, [faults] dropout), or the gate would apply to no
+    case and pass in silence. ``first_table``: the index in ``spec.gates`` of the first ``[[gate]]`` table."""
+    first = spec.case_params([a.values[0] for a in spec.axes])
+    for index, gate in enumerate(spec.gates):
+        gate_no = index - first_table
+        for k, vals in gate.where:
+            axis = spec.axis(k)
+            values = axis.values if axis is not None else (first[k],)
+            for x in vals:
+                if isinstance(x, bool) or x not in values:
+                    have = (", ".join(repr(y) for y in values) if axis is not None
+                            else f"not swept: {first[k]!r} in every case")
+                    raise ConfigError(f"{where}: key 'gate[{gate_no}].where.{k}' = {x!r} is not one of the axis' "
+                                      f"values ({have})")
 
 
 def _path(sec: Section, key: str, base: Path, where: str) -> Path | None:
@@ -543,14 +562,17 @@ def _range(raw: Mapping[str, Any], key: str, where: str) -> list[Any]:
     ints = all(isinstance(raw.get(k), int) and not isinstance(raw.get(k), bool) for k in ("start", "stop", "step"))
     if has_step:
         step = sec.number("step", gt=0.0)
-        n = int(math.floor((stop - start) / step + 1e-9)) + 1
-        if n > 100000:
-            raise ConfigError(f"{where}: key '{key}.step' = {step:g} gives {n} values (at most 100000)")
+        count = (stop - start) / step + 1.0  # inf for a span or a step at the ends of the floats
+        if not count <= MAX_AXIS_VALUES:
+            many = f"{count:.3g}" if math.isfinite(count) else "too many"
+            raise ConfigError(f"{where}: key '{key}.step' = {step:g} gives {many} values from {start:g} to {stop:g} "
+                              f"(at most {MAX_AXIS_VALUES})")
+        n = int(math.floor(count - 1.0 + 1e-9)) + 1
         vals = [start + k * step for k in range(n)]
         if ints:
             return [int(round(v)) for v in vals]
     else:
-        n = sec.integer("num", ge=1, le=100000)
+        n = sec.integer("num", ge=1, le=MAX_AXIS_VALUES)
         if n == 1 and stop != start:
             raise ConfigError(f"{where}: key '{key}.num' = 1 needs start == stop")
         vals = [start + (stop - start) * k / (n - 1) for k in range(n)] if n > 1 else [start]
