@@ -101,6 +101,27 @@ def test_cli_errors_are_one_line_and_touch_nothing(tmp_path: Path, capsys: pytes
     assert page.read_text() == "# no markers\n"
 
 
+@pytest.mark.parametrize("damage, message", [
+    (lambda r: r.update(plant="garbage"), "'plant' is a str, not a table of figures"),
+    (lambda r: r.pop("controller"), "no section 'controller' (listed in 'run.sections')"),
+    (lambda r: r["run"].update(sections=[]), "'run.sections' = [] is not a list of section names"),
+    (lambda r: r["run"].update(sections=[1, 2]), "'run.sections' = [1, 2] is not a list of section names"),
+    (lambda r: r.update(machine=[1]), "'machine' is a list, not a table of figures"),
+])
+def test_from_json_refuses_a_json_that_is_not_a_bench_run(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                          damage: Any, message: str) -> None:
+    """A section that is a string, or missing, rewrote the page with n/a in silence: one line, the page untouched."""
+    js, page = tmp_path / "bench.json", tmp_path / "speed.md"
+    results = _results()
+    damage(results)
+    js.write_text(json.dumps(results))
+    page.write_text(PAGE)
+    assert main(["bench", "--from-json", str(js), "--docs", str(page)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"tvhil: error: {js}: not the JSON of") and message in err, err
+    assert page.read_text() == PAGE
+
+
 def test_the_page_keeps_its_line_endings_and_no_temporary_file(tmp_path: Path) -> None:
     js, page = tmp_path / "bench.json", tmp_path / "speed.md"
     js.write_text(json.dumps(_results()))

@@ -109,10 +109,25 @@ def write_soak_block(path: Path, result: Mapping[str, Any] | None) -> None:
 
 
 def check_bench_results(results: Any, name: str) -> None:
-    """One error line unless ``results`` looks like ``tvhil bench --json``'s output (a ``run`` and sections)."""
+    """One error line unless ``results`` looks like ``tvhil bench --json``'s output: a ``run`` whose ``sections`` is
+    a non-empty list of names, each of them a table of figures in ``results`` (``machine`` and ``summary``, when
+    there, tables too); a page rendered from anything else would be all n/a."""
     if not isinstance(results, Mapping) or not isinstance(results.get("run"), Mapping) \
             or not isinstance(results["run"].get("sections"), list):
         raise TvhilError(f"{name}: not the JSON of tvhil bench --json (no 'run.sections')")
+    sections = results["run"]["sections"]
+    if not sections or not all(isinstance(s, str) for s in sections):
+        raise TvhilError(f"{name}: not the JSON of tvhil bench --json ('run.sections' = {sections!r} is not a "
+                         "list of section names)")
+    for key in (*sections, "machine", "summary"):
+        if key not in results and key in ("machine", "summary"):
+            continue
+        if key not in results:
+            raise TvhilError(f"{name}: not the JSON of a whole tvhil bench run: no section '{key}' (listed in "
+                             "'run.sections')")
+        if not isinstance(results[key], Mapping):
+            raise TvhilError(f"{name}: not the JSON of tvhil bench --json: '{key}' is a "
+                             f"{type(results[key]).__name__}, not a table of figures")
 
 
 # --- the bench block ------------------------------------------------------------------------------------------
