@@ -582,6 +582,29 @@ def test_truncated_text_log_keeps_everything_before(mini: dict[str, Path], capsy
         assert "1 frames shorter than the DBC length skipped (MOTION 1)" in summary
 
 
+@pytest.mark.parametrize("keep, why", [(2, "too few for a frame"), (-6, "DLC 8 but 2 data bytes")])
+def test_truncated_trc_log_counts_the_cut_line(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                               keep: int, why: str) -> None:
+    """A .trc cut in a MOTION line replayed with exit 0 and only python-can's 'Failed to parse message' on stderr
+    (or the cut data bytes taken as a short frame): the line is now counted as malformed, as in the other formats,
+    and everything before it is replayed."""
+    trc = mini["dir"] / "mini.trc"
+    write_log(trc, _mini_frames(mini["dbc"]))
+    lines = trc.read_text().splitlines(keepends=True)
+    k = next(i for i in range(len(lines) // 2, len(lines)) if " 0101 " in lines[i])
+    cols = lines[k].split()
+    cut_line = " ".join(cols[:keep]) if keep > 0 else " ".join(cols[:len(cols) + keep])
+    cut = mini["dir"] / "cut.trc"
+    cut.write_text("".join(lines[:k]) + cut_line)
+    rc, out, table = _replay(mini, cut, tag="cut")
+    assert rc == 0
+    done = sum(1 for line in lines[:k] if " 0101 " in line)
+    assert len(_rows(table)) == done == len(_cmds(out))
+    captured = capsys.readouterr()
+    assert "1 malformed entries skipped" in captured.out and why in captured.out
+    assert "Failed to parse" not in captured.err
+
+
 def test_short_frames_are_counted_and_skipped(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
     frames = _mini_frames(mini["dbc"])
     for i in (10, 20, 30):  # three STEER frames with 4 of their 8 bytes

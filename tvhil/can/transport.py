@@ -777,6 +777,34 @@ MAX_LOG_EXAMPLES: Final = 3
 MAX_LEADING_MALFORMED: Final = 100
 
 
+def _strict_trc_reader() -> Any:
+    """python-can's TRC reader whose frame line that does not parse raises, as the other text readers' do (its own
+    logs a warning and drops the line: a truncated .trc replayed with exit 0 and nothing counted), so that
+    :class:`LogSource` counts it as malformed; a line with fewer data bytes than its DLC (cut short) too."""
+    from can.io.trc import TRCReader
+    from can.util import dlc2len
+
+    class StrictTRCReader(TRCReader):
+        def _parse_line(self, line: str) -> can.Message | None:
+            cols = tuple(line.split(maxsplit=self._num_columns))
+            try:
+                msg: can.Message | None = self._parse_cols(cols)
+            except IndexError:
+                raise ValueError(f"{len(cols)} columns, too few for a frame (a line cut short?)") from None
+            if msg is not None and msg.dlc and not msg.is_remote_frame:
+                length = dlc2len(msg.dlc) if msg.is_fd else msg.dlc
+                if len(msg.data) != length:
+                    raise ValueError(f"DLC {msg.dlc} but {len(msg.data)} data bytes (a line cut short?)")
+            return msg
+
+    return StrictTRCReader
+
+
+def _text_reader(suffix: str) -> Any:
+    """The python-can reader class of a text log format (for .trc: :func:`_strict_trc_reader`'s)."""
+    return _strict_trc_reader() if suffix == ".trc" else MESSAGE_READERS[suffix]
+
+
 def log_format(path: Path) -> tuple[str, bool]:
     """(format suffix, gzip-compressed) of a CAN log file name: ``x.log`` -> (".log", False), ``x.asc.gz`` ->
     (".asc", True).
@@ -988,7 +1016,7 @@ class LogSource:
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
-        reader_type: Any = MESSAGE_READERS[self.suffix]
+        reader_type: Any = _text_reader(self.suffix)
         last_failure = -1
         while True:
             try:
