@@ -92,6 +92,10 @@ def test_low_friction_gates_the_ratios_not_the_displacement(tmp_path: Path) -> N
     (["--maneuvers", "moonwalk"], "unknown maneuver"),
     (["--mu", "x"], "--mu"),
     (["--jobs", "0"], "--jobs"),
+    (["--mu", "1.0,,"], "--mu 1.0,,: item 2 is empty"),  # the empty item was dropped in silence
+    (["--mu", ""], "--mu '': an empty list"),            # "empty list" named no option
+    (["--controllers", ""], "--controllers '': an empty list"),
+    (["--maneuvers", ",step-steer"], "--maneuvers ,step-steer: item 1 is empty"),
 ])
 def test_bad_options_are_one_line_exit_2(args: list[str], needle: str, tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:

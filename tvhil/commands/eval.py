@@ -147,12 +147,16 @@ def _plot(params: Any, case: Any, res: Any, kpis: dict[str, Any], path: Path) ->
 
 
 # ------------------------------------------------------------------------------------------------ the suite
-def _list(text: str | None, default: Sequence[str]) -> list[str]:
+def _list(option: str, text: str | None, default: Sequence[str]) -> list[str]:
+    """The comma-separated items of ``option``'s value (``default`` when not given); an empty value or an empty
+    item (``1.0,,``) is a :class:`UsageError` naming the option."""
     if text is None:
         return list(default)
-    items = [x.strip() for x in text.split(",") if x.strip()]
-    if not items:
-        raise UsageError("empty list")
+    items = [x.strip() for x in text.split(",")]
+    if not text.strip():
+        raise UsageError(f"{bounds.named(option, text)}: an empty list (give comma-separated items)")
+    if "" in items:
+        raise UsageError(f"{bounds.named(option, text)}: item {items.index('') + 1} is empty")
     return items
 
 
@@ -375,18 +379,18 @@ def run(args: argparse.Namespace) -> int:
 
     params = vehicle_from(args)
     known = available_controllers(params)
-    controllers = _list(args.controllers, known)
+    controllers = _list("--controllers", args.controllers, known)
     for c in controllers:
         if c not in CONTROLLERS:
             raise UsageError(f"unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
         if c not in known:
             raise UsageError(f"controller {c!r} is not available in this build")
-    maneuvers = _list(args.maneuvers, QUICK_MANEUVERS if args.quick else SUITE_MANEUVERS)
+    maneuvers = _list("--maneuvers", args.maneuvers, QUICK_MANEUVERS if args.quick else SUITE_MANEUVERS)
     for m in maneuvers:
         if m not in MANEUVERS:
             raise UsageError(f"unknown maneuver {m!r}; known: {', '.join(MANEUVERS)}")
     try:
-        mus = [float(m) for m in _list(args.mu, [f"{m:g}" for m in SUITE_MU])]
+        mus = [float(m) for m in _list("--mu", args.mu, [f"{m:g}" for m in SUITE_MU])]
     except ValueError:
         raise UsageError(f"--mu must be a comma-separated list of numbers, got {args.mu!r}") from None
     bad = next((m for m in mus if not bounds.MU.contains(m)), None)
