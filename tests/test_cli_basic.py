@@ -280,3 +280,18 @@ def test_version_names_tvhil_and_its_libraries() -> None:
     assert version("tvhil") == tvhil.__version__
     for lib in ("python-can", "cantools", "numpy", "numba", "osqp", "rerun-sdk"):
         assert f"{lib} {version(lib)}" in lines[0]
+
+
+@pytest.mark.parametrize("argv, usage, line", [
+    ([], "usage: tvhil ", "tvhil: error: a command is required (one of: simulate, model,"),
+    (["model"], "usage: tvhil model ", "tvhil: error: model: a command is required (one of: params, linearize, tyre)"),
+])
+def test_a_missing_command_is_usage_and_one_error_line(argv: list[str], usage: str, line: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """``tvhil`` or ``tvhil model`` alone printed the whole help on stdout with exit 2 and no error line: now the
+    usage and one error line on stderr, as argparse's required subcommands."""
+    code, out, err = _run(argv, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and out == "" and "Traceback" not in err
+    assert lines[0].startswith(usage) and lines[-1].startswith(line), err
+    assert sum(ln.startswith("tvhil: error:") for ln in lines) == 1

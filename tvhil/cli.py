@@ -92,6 +92,23 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommands of ``parser`` (its subparsers' choices), empty when it has none."""
+    for action in parser._actions:  # noqa: SLF001 (argparse has no public accessor)
+        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+            return dict(action.choices)
+    return {}
+
+
+def _command_required(parser: argparse.ArgumentParser, command: str | None) -> None:
+    """``tvhil`` or ``tvhil model`` without its subcommand: the usage on stderr, then a :class:`UsageError` (as
+    argparse's required subparsers: usage, then one error line)."""
+    target = parser if command is None else _subcommands(parser).get(command, parser)
+    target.print_usage(sys.stderr)
+    where = "" if target is parser else f"{command}: "
+    raise UsageError(f"{where}a command is required (one of: {', '.join(_subcommands(target))})")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``tvhil`` console script; returns the exit status."""
     args_list = list(sys.argv[1:] if argv is None else argv)
@@ -99,14 +116,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     only = first if first in COMMANDS else ("" if first is None and "--version" in args_list else None)
     try:
         parser = build_parser(only)
-        if not args_list:
-            parser.print_help()
-            return 2
         args = parser.parse_args(args_list)
         func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
         if func is None:
-            parser.print_help()
-            return 2
+            _command_required(parser, args.command)
+        assert func is not None
         return func(args)
     except TvhilError as exc:
         print(f"tvhil: error: {exc}", file=sys.stderr)
