@@ -73,6 +73,10 @@ def _write_vehicle(tmp_path: Path, old: str, new: str) -> Path:
         ("steering_ratio = 14.0", "steering_ratio = 14.0\nsteering_gain = 1", "unknown key 'steering.steering_gain'"),
         ("cg_to_front_axle_m = 1.524", "cg_to_front_axle_m = 3.5", "cg_to_front_axle_m"),
         ("[motor]", "[motor\n", "not valid TOML"),
+        ("mass_kg = 1760.0", "mass_kg = 1e300", "'body.mass_kg' = 1e+300 is not physical (must be > 50 and <= 100000)"),
+        ("cornering_stiffness_front_npr = 120000.0", "cornering_stiffness_front_npr = 1e-300",
+         "'tyre.cornering_stiffness_front_npr' = 1e-300 is not physical (must be > 1000 and <= 1e+07)"),
+        ('tir = "tyre_mf52.tir"', 'tir = "nope.tir"', "key 'tyre.tir' = 'nope.tir': file not found"),
     ],
 )
 def test_vehicle_validation_names_key_and_file(tmp_path: Path, old: str, new: str, needle: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -181,6 +185,10 @@ BAD_NUMBERS = [
                                                  "written as one of .png, .svg, .pdf)"),  # was a ValueError traceback
     (["model", "tyre", "--plot", "{tmp}/noext"], "--plot {tmp}/noext: has no suffix"),  # wrote noext.png
     (["model", "tyre", "--plot", "{tmp}"], "--plot {tmp}: is a folder"),  # wrote {tmp}.png beside it
+    # physical bounds (a load bus of 1e302 %, nan forces, zero eigenvalues)
+    (["dbc", "--rate-hz", "1e300"], "--rate-hz 1e300: must be a finite number of Hz in [0, 21277]"),
+    (["model", "tyre", "--fz", "1e9"], "--fz 1e+09: must be at most 5 x the tyre's FNOMIN"),
+    (["model", "linearize", "--vx", "1e300"], "--vx 1e300: must be in (0, 90.8333] m/s"),
 ]
 
 

@@ -770,6 +770,9 @@ def test_dbc_that_does_not_parse(mini: dict[str, Path], capsys: pytest.CaptureFi
     ("[inputs.ay]", "[inputs.lateral]", "unknown key 'inputs.lateral'"),
     ("stale_after_s = 0.05", "stale_after_s = -1", "key 'control.stale_after_s' = -1 is not physical"),
     ("steering_ratio = 15.0", "steering_rato = 15.0", "unknown key 'vehicle.steering_rato'"),
+    ('trigger = "MOTION"', "trigger = -5", "key 'trigger' = -5 is not a CAN identifier (0 .. 0x7FF"),  # said 0x-5
+    ("steering_ratio = 15.0", "steering_ratio = 15.0\nmass_kg = 20", "'vehicle.mass_kg' = 20 is not physical (must "
+                                                                     "be > 50 and <= 100000)"),  # as the vehicle file's
 ])
 def test_bad_map_is_one_line_naming_it(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
                                        old: str, new: str, expect: str) -> None:

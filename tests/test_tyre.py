@@ -286,6 +286,8 @@ def test_reader_tolerates_comments_quotes_case_and_notation(tmp_path: Path) -> N
         ("[LONGITUDINAL_COEFFICIENTS]\nPCX1 = 1.5\nPCX1 = 1.6\n", 3, "given twice"),
         ("[LONGITUDINAL_COEFFICIENTS]\nPKX1 = 1.2.3\n", 2, "is not a number"),
         ("[LONGITUDINAL_COEFFICIENTS]\nPKX1 = nan\n", 2, "is not a number"),
+        ("[LONGITUDINAL_COEFFICIENTS]\nPDX1 = 1e999\n", 2, "PDX1 = 1e999 is not a finite number"),
+        ("[DIMENSION]\nUNLOADED_RADIUS = -1\n", 2, "UNLOADED_RADIUS = -1 is not physical (must be in (0.05, 2] m)"),
     ],
 )
 def test_malformed_file_names_file_and_line(tmp_path: Path, body: str, line: int, needle: str) -> None:

@@ -9,7 +9,13 @@ from pathlib import Path
 from tvhil.can.busload import DEFAULT_LIMIT_PCT, STANDARD_BITRATES, BusLoad, bus_load
 from tvhil.can.codec import Codec, MessageInfo
 from tvhil.commands.common import bitrate
+from tvhil.config.bounds import shown
 from tvhil.errors import UsageError
+
+
+#: the most frames per second a message can have: what a 1 Mbit/s classical CAN bus carries of its shortest frames
+#: (44 + 3 bit times with no data, before stuffing); a faster rate is no bus's, Hz
+MAX_RATE_HZ = 1e6 / 47
 
 
 def _rate(text: str) -> tuple[str | None, float]:
@@ -18,8 +24,9 @@ def _rate(text: str) -> tuple[str | None, float]:
         hz = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"invalid rate {text!r} (expected HZ or MESSAGE=HZ)") from None
-    if not (math.isfinite(hz) and hz >= 0):
-        raise argparse.ArgumentTypeError(f"invalid rate {text!r}: must be a finite number of Hz >= 0")
+    if not (math.isfinite(hz) and 0 <= hz <= MAX_RATE_HZ):
+        raise argparse.ArgumentTypeError(f"{shown(text)}: must be a finite number of Hz in [0, {MAX_RATE_HZ:.0f}] "
+                                         "(the most frames a 1 Mbit/s classical CAN bus carries)")
     if sep and not name:
         raise argparse.ArgumentTypeError(f"invalid rate {text!r}: missing message name before '='")
     return (name or None), hz

@@ -8,7 +8,8 @@ import math
 from pathlib import Path
 from typing import Any, Sequence
 
-from tvhil.commands.common import PLOT_SUFFIXES, add_vehicle_option, plot_file, positive, vehicle_from
+from tvhil.commands.common import PLOT_SUFFIXES, add_vehicle_option, number_in, plot_file, positive, vehicle_from
+from tvhil.config import bounds
 from tvhil.errors import ConfigError, UsageError
 from tvhil.strict_json import dumps
 
@@ -21,7 +22,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_vehicle_option(p)
     p.set_defaults(func=run_params)
     lin = sub.add_parser("linearize", help="A, B, E, K, characteristic speed, eigenvalues, steady-state gain")
-    lin.add_argument("--vx", type=positive, required=True, metavar="V", help="forward speed, m/s")
+    lin.add_argument("--vx", type=number_in(bounds.speed_mps), required=True, metavar="V",
+                     help="forward speed, m/s (up to what the DBC's VEH_SPEED reports)")
     lin.add_argument("--dt", type=positive, default=None, metavar="S", help="also print the exact ZOH discretisation at period S")
     lin.add_argument("--json", action="store_true", help="JSON instead of text")
     add_vehicle_option(lin)
@@ -160,6 +162,10 @@ def _tyre_points(
     return points
 
 
+#: the highest wheel load ``model tyre`` evaluates, in the tyre's FNOMIN (a .tir's FZMAX is typically 2-3 x FNOMIN)
+MAX_LOAD_PER_FNOMIN = 5.0
+
+
 def run_tyre(args: argparse.Namespace) -> int:
     """Evaluate the steady-state MF 5.2 forces (the file's sign convention) and print or plot them."""
     from sim.tyre import (
@@ -177,6 +183,11 @@ def run_tyre(args: argparse.Namespace) -> int:
         raise ConfigError(f"{source}: FNOMIN must be > 0, got {c[FNOMIN]:g}")
     mu: float = args.mu
     loads: list[float] = args.fz if args.fz is not None else [float(c[FNOMIN])]
+    too_high = next((fz for fz in loads if fz > MAX_LOAD_PER_FNOMIN * c[FNOMIN]), None)
+    if too_high is not None:  # the load polynomials in (Fz - FNOMIN) / FNOMIN: far beyond, inf and nan
+        raise UsageError(f"--fz {too_high:g}: must be at most {MAX_LOAD_PER_FNOMIN:g} x the tyre's FNOMIN "
+                         f"{c[FNOMIN]:g} N = {MAX_LOAD_PER_FNOMIN * c[FNOMIN]:g} N (the Magic Formula's load "
+                         "dependence is fitted near FNOMIN)")
     if args.kappa is None and args.alpha_deg is None:
         grids = [(list(_DEFAULT_KAPPA), [0.0]), ([0.0], [math.radians(a) for a in _DEFAULT_ALPHA_DEG])]
     else:

@@ -91,6 +91,13 @@ def speed_kph() -> Range:
                  "reports of a moving car")
 
 
+def speed_mps() -> Range:
+    """A forward speed the model is evaluated at, m/s: up to what the DBC's VEH_SPEED can report (327 km/h)."""
+    _, v_max, _ = _dbc_facts()
+    return Range(0.0, round(v_max, 12), "m/s", "up to what the DBC's VEH_SPEED.VEHICLE_SPEED reports",
+                 lo_open=True)
+
+
 #: road grade, percent (uphill > 0): 100 % is 45 deg; a car stands on a grade only while mu >= |grade| / 100, so
 #: a steeper one needs more than the mu of about 1 of a tyre on a dry road
 GRADE_PCT = Range(-100.0, 100.0, "%", "45 deg: steeper than a tyre with mu 1 can hold a car on")

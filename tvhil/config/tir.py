@@ -26,6 +26,12 @@ MF52_KEYS: tuple[str, ...] = (
 )
 
 #: The sections tvhil reads, each with the coefficients it takes from it.
+#: (lower (excluded), upper, unit) of the coefficients with a physical meaning of their own: UNLOADED_RADIUS is read
+#: but not used by the model (it rolls on the vehicle file's rolling_radius_m), bounded as that radius is (FNOMIN:
+#: see :data:`DRIVABLE`)
+TIR_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "UNLOADED_RADIUS": (0.05, 2.0, "m"),
+}
 USED_SECTIONS: dict[str, frozenset[str]] = {
     "VERTICAL": frozenset({"FNOMIN"}),
     "DIMENSION": frozenset({"UNLOADED_RADIUS"}),
@@ -151,7 +157,12 @@ def read_tir(path: Path | str) -> TirData:
             continue
         value = parse_number(value_text)
         if value is None:
-            raise ConfigError(f"{where}: {section} {key} = {value_text} is not a number")
+            what = "not a finite number" if _NUMBER.match(value_text) else "not a number"
+            raise ConfigError(f"{where}: {section} {key} = {value_text} is {what}")
+        bound = TIR_BOUNDS.get(key)
+        if bound is not None and not bound[0] < value <= bound[1]:
+            raise ConfigError(f"{where}: {section} {key} = {value_text} is not physical (must be in "
+                              f"({bound[0]:g}, {bound[1]:g}] {bound[2]})")
         if key in coefficients:
             raise ConfigError(f"{where}: {section} {key} is given twice")
         coefficients[key] = value

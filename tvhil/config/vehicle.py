@@ -243,6 +243,8 @@ def _load_tyre(tyre: Section, base: Path, where: str) -> TyreParams:
         tir_path = Path(tir_name) if Path(tir_name).is_absolute() else base / tir_name
         if not Path(tir_name).is_absolute() and not tir_path.exists() and (default_vehicle_path().parent / tir_name).exists():
             tir_path = default_vehicle_path().parent / tir_name  # a shipped set, named by a copied vehicle file
+        if not tir_path.exists():
+            raise ConfigError(f"{where}: key 'tyre.tir' = {tir_name!r}: file not found ({tir_path})")
         tir = read_tir(tir_path)
         coeffs.update(tir.coefficients)
         ignored = tir.ignored
@@ -258,6 +260,25 @@ def _load_tyre(tyre: Section, base: Path, where: str) -> TyreParams:
     if over:
         sources.append("per-axle overrides: " + ", ".join(over))
     return TyreParams(model, front, rear, "; ".join(sources) or "inline", sigma_x, sigma_y, ignored)
+
+
+#: (lower (excluded), upper) bound of a vehicle file's key that has no tighter one of its own (SI units: kg, kg m^2,
+#: N/rad per axle, N m per motor, W, N m/s), shared with a replay map's [vehicle] section
+BOUNDS: dict[str, tuple[float, float]] = {
+    "mass_kg": (50.0, 1e5),                       # a motorcycle's mass .. 100 t
+    "yaw_inertia_kgm2": (10.0, 1e6),
+    "cornering_stiffness_front_npr": (1e3, 1e7),  # per axle: a car's is ~1e5 N/rad
+    "cornering_stiffness_rear_npr": (1e3, 1e7),
+    "peak_traction_torque_nm": (0.0, 2e4),        # per driven wheel, after the gear (as the brakes' bound)
+    "power_limit_w": (0.0, 5e6),
+    "torque_rate_limit_nmps": (0.0, 1e7),
+}
+
+
+def _bounded(sec: Section, key: str) -> float:
+    """``sec``'s number ``key`` within :data:`BOUNDS`."""
+    lo, hi = BOUNDS[key]
+    return sec.number(key, gt=lo, le=hi)
 
 
 def with_tyre_file(params: VehicleParams, path: Path | str, *, drivable: bool = True) -> VehicleParams:
@@ -297,16 +318,16 @@ def load_vehicle(path: Path | str | None = None) -> VehicleParams:
     sensors = load_sensor_params(root.table("sensors", required=False))
     params = VehicleParams(
         name=name,
-        mass_kg=body.number("mass_kg", gt=0),
-        yaw_inertia_kgm2=body.number("yaw_inertia_kgm2", gt=0),
+        mass_kg=_bounded(body, "mass_kg"),
+        yaw_inertia_kgm2=_bounded(body, "yaw_inertia_kgm2"),
         wheelbase_m=body.number("wheelbase_m", gt=0.5, lt=10),
         lf_m=body.number("cg_to_front_axle_m", gt=0),
         track_front_m=body.number("track_front_m", gt=0.3, lt=5),
         track_rear_m=body.number("track_rear_m", gt=0.3, lt=5),
         cg_height_m=body.number("cg_height_m", gt=0, lt=5),
         width_m=body.number("width_m", gt=0.3, lt=5),
-        c_alpha_front_npr=tyre.number("cornering_stiffness_front_npr", gt=0),
-        c_alpha_rear_npr=tyre.number("cornering_stiffness_rear_npr", gt=0),
+        c_alpha_front_npr=_bounded(tyre, "cornering_stiffness_front_npr"),
+        c_alpha_rear_npr=_bounded(tyre, "cornering_stiffness_rear_npr"),
         rolling_radius_m=tyre.number("rolling_radius_m", gt=0.05, lt=2),
         mu=tyre.number("mu", gt=0, le=2),
         air_density_kgpm3=res.number("air_density_kgpm3", gt=0, lt=5),
@@ -318,10 +339,10 @@ def load_vehicle(path: Path | str | None = None) -> VehicleParams:
         steering_ratio=steer.number("steering_ratio", gt=1, lt=50),
         max_steer_wheel_deg=steer.number("max_steer_wheel_deg", gt=0, le=1440),
         motor=MotorLimits(
-            peak_traction_torque_nm=mot.number("peak_traction_torque_nm", gt=0),
-            peak_regen_torque_nm=mot.number("peak_regen_torque_nm", ge=0),
-            power_limit_w=mot.number("power_limit_w", gt=0),
-            torque_rate_limit_nmps=mot.number("torque_rate_limit_nmps", gt=0),
+            peak_traction_torque_nm=_bounded(mot, "peak_traction_torque_nm"),
+            peak_regen_torque_nm=mot.number("peak_regen_torque_nm", ge=0, le=BOUNDS["peak_traction_torque_nm"][1]),
+            power_limit_w=_bounded(mot, "power_limit_w"),
+            torque_rate_limit_nmps=_bounded(mot, "torque_rate_limit_nmps"),
             response_time_constant_s=mot.number("response_time_constant_s", ge=0, lt=1),
         ),
         tyre=tyre_model,

@@ -12,7 +12,7 @@ from typing import Any, Final, Mapping
 
 from tvhil.can.codec import ForeignDecoder
 from tvhil.errors import ConfigError, UsageError
-from tvhil.config.vehicle import VehicleParams
+from tvhil.config.vehicle import BOUNDS as VEHICLE_BOUNDS, VehicleParams
 from tvhil.tomlconf import Section, load_toml
 
 #: unit text -> (quantity, SI value of one unit)
@@ -111,10 +111,10 @@ VEHICLE_KEYS: Final[dict[str, tuple[str, float, float]]] = {
     "cg_to_front_axle_m": ("lf_m", 0.0, 10.0),
     "track_front_m": ("track_front_m", 0.3, 5.0),
     "track_rear_m": ("track_rear_m", 0.3, 5.0),
-    "mass_kg": ("mass_kg", 0.0, 1e5),
-    "yaw_inertia_kgm2": ("yaw_inertia_kgm2", 0.0, 1e6),
-    "cornering_stiffness_front_npr": ("c_alpha_front_npr", 0.0, 1e7),
-    "cornering_stiffness_rear_npr": ("c_alpha_rear_npr", 0.0, 1e7),
+    "mass_kg": ("mass_kg", *VEHICLE_BOUNDS["mass_kg"]),
+    "yaw_inertia_kgm2": ("yaw_inertia_kgm2", *VEHICLE_BOUNDS["yaw_inertia_kgm2"]),
+    "cornering_stiffness_front_npr": ("c_alpha_front_npr", *VEHICLE_BOUNDS["cornering_stiffness_front_npr"]),
+    "cornering_stiffness_rear_npr": ("c_alpha_rear_npr", *VEHICLE_BOUNDS["cornering_stiffness_rear_npr"]),
     "rolling_radius_m": ("rolling_radius_m", 0.05, 2.0),
     "max_steer_wheel_deg": ("max_steer_wheel_deg", 0.0, 1440.0),
 }
@@ -293,6 +293,10 @@ def _message_ref(sec: Section, where: str, decoder: ForeignDecoder, key: str = "
             raw = int(raw, 16)
         except ValueError:
             raise ConfigError(f"{where}: key '{key}' = {raw!r} is not a hexadecimal identifier") from None
+    if isinstance(raw, int) and not 0 <= raw <= (0x1FFFFFFF if extended else 0x7FF):
+        top = "0x1FFFFFFF, extended" if extended else "0x7FF" + ("; extended = true for 29-bit ones" if key == "message"
+                                                                else "; or the message's name")
+        raise ConfigError(f"{where}: key '{key}' = {raw} is not a CAN identifier (0 .. {top})")
     name = decoder.find_message(raw, extended)
     if name is not None:
         return name
