@@ -105,6 +105,7 @@ BAD_SPECS = [
     ("[sweep]\ndraw = 3\n", "sweep.draw", "unknown key"),
     ("[sweep]\ndraws = 0\n", "sweep.draws", "out of range"),
     ("[sweep]\nvehicle = 'missing.toml'\n", "sweep.vehicle", "file not found"),
+    ("[sweep]\nvehicle = '/tmp'\n", "sweep.vehicle", "/tmp is a folder, not a file"),
     ("[noise]\nyaw_rate = 0.3\n", "noise.yaw_rate", "unknown key"),
     ("[faults]\ndropout = 1.5\n", "faults.dropout", "not physical"),
     ("[faults]\nmode = 'drop'\n", "faults.mode", "not one of"),

@@ -470,6 +470,8 @@ def _path(sec: Section, key: str, base: Path, where: str) -> Path | None:
         raise ConfigError(f"{where}: key 'sweep.{key}' must be a file path (string)")
     p = Path(raw)
     p = p if p.is_absolute() else base / p
+    if p.is_dir():
+        raise ConfigError(f"{where}: key 'sweep.{key}': {p} is a folder, not a file")
     if not p.is_file():
         raise ConfigError(f"{where}: key 'sweep.{key}': file not found: {p}")
     return p
