@@ -73,6 +73,10 @@ def _write_vehicle(tmp_path: Path, old: str, new: str) -> Path:
         ("steering_ratio = 14.0", "steering_ratio = 14.0\nsteering_gain = 1", "unknown key 'steering.steering_gain'"),
         ("cg_to_front_axle_m = 1.524", "cg_to_front_axle_m = 3.5", "cg_to_front_axle_m"),
         ("[motor]", "[motor\n", "not valid TOML"),
+        ("mass_kg = 1760.0", "mass_kg = 1e300", "'body.mass_kg' = 1e+300 is not physical (must be > 50 and <= 100000)"),
+        ("cornering_stiffness_front_npr = 120000.0", "cornering_stiffness_front_npr = 1e-300",
+         "'tyre.cornering_stiffness_front_npr' = 1e-300 is not physical (must be > 1000 and <= 1e+07)"),
+        ('tir = "tyre_mf52.tir"', 'tir = "nope.tir"', "key 'tyre.tir' = 'nope.tir': file not found"),
     ],
 )
 def test_vehicle_validation_names_key_and_file(tmp_path: Path, old: str, new: str, needle: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -81,6 +85,16 @@ def test_vehicle_validation_names_key_and_file(tmp_path: Path, old: str, new: st
     assert code == 2
     assert needle in err and str(path) in err
     assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("option", ["--vehicle", "--controller-config"])
+def test_a_toml_file_that_is_not_utf8_is_one_line(tmp_path: Path, option: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """A TOML file with a byte that is not UTF-8 crashed every loader with a UnicodeDecodeError traceback."""
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b'[body]\nname = "R\xe9nault"\n')
+    code, _, err = _run(["simulate", "step-steer", "--duration", "0.1", option, str(path)], capsys)
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"tvhil: error: {path}: not valid TOML: not UTF-8"), err
 
 
 @pytest.mark.parametrize("controller", ["off", "lqr"])
@@ -167,6 +181,14 @@ BAD_NUMBERS = [
     (["simulate", "step-steer", "--out", "{tmp}/missing/x.csv"], "--out {tmp}/missing/x.csv: its folder"),
     (["demo", "--log", "{tmp}/missing/x.log"], "--log {tmp}/missing/x.log: its folder"),
     (["sim", "--summary-json", "{tmp}"], "--summary-json {tmp}: is a folder"),
+    (["model", "tyre", "--plot", "{tmp}/x.txt"], "--plot {tmp}/x.txt: '.txt' is not a plot format (a plot is "
+                                                 "written as one of .png, .svg, .pdf)"),  # was a ValueError traceback
+    (["model", "tyre", "--plot", "{tmp}/noext"], "--plot {tmp}/noext: has no suffix"),  # wrote noext.png
+    (["model", "tyre", "--plot", "{tmp}"], "--plot {tmp}: is a folder"),  # wrote {tmp}.png beside it
+    # physical bounds (a load bus of 1e302 %, nan forces, zero eigenvalues)
+    (["dbc", "--rate-hz", "1e300"], "--rate-hz 1e300: must be a finite number of Hz in [0, 21277]"),
+    (["model", "tyre", "--fz", "1e9"], "--fz 1e+09: must be at most 5 x the tyre's FNOMIN"),
+    (["model", "linearize", "--vx", "1e300"], "--vx 1e300: must be in (0, 90.8333] m/s"),
 ]
 
 
@@ -184,6 +206,22 @@ def test_nonsense_numbers_are_one_line_exit_2_before_any_work(argv: list[str], h
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith("tvhil: error: " + head.replace("{tmp}", str(tmp_path))), lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "an output was written or a folder created"
+
+
+def test_record_every_longer_than_the_run_is_refused_and_keeps_the_output(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """``--duration 1 --record-every 1001``: no row to record; it crashed on a zero-size array after replacing
+    ``--out`` with an empty trace. Now one line before the run, and the file already there is untouched."""
+    out = tmp_path / "keep.csv"
+    out.write_text("KEEP\n")
+    code, _, err = _run(["simulate", "step-steer", "--duration", "1", "--record-every", "1001", "--out", str(out)],
+                        capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("tvhil: error: --record-every 1001: must be at most the run's 1,000 plant steps"), err
+    assert out.read_text() == "KEEP\n"
+    code, stdout, _ = _run(["simulate", "step-steer", "--duration", "1", "--record-every", "1000", "--out", str(out)],
+                           capsys)
+    assert code == 0 and "(1 rows)" in stdout
 
 
 def test_bench_json_into_a_missing_folder_fails_before_any_benchmark(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -250,3 +288,18 @@ def test_version_names_tvhil_and_its_libraries() -> None:
     assert version("tvhil") == tvhil.__version__
     for lib in ("python-can", "cantools", "numpy", "numba", "osqp", "rerun-sdk"):
         assert f"{lib} {version(lib)}" in lines[0]
+
+
+@pytest.mark.parametrize("argv, usage, line", [
+    ([], "usage: tvhil ", "tvhil: error: a command is required (one of: simulate, model,"),
+    (["model"], "usage: tvhil model ", "tvhil: error: model: a command is required (one of: params, linearize, tyre)"),
+])
+def test_a_missing_command_is_usage_and_one_error_line(argv: list[str], usage: str, line: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """``tvhil`` or ``tvhil model`` alone printed the whole help on stdout with exit 2 and no error line: now the
+    usage and one error line on stderr, as argparse's required subcommands."""
+    code, out, err = _run(argv, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and out == "" and "Traceback" not in err
+    assert lines[0].startswith(usage) and lines[-1].startswith(line), err
+    assert sum(ln.startswith("tvhil: error:") for ln in lines) == 1

@@ -392,6 +392,34 @@ def test_replay_of_a_demo_log_reproduces_the_recorded_commands(tmp_path: Path) -
     assert recorded[:len(replayed)] == replayed
 
 
+def test_channel_without_a_map_filters_tvhils_own_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--channel`` without ``--map`` was ignored although --help says "use frames of this channel only": a log of
+    tvhil's own DBC with every frame on can1 and a copy on can0 replays with ``--channel can1`` (or ``1``) as the
+    can1 frames alone, and the summary counts the can0 frames dropped."""
+    from dataclasses import replace
+
+    rec = tmp_path / "demo.log"
+    assert main(["demo", "step-steer", "--duration", "0.3", "--controller", "off", "--log", str(rec)]) == 0
+    frames = list(LogSource(rec))
+    alone, both = tmp_path / "can1.log", tmp_path / "both.log"
+    write_log(alone, [replace(f, channel="can1") for f in frames])
+    write_log(both, [g for f in frames for g in (replace(f, channel="can1"), replace(f, channel="can0"))])
+    capsys.readouterr()
+
+    def replayed(log: Path, *extra: str) -> tuple[int, dict[str, int]]:
+        summary = tmp_path / "s.json"
+        assert main(["replay", str(log), "--controller", "off", "--summary-json", str(summary), *extra]) == 0
+        data = json.loads(summary.read_text())
+        return int(data["cycles"]), data["source"].get("filtered_by_channel", {})
+
+    reference, dropped = replayed(alone)
+    assert reference > 0 and dropped == {}
+    assert replayed(alone, "--channel", "can1") == replayed(alone, "--channel", "1") == (reference, {})
+    assert replayed(alone, "--channel", "can0") == (0, {"can1": len(frames)})
+    assert replayed(both, "--channel", "can1") == (reference, {"can0": len(frames)})
+    assert f"channel filter dropped: {len(frames):,} frames on can0" in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------------------------------------ a small car
 
 MINI_DBC = """VERSION ""
@@ -552,6 +580,29 @@ def test_truncated_text_log_keeps_everything_before(mini: dict[str, Path], capsy
         assert "1 malformed entries skipped" in summary and "odd number of hex digits" in summary
     else:
         assert "1 frames shorter than the DBC length skipped (MOTION 1)" in summary
+
+
+@pytest.mark.parametrize("keep, why", [(2, "too few for a frame"), (-6, "DLC 8 but 2 data bytes")])
+def test_truncated_trc_log_counts_the_cut_line(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                               keep: int, why: str) -> None:
+    """A .trc cut in a MOTION line replayed with exit 0 and only python-can's 'Failed to parse message' on stderr
+    (or the cut data bytes taken as a short frame): the line is now counted as malformed, as in the other formats,
+    and everything before it is replayed."""
+    trc = mini["dir"] / "mini.trc"
+    write_log(trc, _mini_frames(mini["dbc"]))
+    lines = trc.read_text().splitlines(keepends=True)
+    k = next(i for i in range(len(lines) // 2, len(lines)) if " 0101 " in lines[i])
+    cols = lines[k].split()
+    cut_line = " ".join(cols[:keep]) if keep > 0 else " ".join(cols[:len(cols) + keep])
+    cut = mini["dir"] / "cut.trc"
+    cut.write_text("".join(lines[:k]) + cut_line)
+    rc, out, table = _replay(mini, cut, tag="cut")
+    assert rc == 0
+    done = sum(1 for line in lines[:k] if " 0101 " in line)
+    assert len(_rows(table)) == done == len(_cmds(out))
+    captured = capsys.readouterr()
+    assert "1 malformed entries skipped" in captured.out and why in captured.out
+    assert "Failed to parse" not in captured.err
 
 
 def test_short_frames_are_counted_and_skipped(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
@@ -719,6 +770,9 @@ def test_dbc_that_does_not_parse(mini: dict[str, Path], capsys: pytest.CaptureFi
     ("[inputs.ay]", "[inputs.lateral]", "unknown key 'inputs.lateral'"),
     ("stale_after_s = 0.05", "stale_after_s = -1", "key 'control.stale_after_s' = -1 is not physical"),
     ("steering_ratio = 15.0", "steering_rato = 15.0", "unknown key 'vehicle.steering_rato'"),
+    ('trigger = "MOTION"', "trigger = -5", "key 'trigger' = -5 is not a CAN identifier (0 .. 0x7FF"),  # said 0x-5
+    ("steering_ratio = 15.0", "steering_ratio = 15.0\nmass_kg = 20", "'vehicle.mass_kg' = 20 is not physical (must "
+                                                                     "be > 50 and <= 100000)"),  # as the vehicle file's
 ])
 def test_bad_map_is_one_line_naming_it(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
                                        old: str, new: str, expect: str) -> None:
@@ -936,9 +990,11 @@ def test_a_damaged_compressed_log_is_one_line_and_keeps_what_it_read(
     rc, out, table = _replay(mini, log, tag=damage)
     line = _one_error_line(capsys)
     assert rc == 2 and str(log) in line and needle in line and "frames read" in line
+    if damage == "not-gzip":     # not readable up to a first frame: refused before any output was opened
+        assert not table.exists() and not out.exists()
+        return
     rows = _rows(table)          # the CSV was completed and closed: it parses to the last row written
-    if damage != "not-gzip":
-        assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
+    assert 0 < len(rows) < N_MINI and len(_cmds(out)) == len(rows)
 
 
 @pytest.mark.parametrize("content, needle", [
@@ -951,6 +1007,77 @@ def test_a_log_without_frames_is_an_error(mini: dict[str, Path], capsys: pytest.
     log.write_text(content)
     rc, _, _ = _replay(mini, log)
     assert rc == 2 and needle in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize("name, content", [("garbage.blf", bytes(range(256)) * 12), ("empty.log", b""),
+                                           ("notgzip.log.gz", b"(1.0) can0 101#00\n")])
+def test_an_unreadable_log_leaves_existing_outputs_untouched(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                             name: str, content: bytes) -> None:
+    """A log that is not readable up to a first frame (garbage, empty, not gzip) is refused before --out, --csv
+    and --summary-json are opened: the files already there keep their contents (they used to be replaced by empty
+    ones before the error)."""
+    log = mini["dir"] / name
+    log.write_bytes(content)
+    outs = [mini["dir"] / n for n in ("keep.log", "keep.csv", "keep.json")]
+    for p in outs:
+        p.write_text("KEEP\n")
+    rc = main(["replay", str(log), "--out", str(outs[0]), "--csv", str(outs[1]), "--summary-json", str(outs[2])])
+    line = _one_error_line(capsys)
+    assert rc == 2 and str(log) in line
+    assert [p.read_text() for p in outs] == ["KEEP\n"] * 3
+
+
+@pytest.mark.parametrize("outputs, needle", [
+    (["--out", "{d}/same.log", "--csv", "{d}/same.log"], "--csv {d}/same.log is also the output of --out"),
+    (["--csv", "{d}/x.csv", "--summary-json", "{d}/x.csv"], "--summary-json {d}/x.csv is also the output of --csv"),
+    (["--out", "{log}"], "--out {log} is the input of LOG"),
+    (["--summary-json", "{map}"], "--summary-json {map} is the input of --map"),
+])
+def test_two_outputs_naming_one_file_or_an_input_are_refused(mini: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                             outputs: list[str], needle: str) -> None:
+    """``--out same.log --csv same.log`` exited 0 with one output overwriting the other; an output naming an input
+    (the log, the map) would overwrite it. One line naming both options; the files there are untouched."""
+    d = mini["dir"]
+    keep = d / "same.log"
+    keep.write_text("KEEP\n")
+    subst = {"{d}": str(d), "{log}": str(mini["log"]), "{map}": str(mini["map"])}
+
+    def fill(text: str) -> str:
+        for k, v in subst.items():
+            text = text.replace(k, v)
+        return text
+
+    before = {p: p.read_bytes() for p in d.iterdir() if p.is_file()}
+    rc = main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+               *[fill(o) for o in outputs]])
+    assert rc == 2 and fill(needle) in _one_error_line(capsys)
+    assert {p: p.read_bytes() for p in d.iterdir() if p.is_file()} == before
+
+
+def test_tyre_option_is_read_as_by_run(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """``--tyre`` was parsed and never read: a missing file exited 0. It is now loaded onto the vehicle as ``tvhil
+    run`` does (a missing or malformed file is one error line naming it; the shipped one replays)."""
+    from tvhil.config.vehicle import default_vehicle_path
+
+    missing = mini["dir"] / "nonexistent.tir"
+    assert main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+                 "--tyre", str(missing)]) == 2
+    assert _one_error_line(capsys) == f"tvhil: error: {missing}: file not found"
+    bad = mini["dir"] / "bad.tir"
+    bad.write_text("[MODEL]\nFNOMIN = 1e999\n")
+    assert main(["replay", str(mini["log"]), "--dbc", str(mini["dbc"]), "--map", str(mini["map"]),
+                 "--tyre", str(bad)]) == 2
+    assert str(bad) in _one_error_line(capsys)
+    shipped = default_vehicle_path().parent / "tyre_mf52.tir"
+    rc, _, table = _replay(mini, mini["log"], "--tyre", str(shipped))
+    assert rc == 0 and len(_rows(table)) == N_MINI
+
+
+def test_a_folder_is_not_a_log(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    folder = mini["dir"] / "folder.log"
+    folder.mkdir()
+    assert main(["replay", str(folder)]) == 2
+    assert "folder.log: is a folder, not a CAN log file" in _one_error_line(capsys)
 
 
 def test_a_log_without_its_trigger_frame_is_an_error(mini: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:

@@ -79,6 +79,8 @@ BAD_SPECS = [
     ("[axes]\n\"lqr.nope\" = [1.0]\n", 'axes."lqr.nope"', "unknown controller key"),
     ("[axes]\n\"lqr.r_err_rps\" = [-1.0]\n", "lqr.r_err_rps", "not physical"),
     ("[axes]\n\"reference.mu\" = [0.5]\n", 'axes."reference.mu"', "controller_mu"),
+    ("[axes]\n\"lqr.grid_step_mps\" = [1e-9]\n", "lqr.grid_step_mps", ">= 0.1"),       # was a MemoryError
+    ("[axes]\n\"lqr.vy_err_mps\" = [1e-300]\n", "lqr.vy_err_mps", "not physical"),     # was an OverflowError
     ("[kpis]\ngates = ['yaw_error < 3']\n", "kpis.gates[0]", "unknown KPI 'yaw_error'"),
     ("[kpis]\ngates = ['yaw_rate_rms_error_degps << 3']\n", "kpis.gates[0]", "bad gate syntax"),
     ("[kpis]\ngates = ['yaw_rate_rms_error_degps < three']\n", "kpis.gates[0]", "bad gate syntax"),
@@ -87,9 +89,23 @@ BAD_SPECS = [
     ("[kpis]\ncollect = ['peak_sideslip']\n", "kpis.collect[0]", "unknown KPI 'peak_sideslip'"),
     ("[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { colour = 'red' }\n", "gate[0].where.colour", "unknown axis"),
     ("[[gate]]\nchek = 'peak_sideslip_deg < 5'\n", "gate[0].chek", "unknown key"),
+    # a where value no case has: the gate applied to nothing and passed in silence
+    ("[axes]\nmaneuver = ['step-steer']\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { maneuver = 'nope' }\n",
+     "gate[0].where.maneuver' = 'nope'", "not one of the axis' values ('step-steer')"),
+    ("[axes]\nmu = [1.0, 0.5]\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\n[[gate]]\ncheck = 'peak_sideslip_deg < 5'\n"
+     "where = { mu = [0.5, 0.3] }\n", "gate[1].where.mu' = 0.3", "(1.0, 0.5)"),
+    ("[[gate]]\ncheck = 'peak_sideslip_deg < 5'\nwhere = { controller = 'mpc' }\n", "gate[0].where.controller",
+     "not swept: 'lqr' in every case"),
+    # the duration_s axis had no bound ([sweep] duration_s <= 600 s): 1e9 s ran out of memory in a case
+    ("[axes]\nduration_s = [1e9]\n", "axes.duration_s' = 1000000000.0", "must be in (0, 600] s"),
+    # a range whose number of values overflowed (OverflowError) instead of hitting the bound
+    ("[axes]\nwind_mps = { start = -1e308, stop = 1e308, step = 1 }\n", "axes.wind_mps.step", "too many values"),
+    ("[axes]\nwind_mps = { start = 0, stop = 1, step = 1e-320 }\n", "axes.wind_mps.step", "at most 100000"),
+    ("[axes]\nwind_mps = { start = 0, stop = 10, step = 1e-5 }\n", "axes.wind_mps.step", "gives 1e+06 values"),
     ("[sweep]\ndraw = 3\n", "sweep.draw", "unknown key"),
     ("[sweep]\ndraws = 0\n", "sweep.draws", "out of range"),
     ("[sweep]\nvehicle = 'missing.toml'\n", "sweep.vehicle", "file not found"),
+    ("[sweep]\nvehicle = '/tmp'\n", "sweep.vehicle", "/tmp is a folder, not a file"),
     ("[noise]\nyaw_rate = 0.3\n", "noise.yaw_rate", "unknown key"),
     ("[faults]\ndropout = 1.5\n", "faults.dropout", "not physical"),
     ("[faults]\nmode = 'drop'\n", "faults.mode", "not one of"),
@@ -507,3 +523,23 @@ def test_cases_sharing_a_passive_run_give_what_each_gives_alone(monkeypatch: pyt
     for cid, rec in alone.items():
         assert json.dumps(grouped[cid]["kpis"], sort_keys=True) == json.dumps(rec["kpis"], sort_keys=True)
         assert "passive.peak_sideslip_deg" in rec["kpis"]
+
+
+def test_a_corrupt_results_log_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A results.jsonl that is a folder was an IsADirectoryError traceback (also with --fresh); one with a line
+    that is not UTF-8 a UnicodeDecodeError. Now: one error line for the folder; the bad line is ignored like a torn
+    one, and a note says so."""
+    spec = _write(tmp_path, "[sweep]\nname = 't'\nduration_s = 0.5\n[axes]\nmaneuver = ['step-steer']\n")
+    out = tmp_path / "out"
+    (out / "results.jsonl").mkdir(parents=True)
+    for fresh in ([], ["--fresh"]):
+        assert main(["sweep", str(spec), "--out", str(out), "--no-plots", "--jobs", "1", *fresh]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"tvhil: error: {out / 'results.jsonl'}: is a folder, not the sweep's results log (remove it, "
+                       "or use another --out)"]
+    (out / "results.jsonl").rmdir()
+    (out / "results.jsonl").write_bytes(b'{"case_id": "\xff\xfe"}\n')
+    assert main(["sweep", str(spec), "--out", str(out), "--no-plots", "--jobs", "1"]) == 0
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err and "1 case" in captured.out
+    assert "1 line(s) that are not a result record (torn, not UTF-8 or not JSON) were ignored" in captured.out

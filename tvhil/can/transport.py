@@ -777,6 +777,34 @@ MAX_LOG_EXAMPLES: Final = 3
 MAX_LEADING_MALFORMED: Final = 100
 
 
+def _strict_trc_reader() -> Any:
+    """python-can's TRC reader whose frame line that does not parse raises, as the other text readers' do (its own
+    logs a warning and drops the line: a truncated .trc replayed with exit 0 and nothing counted), so that
+    :class:`LogSource` counts it as malformed; a line with fewer data bytes than its DLC (cut short) too."""
+    from can.io.trc import TRCReader
+    from can.util import dlc2len
+
+    class StrictTRCReader(TRCReader):
+        def _parse_line(self, line: str) -> can.Message | None:
+            cols = tuple(line.split(maxsplit=self._num_columns))
+            try:
+                msg: can.Message | None = self._parse_cols(cols)
+            except IndexError:
+                raise ValueError(f"{len(cols)} columns, too few for a frame (a line cut short?)") from None
+            if msg is not None and msg.dlc and not msg.is_remote_frame:
+                length = dlc2len(msg.dlc) if msg.is_fd else msg.dlc
+                if len(msg.data) != length:
+                    raise ValueError(f"DLC {msg.dlc} but {len(msg.data)} data bytes (a line cut short?)")
+            return msg
+
+    return StrictTRCReader
+
+
+def _text_reader(suffix: str) -> Any:
+    """The python-can reader class of a text log format (for .trc: :func:`_strict_trc_reader`'s)."""
+    return _strict_trc_reader() if suffix == ".trc" else MESSAGE_READERS[suffix]
+
+
 def log_format(path: Path) -> tuple[str, bool]:
     """(format suffix, gzip-compressed) of a CAN log file name: ``x.log`` -> (".log", False), ``x.asc.gz`` ->
     (".asc", True).
@@ -878,6 +906,8 @@ class LogSource:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.suffix, self.compressed = log_format(self.path)
+        if self.path.is_dir():
+            raise LogFormatError(f"{self.path}: is a folder, not a CAN log file")
         if not self.path.is_file():
             raise LogFormatError(f"{self.path}: no such file")
         self.size_bytes = self.path.stat().st_size
@@ -887,6 +917,29 @@ class LogSource:
         self.examples: list[str] = []
         self._raw: Any = None
         self._lines: _Lines | None = None
+
+    def check_readable(self) -> None:
+        """Read the log up to its first frame (with a fresh reader: this source's counts are untouched), so that a
+        file that is not a readable log of its format fails before anything is written.
+
+        Raises:
+            LogFormatError: the file cannot be read, is not a log of its format, or holds no CAN frame.
+        """
+        probe = LogSource(self.path)
+        frames = probe.stamped(ids=())
+        try:
+            next(frames)
+        except StopIteration:
+            raise LogFormatError(probe.no_frame_problem()) from None
+        finally:
+            probe.close()
+
+    def no_frame_problem(self) -> str:
+        """Why a log that gave no frame gave none (after iterating it): its malformed entries, or an empty file."""
+        if self.skipped:
+            example = f"; e.g. {self.examples[0]}" if self.examples else ""
+            return f"{self.path}: no CAN frame in it: {self.skipped} malformed entries{example}"
+        return f"{self.path}: no CAN frame in it ({'an empty file' if self.size_bytes == 0 else 'no frame entries'})"
 
     def fraction_read(self) -> float | None:
         """How much of the file has been read, 0..1 (None when the format does not tell)."""
@@ -963,7 +1016,7 @@ class LogSource:
         binary = gzip.GzipFile(fileobj=raw, mode="rb") if self.compressed else raw
         lines = _Lines(io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None))
         self._lines = lines
-        reader_type: Any = MESSAGE_READERS[self.suffix]
+        reader_type: Any = _text_reader(self.suffix)
         last_failure = -1
         while True:
             try:

@@ -93,14 +93,53 @@ def period_type(step_s: float | None = None) -> Callable[[str], float]:
     return parse
 
 
-def _output_problem(path: Path) -> str | None:
-    """Why ``path`` cannot be an output file (None when it can): it is a folder, or its folder is missing."""
-    if not str(path) or path.is_dir():
-        return "is a folder, not a file"
+#: the figure formats a plot may be written in (matplotlib picks the format by the suffix)
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def plot_file(text: str) -> Path:
+    """argparse type of a plot output: an :func:`output_file` whose suffix is one of :data:`PLOT_SUFFIXES` (a
+    folder or a name without a suffix is refused, not written as ``NAME.png``)."""
+    path = output_file(text)
+    if path.suffix.lower() not in PLOT_SUFFIXES:
+        what = f"{path.suffix!r} is not a plot format" if path.suffix else "has no suffix"
+        raise argparse.ArgumentTypeError(f"{shown(text)}: {what} (a plot is written as one of "
+                                         f"{', '.join(PLOT_SUFFIXES)})")
+    return path
+
+
+def _parent_problem(path: Path) -> str | None:
+    """Why the folder ``path`` goes into cannot take it (None when it can): missing, or not a folder."""
     parent = path.parent
     if not parent.is_dir():
         return f"its folder {parent} {'is not a folder' if parent.exists() else 'does not exist'} (it is not created)"
     return None
+
+
+def _output_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be an output file (None when it can): it is a folder, or its folder is missing."""
+    if not str(path) or path.is_dir():
+        return "is a folder, not a file"
+    return _parent_problem(path)
+
+
+def output_folder(path: Path, option: str = "--out") -> Path:
+    """Create the output folder ``path`` if it is not there; only its last component is created (its parent must
+    exist, as for every output file).
+
+    Raises:
+        UsageError: ``path`` is a file, its parent is missing or not a folder, or it cannot be created.
+    """
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path}: is a file, not a folder")
+    why = _parent_problem(path)
+    if why is not None:
+        raise UsageError(f"{option} {path}: {why}")
+    try:
+        path.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot create: {exc.strerror}") from None
+    return path
 
 
 def output_file(text: str) -> Path:
@@ -110,6 +149,29 @@ def output_file(text: str) -> Path:
     if why is not None:
         raise argparse.ArgumentTypeError(f"{shown(text)}: {why}")
     return Path(text)
+
+
+def distinct_files(inputs: dict[str, Path | None], outputs: dict[str, Path | None]) -> None:
+    """Refuse two outputs that name the same file (one would overwrite the other) and an output that names an
+    input (it would be overwritten before or while it is read); keys are the options, for the error line.
+
+    Raises:
+        UsageError: naming both options and the file.
+    """
+    seen: dict[Path, str] = {}
+    for option, path in inputs.items():
+        if path is not None:
+            seen.setdefault(path.resolve(), option)
+    named_inputs = set(seen)
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        where = path.resolve()
+        other = seen.get(where)
+        if other is not None:
+            what = "is the input of" if where in named_inputs else "is also the output of"
+            raise UsageError(f"{option} {path} {what} {other}: it would be overwritten")
+        seen[where] = option
 
 
 def add_vehicle_option(parser: argparse.ArgumentParser) -> None:

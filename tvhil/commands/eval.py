@@ -12,7 +12,15 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from tvhil.config import bounds
-from tvhil.commands.common import CONTROLLERS, add_vehicle_option, at_least_one, friction, speed_kph, vehicle_from
+from tvhil.commands.common import (
+    CONTROLLERS,
+    add_vehicle_option,
+    at_least_one,
+    friction,
+    output_folder,
+    speed_kph,
+    vehicle_from,
+)
 from tvhil.errors import UsageError
 from tvhil.strict_json import dumps, finite_or_none
 
@@ -139,12 +147,16 @@ def _plot(params: Any, case: Any, res: Any, kpis: dict[str, Any], path: Path) ->
 
 
 # ------------------------------------------------------------------------------------------------ the suite
-def _list(text: str | None, default: Sequence[str]) -> list[str]:
+def _list(option: str, text: str | None, default: Sequence[str]) -> list[str]:
+    """The comma-separated items of ``option``'s value (``default`` when not given); an empty value or an empty
+    item (``1.0,,``) is a :class:`UsageError` naming the option."""
     if text is None:
         return list(default)
-    items = [x.strip() for x in text.split(",") if x.strip()]
-    if not items:
-        raise UsageError("empty list")
+    items = [x.strip() for x in text.split(",")]
+    if not text.strip():
+        raise UsageError(f"{bounds.named(option, text)}: an empty list (give comma-separated items)")
+    if "" in items:
+        raise UsageError(f"{bounds.named(option, text)}: item {items.index('') + 1} is empty")
     return items
 
 
@@ -367,29 +379,25 @@ def run(args: argparse.Namespace) -> int:
 
     params = vehicle_from(args)
     known = available_controllers(params)
-    controllers = _list(args.controllers, known)
+    controllers = _list("--controllers", args.controllers, known)
     for c in controllers:
         if c not in CONTROLLERS:
             raise UsageError(f"unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
         if c not in known:
             raise UsageError(f"controller {c!r} is not available in this build")
-    maneuvers = _list(args.maneuvers, QUICK_MANEUVERS if args.quick else SUITE_MANEUVERS)
+    maneuvers = _list("--maneuvers", args.maneuvers, QUICK_MANEUVERS if args.quick else SUITE_MANEUVERS)
     for m in maneuvers:
         if m not in MANEUVERS:
             raise UsageError(f"unknown maneuver {m!r}; known: {', '.join(MANEUVERS)}")
     try:
-        mus = [float(m) for m in _list(args.mu, [f"{m:g}" for m in SUITE_MU])]
+        mus = [float(m) for m in _list("--mu", args.mu, [f"{m:g}" for m in SUITE_MU])]
     except ValueError:
         raise UsageError(f"--mu must be a comma-separated list of numbers, got {args.mu!r}") from None
     bad = next((m for m in mus if not bounds.MU.contains(m)), None)
     if bad is not None:
         raise UsageError(f"{bounds.named('--mu', args.mu)}: {bad:g} {bounds.MU.problem(bad)}")
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"{out}: cannot create: {exc.strerror}") from None
+    out = output_folder(args.out)
     cases = suite(maneuvers, mus, controllers, args.speed, args.controller_mu)
     t0 = time.monotonic()
     runs = run_suite(params, cases, args.controller_config, out, jobs=jobs, plots=args.plots,

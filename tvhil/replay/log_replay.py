@@ -97,14 +97,15 @@ def prepare(
     dbc: Path | None = None,
     map_ref: str | Path | None = None,
     *,
-    vehicle: Path | None = None,
+    vehicle: Path | VehicleParams | None = None,
     controller: str = "lqr",
     controller_config: Path | None = None,
     controller_mu: float | None = None,
     channel: str | None = None,
 ) -> Prepared:
-    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle and the controller; ``channel``
-    filters every input to that channel over the map's ("any": no filter).
+    """Load the map and DBC (or tvhil's own DBC when both are None), the vehicle (a file, parameters already
+    loaded, or None: the shipped car) and the controller; ``channel`` filters every input to that channel over the
+    map's ("any": no filter).
 
     Raises:
         UsageError: ``dbc`` without a map; ConfigError, DbcError: a bad map, vehicle or DBC.
@@ -112,7 +113,7 @@ def prepare(
     from tvhil.control.factory import make_controller
 
     codec = Codec()
-    base = load_vehicle(vehicle)
+    base = vehicle if isinstance(vehicle, VehicleParams) else load_vehicle(vehicle)
     if map_ref is None:
         if dbc is not None:
             raise UsageError("--dbc needs --map FILE.toml: the map says which of the DBC's signals are the "
@@ -120,7 +121,7 @@ def prepare(
         imu = next(i for i in codec.message_info() if i.name == "VEH_IMU")
         period = (imu.cycle_time_ms or 10) * 1e-3
         ctrl = make_controller(controller, base, controller_config, dt_s=period, mu=controller_mu)
-        return Prepared(OwnCarState(codec, period), codec, base, ctrl, period, None, 1.0, "VEH_IMU")
+        return Prepared(OwnCarState(codec, period, channel), codec, base, ctrl, period, None, 1.0, "VEH_IMU")
     smap = load_signal_map(map_ref, dbc)
     if channel is not None:
         smap = smap.with_channel(channel)
@@ -210,7 +211,7 @@ class ReplayResult:
         by_ch = src.get("filtered_by_channel", {})
         if by_ch:
             out.append("  channel filter dropped: " + ", ".join(f"{v:,} frames on {k}" for k, v in sorted(by_ch.items()))
-                       + " (the map's channel; --channel CH or any to change it)")
+                       + " (--channel, or the map's channel: --channel CH or any to change it)")
         modes = ", ".join(f"{k} {v:,}" for k, v in self.modes.most_common())
         out.append(f"  modes: {modes or '-'}; safe-state entries {self.degraded_events}, held cycles {self.held_cycles}")
         if math.isfinite(self.steer_offset_rad):
@@ -332,10 +333,12 @@ def run_replay(
     """Replay ``log`` through ``prepared`` (design notes). Outputs are flushed and closed whatever happens.
 
     Raises:
-        LogFormatError: unknown log suffix or missing file (before anything is written); a corrupt part of the log
-            does not raise: it ends the replay with :attr:`ReplayResult.error` set.
+        LogFormatError: unknown log suffix, missing file, a file that is not a readable log of its format up to
+            its first frame, or one without any frame (before anything is written); a corrupt part of the log after
+            its first frame does not raise: it ends the replay with :attr:`ReplayResult.error` set.
     """
     source_log = LogSource(log)  # unknown suffix or missing file: before any output exists
+    source_log.check_readable()  # a file that is no readable log (or has no frame): before any output exists
     calibration: float | None = None
     smap = prepared.smap
     if smap is not None and smap.inputs["steer_wheel_angle"].calibrate_offset:
@@ -597,10 +600,7 @@ def _nothing_replayed(res: ReplayResult, source_log: LogSource, has_trigger: boo
     """The error of a log that gave nothing to replay (None when it did): empty, no frame, or no trigger frame."""
     log = res.log
     if res.frames == 0:
-        if source_log.skipped:
-            example = f"; e.g. {source_log.examples[0]}" if source_log.examples else ""
-            return f"{log}: no CAN frame in it: {source_log.skipped} malformed entries{example}"
-        return f"{log}: no CAN frame in it ({'an empty file' if source_log.size_bytes == 0 else 'no frame entries'})"
+        return source_log.no_frame_problem()
     if has_trigger and res.triggered == 0:
         by_ch = res.source.get("filtered_by_channel", {})
         if by_ch:
