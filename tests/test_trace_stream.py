@@ -195,3 +195,20 @@ def test_live_telemetry_reads_every_cycle_from_a_bounded_trace(params: VehiclePa
     assert sink.rows["vehicle/state"] == link.vehicle.report.cycles == 100
     assert tr.latest is not None
     assert sink.last["vehicle/state"]["vx_mps"] == tr.latest[TRACE_COLUMNS.index("vx_mps")]
+
+
+def test_the_row_ring_holds_the_newest_rows_in_order() -> None:
+    """A kept trace's ring (tvhil.telemetry.trace.RowRing) against a list cut to its last ``keep`` rows, over blocks
+    shorter and longer than the ring and straddling its end; the Trace on top reads the same."""
+    from tvhil.telemetry.trace import RowRing
+
+    rng = np.random.default_rng(1)
+    ring, tr, ref = RowRing(7, 3), Trace(["a", "b", "c"], keep=7), []
+    assert len(ring) == 0 and ring.latest() is None and tr.latest is None
+    for _ in range(200):
+        block = rng.random((int(rng.integers(1, 12)), 3))
+        ring.extend(block)
+        tr.extend(block)
+        ref = (ref + block.tolist())[-7:]
+        assert ring.ordered().tolist() == ref and ring.latest() == tuple(ref[-1])
+    assert [list(r) for r in tr.rows] == ref and tr.array().tolist() == ref and len(tr) == 7

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence, TextIO
 
@@ -184,10 +183,53 @@ def open_row_writer(path: Path, columns: Sequence[str]) -> CsvRowWriter | Parque
     raise UsageError(f"{path}: unknown output format {suffix!r} (use .csv or .parquet)")
 
 
+class RowRing:
+    """The newest ``keep`` rows of a table in one float64 array (keep x columns), written in place: appending a
+    block of rows is one or two slice copies, with no Python object per value (a deque of tuples cost 20 us per
+    10-row block of the car's 70 columns, every 10 ms control cycle)."""
+
+    __slots__ = ("_buf", "_head", "_n")
+
+    def __init__(self, keep: int, n_columns: int) -> None:
+        self._buf: NDArray[np.float64] = np.empty((keep, n_columns))
+        self._head = 0  # where the next row goes
+        self._n = 0  # rows held
+
+    def __len__(self) -> int:
+        return self._n
+
+    def extend(self, rows: NDArray[np.float64]) -> None:
+        """Add the rows of a 2-D array (copied), the oldest falling out once ``keep`` are held."""
+        buf = self._buf
+        keep = len(buf)
+        m = len(rows)
+        if m >= keep:
+            buf[:] = rows[m - keep:]
+            self._head, self._n = 0, keep
+            return
+        first = min(m, keep - self._head)
+        buf[self._head:self._head + first] = rows[:first]
+        buf[:m - first] = rows[first:]
+        self._head = (self._head + m) % keep
+        self._n = min(keep, self._n + m)
+
+    def ordered(self) -> NDArray[np.float64]:
+        """The rows held, oldest first (a copy)."""
+        if self._n < len(self._buf):
+            return self._buf[: self._n].copy()
+        return np.concatenate((self._buf[self._head:], self._buf[: self._head]))
+
+    def latest(self) -> tuple[float, ...] | None:
+        """The newest row (None before the first)."""
+        if self._n == 0:
+            return None
+        return tuple(self._buf[self._head - 1].tolist())
+
+
 class Trace:
     """A table with fixed columns, filled row by row or block by block.
 
-    ``keep``: hold only the newest ``keep`` rows (a ring of tuples in column order; None: every row). ``out``: also
+    ``keep``: hold only the newest ``keep`` rows (a :class:`RowRing`; None: every row). ``out``: also
     hand every row to this writer as it is appended (:meth:`close` closes it). :attr:`count` is the number of rows
     appended in all, ``len()`` the number held.
 
@@ -207,7 +249,7 @@ class Trace:
         self.keep = keep
         self.count = 0
         self.out = out
-        self._ring: deque[tuple[float, ...]] | None = None if keep is None else deque(maxlen=keep)
+        self._ring: RowRing | None = None if keep is None else RowRing(keep, len(self.columns))
         #: every row held (keep None): the first ``count`` rows of this array
         self._data: NDArray[np.float64] = np.empty((max(0, capacity) if keep is None else 0, len(self.columns)))
         self._arrays: dict[str, NDArray[np.float64]] | None = None
@@ -227,7 +269,7 @@ class Trace:
     def append(self, row: tuple[float, ...]) -> None:
         """Add one row (same order as ``columns``)."""
         if self._ring is not None:
-            self._ring.append(row)
+            self._ring.extend(np.asarray(row, dtype=np.float64).reshape(1, -1))
         else:
             self._reserve(1)[0] = row
         self.count += 1
@@ -238,7 +280,7 @@ class Trace:
         """Add the rows of a 2-D float array (columns as ``columns``) at once, as :meth:`append` of each would
         (copied: callers reuse their buffers), and hand them to the writer as one block."""
         if self._ring is not None:
-            self._ring.extend(map(tuple, rows.tolist()))
+            self._ring.extend(rows)
         else:
             self._reserve(len(rows))[:] = rows
         self.count += len(rows)
@@ -247,9 +289,10 @@ class Trace:
 
     @property
     def rows(self) -> Sequence[tuple[float, ...]]:
-        """The rows held, oldest first, as tuples of floats (a ring's deque; else built on first use, cached)."""
+        """The rows held, oldest first, as tuples of floats (a ring's: built on each call; else built on first use,
+        cached)."""
         if self._ring is not None:
-            return self._ring
+            return list(map(tuple, self._ring.ordered().tolist()))
         if self._rows is None:
             self._rows = list(map(tuple, self.array().tolist()))
         return self._rows
@@ -257,7 +300,7 @@ class Trace:
     def array(self) -> NDArray[np.float64]:
         """The rows held as one 2-D float64 array (rows x columns, read-only; a ring's rows are copied)."""
         if self._ring is not None:
-            return np.array(self._ring, dtype=np.float64).reshape(len(self._ring), len(self.columns))
+            return self._ring.ordered()
         data = self._data[: self.count]
         data.flags.writeable = False
         return data
@@ -266,7 +309,7 @@ class Trace:
     def latest(self) -> tuple[float, ...] | None:
         """The newest row (None before the first)."""
         if self._ring is not None:
-            return self._ring[-1] if self._ring else None
+            return self._ring.latest()
         return tuple(self._data[self.count - 1].tolist()) if self.count else None
 
     def close(self) -> None:
@@ -328,8 +371,8 @@ class Trace:
         w = open_row_writer(path, self.columns)
         try:
             if self._ring is not None:
-                for row in self._ring:
-                    w.write(row)
+                if len(self._ring):
+                    w.write_block(self._ring.ordered())
             elif self.count:
                 w.write_block(self.array())
         finally:
