@@ -68,6 +68,9 @@ class Scenario:
                 raise UsageError(f"{bounds.named('--duration', f'{duration_s:g}')}: {why}")
             man.duration_s = duration_s
         steps = int(round(man.duration_s / PLANT_DT_S))
+        if steps < 1:
+            raise UsageError(f"{bounds.named('--duration', f'{man.duration_s:g}')}: shorter than the plant's "
+                             f"{PLANT_DT_S * 1e3:g} ms step")
         if record_every > steps:
             raise UsageError(f"--record-every {record_every}: must be at most the run's {steps:,} plant steps "
                              f"({man.duration_s:g} s at {1e-3 / PLANT_DT_S:g} kHz), or the trace has no row")

@@ -162,6 +162,8 @@ BAD_NUMBERS = [
     (["simulate", "step-steer", "--wind", "1e6"], "--wind 1e6: must be in [-70, 70] m/s"),
     (["demo", "--wind", "inf"], "--wind inf: must be finite"),
     (["simulate", "step-steer", "--duration", "0"], "--duration 0: must be > 0"),
+    # shorter than one plant step: blamed on --duration, not on a --record-every the user never gave
+    (["simulate", "step-steer", "--duration", "0.0004"], "--duration 0.0004: shorter than the plant's 1 ms step"),
     (["simulate", "step-steer", "--record-every", "0"], "--record-every 0: must be >= 1"),
     (["simulate", "step-steer", "--record-every", "-1"], "--record-every -1: must be >= 1"),
     (["sim", "--record-every", "0"], "--record-every 0: must be >= 1"),
@@ -186,7 +188,7 @@ BAD_NUMBERS = [
     (["model", "tyre", "--plot", "{tmp}/noext"], "--plot {tmp}/noext: has no suffix"),  # wrote noext.png
     (["model", "tyre", "--plot", "{tmp}"], "--plot {tmp}: is a folder"),  # wrote {tmp}.png beside it
     # physical bounds (a load bus of 1e302 %, nan forces, zero eigenvalues)
-    (["dbc", "--rate-hz", "1e300"], "--rate-hz 1e300: must be a finite number of Hz in [0, 21277]"),
+    (["dbc", "--rate-hz", "1e300"], "--rate-hz 1e300: must be a finite number of Hz in [0, 21276.6]"),
     (["model", "tyre", "--fz", "1e9"], "--fz 1e+09: must be at most 5 x the tyre's FNOMIN"),
     (["model", "linearize", "--vx", "1e300"], "--vx 1e300: must be in (0, 90.8333] m/s"),
 ]

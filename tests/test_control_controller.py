@@ -320,3 +320,18 @@ def test_fmvss126_sine_with_dwell_on_the_plant(params: VehicleParams) -> None:
         out[name] = (r1 / peak, r175 / peak, float(np.degrees(np.max(np.abs(tr["beta_rad"])))))
     assert out["off"][1] > 0.2 and out["off"][2] > 30.0
     assert out["lqr"][0] <= 0.35 and out["lqr"][1] <= 0.20 and out["lqr"][2] < 10.0
+
+
+def test_a_gap_in_the_inputs_forgets_the_reference_cap(params: VehicleParams) -> None:
+    """The yaw-rate cap (and its headroom, let go at a bounded rate) describe the last usable cycle, as the slide
+    flags do: after a stretch of unusable inputs the first usable cycle's reference is the uncapped one, not one
+    held at zero by a slide seen before the gap and released at 2 m/s^2 per second."""
+    ctl = TorqueVectoringController(params)
+    turn = _straight(20.0, steer_wheel_rad=math.radians(30.0), ay_mps2=2.0, yaw_rate_rps=0.1)
+    for _ in range(150):
+        ctl.step(turn)
+    free = ctl.step(turn).status.r_ref_rps
+    ctl._headroom = -3.0  # a slide's yield, as just before a sensor dropout
+    for _ in range(100):  # 1 s of invalid inputs: DEGRADED
+        assert ctl.step(dataclasses.replace(turn, valid=False)).status.mode is Mode.DEGRADED
+    assert ctl.step(turn).status.r_ref_rps == pytest.approx(free, rel=1e-3)

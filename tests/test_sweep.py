@@ -543,3 +543,16 @@ def test_a_corrupt_results_log_is_one_line(tmp_path: Path, capsys: pytest.Captur
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err and "1 case" in captured.out
     assert "1 line(s) that are not a result record (torn, not UTF-8 or not JSON) were ignored" in captured.out
+
+
+def test_a_gate_where_on_a_boolean_axis_is_accepted_and_applies(tmp_path: Path) -> None:
+    """A boolean controller key is a legitimate axis: ``where`` may pick true or false (True == 1 in Python, so the
+    check compares booleans with booleans only: a number 1 does not stand for true)."""
+    spec = load_spec(_write(tmp_path, "[axes]\n\"estimation.friction\" = [true, false]\n[[gate]]\n"
+                                      "check = 'peak_sideslip_deg < 5'\nwhere = { \"estimation.friction\" = true }\n"))
+    gate = spec.gates[-1]
+    assert gate.applies({"maneuver": "step-steer", "estimation.friction": True})
+    assert not gate.applies({"maneuver": "step-steer", "estimation.friction": False})
+    with pytest.raises(ConfigError, match="is not one of the axis' values"):
+        load_spec(_write(tmp_path, "[axes]\n\"estimation.friction\" = [true, false]\n[[gate]]\n"
+                                   "check = 'peak_sideslip_deg < 5'\nwhere = { \"estimation.friction\" = 1 }\n"))

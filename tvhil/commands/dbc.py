@@ -25,7 +25,7 @@ def _rate(text: str) -> tuple[str | None, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"invalid rate {text!r} (expected HZ or MESSAGE=HZ)") from None
     if not (math.isfinite(hz) and 0 <= hz <= MAX_RATE_HZ):
-        raise argparse.ArgumentTypeError(f"{shown(text)}: must be a finite number of Hz in [0, {MAX_RATE_HZ:.0f}] "
+        raise argparse.ArgumentTypeError(f"{shown(text)}: must be a finite number of Hz in [0, {MAX_RATE_HZ:.1f}] "
                                          "(the most frames a 1 Mbit/s classical CAN bus carries)")
     if sep and not name:
         raise argparse.ArgumentTypeError(f"invalid rate {text!r}: missing message name before '='")

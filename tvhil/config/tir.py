@@ -25,13 +25,13 @@ MF52_KEYS: tuple[str, ...] = (
     "RBY1", "RBY2", "RBY3", "RCY1", "REY1", "REY2", "RHY1", "RHY2", "RVY1", "RVY2", "RVY4", "RVY5", "RVY6",
 )
 
-#: The sections tvhil reads, each with the coefficients it takes from it.
 #: (lower (excluded), upper, unit) of the coefficients with a physical meaning of their own: UNLOADED_RADIUS is read
 #: but not used by the model (it rolls on the vehicle file's rolling_radius_m), bounded as that radius is (FNOMIN:
 #: see :data:`DRIVABLE`)
 TIR_BOUNDS: dict[str, tuple[float, float, str]] = {
     "UNLOADED_RADIUS": (0.05, 2.0, "m"),
 }
+#: The sections tvhil reads, each with the coefficients it takes from it.
 USED_SECTIONS: dict[str, frozenset[str]] = {
     "VERTICAL": frozenset({"FNOMIN"}),
     "DIMENSION": frozenset({"UNLOADED_RADIUS"}),

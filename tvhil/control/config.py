@@ -42,6 +42,15 @@ class EstimationConfig:
     traction: bool = True
 
 
+#: bounds of the Bryson scales the LQR and the MPC share (a weight is 1 / scale^2): the errors worth one mz_scale
+#: (vy in m/s, r in rad/s) and that yaw moment (N m); beyond them the Riccati solution overflows or the gain is nonsense
+BRYSON_BOUNDS: dict[str, dict[str, float]] = {
+    "vy_err_mps": {"ge": 1e-3, "le": 10.0},
+    "r_err_rps": {"ge": 1e-4, "le": 2.0},
+    "mz_scale_nm": {"ge": 1.0, "le": 1e5},
+}
+
+
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Yaw-rate reference: K_ref = target_understeer_ratio * K; |r_ref| <= friction_fraction mu g / vx, and while the
@@ -241,9 +250,9 @@ def _parse_mpc(mpc: Section, mosq: Section) -> MpcConfig:
     """The [mpc] table (and its [mpc.osqp])."""
     return MpcConfig(
         horizon=mpc.integer("horizon", ge=1, le=200),
-        vy_err_mps=mpc.number("vy_err_mps", ge=1e-3, le=10.0),  # m/s; its weight is 1/x^2
-        r_err_rps=mpc.number("r_err_rps", ge=1e-4, le=2.0),  # rad/s
-        mz_scale_nm=mpc.number("mz_scale_nm", ge=1.0, le=1e5),  # N m
+        vy_err_mps=mpc.number("vy_err_mps", **BRYSON_BOUNDS["vy_err_mps"]),
+        r_err_rps=mpc.number("r_err_rps", **BRYSON_BOUNDS["r_err_rps"]),
+        mz_scale_nm=mpc.number("mz_scale_nm", **BRYSON_BOUNDS["mz_scale_nm"]),
         tsum_err_nm=mpc.number("tsum_err_nm", ge=1.0, le=1e5),  # N m
         du_err_nm=mpc.number("du_err_nm", ge=1.0, le=1e5),  # N m per step
         beta_limit_deg_per_mu=mpc.number("beta_limit_deg_per_mu", gt=0.0, lt=45.0),
@@ -361,10 +370,10 @@ def _parse(data: dict[str, Any], where: str) -> ControllerConfig:
         saturation_accel_fraction=est.number("saturation_accel_fraction", ge=0.0, le=1.0),
     )
     lqr_c = LqrConfig(
-        vy_err_mps=lqr.number("vy_err_mps", ge=1e-3, le=10.0),  # m/s; its weight is 1/x^2
-        r_err_rps=lqr.number("r_err_rps", ge=1e-4, le=2.0),  # rad/s
+        vy_err_mps=lqr.number("vy_err_mps", **BRYSON_BOUNDS["vy_err_mps"]),
+        r_err_rps=lqr.number("r_err_rps", **BRYSON_BOUNDS["r_err_rps"]),
         int_err_rad=lqr.number("int_err_rad", ge=1e-5, le=1.0),  # rad
-        mz_scale_nm=lqr.number("mz_scale_nm", ge=1.0, le=1e5),  # N m
+        mz_scale_nm=lqr.number("mz_scale_nm", **BRYSON_BOUNDS["mz_scale_nm"]),
         grid_min_mps=lqr.number("grid_min_mps", gt=0.0),
         grid_max_mps=lqr.number("grid_max_mps", gt=0.0, le=150.0),
         grid_step_mps=lqr.number("grid_step_mps", ge=0.1),  # m/s: one Riccati solve per grid point

@@ -380,6 +380,7 @@ class TorqueVectoringController:
             self._margin_share = 1.0
             if not usable:  # the slide flags describe the last usable cycle; they are no evidence after a gap
                 self._sliding = self._sliding_out = False
+                self._headroom = self._r_cap = math.inf  # nor is the cap they set: recomputed from the next cycle
             self._consecutive_fallbacks = 0
             self.allocator.set_mz_weight_gain(1.0)
             if mode is Mode.DEGRADED:

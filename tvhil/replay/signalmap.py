@@ -295,7 +295,7 @@ def _message_ref(sec: Section, where: str, decoder: ForeignDecoder, key: str = "
             raise ConfigError(f"{where}: key '{key}' = {raw!r} is not a hexadecimal identifier") from None
     if isinstance(raw, int) and not 0 <= raw <= (0x1FFFFFFF if extended else 0x7FF):
         top = "0x1FFFFFFF, extended" if extended else "0x7FF" + ("; extended = true for 29-bit ones" if key == "message"
-                                                                else "; or the message's name")
+                                                                else "; a 29-bit trigger by the message's name")
         raise ConfigError(f"{where}: key '{key}' = {raw} is not a CAN identifier (0 .. {top})")
     name = decoder.find_message(raw, extended)
     if name is not None:

@@ -455,11 +455,16 @@ def _check_gate_values(spec: SweepSpec, where: str, first_table: int) -> None:
             axis = spec.axis(k)
             values = axis.values if axis is not None else (first[k],)
             for x in vals:
-                if isinstance(x, bool) or x not in values:
+                if not any(_same_value(x, v) for v in values):
                     have = (", ".join(repr(y) for y in values) if axis is not None
                             else f"not swept: {first[k]!r} in every case")
                     raise ConfigError(f"{where}: key 'gate[{gate_no}].where.{k}' = {x!r} is not one of the axis' "
                                       f"values ({have})")
+
+
+def _same_value(x: object, v: object) -> bool:
+    """``x == v``, with a boolean equal only to a boolean (in Python True == 1 and False == 0.0)."""
+    return isinstance(x, bool) == isinstance(v, bool) and x == v
 
 
 def _path(sec: Section, key: str, base: Path, where: str) -> Path | None:
