@@ -23,6 +23,7 @@ from tvhil.can.codec import Codec
 from tvhil.node.controller_node import ControllerNode, NodeConfig
 from tvhil.config.vehicle import VehicleParams
 from tvhil.telemetry.trace import CsvRowWriter, ParquetRowWriter, Trace
+from tvhil.errors import UsageError
 from tvhil.can.transport import BusConfig, open_bus
 
 from tests.doubles import FixedMz
@@ -212,3 +213,37 @@ def test_the_row_ring_holds_the_newest_rows_in_order() -> None:
         ref = (ref + block.tolist())[-7:]
         assert ring.ordered().tolist() == ref and ring.latest() == tuple(ref[-1])
     assert [list(r) for r in tr.rows] == ref and tr.array().tolist() == ref and len(tr) == 7
+
+
+def test_parquet_row_groups_are_written_off_the_callers_thread(tmp_path: Path) -> None:
+    """A full row group goes to a writer thread: the row that fills it returns while the group is still being
+    written (here held back until released), rows go on into the other buffer, and close() waits for it. A write
+    that fails is one error line at the next full group or at close()."""
+    pytest.importorskip("pyarrow")
+    cols = ["t_s", "x"]
+    w = ParquetRowWriter(tmp_path / "bg.parquet", cols, group_rows=4)
+    release, started = threading.Event(), threading.Event()
+    real = w._pq.write_table
+
+    def slow(table: Any) -> None:
+        started.set()
+        assert release.wait(10.0)
+        real(table)
+
+    w._pq.write_table = slow
+    w.write_block(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 4.0], [3.0, 9.0]]))  # fills the first group
+    assert started.wait(10.0) and not release.is_set()  # being written, and the caller is already back
+    w.write((4.0, 16.0))  # into the second buffer meanwhile
+    release.set()
+    w.close()
+    assert Trace.read(tmp_path / "bg.parquet")["x"].tolist() == [0.0, 1.0, 4.0, 9.0, 16.0]
+
+    bad = ParquetRowWriter(tmp_path / "bad.parquet", cols, group_rows=2)
+
+    def fail(table: Any) -> None:
+        raise OSError("No space left on device")
+
+    bad._pq.write_table = fail
+    bad.write_block(np.zeros((2, 2)))  # handed over; fails in the thread
+    with pytest.raises(UsageError, match="bad.parquet: cannot write: No space left on device"):
+        bad.write_block(np.zeros((2, 2)))  # the next full group reports it

@@ -5,6 +5,7 @@ Design notes: docs/design/telemetry.md."""
 from __future__ import annotations
 
 import csv
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence, TextIO
@@ -110,7 +111,13 @@ class CsvRowWriter:
 class ParquetRowWriter:
     """Parquet (needs pyarrow), one row group per ``group_rows`` rows: rows fill a fixed numpy buffer
     (``group_rows`` x columns float64: 5.6 MB for the car's 70 columns) that is written out when full and on
-    :meth:`close`. The file is readable once closed (Parquet's footer comes last)."""
+    :meth:`close`. The file is readable once closed (Parquet's footer comes last).
+
+    A full buffer is written by a background thread while rows go on into a second buffer: written in the caller's
+    thread, a group of 10,000 rows stalled the car's loop for 20-90 ms (building the table and compressing it) every
+    10 s of a 1 kHz trace, 20-90 periods of a 1 kHz real-time run. pyarrow releases the interpreter lock while it
+    encodes and writes. A failed write is raised (as one error line) by the next write that fills a buffer, or by
+    :meth:`close`."""
 
     def __init__(self, path: Path, columns: Sequence[str], *, group_rows: int = 10_000) -> None:
         try:
@@ -123,51 +130,75 @@ class ParquetRowWriter:
         self.columns = list(columns)
         self._pa = pa
         self._schema = pa.schema([(c, pa.float64()) for c in self.columns])
-        self._buf = np.empty((group_rows, len(self.columns)), dtype=np.float64)
+        self._bufs = [np.empty((group_rows, len(self.columns)), dtype=np.float64) for _ in range(2)]
+        self._buf = self._bufs[0]
         self._n = 0
+        self._worker: threading.Thread | None = None
+        self._failure: str | None = None
         try:
             self._pq: Any = pq.ParquetWriter(str(path), self._schema)
         except OSError as exc:
             raise UsageError(f"{path}: cannot write: {exc}") from None
 
     def write(self, row: Sequence[float]) -> None:
-        """Buffer one row; write a row group when the buffer is full."""
+        """Buffer one row; hand a row group to the writer thread when the buffer is full."""
         self._buf[self._n] = row
         self._n += 1
         self.rows += 1
         if self._n == len(self._buf):
-            self._write_group()
+            self._hand_over()
 
     def write_block(self, rows: NDArray[np.float64]) -> None:
-        """Buffer the rows of a 2-D array (copied in slices, not row by row); write row groups as they fill."""
-        buf = self._buf
+        """Buffer the rows of a 2-D array (copied in slices, not row by row); hand row groups over as they fill."""
         i = 0
         while i < len(rows):
+            buf = self._buf
             take = min(len(rows) - i, len(buf) - self._n)
             buf[self._n:self._n + take] = rows[i:i + take]
             self._n += take
             self.rows += take
             i += take
             if self._n == len(buf):
-                self._write_group()
+                self._hand_over()
 
-    def _write_group(self) -> None:
-        if self._n == 0:
+    def _join(self) -> None:
+        """Wait for the writer thread's group (long done, in a loop that fills a group in seconds); raise its error."""
+        if self._worker is not None:
+            self._worker.join()
+            self._worker = None
+        if self._failure is not None:
+            raise UsageError(f"{self.path}: cannot write: {self._failure}")
+
+    def _hand_over(self) -> None:
+        """The full buffer to the writer thread; rows go on into the other one."""
+        self._join()
+        full, n = self._buf, self._n
+        self._buf = self._bufs[1] if full is self._bufs[0] else self._bufs[0]
+        self._n = 0
+        self._worker = threading.Thread(target=self._write_group, args=(full, n), name="parquet-row-group",
+                                        daemon=True)
+        self._worker.start()
+
+    def _write_group(self, buf: NDArray[np.float64], n: int) -> None:
+        if n == 0:
             return
-        block = self._buf[: self._n]
+        block = buf[:n]
         table = self._pa.Table.from_arrays([block[:, i].copy() for i in range(block.shape[1])], schema=self._schema)
         try:
             self._pq.write_table(table)
         except OSError as exc:
-            raise UsageError(f"{self.path}: cannot write: {exc}") from None
-        self._n = 0
+            self._failure = str(exc)
 
     def close(self) -> None:
         """Write the last row group and the footer."""
         if self._pq is None:
             return
         try:
-            self._write_group()
+            self._join()
+            self._write_group(self._buf, self._n)
+            self._n = 0
+            if self._failure is not None:
+                raise UsageError(f"{self.path}: cannot write: {self._failure}")
         finally:
             self._pq.close()
             self._pq = None

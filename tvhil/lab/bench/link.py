@@ -186,7 +186,7 @@ def lockstep_two_processes(duration_s: float, reps: int, *, fifo: bool = False) 
 
 # ---------------------------------------------------------------------------------------------- real time
 def realtime_two_processes(period_s: float, duration_s: float, *, fifo: bool = False) -> dict[str, Any]:
-    """A real-time run between two processes: latency, misses and CPU from the node summaries."""
+    """A real-time run between two processes: latency, misses, skipped periods and CPU from the node summaries."""
     s = demo_two_processes(["sine-with-dwell", "--duration", f"{duration_s:g}", "--realtime",
                             "--period", f"{period_s:g}"], fifo=fifo, timeout_s=duration_s * 3 + 120)
     v, c = s["vehicle"], s["controller"]
@@ -195,6 +195,9 @@ def realtime_two_processes(period_s: float, duration_s: float, *, fifo: bool = F
     misses = int(v["misses"])
     return {
         "cycles": cycles, "misses": misses, "misses_pct": 100.0 * misses / max(cycles, 1),
+        # periods the car ran none of (it overran by more than half a period and its schedule moved on): not misses
+        # of the answer, as a bare process's one late wake-up is one late wake-up however late
+        "skipped_periods": int(v.get("skipped_periods", 0)),
         "round_trip_p50_us": lat["p50_us"], "round_trip_p99_us": lat["p99_us"], "round_trip_max_us": lat["max_us"],
         "answer_after_period_start_p50_us": v["answer_after_period_start"]["p50_us"],
         "answer_after_period_start_p99_us": v["answer_after_period_start"]["p99_us"],
