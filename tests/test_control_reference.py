@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 
 from tvhil.control.loads import friction_bound, lateral_forces, normal_loads, power_bound, slip_angles, torque_bounds
-from tvhil.control.reference import (
-    ActivationHysteresis,
-    FirstOrderLowPass,
-    YawReference,
-    cap_margin_share,
-    measured_yaw_cap,
-    released_headroom,
-    sideslip_headroom,
-)
+from tvhil.control.reference import ActivationHysteresis, FirstOrderLowPass, YawReference
+from tvhil.control.reference import cap_margin_share, measured_yaw_cap, released_headroom, sideslip_headroom
 from tvhil.control.linear import linearize, steady_state_yaw_gain
 from tvhil.config.vehicle import VehicleParams
 
