@@ -37,9 +37,9 @@ def test_sine_with_dwell_passes_fmvss126_on_dry_road(params: VehicleParams) -> N
 
 
 _UNKNOWN_MU_MISSES = {
-    ("step-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 1.33 deg/s against the passive car's 1.66",
-    ("ramp-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 0.76 deg/s against the passive car's 0.69 "
-                         "(the estimate comes after the car has overshot the limit; safe: 2.8 deg of peak sideslip)",
+    ("step-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 1.32 deg/s against the passive car's 1.66",
+    ("ramp-steer", 0.5): "friction unknown (prior 1.0): yaw-rate RMS error 0.74 deg/s against the passive car's 0.69 "
+                         "(the estimate comes after the car has overshot the limit; safe: 2.7 deg of peak sideslip)",
 }
 
 
