@@ -450,7 +450,8 @@ class TorqueVectoringController:
         steering, the uncapped reference's) beyond limit x mu; the limiter's moment keeps its own measure (the return
         value, |beta| - |beta_ss| - limit x mu). Signed, because at low speed beta_ss points into the turn (the
         kinematic l_r r / vx) while a sliding car's beta points out of it: |beta| - |beta_ss| would see 6 deg of
-        slide from beta_ss = +1.5 deg as 3 deg."""
+        slide from beta_ss = +1.5 deg as 3 deg. And the share of the saturated cap's margin the next reference keeps
+        (:func:`~tvhil.control.reference.cap_margin_share`, of the same signed measure)."""
         beta_ss = math.atan2(vy_ss_mps, vx_mps)
         lim = math.radians(limit_deg_per_mu) * self._mu_eff
         outward = -(beta_rad - beta_ss) * self._ref_sense
